@@ -1,0 +1,82 @@
+"""Milliseconds per network-epoch of learning (48 sequences × 200 steps, baseline sizes).
+
+Usage: python benchmarks/learning_speed.py [--networks 1 10] [--epochs 20] [--repeats 5]
+
+Reports, for each ensemble size: time to the first chunk (compilation included),
+then the min and median over repeats of a chunk of ``--epochs`` epochs, per epoch
+and per network-epoch; the machine's large float32 matrix-product rate measured in
+the same run (NumPy/BLAS and XLA); and the process's peak resident memory.
+The published implementations need 40.5 ms (C++) and 570 ms (PyTorch) per
+network-epoch on a 2-core machine (SPEC §12).
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pvrnn.config import ExperimentConfig, TrainConfig
+from pvrnn.data import synthetic_sequences
+from pvrnn.learning import init_learning, make_train_chunk, train_epochs
+
+
+def matmul_rate(n: int = 2048, repeats: int = 5) -> tuple[float, float]:
+    """GFLOP/s of an n×n float32 product: (NumPy/BLAS, XLA)."""
+    a = np.random.default_rng(0).standard_normal((n, n), dtype=np.float32)
+    best_np = min(_timed(lambda: a @ a) for _ in range(repeats))
+    x = jnp.asarray(a)
+    f = jax.jit(lambda m: m @ m)
+    f(x).block_until_ready()
+    best_xla = min(_timed(lambda: f(x).block_until_ready()) for _ in range(repeats))
+    flops = 2 * n ** 3
+    return flops / best_np / 1e9, flops / best_xla / 1e9
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--networks", type=int, nargs="+", default=[1, 10])
+    parser.add_argument("--epochs", type=int, default=20, help="epochs per timed chunk")
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+
+    print(f"jax {jax.__version__} on {jax.default_backend()} ({jax.devices()[0].device_kind}), "
+          f"{jax.local_device_count()} device(s)")
+    rate_np, rate_xla = matmul_rate()
+    print(f"large float32 matmul (2048²): NumPy/BLAS {rate_np:.1f} GFLOP/s, XLA {rate_xla:.1f} GFLOP/s")
+    for n in args.networks:
+        config = ExperimentConfig(train=TrainConfig(networks=n))
+        train_set, _ = synthetic_sequences(config.data)
+        targets = np.swapaxes(train_set.targets, 0, 1)
+        t0 = time.perf_counter()
+        state = init_learning(config, *targets.shape[:2])
+        chunk = make_train_chunk(config, targets)
+        state, _ = train_epochs(state, chunk, args.epochs)
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            state, (F, _, _) = train_epochs(state, chunk, args.epochs)
+            times.append((time.perf_counter() - t) / args.epochs)
+        best, med = min(times), statistics.median(times)
+        print(f"networks={n:3d}: first chunk of {args.epochs} epochs (init + compile + run) {first:.1f} s; "
+              f"per epoch min {best * 1e3:.1f} ms, median {med * 1e3:.1f} ms; "
+              f"per network-epoch min {best / n * 1e3:.2f} ms, median {med / n * 1e3:.2f} ms "
+              f"(F of network 0 now {F[-1, 0]:.1f})")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"peak resident memory of this process: {peak:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,124 @@
+"""The measures of sensory attenuation and their statistics (SPEC §7), in NumPy/SciPy.
+
+Time is the second-to-last axis of a latent array (..., T, z). Two formulas exist
+for the development measures:
+
+* ``"paper"`` (default): the posterior response averages the T−1 differences
+  |μ_t − μ_{t−1}|; the prior sigma averages steps 1…T−1 (the prior at t = 0 is
+  N(0, 1) by construction and says nothing about learning).
+* ``"published"``: the authors' code divides the T−1 differences by T and includes
+  σ^p ≡ 1 at t = 0 in the mean. Use it to compare with their numbers (SPEC §9–10).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+FORMULAS = ("paper", "published")
+
+
+def _check_formula(formula: str) -> None:
+    if formula not in FORMULAS:
+        raise ValueError(f"formula: expected one of {FORMULAS}, got {formula!r}")
+
+
+def step_response(mu: np.ndarray) -> np.ndarray:
+    """‖μ_t − μ_{t−1}‖ / z for t ≥ 1: (..., T, z) → (..., T−1). For one unit, |Δμ|."""
+    mu = np.asarray(mu, np.float64)
+    return np.linalg.norm(np.diff(mu, axis=-2), axis=-1) / mu.shape[-1]
+
+
+def posterior_response(mu: np.ndarray, start: int = 0, stop: int | None = None,
+                       formula: str = "paper") -> np.ndarray:
+    """Mean posterior response over steps [start, stop): (..., T, z) → (...).
+
+    A step t counts its change from t−1 (the first step of a sequence has none), so
+    the span [100, 200) includes the change at the switch step 100.
+    """
+    _check_formula(formula)
+    T = mu.shape[-2]
+    stop = T if stop is None else stop
+    diffs = step_response(mu)[..., max(start, 1) - 1:stop - 1]
+    if formula == "published":
+        return diffs.sum(axis=-1) / (stop - start)
+    return diffs.mean(axis=-1)
+
+
+def prior_sigma(sigma: np.ndarray, start: int = 0, stop: int | None = None,
+                formula: str = "paper") -> np.ndarray:
+    """Mean prior σ over steps [start, stop) and units: (..., T, z) → (...).
+
+    The paper formula leaves out step 0 (a fixed N(0, 1)); the published one keeps it.
+    """
+    _check_formula(formula)
+    sigma = np.asarray(sigma, np.float64).mean(axis=-1)
+    T = sigma.shape[-1]
+    stop = T if stop is None else stop
+    first = start if formula == "published" else max(start, 1)
+    return sigma[..., first:stop].mean(axis=-1)
+
+
+def trailing_moving_average(x: np.ndarray, window: int = 20, formula: str = "paper") -> np.ndarray:
+    """Moving average along the last axis.
+
+    ``"paper"``: mean of the ``window`` steps ending at and including t (fewer at the
+    start). ``"published"``: mean of the ``window − 1`` steps before t, excluding t
+    (the first step, with nothing before it, is NaN).
+    """
+    _check_formula(formula)
+    x = np.asarray(x, np.float64)
+    c = np.concatenate([np.zeros(x.shape[:-1] + (1,)), np.cumsum(x, axis=-1)], axis=-1)
+    T = x.shape[-1]
+    t = np.arange(T)
+    if formula == "paper":
+        lo = np.maximum(t + 1 - window, 0)
+        return (c[..., t + 1] - c[..., lo]) / (t + 1 - lo)
+    lo = np.maximum(t - (window - 1), 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (c[..., t] - c[..., lo]) / (t - lo)
+
+
+def executive_distance(mu_executive: np.ndarray, is_self: np.ndarray) -> np.ndarray:
+    """|median over self sequences − median over external sequences| of the executive
+    posterior mean: (..., S, z) → (..., z)."""
+    mu = np.asarray(mu_executive)
+    return np.abs(np.median(mu[..., is_self, :], axis=-2) - np.median(mu[..., ~is_self, :], axis=-2))
+
+
+@dataclass(frozen=True)
+class PairedTest:
+    """A paired two-tailed t-test of ``a`` against ``b`` over networks.
+
+    ``cohen_dz`` is the mean difference over its standard deviation;
+    ``hedges_gav`` uses the average of both conditions' SDs, bias-corrected.
+    """
+
+    t: float
+    df: int
+    p: float
+    mean_a: float
+    mean_b: float
+    mean_difference: float
+    cohen_dz: float
+    hedges_gav: float
+    n: int
+
+
+def paired_t_test(a: np.ndarray, b: np.ndarray) -> PairedTest:
+    """Paired two-tailed t-test (SciPy) with effect sizes; ``a``, ``b`` of shape (n,)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or a.size < 2:
+        raise ValueError(f"paired_t_test: need two equal-length vectors of at least 2 values, got {a.shape} and {b.shape}")
+    res = stats.ttest_rel(a, b)
+    diff = a - b
+    sd = diff.std(ddof=1)
+    n = a.size
+    dz = diff.mean() / sd if sd > 0 else np.inf * np.sign(diff.mean())
+    sd_av = (a.std(ddof=1) + b.std(ddof=1)) / 2
+    d_av = diff.mean() / sd_av if sd_av > 0 else np.nan
+    correction = 1 - 3 / (4 * (n - 1) - 1)
+    return PairedTest(float(res.statistic), n - 1, float(res.pvalue), float(a.mean()), float(b.mean()),
+                      float(diff.mean()), float(dz), float(d_av * correction), n)

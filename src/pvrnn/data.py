@@ -1,0 +1,287 @@
+"""Sensorimotor sequences: the published recordings and the synthetic default (SPEC §2).
+
+A data row holds the sensations of every sensory area, concatenated in the order of
+``ModelConfig.sensory`` (baseline: 3 joint angles, then the object's x, y).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .arm import JOINT_LIMIT, SET_POSTURE, forward_kinematics
+from .config import ConfigError, DataConfig
+
+#: Within each block of 8 sequences, externally produced sequence k sees the object
+#: trajectory of self-produced sequence BLOCK_SHUFFLE[k mod 8] of the same block.
+BLOCK_SHUFFLE = (2, 7, 4, 1, 6, 3, 0, 5)
+#: Steps per movement cycle: random movement, return, then holding the set posture.
+CYCLE = 20
+TARGET_PATTERN = re.compile(r"target_(\d+)\.txt$")
+
+
+class DataError(ValueError):
+    """A data file or directory is invalid; the message names the file and line."""
+
+
+@dataclass(frozen=True)
+class SequenceSet:
+    """Training sequences with their context labels.
+
+    Attributes:
+      targets: (S, T, D) float32 sensations, D = sum of the sensory dims.
+      is_self: (S,) bool, True for self-produced sequences.
+      names: (S,) file names (or synthetic ids), for messages and reports.
+      source: where the sequences came from.
+    """
+
+    targets: np.ndarray
+    is_self: np.ndarray
+    names: tuple[str, ...]
+    source: str
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.targets.shape
+
+
+def context_shuffle(n: int) -> np.ndarray:
+    """The derangement π used to pair joints with another sequence's object.
+
+    Blocks of 8 use :data:`BLOCK_SHUFFLE` (as in the published data); a shorter last
+    block of r ≥ 2 sequences is rotated by one. Shape: (n,) int.
+    """
+    perm = np.empty(n, dtype=int)
+    for start in range(0, n, 8):
+        r = min(8, n - start)
+        if r == 8:
+            perm[start:start + 8] = start + np.asarray(BLOCK_SHUFFLE)
+        elif r >= 2:
+            perm[start:start + r] = start + (np.arange(r) + 1) % r
+        else:
+            raise ConfigError(
+                f"data.self_count: {n} sequences leave a last block of one, which cannot be "
+                "paired with another sequence's object; use a count that is not 1 more than a multiple of 8")
+    return perm
+
+
+# ------------------------------------------------------------------ reading files
+
+
+def read_target_file(path: str | Path, columns: int) -> np.ndarray:
+    """Read one ``target_*.txt`` file: rows of ``columns`` whitespace-separated floats.
+
+    Returns (T, columns) float32. Raises :class:`DataError` naming the file and line
+    for a wrong column count, a non-number, a non-finite value or a value outside [-1, 1].
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise DataError(f"{path}: cannot read ({err.strerror})") from None
+    rows = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        fields = line.split()
+        if len(fields) != columns:
+            raise DataError(f"{path}:{lineno}: expected {columns} columns, found {len(fields)}")
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            bad = next(f for f in fields if not _is_float(f))
+            raise DataError(f"{path}:{lineno}: {bad!r} is not a number") from None
+        for col, v in enumerate(values):
+            if not math.isfinite(v):
+                raise DataError(f"{path}:{lineno}: column {col} is {v}, expected a finite number")
+            if abs(v) > 1.0:
+                raise DataError(f"{path}:{lineno}: column {col} is {v}, expected a value in [-1, 1]")
+        rows.append(values)
+    if not rows:
+        raise DataError(f"{path}: the file holds no rows")
+    return np.asarray(rows, dtype=np.float32)
+
+
+def _is_float(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def target_files(directory: str | Path) -> list[Path]:
+    """The ``target_*.txt`` files of a directory in numeric order."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise DataError(f"{directory}: not a directory")
+    files = [p for p in directory.iterdir() if TARGET_PATTERN.search(p.name)]
+    if not files:
+        raise DataError(f"{directory}: no target_*.txt files")
+    return sorted(files, key=lambda p: int(TARGET_PATTERN.search(p.name).group(1)))
+
+
+def read_directory(directory: str | Path, columns: int, limit: int | None = None) -> tuple[np.ndarray, list[Path]]:
+    """Read ``target_*.txt`` files of one directory into (S, T, columns) float32."""
+    files = target_files(directory)
+    if limit is not None:
+        files = files[:limit]
+    arrays = [read_target_file(f, columns) for f in files]
+    lengths = {a.shape[0] for a in arrays}
+    if len(lengths) > 1:
+        first = arrays[0].shape[0]
+        odd = next(f for f, a in zip(files, arrays) if a.shape[0] != first)
+        raise DataError(f"{odd}: {len(np.loadtxt(odd, ndmin=2))} rows, but {files[0].name} has {first}; "
+                        "all sequences must have the same length")
+    return np.stack(arrays), files
+
+
+def load_sequences(directory: str | Path, columns: int, self_count: int = -1) -> SequenceSet:
+    """The training sequences of a directory in the authors' layout.
+
+    ``self_count`` ≥ 0 marks the first ``self_count`` files self-produced and the rest
+    externally produced; -1 takes the authors' layout (first half self-produced),
+    which needs an even number of files.
+    """
+    targets, files = read_directory(directory, columns)
+    n = len(files)
+    if self_count == -1:
+        if n % 2:
+            raise DataError(f"{directory}: {n} files cannot follow the authors' layout (half self-produced, "
+                            "half externally produced); give data.self_count explicitly")
+        self_count = n // 2
+    if not 0 <= self_count <= n:
+        raise DataError(f"{directory}: data.self_count = {self_count}, but the directory holds {n} files")
+    is_self = np.arange(n) < self_count
+    return SequenceSet(targets, is_self, tuple(f.name for f in files), str(directory))
+
+
+def load_test_objects(directory: str | Path, columns: int, object_columns: slice, count: int = -1) -> np.ndarray:
+    """Test object trajectories: the object columns of a directory's files. (K, T, dim)."""
+    targets, _ = read_directory(directory, columns, None if count == -1 else count)
+    return targets[:, :, object_columns]
+
+
+# ------------------------------------------------------------- synthetic default
+
+#: Per-phase envelope of the deviation from the set posture within a 20-step cycle:
+#: the arm leaves the posture, moves freely (phases 1–13), returns (14–16), holds (17–19).
+_ENVELOPE = np.array([0.35, 0.85] + [1.0] * 12 + [0.6, 0.3, 0.1, 0.0, 0.0, 0.0])
+#: Stationary mean and spread of the free movement per joint (from the recordings).
+_FREE_MEAN = np.array([0.0, -0.25, -0.15])
+_FREE_STD = np.array([0.42, 0.46, 0.36])
+#: Autocorrelation of the free movement between steps.
+_FREE_RHO = 0.45
+#: Residual tremor while holding the set posture, and how far the held posture of
+#: one cycle lies from the nominal set posture.
+_HOLD_STD = 0.004
+_POSTURE_JITTER = 0.04
+
+
+def synthetic_joints(rng: np.random.Generator, count: int, length: int) -> np.ndarray:
+    """Joint trajectories with the cycle structure of the recordings. (count, length, 3)."""
+    t = np.arange(length)
+    cycles = -(-length // CYCLE)
+    jitter = _POSTURE_JITTER * rng.normal(size=(count, cycles, 3))
+    posture = np.asarray(SET_POSTURE) + np.repeat(jitter, CYCLE, axis=1)[:, :length]
+    env = _ENVELOPE[t % CYCLE]
+    scale = rng.uniform(0.9, 1.1, size=(count, 1, 1))  # sequences differ in vigour
+    free = np.empty((count, length, 3))
+    x = rng.normal(size=(count, 3))
+    innov = math.sqrt(1 - _FREE_RHO ** 2)
+    for k in range(length):
+        x = _FREE_RHO * x + innov * rng.normal(size=(count, 3))
+        free[:, k] = x
+    free = _FREE_MEAN + _FREE_STD * scale * free
+    m = posture + env[None, :, None] * (free - posture)
+    m = m + _HOLD_STD * rng.normal(size=m.shape) * (env[None, :, None] < 0.1)
+    return np.clip(m, -JOINT_LIMIT, JOINT_LIMIT)
+
+
+def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
+    """Self-produced and externally produced training sequences plus test objects.
+
+    Self-produced sequence k: joints m_k and object FK(m_k). Externally produced
+    sequence k: joints m_k and the object of self-produced sequence π(k). Test objects:
+    FK of ``test_count`` unseen joint trajectories, shuffled with π.
+
+    Returns the training set (2·self_count sequences, 5 columns) and the test
+    objects (test_count, length, 2), all float32, reproducible from ``config.seed``.
+    """
+    rng = np.random.default_rng(config.seed)
+    n, length = config.self_count, config.length
+    joints = synthetic_joints(rng, n, length)
+    hand = forward_kinematics(joints)
+    perm = context_shuffle(n)
+    self_rows = np.concatenate([joints, hand], axis=-1)
+    ext_rows = np.concatenate([joints, hand[perm]], axis=-1)
+    targets = np.concatenate([self_rows, ext_rows]).astype(np.float32)
+    is_self = np.arange(2 * n) < n
+    names = tuple(f"synthetic_{i:04d}" for i in range(2 * n))
+    test_joints = synthetic_joints(rng, config.test_count, length)
+    test_hand = forward_kinematics(test_joints)
+    if config.test_count >= 2:
+        test_hand = test_hand[context_shuffle(config.test_count)]
+    return (SequenceSet(targets, is_self, names, f"synthetic(seed={config.seed})"),
+            test_hand.astype(np.float32))
+
+
+def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) -> list[Path]:
+    """Write (S, T, D) sequences as ``target_XXXX.txt`` files in the authors' format."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, seq in enumerate(targets):
+        path = directory / f"target_{start + i:04d}.txt"
+        tmp = path.with_suffix(".txt.tmp")
+        np.savetxt(tmp, np.asarray(seq, np.float64), delimiter="\t", fmt="%.18e")
+        tmp.replace(path)
+        paths.append(path)
+    return paths
+
+
+def cycle_statistics(joints: np.ndarray) -> dict[str, float]:
+    """Statistics that characterise the recordings (used to check synthetic data).
+
+    ``joints``: (S, T, 3). Returns mean |Δm| in the movement phases (1–14) and in the
+    hold phases (17–19), the mean hold posture, its spread, and the range.
+    """
+    diff = np.abs(np.diff(joints, axis=1))
+    phase = np.arange(1, joints.shape[1]) % CYCLE
+    move = diff[:, (phase >= 1) & (phase <= 14)]
+    hold = diff[:, phase >= 17]
+    hold_pos = joints[:, np.arange(joints.shape[1]) % CYCLE >= 17]
+    per_seq_move = move.mean(axis=(1, 2))
+    return {
+        "move_mean_abs_step": float(move.mean()),
+        "move_per_sequence_min": float(per_seq_move.min()),
+        "move_per_sequence_max": float(per_seq_move.max()),
+        "hold_mean_abs_step": float(hold.mean()),
+        "hold_posture": hold_pos.mean(axis=(0, 1)),
+        "hold_spread": float(hold_pos.std(axis=(0, 1)).max()),
+        "min": float(joints.min()),
+        "max": float(joints.max()),
+        "move_std": joints[:, (np.arange(joints.shape[1]) % CYCLE >= 2) & (np.arange(joints.shape[1]) % CYCLE <= 13)].std(axis=(0, 1)),
+    }
+
+
+def load_data(config: DataConfig, columns: int, object_columns: slice) -> tuple[SequenceSet, np.ndarray | None]:
+    """The training set and test objects a :class:`DataConfig` describes.
+
+    The test objects are None for a data directory without ``test_source``.
+    """
+    if config.source == "synthetic":
+        if columns != 5:
+            raise ConfigError(f"data.source: synthetic data has 5 columns (3 joints, object x, y), "
+                              f"but the model's sensory areas need {columns}; give a data directory")
+        train, test = synthetic_sequences(config)
+    else:
+        train = load_sequences(config.source, columns, config.self_count)
+        test = None
+    if config.test_source:
+        test = load_test_objects(config.test_source, columns, object_columns)
+    return train, test

@@ -1,0 +1,92 @@
+"""Variational free energy (SPEC §5): prediction error (accuracy) and the KL
+(complexity) of every area, weighted by the meta-priors.
+
+F = Σ_s Σ_t [ pe_factor · Σ_k ‖x_k − x̂_k‖²/dim_k + Σ_areas W · KL_t/z + W_C · KL_C/z_C·[t = 0] ]
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .config import ModelConfig
+from .model import Gaussian, Trajectory, _pytree
+
+Array = jax.Array
+
+
+def kl_divergence(q: Gaussian, p: Gaussian) -> Array:
+    """KL(q ‖ p) of diagonal Gaussians, summed over the last (unit) axis.
+
+    KL = Σ_j [ log σ_p − log σ_q + ((μ_q − μ_p)² + σ_q²) / (2σ_p²) − ½ ].
+    """
+    return jnp.sum(jnp.log(p.sigma) - jnp.log(q.sigma)
+                   + ((q.mu - p.mu) ** 2 + q.sigma ** 2) / (2.0 * p.sigma ** 2) - 0.5, axis=-1)
+
+
+def standard_normal_like(g: Gaussian) -> Gaussian:
+    return Gaussian(jnp.zeros_like(g.mu), jnp.ones_like(g.sigma))
+
+
+@_pytree
+class FreeEnergyTerms:
+    """Unweighted terms per sequence and step.
+
+    Attributes:
+      prediction_error: per sensory area (T, S): pe_factor · ‖x − x̂‖² / dim.
+      kl: per area (T, S): KL_t / z (association first).
+      kl_executive: (S,): KL of the executive posterior to N(0, 1), / z_C
+        (zeros when the model has no executive area).
+    """
+
+    prediction_error: tuple[Array, ...]
+    kl: tuple[Array, ...]
+    kl_executive: Array
+
+
+def split_sensations(x: Array, config: ModelConfig) -> tuple[Array, ...]:
+    """(..., D) rows → per sensory area (..., dim)."""
+    return tuple(x[..., sl] for sl in config.sensory_slices())
+
+
+def free_energy_terms(traj: Trajectory, targets: Array, config: ModelConfig) -> FreeEnergyTerms:
+    """Prediction errors and KL terms of a trajectory against ``targets`` (T, S, D)."""
+    pe = tuple(config.pe_factor * jnp.sum((x - xh) ** 2, axis=-1) / area.dim
+               for x, xh, area in zip(split_sensations(targets, config), traj.predictions, config.sensory))
+    kl = tuple(kl_divergence(q, p) / area.z_units
+               for q, p, area in zip(traj.posterior, traj.prior, config.areas))
+    if config.executive_z_units:
+        q = traj.executive_posterior
+        kl_exe = kl_divergence(q, standard_normal_like(q)) / config.executive_z_units
+    else:
+        kl_exe = jnp.zeros(targets.shape[1])
+    return FreeEnergyTerms(pe, kl, kl_exe)
+
+
+def weighted_kl(terms: FreeEnergyTerms, config: ModelConfig) -> Array:
+    """Σ_areas W · KL_t / z per step and sequence (T, S), executive excluded."""
+    return sum(area.meta_prior * k for area, k in zip(config.areas, terms.kl))
+
+
+def free_energy_per_step(terms: FreeEnergyTerms, config: ModelConfig,
+                         executive_weight: Array | None = None) -> Array:
+    """Free energy of each step and sequence (T, S).
+
+    ``executive_weight`` (T,) says at which steps the executive KL counts (default: at
+    t = 0 only, once per sequence).
+    """
+    pe = sum(terms.prediction_error)
+    T = pe.shape[0]
+    if executive_weight is None:
+        executive_weight = jnp.zeros(T).at[0].set(1.0)
+    exe = config.executive_meta_prior * executive_weight[:, None] * terms.kl_executive[None, :]
+    return pe + weighted_kl(terms, config) + exe
+
+
+def free_energy(terms: FreeEnergyTerms, config: ModelConfig, mask: Array | None = None,
+                executive_weight: Array | None = None) -> Array:
+    """Total free energy, summed over sequences and (masked) steps: a scalar."""
+    per_step = free_energy_per_step(terms, config, executive_weight)
+    if mask is not None:
+        per_step = per_step * mask
+    return jnp.sum(per_step)

@@ -1,0 +1,387 @@
+"""The PV-RNN generative model (SPEC §4): parameters, latents, the multiple-timescale
+recurrence, priors and predictions.
+
+Arrays are time-major, as ``lax.scan`` runs: (T, S, ...) with T time steps and S
+sequences (or trials); d/z are an area's deterministic/latent units. Areas are data: the association area and every sensory
+area share :class:`AreaWeights` and one update rule; they differ only in sizes and in
+what comes from above (the executive's latent for the association area, the
+association's deterministic state for a sensory area).
+
+The hot path is the recurrence. Everything that does not depend on it — latent
+samples of the posterior, their projections into the areas, priors, KL, outputs —
+is computed outside the ``lax.scan`` as large batched operations. Inside the scan
+all areas advance together through one block matrix: sensory areas run one step
+behind the association area, so that the state a sensory area needs from the
+association area (of the same step) is already in the carry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import ModelConfig
+from .recurrence import leaky_recurrence
+
+Array = jax.Array
+
+
+def _pytree(cls):
+    return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
+
+
+@_pytree
+class AreaWeights:
+    """Trainable weights of one area (PyTorch Linear layout: ``(out, in)``).
+
+    Attributes:
+      recurrent: (d, d) W_dd, from the area's previous deterministic state.
+      latent: (d, z) W_dz, from the area's latent.
+      top_down: (d, n) from the area above: the executive latent (n = z_C) for the
+        association area, the association's deterministic state for a sensory area.
+      prior: (2z, d) rows [:z] give the prior mean's pre-activation, rows [z:] log σ.
+    """
+
+    recurrent: Array
+    latent: Array
+    top_down: Array
+    prior: Array
+
+
+@_pytree
+class Weights:
+    """All trainable weights. ``areas`` is ordered association first, then sensory;
+    ``readouts[k]`` (dim_k, d_k) maps sensory area k's state to its prediction."""
+
+    areas: tuple[AreaWeights, ...]
+    readouts: tuple[Array, ...]
+
+
+@_pytree
+class Posterior:
+    """Adaptive variables a of the approximate posterior (SPEC §4).
+
+    Attributes:
+      executive: (S, 2, z_C) — [0] pre-activation of μ (μ = tanh a), [1] log σ.
+      areas: per area (T, S, 2, z), same convention; association first.
+    """
+
+    executive: Array
+    areas: tuple[Array, ...]
+
+
+@_pytree
+class State:
+    """Internal (h) and output (d = tanh h) states of every area, each (S, d)."""
+
+    h: tuple[Array, ...]
+    d: tuple[Array, ...]
+
+
+@_pytree
+class Noise:
+    """Standard-normal draws ε for the latents: executive (T, S, z_C), areas (T, S, z)."""
+
+    executive: Array
+    areas: tuple[Array, ...]
+
+
+@_pytree
+class Gaussian:
+    """A diagonal Gaussian over latents, μ and σ of equal shape."""
+
+    mu: Array
+    sigma: Array
+
+
+@_pytree
+class Trajectory:
+    """What one pass through a sequence produces (all time-major).
+
+    Attributes:
+      d: per area (T, S, d) deterministic states.
+      h: per area (T, S, d) internal states.
+      posterior: per area Gaussian (T, S, z); ``executive_posterior`` (S, z_C).
+      prior: per area Gaussian (T, S, z).
+      predictions: per sensory area (T, S, dim).
+    """
+
+    d: tuple[Array, ...]
+    h: tuple[Array, ...]
+    posterior: tuple[Gaussian, ...]
+    prior: tuple[Gaussian, ...]
+    executive_posterior: Gaussian
+    predictions: tuple[Array, ...]
+
+
+# ---------------------------------------------------------------- initialisation
+
+
+def _uniform(key: Array, shape: tuple[int, int]) -> Array:
+    """PyTorch's default Linear init: U(±1/√fan_in) with fan_in = shape[1]."""
+    bound = 1.0 / np.sqrt(shape[1]) if shape[1] else 0.0
+    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+
+
+def init_weights(key: Array, config: ModelConfig) -> Weights:
+    """Random weights of a network (SPEC §4: U(±1/√fan_in), no bias terms)."""
+    areas, readouts = [], []
+    above = config.executive_z_units
+    for area in config.areas:
+        key, *ks = jax.random.split(key, 5)
+        d, z = area.d_units, area.z_units
+        areas.append(AreaWeights(
+            recurrent=_uniform(ks[0], (d, d)),
+            latent=_uniform(ks[1], (d, z)),
+            top_down=_uniform(ks[2], (d, above)),
+            prior=_uniform(ks[3], (2 * z, d)),
+        ))
+        if area is config.association:
+            above = area.d_units
+    for area in config.sensory:
+        key, k = jax.random.split(key)
+        readouts.append(_uniform(k, (area.dim, area.d_units)))
+    return Weights(tuple(areas), tuple(readouts))
+
+
+def init_biases(seed: int, config: ModelConfig, variance: float = 10.0,
+                tolerance: float = 1.0) -> tuple[Array, ...]:
+    """Fixed biases of the deterministic units, per area (d,).
+
+    Drawn from N(0, variance); each area's vector is redrawn until its sample
+    variance lies within ``variance ± tolerance`` (as in the published code). The
+    biases are never trained.
+    """
+    rng = np.random.default_rng([seed, 0xB1A5])
+    out = []
+    for area in config.areas:
+        while True:
+            b = rng.normal(0.0, np.sqrt(variance), size=area.d_units)
+            if area.d_units < 2 or abs(b.var(ddof=1) - variance) <= tolerance:
+                break
+        out.append(jnp.asarray(b, jnp.float32))
+    return tuple(out)
+
+
+def network_key(seed: int) -> Array:
+    """The root PRNG key of the network with this seed."""
+    return jax.random.PRNGKey(seed)
+
+
+def draw_noise(key: Array, config: ModelConfig, steps: int, sequences: int) -> Noise:
+    """Fresh ε for every step, sequence and latent unit (one draw for all areas)."""
+    sizes = [config.executive_z_units] + [a.z_units for a in config.areas]
+    eps = jax.random.normal(key, (steps, sequences, sum(sizes)))
+    parts = jnp.split(eps, np.cumsum(sizes)[:-1], axis=-1)
+    return Noise(parts[0], tuple(parts[1:]))
+
+
+def zero_noise(config: ModelConfig, steps: int, sequences: int) -> Noise:
+    """ε = 0: the latent equals the posterior mean (a noise-free pass)."""
+    return Noise(jnp.zeros((steps, sequences, config.executive_z_units)),
+                 tuple(jnp.zeros((steps, sequences, a.z_units)) for a in config.areas))
+
+
+def initial_state(config: ModelConfig, sequences: int) -> State:
+    """h_{-1} = d_{-1} = 0 in every area."""
+    zeros = tuple(jnp.zeros((sequences, a.d_units)) for a in config.areas)
+    return State(zeros, zeros)
+
+
+# ----------------------------------------------------------------- the latents
+
+
+def gaussian_from_adaptive(a: Array) -> Gaussian:
+    """Posterior of adaptive variables ``a`` (..., 2, z): μ = tanh a[0], σ = exp a[1]."""
+    return Gaussian(jnp.tanh(a[..., 0, :]), jnp.exp(a[..., 1, :]))
+
+
+def prior_preactivation(weights: AreaWeights, d_prev: Array) -> Array:
+    """Prior pre-activations (..., 2, z) from the previous deterministic state (..., d)."""
+    out = d_prev @ weights.prior.T
+    z = weights.latent.shape[1]
+    return jnp.stack([out[..., :z], out[..., z:]], axis=-2)
+
+
+def prior_gaussian(weights: AreaWeights, d_prev: Array) -> Gaussian:
+    """p(z_t | d_{t-1}): μ = tanh(W_μ d), σ = exp(W_σ d). At t = 0 (d = 0) this is N(0, 1)."""
+    return gaussian_from_adaptive(prior_preactivation(weights, d_prev))
+
+
+def sample(g: Gaussian, eps: Array) -> Array:
+    """Reparameterised sample μ + σ ε."""
+    return g.mu + g.sigma * eps
+
+
+def posterior_samples(posterior: Posterior, noise: Noise) -> tuple[Array, tuple[Array, ...], Gaussian, tuple[Gaussian, ...]]:
+    """Latent samples of the posterior: executive (T, S, z_C) and per area (T, S, z)."""
+    exe_q = gaussian_from_adaptive(posterior.executive)          # (S, z_C)
+    z_exe = exe_q.mu + exe_q.sigma * noise.executive
+    qs = tuple(gaussian_from_adaptive(a) for a in posterior.areas)
+    zs = tuple(sample(q, e) for q, e in zip(qs, noise.areas))
+    return z_exe, zs, exe_q, qs
+
+
+# -------------------------------------------------------------- the recurrence
+
+
+def _leak(config: ModelConfig) -> tuple[Array, Array]:
+    """Per-unit (1 − 1/τ) and 1/τ of all areas, concatenated: (D,), (D,)."""
+    tau = np.concatenate([a.tau_vector() for a in config.areas])
+    return jnp.asarray(1.0 - 1.0 / tau), jnp.asarray(1.0 / tau)
+
+
+def _block_matrix(weights: Weights, config: ModelConfig) -> Array:
+    """(D, D) matrix of all areas' recurrent weights, plus the association → sensory
+    top-down weights in the sensory rows' association columns."""
+    sizes = [a.d_units for a in config.areas]
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    D = int(offsets[-1])
+    W = jnp.zeros((D, D), weights.areas[0].recurrent.dtype)
+    for i, aw in enumerate(weights.areas):
+        r = slice(offsets[i], offsets[i + 1])
+        W = W.at[r, r].set(aw.recurrent)
+        if i > 0:
+            W = W.at[r, offsets[0]:offsets[1]].set(aw.top_down)
+    return W
+
+
+def latent_drive(weights: Weights, biases: tuple[Array, ...], z_exe: Array,
+                 zs: tuple[Array, ...]) -> tuple[Array, ...]:
+    """Input of each area that does not depend on the recurrence, per area (T, S, d):
+    W_dz z_t + b, plus W_dC z^C_t for the association area."""
+    drives = []
+    for i, (aw, b, z) in enumerate(zip(weights.areas, biases, zs)):
+        u = z @ aw.latent.T + b
+        if i == 0 and z_exe.shape[-1] > 0:
+            u = u + z_exe @ aw.top_down.T
+        drives.append(u)
+    return tuple(drives)
+
+
+def recurrence(weights: Weights, config: ModelConfig, drives: tuple[Array, ...],
+               start: State, impl: str = "custom") -> tuple[tuple[Array, ...], tuple[Array, ...]]:
+    """Run the multiple-timescale recurrence over T steps from ``start``.
+
+    h_t = (1 − 1/τ) h_{t−1} + (1/τ)(W_dd d_{t−1} + drive_t + W_top · above_t),
+    d_t = tanh(h_t), where a sensory area's ``above_t`` is the association's d_t of
+    the same step. Sensory areas run one iteration behind the association area, so
+    that all areas advance through one block matrix (see :mod:`pvrnn.recurrence`).
+
+    Args:
+      drives: per area (T, S, d), from :func:`latent_drive`.
+      start: the state before the first step.
+      impl: ``"custom"`` or ``"autodiff"`` (see :mod:`pvrnn.recurrence`).
+    Returns:
+      per-area d and h, each (T, S, d).
+    """
+    keep, gain = _leak(config)
+    W = _block_matrix(weights, config)
+    nA = config.association.d_units
+    # Association step 0 happens before the loop, so that the loop's first iteration
+    # has the association state that sensory step 0 needs.
+    hA0 = keep[:nA] * start.h[0] + gain[:nA] * (start.d[0] @ weights.areas[0].recurrent.T + drives[0][0])
+    h0 = jnp.concatenate([hA0, *start.h[1:]], axis=-1)
+    d0 = jnp.concatenate([jnp.tanh(hA0), *start.d[1:]], axis=-1)
+    # Iteration k advances the association area to step k+1 and the sensory areas to k.
+    assoc_in = jnp.concatenate([drives[0][1:], jnp.zeros_like(drives[0][:1])], axis=0)
+    inputs = jnp.concatenate([assoc_in, *drives[1:]], axis=-1)       # (T, S, D)
+    hs, ds = leaky_recurrence(W, inputs, h0, d0, keep, gain, impl)
+    d_out = [jnp.concatenate([d0[None, :, :nA], ds[:-1, :, :nA]], axis=0)]
+    h_out = [jnp.concatenate([hA0[None], hs[:-1, :, :nA]], axis=0)]
+    offset = nA
+    for area in config.sensory:
+        sl = slice(offset, offset + area.d_units)
+        d_out.append(ds[:, :, sl])
+        h_out.append(hs[:, :, sl])
+        offset += area.d_units
+    return tuple(d_out), tuple(h_out)
+
+
+def shift_previous(d: Array, d_before: Array) -> Array:
+    """d_{t−1} for every t: (T, S, d) with ``d_before`` (S, d) at t = 0."""
+    return jnp.concatenate([d_before[None], d[:-1]], axis=0)
+
+
+def predictions(weights: Weights, d_sensory: tuple[Array, ...]) -> tuple[Array, ...]:
+    """x̂_t = tanh(W_out d_t) per sensory area: (T, S, dim)."""
+    return tuple(jnp.tanh(d @ w.T) for d, w in zip(d_sensory, weights.readouts))
+
+
+def generate(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
+             posterior: Posterior, noise: Noise, start: State | None = None,
+             impl: str = "custom") -> Trajectory:
+    """One pass with latents drawn from the posterior (learning and inference).
+
+    ``noise`` of zeros gives the noise-free (posterior-mean) pass.
+    """
+    S = posterior.areas[0].shape[1]
+    start = initial_state(config, S) if start is None else start
+    z_exe, zs, exe_q, qs = posterior_samples(posterior, noise)
+    drives = latent_drive(weights, biases, z_exe, zs)
+    ds, hs = recurrence(weights, config, drives, start, impl=impl)
+    priors = tuple(prior_gaussian(aw, shift_previous(d, d0))
+                   for aw, d, d0 in zip(weights.areas, ds, start.d))
+    preds = predictions(weights, ds[1:])
+    return Trajectory(ds, hs, qs, priors, exe_q, preds)
+
+
+def state_at(traj: Trajectory, t: int | Array) -> State:
+    """The state of every area after step ``t`` of a trajectory."""
+    return State(tuple(h[t] for h in traj.h), tuple(d[t] for d in traj.d))
+
+
+# ------------------------------------------------------------- prior generation
+
+
+def generate_from_prior(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
+                        executive: Gaussian, noise: Noise, start: State | None = None
+                        ) -> tuple[Trajectory, tuple[Array, ...]]:
+    """A pass with every area's latent drawn from its prior p(z_t | d_{t−1}).
+
+    Not the hot path (the prior depends on the recurrence): a plain step-by-step scan.
+    The executive has no time-varying prior; its latent is drawn from ``executive``
+    (μ, σ of shape (S, z_C)) with ``noise.executive``. Zero noise gives the prior mean.
+
+    Returns the trajectory (its ``posterior`` equals its ``prior``) and the prior
+    pre-activations per area (T, S, 2, z), usable as adaptive variables.
+    """
+    S = noise.areas[0].shape[1]
+    start = initial_state(config, S) if start is None else start
+    keep, gain = _leak(config)
+    offsets = np.concatenate([[0], np.cumsum([a.d_units for a in config.areas])])
+
+    def step(carry, eps):
+        h_prev, d_prev = carry
+        eps_exe, eps_areas = eps
+        z_exe = sample(executive, eps_exe)
+        hs, ds, pres = [], [], []
+        for i, aw in enumerate(weights.areas):
+            pre = prior_preactivation(aw, d_prev[i])
+            z = sample(gaussian_from_adaptive(pre), eps_areas[i])
+            above = z_exe if i == 0 else ds[0]
+            u = d_prev[i] @ aw.recurrent.T + z @ aw.latent.T + above @ aw.top_down.T + biases[i]
+            sl = slice(offsets[i], offsets[i + 1])
+            h = keep[sl] * h_prev[i] + gain[sl] * u
+            hs.append(h)
+            ds.append(jnp.tanh(h))
+            pres.append(pre)
+        return (tuple(hs), tuple(ds)), (tuple(hs), tuple(ds), tuple(pres))
+
+    _, (hs, ds, pres) = jax.lax.scan(step, (start.h, start.d), (noise.executive, noise.areas))
+    priors = tuple(gaussian_from_adaptive(p) for p in pres)
+    return Trajectory(ds, hs, priors, priors, executive, predictions(weights, ds[1:])), pres
+
+
+def initial_posterior(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
+                      key: Array, sequences: int, steps: int) -> Posterior:
+    """Adaptive variables at the start of learning: the prior's pre-activations along a
+    pass sampled from the prior, so that posterior = prior; executive a = 0 (SPEC §4)."""
+    zc = config.executive_z_units
+    exe = jnp.zeros((sequences, 2, zc))
+    noise = draw_noise(key, config, steps, sequences)
+    _, pres = generate_from_prior(weights, biases, config, gaussian_from_adaptive(exe), noise)
+    return Posterior(exe, pres)

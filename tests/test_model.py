@@ -1,0 +1,158 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import tiny_model
+from pvrnn import model as M
+from pvrnn.free_energy import free_energy, free_energy_terms
+from pvrnn.recurrence import leaky_recurrence
+from reference import run as reference_run
+
+
+def _random_network(seed, cfg, T=12, S=3):
+    key = jax.random.PRNGKey(seed)
+    w = M.init_weights(key, cfg)
+    b = M.init_biases(seed, cfg)
+    ka, ke = jax.random.split(jax.random.fold_in(key, 9))
+    post = M.Posterior(
+        0.5 * jax.random.normal(ka, (S, 2, cfg.executive_z_units)),
+        tuple(0.5 * jax.random.normal(jax.random.fold_in(ka, i), (T, S, 2, a.z_units))
+              for i, a in enumerate(cfg.areas)))
+    noise = M.draw_noise(ke, cfg, T, S)
+    return w, b, post, noise
+
+
+def _reference_params(w, b):
+    def area(aw, bias, out=None):
+        p = {"dd": np.asarray(aw.recurrent, float), "dz": np.asarray(aw.latent, float),
+             "top": np.asarray(aw.top_down, float), "prior": np.asarray(aw.prior, float),
+             "bias": np.asarray(bias, float)}
+        if out is not None:
+            p["out"] = np.asarray(out, float)
+        return p
+    return {"assoc": area(w.areas[0], b[0]),
+            "sensory": [area(aw, bb, o) for aw, bb, o in zip(w.areas[1:], b[1:], w.readouts)]}
+
+
+def _bm(x):  # (T, S, ...) → (S, T, ...)
+    return np.swapaxes(np.asarray(x, float), 0, 1)
+
+
+@pytest.mark.parametrize("with_noise", [False, True])
+def test_generate_matches_numpy_transcription(with_noise):
+    cfg = tiny_model()
+    w, b, post, noise = _random_network(0, cfg)
+    if not with_noise:
+        noise = M.zero_noise(cfg, 12, 3)
+    traj = M.generate(w, b, cfg, post, noise)
+    a = {"assoc": _bm(post.areas[0]), "sensory": [_bm(x) for x in post.areas[1:]]}
+    eps = {"exe": _bm(noise.executive), "areas": [_bm(x) for x in noise.areas]} if with_noise else None
+    ref = reference_run(_reference_params(w, b), np.asarray(post.executive, float), a, eps)
+    for k in range(len(cfg.areas)):
+        np.testing.assert_allclose(_bm(traj.d[k]), ref["d"][k], atol=2e-5)
+        np.testing.assert_allclose(_bm(traj.prior[k].mu), ref["mu_p"][k], atol=2e-5)
+        np.testing.assert_allclose(_bm(traj.prior[k].sigma), ref["sigma_p"][k], rtol=2e-5)
+    for k in range(len(cfg.sensory)):
+        np.testing.assert_allclose(_bm(traj.predictions[k]), ref["pred"][k], atol=2e-5)
+
+
+def test_prior_at_first_step_is_standard_normal():
+    cfg = tiny_model()
+    w, b, post, noise = _random_network(1, cfg)
+    traj = M.generate(w, b, cfg, post, noise)
+    for p in traj.prior:
+        np.testing.assert_allclose(p.mu[0], 0.0, atol=1e-7)
+        np.testing.assert_allclose(p.sigma[0], 1.0, atol=1e-7)
+
+
+def test_no_executive_area():
+    cfg = tiny_model(executive_z_units=0)
+    w, b, post, noise = _random_network(2, cfg)
+    traj = M.generate(w, b, cfg, post, noise)
+    assert traj.executive_posterior.mu.shape == (3, 0)
+    assert np.isfinite(np.asarray(traj.d[0])).all()
+
+
+def test_prior_pass_with_zero_noise_reproduces_its_own_adaptive_variables():
+    """The initial posterior is the prior's pre-activation along a prior pass: a
+    posterior pass with the same latents reproduces that pass."""
+    cfg = tiny_model()
+    w, b, _, _ = _random_network(3, cfg)
+    post = M.initial_posterior(w, b, cfg, jax.random.PRNGKey(5), 3, 12)
+    exe = M.gaussian_from_adaptive(post.executive)
+    zero = M.zero_noise(cfg, 12, 3)
+    prior_traj, pres = M.generate_from_prior(w, b, cfg, exe, zero)
+    post_traj = M.generate(w, b, cfg, M.Posterior(post.executive, pres), zero)
+    for k in range(len(cfg.areas)):
+        np.testing.assert_allclose(post_traj.d[k], prior_traj.d[k], atol=1e-5)
+        # posterior = prior along the pass, so KL = 0
+        np.testing.assert_allclose(post_traj.prior[k].mu, post_traj.posterior[k].mu, atol=1e-5)
+
+
+def test_lean_reverse_pass_equals_autodiff(rng):
+    T, S, D = 9, 4, 6
+    W = jnp.asarray(rng.normal(size=(D, D)) * 0.4, jnp.float32)
+    u = jnp.asarray(rng.normal(size=(T, S, D)), jnp.float32)
+    h0 = jnp.asarray(rng.normal(size=(S, D)) * 0.1, jnp.float32)
+    d0 = jnp.tanh(h0)
+    keep = jnp.asarray(rng.uniform(0.4, 0.8, D), jnp.float32)
+    gain = 1 - keep
+    ch = jnp.asarray(rng.normal(size=(T, S, D)), jnp.float32)
+    cd = jnp.asarray(rng.normal(size=(T, S, D)), jnp.float32)
+
+    def loss(impl):
+        def f(W, u, h0, d0):
+            hs, ds = leaky_recurrence(W, u, h0, d0, keep, gain, impl)
+            return jnp.sum(hs * ch) + jnp.sum(jnp.sin(ds) * cd)
+        return f
+
+    g1 = jax.grad(loss("custom"), argnums=(0, 1, 2, 3))(W, u, h0, d0)
+    g2 = jax.grad(loss("autodiff"), argnums=(0, 1, 2, 3))(W, u, h0, d0)
+    for a, b in zip(g1, g2):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_free_energy_gradient_matches_finite_differences():
+    cfg = tiny_model()
+    with jax.enable_x64(True):
+        w, b, post, noise = _random_network(4, cfg, T=6, S=2)
+        to64 = lambda t: jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), t)
+        w, b, post, noise = to64(w), to64(b), to64(post), to64(noise)
+        targets = jnp.asarray(np.random.default_rng(0).uniform(-0.8, 0.8, size=(6, 2, 5)))
+
+        def F(w, post):
+            traj = M.generate(w, b, cfg, post, noise)
+            return free_energy(free_energy_terms(traj, targets, cfg), cfg)
+
+        F = jax.jit(F)
+        gw, gp = jax.grad(F, argnums=(0, 1))(w, post)
+        eps = 1e-6
+        rng = np.random.default_rng(3)
+        # perturb random entries of several leaves, weights and adaptive variables alike
+        leaves_w, tree_w = jax.tree_util.tree_flatten(w)
+        grads_w = jax.tree_util.tree_leaves(gw)
+        for li in range(len(leaves_w)):
+            leaf = np.asarray(leaves_w[li])
+            if leaf.size == 0:
+                continue
+            idx = tuple(rng.integers(0, s) for s in leaf.shape)
+            plus, minus = leaf.copy(), leaf.copy()
+            plus[idx] += eps
+            minus[idx] -= eps
+            lp = leaves_w.copy(); lp[li] = jnp.asarray(plus)
+            lm = leaves_w.copy(); lm[li] = jnp.asarray(minus)
+            fd = (F(jax.tree_util.tree_unflatten(tree_w, lp), post) - F(jax.tree_util.tree_unflatten(tree_w, lm), post)) / (2 * eps)
+            np.testing.assert_allclose(np.asarray(grads_w[li])[idx], fd, rtol=1e-5, atol=1e-7)
+        leaves_p, tree_p = jax.tree_util.tree_flatten(post)
+        grads_p = jax.tree_util.tree_leaves(gp)
+        for li in range(len(leaves_p)):
+            leaf = np.asarray(leaves_p[li])
+            idx = tuple(rng.integers(0, s) for s in leaf.shape)
+            plus, minus = leaf.copy(), leaf.copy()
+            plus[idx] += eps
+            minus[idx] -= eps
+            lp = leaves_p.copy(); lp[li] = jnp.asarray(plus)
+            lm = leaves_p.copy(); lm[li] = jnp.asarray(minus)
+            fd = (F(w, jax.tree_util.tree_unflatten(tree_p, lp)) - F(w, jax.tree_util.tree_unflatten(tree_p, lm))) / (2 * eps)
+            np.testing.assert_allclose(np.asarray(grads_p[li])[idx], fd, rtol=1e-5, atol=1e-7)
