@@ -269,6 +269,19 @@ def cycle_statistics(joints: np.ndarray) -> dict[str, float]:
     }
 
 
+def resolve_data_dirs(path: str | Path) -> tuple[Path, Path | None]:
+    """Training and test directories of a data path.
+
+    A directory in the published layout (``training_targets/`` and ``test_targets/``
+    inside) gives both; a directory of ``target_*.txt`` files is the training set.
+    """
+    path = Path(path)
+    if (path / "training_targets").is_dir():
+        test = path / "test_targets"
+        return path / "training_targets", test if test.is_dir() else None
+    return path, None
+
+
 def load_data(config: DataConfig, columns: int, object_columns: slice) -> tuple[SequenceSet, np.ndarray | None]:
     """The training set and test objects a :class:`DataConfig` describes.
 
@@ -280,8 +293,9 @@ def load_data(config: DataConfig, columns: int, object_columns: slice) -> tuple[
                               f"but the model's sensory areas need {columns}; give a data directory")
         train, test = synthetic_sequences(config)
     else:
-        train = load_sequences(config.source, columns, config.self_count)
-        test = None
+        train_dir, test_dir = resolve_data_dirs(config.source)
+        train = load_sequences(train_dir, columns, config.self_count)
+        test = None if test_dir is None else load_test_objects(test_dir, columns, object_columns)
     if config.test_source:
         test = load_test_objects(config.test_source, columns, object_columns)
     return train, test
