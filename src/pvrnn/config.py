@@ -231,9 +231,13 @@ class TestConfig:
       motor_area: the sensory area whose prediction drives the arm.
       object_area: the sensory area that sees the object.
       kp, ki, kd, pid_updates: the arm's PID controller.
+      executive_kl: where the executive KL counts in the window: ``"once"`` (the
+        paper: once per window, like once per sequence in learning) or
+        ``"every_step"`` (at every step of the window).
       published_quirks: reproduce the published code's test-phase quirks (SPEC §10):
-        executive KL at steps 0,2,4,6,8 of the first window and every step later,
-        PID restart from angle 0, lower median. Default: the paper's semantics.
+        executive KL at steps 0,2,4,6,8 of the first window and every step later
+        (overrides ``executive_kl``), PID restart from angle 0, lower median.
+        Default: the paper's semantics.
       sample: sample the latents (reparameterised) in each iteration; False uses
         the posterior mean.
       trials: number of test trajectories per network (-1: all available).
@@ -253,6 +257,7 @@ class TestConfig:
     ki: float = 0.3
     kd: float = 0.02
     pid_updates: int = 49
+    executive_kl: str = "once"
     published_quirks: bool = False
     sample: bool = True
     trials: int = -1
@@ -267,6 +272,8 @@ class TestConfig:
                f"expected within the trial [0, {self.length}], got {self.switch_step}")
         _check(self.direction in ("self_to_external", "external_to_self"), f"{where}.direction",
                f"expected 'self_to_external' or 'external_to_self', got {self.direction!r}")
+        _check(self.executive_kl in ("once", "every_step"), f"{where}.executive_kl",
+               f"expected 'once' or 'every_step', got {self.executive_kl!r}")
         _check(self.pid_updates >= 1, f"{where}.pid_updates", f"expected >= 1, got {self.pid_updates}")
         _check(self.trials >= -1 and self.trials != 0, f"{where}.trials",
                f"expected >= 1 or -1 (all), got {self.trials}")

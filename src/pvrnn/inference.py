@@ -217,11 +217,13 @@ def arm_sensation(model: ModelConfig, test: TestConfig, joints: Array, goal: Arr
 
 
 def _executive_weight(test: TestConfig, start_: Array, H: int) -> Array:
-    """Where the executive KL counts in the window: once (position 0), or the published
-    code's slip — positions 0,2,4,… of the first window, every position later."""
-    once = jnp.zeros(H).at[0].set(1.0)
+    """Where the executive KL counts in the window (H,): once (position 0), at every
+    position, or the published code's slip — positions 0,2,4,… of the first window,
+    every position later."""
     if not test.published_quirks:
-        return once
+        if test.executive_kl == "every_step":
+            return jnp.ones(H)
+        return jnp.zeros(H).at[0].set(1.0)
     first = (jnp.arange(H) % 2 == 0).astype(jnp.float32)
     return jnp.where(start_ == 0, first, jnp.ones(H))
 
