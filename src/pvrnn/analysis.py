@@ -122,3 +122,62 @@ def paired_t_test(a: np.ndarray, b: np.ndarray) -> PairedTest:
     correction = 1 - 3 / (4 * (n - 1) - 1)
     return PairedTest(float(res.statistic), n - 1, float(res.pvalue), float(a.mean()), float(b.mean()),
                       float(diff.mean()), float(dz), float(d_av * correction), n)
+
+
+# ------------------------------------------------------------ the test phase
+
+
+@dataclass(frozen=True)
+class ContextMeasures:
+    """Posterior response and prior sigma per area and context of test trials.
+
+    ``response[area]`` and ``sigma[area]`` are dicts ``{"self": (N, K), "external": (N, K)}``.
+    """
+
+    response: dict[str, dict[str, np.ndarray]]
+    sigma: dict[str, dict[str, np.ndarray]]
+
+
+def context_spans(switch: int, length: int, direction: str = "self_to_external") -> dict[str, tuple[int, int]]:
+    """Steps [start, stop) of each context in a trial."""
+    first, second = (0, switch), (switch, length)
+    if direction == "self_to_external":
+        return {"self": first, "external": second}
+    return {"external": first, "self": second}
+
+
+def test_context_measures(posterior_mus: dict[str, np.ndarray], prior_sigmas: dict[str, np.ndarray],
+                          spans: dict[str, tuple[int, int]], formula: str = "paper") -> ContextMeasures:
+    """Context measures from recorded (N, T, K, z) arrays keyed by area name."""
+    resp, sig = {}, {}
+    for area, mu in posterior_mus.items():
+        m = np.moveaxis(np.asarray(mu), 1, 2)                          # (N, K, T, z)
+        s = np.moveaxis(np.asarray(prior_sigmas[area]), 1, 2)
+        resp[area] = {c: posterior_response(m, a, b, formula) for c, (a, b) in spans.items()}
+        sig[area] = {c: prior_sigma(s, a, b, formula) for c, (a, b) in spans.items()}
+    return ContextMeasures(resp, sig)
+
+
+def per_network(measure: dict[str, dict[str, np.ndarray]], areas: list[str]) -> dict[str, np.ndarray]:
+    """Mean over ``areas`` and over trials (or sequences): {context: (N,)}."""
+    contexts = next(iter(measure.values())).keys()
+    return {c: np.mean([measure[a][c].mean(axis=-1) for a in areas], axis=0) for c in contexts}
+
+
+def free_energy_series(free_energy: np.ndarray, window: int = 20, formula: str = "paper") -> np.ndarray:
+    """Moving average of the per-step free energy of every trial: (N, T, K) → (N, K, T)."""
+    return trailing_moving_average(np.moveaxis(np.asarray(free_energy), 1, 2), window, formula)
+
+
+# ------------------------------------------------------------- development
+
+
+def development_by_context(values: np.ndarray, is_self: np.ndarray) -> dict[str, np.ndarray]:
+    """Split per-sequence records (R, N, S) into context means {context: (R, N)}."""
+    is_self = np.asarray(is_self, bool)
+    return {"self": values[..., is_self].mean(-1), "external": values[..., ~is_self].mean(-1)}
+
+
+def attenuation_level(response_self: np.ndarray, response_external: np.ndarray) -> np.ndarray:
+    """Attenuation level (SPEC §7, S4/S9): external − self sensory posterior response."""
+    return np.asarray(response_external) - np.asarray(response_self)

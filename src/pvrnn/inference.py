@@ -24,7 +24,7 @@ Postdicted values come from a posterior-mean (noise-free) pass over the window.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
 from functools import partial
 
 import jax
@@ -33,6 +33,7 @@ import numpy as np
 import optax
 
 from .arm import PID, forward_kinematics, pid_track
+from .checkpoint import CheckpointError, load_arrays, save_arrays
 from .config import ConfigError, ModelConfig, TestConfig
 from .free_energy import free_energy_terms, standard_normal_like, kl_divergence
 from .model import (Gaussian, Noise, Posterior, State, Weights, _pytree, draw_noise, gaussian_from_adaptive,
@@ -348,38 +349,40 @@ step = jax.jit(closed_loop_step, static_argnums=(1, 2))
 # ------------------------------------------------------------ many trials
 
 
-def run_trial_batch(net: Network, model: ModelConfig, test: TestConfig, start_areas, start_executive,
-                    objects: Array, key: Array, joints0: Array) -> Records:
-    """All K trials of one network (objects (T, K, 2)) → :class:`Records`."""
-    K = objects.shape[1]
-    state = start(model, test, start_areas, start_executive, K, key, joints0)
+@partial(jax.jit, static_argnums=(3, 4, 5))
+def _advance(nets: Network, states: LoopState, objects: Array, model: ModelConfig, test: TestConfig,
+             steps: int) -> LoopState:
+    """``steps`` closed-loop steps of every network (leading axis N)."""
+    def one(net, state):
+        def body(state, _):
+            return closed_loop_step(net, model, test, state, objects), None
+        return jax.lax.scan(body, state, None, length=steps)[0]
 
-    def body(state, _):
-        return closed_loop_step(net, model, test, state, objects), None
-
-    state, _ = jax.lax.scan(body, state, None, length=test.length)
-    return state.records
+    return jax.vmap(one)(nets, states)
 
 
-@partial(jax.jit, static_argnums=(2, 3))
-def _run_all(nets, starts, model, test, objects, keys, joints0):
-    return jax.vmap(lambda n, s, k: run_trial_batch(n, model, test, s[0], s[1], objects, k, joints0))(nets, starts, keys)
+@partial(jax.jit, static_argnums=(2, 3, 4))
+def _start_all(starts, keys, model, test, trials, joints0):
+    return jax.vmap(lambda s, k: start(model, test, s[0], s[1], trials, k, joints0))(starts, keys)
 
 
 def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior, is_self: np.ndarray,
                model: ModelConfig, test: TestConfig, objects: np.ndarray, seeds: tuple[int, ...],
-               joints0: np.ndarray | None = None) -> Records:
+               joints0: np.ndarray | None = None, progress: bool = False, chunk: int = 20) -> Records:
     """The test phase of every network (leading axis N of the parameters) on every
-    test trajectory.
+    test trajectory, all in one compiled program (advanced ``chunk`` steps per call
+    so that a progress bar can follow).
 
     Args:
       posterior: learned adaptive variables (N, ...) — their t = 0 values over the
         self-produced sequences (``is_self``) give the start posterior.
       objects: (K, T', 2) external object trajectories, T' ≥ ``test.length``.
-      seeds: per network, seeds of the latent noise.
+      seeds: per network, seeds of the latent noise (with ``test.seed``).
       joints0: (3,) the arm's angles before step 0; default the set posture.
     Returns :class:`Records` with arrays (N, T, K, ...).
     """
+    from tqdm.auto import tqdm
+
     from .arm import SET_POSTURE
     objects = np.asarray(objects, np.float32)
     if objects.ndim != 3 or objects.shape[2] != 2:
@@ -393,13 +396,23 @@ def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior
             raise ConfigError(f"test.trials = {test.trials}, but only {objects.shape[0]} test trajectories exist")
         objects = objects[:test.trials]
     K = objects.shape[0]
-    lower = test.published_quirks
-    starts = _starts(posterior, is_self, lower)
+    starts = _starts(posterior, is_self, test.published_quirks)
     keys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), 0x7E57 + test.seed) for s in seeds])
     joints0 = np.asarray(SET_POSTURE if joints0 is None else joints0, np.float32)
     j0 = jnp.broadcast_to(jnp.asarray(joints0), (K, 3))
     objs = jnp.swapaxes(jnp.asarray(objects[:, :test.length]), 0, 1)      # (T, K, 2)
-    return _run_all(Network(weights, biases), starts, model, test, objs, keys, j0)
+    nets = Network(weights, biases)
+    states = _start_all(starts, keys, model, test, K, j0)
+    bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{K} trials)")
+    done = 0
+    while done < test.length:
+        n = min(chunk, test.length - done)
+        states = _advance(nets, states, objs, model, test, n)
+        jax.block_until_ready(states.t)
+        done += n
+        bar.update(n)
+    bar.close()
+    return states.records
 
 
 def _starts(posterior: Posterior, is_self: np.ndarray, lower: bool):
@@ -409,3 +422,58 @@ def _starts(posterior: Posterior, is_self: np.ndarray, lower: bool):
            for n in range(N)]
     return (tuple(jnp.stack([p[0][k] for p in per]) for k in range(len(per[0][0]))),
             jnp.stack([p[1] for p in per]))
+
+
+# ------------------------------------------------------------------ results file
+
+RESULTS_FORMAT = "pvrnn-test-results"
+
+
+def records_to_arrays(records: Records, model: ModelConfig) -> dict[str, np.ndarray]:
+    """Named arrays of :class:`Records`: per-area fields as ``field.<area>``."""
+    out = {}
+    for f in dataclasses.fields(Records):
+        value = getattr(records, f.name)
+        if isinstance(value, tuple):
+            names = [a.name for a in (model.areas if len(value) == len(model.areas) and f.name not in
+                                      ("prediction", "prediction_error") else model.sensory)]
+            for n, v in zip(names, value):
+                out[f"{f.name}.{n}"] = np.asarray(v)
+        else:
+            out[f.name] = np.asarray(value)
+    return out
+
+
+def arrays_to_records(arrays: dict[str, np.ndarray], model: ModelConfig, source: str) -> Records:
+    kw = {}
+    for f in dataclasses.fields(Records):
+        if f.name in ("prediction", "prediction_error"):
+            names = [a.name for a in model.sensory]
+        elif f.name in ("posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma", "kl"):
+            names = [a.name for a in model.areas]
+        else:
+            names = None
+        try:
+            kw[f.name] = tuple(arrays[f"{f.name}.{n}"] for n in names) if names else arrays[f.name]
+        except KeyError as err:
+            raise CheckpointError(f"{source}: missing array {err}; truncated or not a pvrnn test-results file") from None
+    return Records(**kw)
+
+
+def save_results(path, records: Records, config, meta: dict) -> None:
+    """Write test results atomically: arrays (N, T, K, ...) plus config and provenance."""
+    from .config import to_dict
+    full = {"format": RESULTS_FORMAT, "version": 1, "config": to_dict(config)}
+    full.update(meta)
+    save_arrays(path, records_to_arrays(records, config.model), full)
+
+
+def load_results(path):
+    """Read a test-results file: (records as NumPy, config, meta)."""
+    from .config import config_from_json
+    import json
+    arrays, meta = load_arrays(path)
+    if meta.get("format") != RESULTS_FORMAT:
+        raise CheckpointError(f"{path}: not a pvrnn test-results file")
+    config = config_from_json(json.dumps(meta["config"]))
+    return arrays_to_records(arrays, config.model, str(path)), config, meta

@@ -1,0 +1,231 @@
+"""The ``pvrnn`` command: a thin layer over :mod:`pvrnn.experiment`, :mod:`pvrnn.pipeline`
+and friends. Every command takes ``--config FILE`` (TOML or JSON) and repeated
+``--set KEY=VALUE`` overrides (e.g. ``--set model.association.z_units=5``).
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+
+import click
+
+from .checkpoint import CheckpointError
+from .config import ConfigError, ExperimentConfig, load_config, with_overrides
+from .data import DataError
+
+_ERRORS = (ConfigError, DataError, CheckpointError, ImportError, FileExistsError)
+
+
+def _friendly(fn):
+    """Turn the project's own errors into one clear line and exit status 1."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from .learning import TrainingDiverged
+        try:
+            return fn(*args, **kwargs)
+        except (*_ERRORS, TrainingDiverged) as err:
+            raise click.ClickException(str(err)) from None
+    return wrapper
+
+
+def _config(config_path: str | None, overrides: tuple[str, ...], base: ExperimentConfig | None = None) -> ExperimentConfig:
+    return load_config(config_path, overrides, base=base)
+
+
+config_option = click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+                             help="TOML or JSON config file (defaults: the paper's values).")
+set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                          help="Override one config value, e.g. --set train.epochs=1000 (repeatable).")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="pvrnn")
+def main() -> None:
+    """PV-RNN and the sensory-attenuation experiment of Idei et al. (Sci. Rep. 2022)."""
+
+
+# ---------------------------------------------------------------------- data
+
+
+@main.group()
+def data() -> None:
+    """Data sets: write the synthetic default in the authors' layout."""
+
+
+@data.command("synth")
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("--self-count", type=int, default=24, show_default=True, help="Self-produced sequences (as many external).")
+@click.option("--length", type=int, default=200, show_default=True, help="Steps per sequence.")
+@click.option("--test-count", type=int, default=8, show_default=True, help="Test object trajectories.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@_friendly
+def data_synth(out: str, self_count: int, length: int, test_count: int, seed: int) -> None:
+    """Write synthetic sequences to OUT/training_targets and OUT/test_targets."""
+    import numpy as np
+
+    from .arm import forward_kinematics
+    from .config import DataConfig
+    from .data import synthetic_joints, synthetic_sequences, write_sequences
+    cfg = DataConfig(self_count=self_count, length=length, test_count=test_count, seed=seed)
+    cfg.validate()
+    out_dir = Path(out)
+    if (out_dir / "training_targets").exists():
+        raise FileExistsError(f"{out_dir / 'training_targets'} exists already; choose another directory")
+    train, test_objects = synthetic_sequences(cfg)
+    # test files keep the authors' 5 columns; only the object columns are used
+    rows = np.concatenate([np.zeros(test_objects.shape[:2] + (3,), np.float32), test_objects], axis=-1)
+    write_sequences(out_dir / "training_targets", train.targets)
+    write_sequences(out_dir / "test_targets", rows)
+    click.echo(f"wrote {len(train.targets)} training sequences ({self_count} self-produced, then {self_count} "
+               f"externally produced) and {len(rows)} test trajectories of {length} steps to {out_dir}")
+
+
+# --------------------------------------------------------------------- learn
+
+
+@main.command()
+@config_option
+@set_option
+@click.option("--data", "data_dir", type=click.Path(), default=None,
+              help="Directory of target_*.txt files, or one with training_targets/ and test_targets/ "
+                   "(default: synthetic data).")
+@click.option("--self-count", type=int, default=None,
+              help="Number of leading self-produced files (default: the authors' layout, first half).")
+@click.option("--networks", type=int, default=None, help="Networks (seeds) learned at once.")
+@click.option("--epochs", type=int, default=None)
+@click.option("--seed", type=int, default=None, help="Seed of the first network.")
+@click.option("--out", "run_dir", type=click.Path(file_okay=False), required=True, help="Run directory.")
+@click.option("--resume", is_flag=True, help="Continue from the newest checkpoint in --out.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_friendly
+def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, quiet) -> None:
+    """Learn an ensemble of networks (SPEC §4–5), checkpointing into --out."""
+    from .experiment import learn
+    extra = []
+    if data_dir is not None:
+        extra += [f"data.source={_toml_str(data_dir)}", f"data.self_count={self_count if self_count is not None else -1}"]
+    elif self_count is not None:
+        extra.append(f"data.self_count={self_count}")
+    for key, value in (("train.networks", networks), ("train.epochs", epochs), ("train.seed", seed)):
+        if value is not None:
+            extra.append(f"{key}={value}")
+    config = _config(config_path, overrides + tuple(extra))
+    state = learn(config, run_dir, resume=resume, progress=not quiet)
+    click.echo(f"learned {state.networks} network(s) to epoch {state.epoch}; checkpoints in {Path(run_dir) / 'checkpoints'}")
+
+
+def _toml_str(s: str) -> str:
+    return '"' + str(s).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+# --------------------------------------------------------------------- import
+
+
+@main.command("import")
+@click.argument("model_pth", type=click.Path(dir_okay=False))
+@click.argument("generate_npy", type=click.Path(dir_okay=False))
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="Checkpoint file to write (.npz).")
+@_friendly
+def import_(model_pth, generate_npy, out) -> None:
+    """Import the authors' trained network (needs the torch extra)."""
+    from .importer import import_to_checkpoint
+    path = import_to_checkpoint(model_pth, generate_npy, out)
+    click.echo(f"imported {model_pth} into {path}")
+
+
+# --------------------------------------------------------------------- forward
+
+
+@main.command()
+@click.argument("checkpoint", type=click.Path())
+@click.option("--mode", type=click.Choice(["mean", "posterior", "prior", "prior_mean"]), default="mean", show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="Output .npz (time-major arrays).")
+@_friendly
+def forward(checkpoint, mode, seed, out) -> None:
+    """One pass over the training sequences: noise-free, or sampled from posterior or prior."""
+    from .checkpoint import flatten, save_arrays
+    from .learning import ensemble_pass, load_checkpoint
+    state, config, meta = load_checkpoint(checkpoint)
+    traj = ensemble_pass(state, config.model, mode, seed)
+    save_arrays(out, flatten(traj, "trajectory"), {"checkpoint": str(checkpoint), "mode": mode, "seed": seed,
+                                                   "areas": [a.name for a in config.model.areas]})
+    click.echo(f"wrote the {mode} pass of {state.networks} network(s) to {out}")
+
+
+# ----------------------------------------------------------------------- test
+
+
+@main.command()
+@click.argument("checkpoint", type=click.Path())
+@config_option
+@set_option
+@click.option("--objects", type=click.Path(file_okay=False), default=None,
+              help="Directory of test target_*.txt files (object = last two columns).")
+@click.option("--out", type=click.Path(dir_okay=False), required=True, help="Results file (.npz).")
+@click.option("--published-quirks", is_flag=True, help="Reproduce the published code's test-phase quirks.")
+@click.option("--quiet", is_flag=True)
+@_friendly
+def test(checkpoint, config_path, overrides, objects, out, published_quirks, quiet) -> None:
+    """Closed-loop test phase (SPEC §6) of every network of CHECKPOINT (file or run directory)."""
+    from .data import load_test_objects
+    from .experiment import test_phase
+    from .learning import load_checkpoint
+    _, saved, _ = load_checkpoint(checkpoint)
+    extra = ("test.published_quirks=true",) if published_quirks else ()
+    config = _config(config_path, overrides + extra, base=saved) if (config_path or overrides or extra) else saved
+    obj = None
+    if objects is not None:
+        m = config.model
+        obj = load_test_objects(objects, m.sensory_dim, m.sensory_slices()[m.sensory_index(config.test.object_area)])
+    records, config, meta = test_phase(checkpoint, config, obj, out, progress=not quiet)
+    n, k = records.free_energy.shape[0], records.free_energy.shape[2]
+    click.echo(f"ran {n}×{k} trials of {config.test.length} steps; results in {out}")
+
+
+# -------------------------------------------------------------- analysis etc.
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--formula", type=click.Choice(["paper", "published"]), default="paper", show_default=True)
+@_friendly
+def analyze(run_dir, formula) -> None:
+    """Metrics and paired t-tests of a run directory (learning history and test results)."""
+    from .report import analyze_run
+    summary = analyze_run(run_dir, formula=formula)
+    click.echo(summary.to_markdown())
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False))
+@_friendly
+def report(run_dir) -> None:
+    """Figures and the HTML/Markdown report of a run directory."""
+    from .report import write_report
+    html = write_report(run_dir)
+    click.echo(f"report: {html}")
+
+
+@main.command()
+@config_option
+@set_option
+@click.option("--full", is_flag=True, help="The paper's scale: 10 networks, 200,000 epochs, 8 test trials each.")
+@click.option("--data", "data_dir", type=click.Path(), default=None,
+              help="Use recordings (a directory with training_targets/ and test_targets/).")
+@click.option("--out", "run_dir", type=click.Path(file_okay=False), default="results/reproduce", show_default=True)
+@click.option("--quiet", is_flag=True)
+@_friendly
+def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
+    """data → learning → test → analysis → report, each stage resumable."""
+    from .pipeline import default_config, reproduce as run
+    base = default_config(full=full, data_dir=data_dir)
+    config = _config(config_path, overrides, base=base)
+    html = run(config, run_dir, progress=not quiet)
+    click.echo(f"done; report: {html}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

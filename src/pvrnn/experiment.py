@@ -1,0 +1,85 @@
+"""The experiment's stages as plain functions: data, learning, test phase.
+
+These are what the ``pvrnn`` command runs, usable as they are from a notebook::
+
+    from pvrnn import experiment, load_config
+    config = load_config(overrides=["train.epochs=1000", "train.networks=3"])
+    state = experiment.learn(config, "runs/demo")
+    records, config, meta = experiment.test_phase("runs/demo", out="runs/demo/test_results.npz")
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from .checkpoint import CheckpointError
+from .config import ExperimentConfig
+from .data import SequenceSet, load_data
+from .inference import Records, run_trials, save_results
+from .learning import LearningState, latest_checkpoint, load_checkpoint, train
+
+
+def experiment_data(config: ExperimentConfig) -> tuple[SequenceSet, np.ndarray | None]:
+    """Training sequences and test object trajectories of a config."""
+    model = config.model
+    obj = model.sensory_slices()[model.sensory_index(config.test.object_area)]
+    return load_data(config.data, model.sensory_dim, obj)
+
+
+def learn(config: ExperimentConfig, run_dir: str | Path, resume: bool = False, progress: bool = True,
+          keep_checkpoints: int = 2) -> LearningState:
+    """Learn the networks of ``config`` on its data into ``run_dir`` (see :func:`pvrnn.learning.train`)."""
+    data, _ = experiment_data(config)
+    return train(config, data, run_dir, resume=resume, progress=progress, keep_checkpoints=keep_checkpoints)
+
+
+def file_digest(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, objects: np.ndarray | None = None,
+               out: str | Path | None = None, progress: bool = True) -> tuple[Records, ExperimentConfig, dict]:
+    """Run the closed-loop test phase of every network of a checkpoint.
+
+    Args:
+      checkpoint: a checkpoint file or a run directory (its newest checkpoint).
+      config: the config whose ``test`` section to use; its ``model`` must match the
+        checkpoint (default: the checkpoint's own config).
+      objects: (K, T, 2) test object trajectories; default: those of the config's data.
+      out: where to write the results file (atomically); None writes nothing.
+    Returns (records with arrays (N, T, K, ...), the config used, the provenance metadata).
+    """
+    path = Path(checkpoint)
+    if path.is_dir():
+        found = latest_checkpoint(path)
+        if found is None:
+            raise CheckpointError(f"{path}: no checkpoints in this run directory")
+        path = found
+    # with a config given, its model must match the checkpoint's (else a clear error)
+    state, config, ck_meta = load_checkpoint(path, config)
+    if objects is None:
+        data_cfg = config.data
+        if "imported_from" in ck_meta and data_cfg.source == "synthetic":
+            raise CheckpointError(f"{path}: an imported network needs its test trajectories; give --objects DIR "
+                                  "(e.g. the published test_targets)")
+        _, objects = experiment_data(config)
+        if objects is None:
+            raise CheckpointError("no test trajectories: the data directory has no test_targets/; give data.test_source")
+    is_self = np.asarray(ck_meta.get("is_self", []), bool)
+    if is_self.size != state.posterior.executive.shape[1]:
+        raise CheckpointError(f"{path}: the checkpoint does not say which training sequences were self-produced")
+    records = run_trials(state.weights, state.biases, state.posterior, is_self, config.model, config.test,
+                         objects, state.seeds, progress=progress)
+    meta = {"checkpoint": str(path), "checkpoint_sha256": file_digest(path), "checkpoint_epoch": state.epoch,
+            "seeds": list(state.seeds), "is_self": is_self.astype(int).tolist(),
+            "objects_sha256": hashlib.sha256(np.ascontiguousarray(objects, np.float32).tobytes()).hexdigest()[:16]}
+    if out is not None:
+        save_results(out, records, config, meta)
+    return records, config, meta

@@ -1,0 +1,229 @@
+"""The paper's figures (SPEC §8) from learning histories and test results.
+
+Each function takes plain NumPy data and returns a matplotlib ``Figure``;
+:func:`save_figure` writes it as PNG and SVG. Colours: self-produced context blue,
+externally produced orange, as in the paper.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import analysis  # noqa: E402
+
+SELF, EXTERNAL = "#1f77b4", "#ff7f0e"
+CONTEXT_COLOURS = {"self": SELF, "external": EXTERNAL}
+
+
+def save_figure(fig, stem: str | Path) -> list[Path]:
+    """Write ``stem.png`` (150 dpi) and ``stem.svg``; close the figure."""
+    stem = Path(stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for ext, kw in (("png", {"dpi": 150}), ("svg", {})):
+        path = stem.with_suffix(f".{ext}")
+        tmp = path.with_name(f".{path.name}.tmp")
+        fig.savefig(tmp, format=ext, bbox_inches="tight", **kw)
+        tmp.replace(path)
+        paths.append(path)
+    plt.close(fig)
+    return paths
+
+
+def _switch_line(ax, switch: int) -> None:
+    ax.axvline(switch, color="k", lw=0.8, ls="--")
+
+
+def trial_figure(trial: dict[str, np.ndarray], area_names: list[str], sensory_names: list[str], switch: int,
+                 title: str = "") -> plt.Figure:
+    """Fig. 2: one trial's time series.
+
+    ``trial`` holds (T, ...) arrays: ``executive_mu``, per area ``posterior_mu.<a>``,
+    ``posterior_sigma.<a>``, ``prior_mu.<a>``, ``prior_sigma.<a>``, per sensory area
+    ``prediction_error.<s>``, and ``hand``, ``object``.
+    """
+    rows = 1 + 2 * len(area_names) + 2
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 1.5 * rows), sharex=True)
+    t = np.arange(trial["hand"].shape[0])
+    ax = axes[0]
+    ax.plot(t, trial["executive_mu"], color="k")
+    ax.set_ylabel("exec. μ^q")
+    ax.set_ylim(-1.05, 1.05)
+    r = 1
+    for a in area_names:
+        for kind, label in (("mu", "μ"), ("sigma", "σ")):
+            ax = axes[r]
+            q, p = trial[f"posterior_{kind}.{a}"], trial[f"prior_{kind}.{a}"]
+            for j in range(q.shape[-1]):
+                ax.plot(t, q[:, j], color="C%d" % j, lw=1.0, label="posterior" if j == 0 else None)
+                ax.plot(t, p[:, j], color="C%d" % j, lw=1.0, ls=":", label="prior" if j == 0 else None)
+            ax.set_ylabel(f"{a[:5]}. {label}")
+            r += 1
+    axes[1].legend(loc="upper right", fontsize=7, ncol=2)
+    ax = axes[r]
+    for j, s in enumerate(sensory_names):
+        ax.plot(t, trial[f"prediction_error.{s}"], label=s, color="C%d" % (j + 2))
+    ax.set_ylabel("PE")
+    ax.legend(loc="upper right", fontsize=7)
+    ax = axes[r + 1]
+    for j, (name, key) in enumerate((("hand", "hand"), ("object", "object"))):
+        for c in range(2):
+            ax.plot(t, trial[key][:, c], color=("k" if name == "hand" else "r"), ls=("-" if c == 0 else "--"),
+                    lw=1.0, label=f"{name} {'xy'[c]}")
+    ax.set_ylabel("position")
+    ax.legend(loc="upper right", fontsize=7, ncol=4)
+    ax.set_xlabel("step")
+    for ax in axes:
+        _switch_line(ax, switch)
+    if title:
+        axes[0].set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def free_energy_figure(free_energy: np.ndarray, spans: dict[str, tuple[int, int]], window: int = 20) -> plt.Figure:
+    """Fig. 3: the per-step free energy's moving average over all trials (N, T, K),
+    with the context means."""
+    ma = analysis.free_energy_series(free_energy, window)             # (N, K, T)
+    flat = ma.reshape(-1, ma.shape[-1])
+    mean, sd = flat.mean(0), flat.std(0)
+    raw = np.moveaxis(free_energy, 1, 2).reshape(-1, free_energy.shape[1])
+    t = np.arange(mean.size)
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.plot(t, mean, color="k", label=f"{window}-step moving average (mean of {flat.shape[0]} trials)")
+    ax.fill_between(t, mean - sd, mean + sd, color="k", alpha=0.15, lw=0)
+    for c, (a, b) in spans.items():
+        m = raw[:, a:b].mean()
+        ax.hlines(m, a, b - 1, color=CONTEXT_COLOURS[c], lw=2, label=f"{c} context mean {m:.4f}")
+    ax.set_xlabel("step")
+    ax.set_ylabel("free energy per step")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def paired_boxplots(values: dict[str, dict[str, np.ndarray]], tests: dict[str, analysis.PairedTest]) -> plt.Figure:
+    """Fig. 4a–b: per measure, box plots of the per-network means in each context,
+    with lines joining each network's pair and the paired t-test."""
+    fig, axes = plt.subplots(1, len(values), figsize=(3.2 * len(values), 3.2))
+    axes = np.atleast_1d(axes)
+    for ax, (name, ctx) in zip(axes, values.items()):
+        data = [ctx["self"], ctx["external"]]
+        ax.boxplot(data, tick_labels=["self", "external"], widths=0.5)
+        for a, b in zip(*data):
+            ax.plot([1, 2], [a, b], color="grey", lw=0.7, alpha=0.7)
+        for i, (d, c) in enumerate(zip(data, (SELF, EXTERNAL)), start=1):
+            ax.scatter(np.full(len(d), i), d, color=c, s=14, zorder=3)
+        t = tests[name]
+        ax.set_title(f"{name}\nt({t.df}) = {t.t:.2f}, p = {t.p:.3g}", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def development_figure(epochs: np.ndarray, series: dict[str, dict[str, dict[str, np.ndarray]]],
+                       title: str = "") -> plt.Figure:
+    """Fig. 4c–d (and S3a–b): measures over learning, per area and context.
+
+    ``series[measure][area][context]`` is (R, N); curves are means over networks with
+    the range of networks shaded.
+    """
+    measures = list(series)
+    areas = list(series[measures[0]])
+    fig, axes = plt.subplots(len(measures), len(areas), figsize=(3.3 * len(areas), 2.6 * len(measures)),
+                             squeeze=False, sharex=True)
+    for i, m in enumerate(measures):
+        for j, a in enumerate(areas):
+            ax = axes[i, j]
+            for c, v in series[m][a].items():
+                ax.plot(epochs, v.mean(1), color=CONTEXT_COLOURS[c], label=c)
+                ax.fill_between(epochs, v.min(1), v.max(1), color=CONTEXT_COLOURS[c], alpha=0.2, lw=0)
+            ax.set_title(f"{a}: {m.replace('_', ' ')}", fontsize=9)
+            if i == len(measures) - 1:
+                ax.set_xlabel("epoch")
+    axes[0, 0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def executive_figure(epochs: np.ndarray, executive_mu: np.ndarray, is_self: np.ndarray) -> plt.Figure:
+    """S3c and the executive posteriors per epoch: (R, N, S, z) executive means."""
+    dist = analysis.executive_distance(executive_mu, is_self)[..., 0]          # (R, N)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+    ax = axes[0]
+    ax.plot(epochs, dist.mean(1), color="k")
+    ax.fill_between(epochs, dist.min(1), dist.max(1), color="k", alpha=0.15, lw=0)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("executive distance")
+    ax = axes[1]
+    mu = executive_mu[..., 0]
+    for mask, c, label in ((is_self, SELF, "self"), (~is_self, EXTERNAL, "external")):
+        vals = mu[:, :, mask].reshape(len(epochs), -1)
+        ax.scatter(np.repeat(epochs, vals.shape[1]), vals.ravel(), s=3, color=c, alpha=0.4, label=label)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("executive μ^q per sequence")
+    ax.legend(fontsize=7, markerscale=3)
+    fig.tight_layout()
+    return fig
+
+
+def learning_curves_figure(epochs: np.ndarray, pe: dict[str, np.ndarray], fe: dict[str, np.ndarray]) -> plt.Figure:
+    """S8: prediction error and free energy (per sequence) over learning, per context."""
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3))
+    for ax, (name, d) in zip(axes, (("prediction error", pe), ("free energy", fe))):
+        for c, v in d.items():
+            ax.plot(epochs, v.mean(1), color=CONTEXT_COLOURS[c], label=c)
+            ax.fill_between(epochs, v.min(1), v.max(1), color=CONTEXT_COLOURS[c], alpha=0.2, lw=0)
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(f"{name} per sequence")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def trial_animation(path: str | Path, joints: np.ndarray, obj: np.ndarray, predicted_hand: np.ndarray,
+                    predicted_object: np.ndarray, switch: int, fps: int = 20, every: int = 2) -> Path:
+    """Video S1 as a GIF: the arm, the object and the predicted hand and object.
+
+    ``joints`` (T, 3), the others (T, 2).
+    """
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    from .arm import LINKS, joint_radians
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(4, 4))
+    ax.set_xlim(-1, 1)
+    ax.set_ylim(-1, 1)
+    ax.set_aspect("equal")
+    arm_line, = ax.plot([], [], "-o", color="k", lw=3, ms=4)
+    obj_pt, = ax.plot([], [], "o", color="r", ms=10, label="object")
+    ph, = ax.plot([], [], "x", color="k", ms=8, label="predicted hand")
+    po, = ax.plot([], [], "x", color="r", ms=8, label="predicted object")
+    text = ax.text(-0.95, 0.9, "", fontsize=8)
+    ax.legend(loc="lower right", fontsize=7)
+
+    def frame(i):
+        phi = np.cumsum(joint_radians(joints[i]))
+        xs = np.concatenate([[0], -np.cumsum(np.asarray(LINKS) * np.cos(phi))])
+        ys = np.concatenate([[0], np.cumsum(np.asarray(LINKS) * np.sin(phi))])
+        arm_line.set_data(xs, ys)
+        obj_pt.set_data([obj[i, 0]], [obj[i, 1]])
+        ph.set_data([predicted_hand[i, 0]], [predicted_hand[i, 1]])
+        po.set_data([predicted_object[i, 0]], [predicted_object[i, 1]])
+        text.set_text(f"step {i}  ({'self-produced' if i < switch else 'externally produced'})")
+        return arm_line, obj_pt, ph, po, text
+
+    anim = FuncAnimation(fig, frame, frames=range(0, joints.shape[0], every), blit=True)
+    tmp = path.with_name(f".{path.name}.tmp.gif")
+    anim.save(tmp, writer=PillowWriter(fps=fps))
+    tmp.replace(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,115 @@
+"""``pvrnn reproduce``: data → learning → test phase → analysis and report.
+
+Each stage records what it did in ``stages.json`` (the config it ran with, its
+outputs' identities, its duration). A stage whose result exists and whose inputs
+match is skipped; learning resumes from its newest checkpoint. The embedded default
+(:func:`default_config`) is a small synthetic setting that runs in minutes; ``--full``
+is the paper's scale.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import click
+
+from .checkpoint import write_text
+from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_dict
+
+#: Rough cost of one network-epoch per sequence-step on a 2-core CPU (for estimates).
+_SECONDS_PER_SEQUENCE_STEP = 1.3e-6
+
+
+def default_config(full: bool = False, data_dir: str | None = None) -> ExperimentConfig:
+    """The embedded default (small, minutes on 2 cores) or the paper's scale (``full``)."""
+    if full:
+        config = ExperimentConfig()
+    else:
+        config = ExperimentConfig(
+            data=DataConfig(self_count=8, length=200, test_count=4),
+            train=TrainConfig(networks=5, epochs=4000, checkpoint_every=500, chunk=100),
+            test=TestConfig(trials=4),
+        )
+    if data_dir is not None:
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data, source=str(data_dir), self_count=-1))
+    return config.validate()
+
+
+def _digest(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _say(msg: str, progress: bool) -> None:
+    if progress:
+        click.echo(msg, err=True)
+
+
+def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = True, animation: bool = True) -> Path:
+    """Run (or finish) every stage into ``run_dir``; returns the report's path."""
+    from .experiment import experiment_data, file_digest, test_phase
+    from .learning import latest_checkpoint, load_checkpoint, train
+    from .report import write_report
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stages_path = run_dir / "stages.json"
+    stages = json.loads(stages_path.read_text()) if stages_path.is_file() else {}
+
+    def save_stage(name, **info):
+        stages[name] = info
+        write_text(stages_path, json.dumps(stages, indent=2, sort_keys=True))
+
+    # 1. data
+    t0 = time.perf_counter()
+    data, objects = experiment_data(config)
+    S, T, _ = data.targets.shape
+    _say(f"[1/4] data: {S} sequences × {T} steps ({int(data.is_self.sum())} self-produced) from {data.source}", progress)
+    save_stage("data", seconds=time.perf_counter() - t0, source=data.source, sequences=S, steps=T)
+
+    # 2. learning
+    learn_key = _digest({k: v for k, v in to_dict(config).items() if k != "test"})
+    ckpt = latest_checkpoint(run_dir)
+    done = stages.get("learn", {})
+    state = None
+    if ckpt is not None and done.get("key") == learn_key and done.get("epoch") == config.train.epochs:
+        _say(f"[2/4] learning: done already ({ckpt.name}), skipped", progress)
+    else:
+        if ckpt is not None and done.get("key") not in (None, learn_key):
+            raise FileExistsError(f"{run_dir}: holds a learning run of another config; use another --out")
+        n, E = config.train.networks, config.train.epochs
+        already = load_checkpoint(ckpt)[0].epoch if ckpt is not None else 0
+        estimate = (E - already) * n * S * T * _SECONDS_PER_SEQUENCE_STEP
+        _say(f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {estimate / 60:.1f} min "
+             "on a 2-core CPU", progress)
+        t0 = time.perf_counter()
+        state = train(config, data, run_dir, resume=ckpt is not None, progress=progress)
+        ckpt = latest_checkpoint(run_dir)
+        earlier = done.get("seconds", 0.0) if done.get("key") == learn_key else 0.0  # a resumed run adds up
+        save_stage("learn", seconds=earlier + time.perf_counter() - t0, key=learn_key, epoch=state.epoch,
+                   checkpoint=ckpt.name)
+
+    # 3. test phase
+    results = run_dir / "test_results.npz"
+    test_key = _digest({"test": to_dict(config.test), "checkpoint": file_digest(ckpt)})
+    if objects is None:
+        _say("[3/4] test phase: no test trajectories in the data; skipped", progress)
+    elif results.is_file() and stages.get("test", {}).get("key") == test_key:
+        _say("[3/4] test phase: done already, skipped", progress)
+    else:
+        k = objects.shape[0] if config.test.trials == -1 else config.test.trials
+        _say(f"[3/4] test phase: {config.train.networks} networks × {k} trials × {config.test.length} steps", progress)
+        t0 = time.perf_counter()
+        test_phase(ckpt, config, objects, results, progress=progress)
+        save_stage("test", seconds=time.perf_counter() - t0, key=test_key)
+
+    # 4. analysis and report
+    _say("[4/4] analysis and report", progress)
+    t0 = time.perf_counter()
+    save_stage("report", seconds=float("nan"))
+    html = write_report(run_dir, animation=animation)
+    save_stage("report", seconds=time.perf_counter() - t0)
+    return html

@@ -1,0 +1,266 @@
+"""Analysis of a run directory and its report (SPEC §7–8).
+
+A run directory may hold ``config.json``, ``history.npz`` (learning), ``test_results.npz``
+(test phase) and ``stages.json`` (timings written by :mod:`pvrnn.pipeline`).
+:func:`analyze_run` computes the statistics; :func:`write_report` draws every figure
+into ``figures/`` and writes ``report.html`` (figures embedded) and ``report.md``.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import platform
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import analysis, figures
+from .checkpoint import CheckpointError, write_text
+from .config import ExperimentConfig, config_from_json, to_dict
+
+#: The paper's statistics over 10 networks (SPEC §7).
+PAPER_TESTS = {"posterior response": (-3.38, 9, 0.0082), "prior sigma": (-3.32, 9, 0.0089)}
+#: The published network on its training data at epoch 200,000 (SPEC §9, published formulas).
+PUBLISHED_TRAINING = {
+    "posterior response": {"proprioception": (0.038, 0.270), "exteroception": (0.018, 0.265)},
+    "prior sigma": {"proprioception": (0.065, 0.290), "exteroception": (0.045, 0.255)},
+}
+
+
+@dataclass
+class RunSummary:
+    """Everything the report states, as plain data (``to_dict`` gives JSON)."""
+
+    config: dict
+    formula: str
+    test: dict = field(default_factory=dict)
+    learning: dict = field(default_factory=dict)
+    stages: dict = field(default_factory=dict)
+    versions: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def to_markdown(self) -> str:
+        out = ["# pvrnn run summary", ""]
+        if self.test:
+            t = self.test
+            out += [f"## Test phase ({t['networks']} networks × {t['trials']} trials, switch at step {t['switch_step']})", "",
+                    "Paired two-tailed t-tests over networks, self-produced vs externally produced context "
+                    "(mean over the sensory areas and trials):", "",
+                    "| measure | self (mean ± sd) | external (mean ± sd) | t | df | p | Cohen d_z | paper |",
+                    "|---|---|---|---|---|---|---|---|"]
+            for name, s in t["tests"].items():
+                pt = PAPER_TESTS.get(name)
+                paper = f"t({pt[1]}) = {pt[0]}, p = {pt[2]}" if pt else ""
+                out.append(f"| {name} | {s['mean_a']:.4f} ± {s['sd_a']:.4f} | {s['mean_b']:.4f} ± {s['sd_b']:.4f} | "
+                           f"{s['t']:.2f} | {s['df']} | {s['p']:.3g} | {s['cohen_dz']:.2f} | {paper} |")
+            out += ["", "Per area (mean over networks and trials):", "",
+                    "| area | response self | response external | prior σ self | prior σ external |", "|---|---|---|---|---|"]
+            for a, v in t["areas"].items():
+                out.append(f"| {a} | {v['response']['self']:.4f} | {v['response']['external']:.4f} | "
+                           f"{v['sigma']['self']:.4f} | {v['sigma']['external']:.4f} |")
+            out += ["", f"Free energy per step, context means over all trials: "
+                    + ", ".join(f"{c} {m:.4f}" for c, m in t["free_energy_context_means"].items()),
+                    f"Executive posterior mean changes sign within 30 steps after the switch in "
+                    f"{t['executive_flips']} of {t['networks'] * t['trials']} trials.", ""]
+        if self.learning:
+            lv = self.learning
+            out += [f"## Learning (epoch {lv['epoch']}, {lv['networks']} networks; formula: {self.formula})", "",
+                    "| area | response self | response external | prior σ self | prior σ external | published network (SPEC §9) |",
+                    "|---|---|---|---|---|---|"]
+            for a, v in lv["areas"].items():
+                ref = PUBLISHED_TRAINING["posterior response"].get(a)
+                refs = PUBLISHED_TRAINING["prior sigma"].get(a)
+                note = f"response {ref[0]}/{ref[1]}, σ {refs[0]}/{refs[1]}" if ref else ""
+                out.append(f"| {a} | {v['response']['self']:.4f} | {v['response']['external']:.4f} | "
+                           f"{v['sigma']['self']:.4f} | {v['sigma']['external']:.4f} | {note} |")
+            out += ["", f"Executive distance (mean over networks): {lv['executive_distance']:.3f}; "
+                    f"attenuation level (external − self sensory response) per network: "
+                    + ", ".join(f"{x:.3f}" for x in lv["attenuation_level"]),
+                    f"Prediction error per sequence: self {lv['prediction_error']['self']:.3f}, external "
+                    f"{lv['prediction_error']['external']:.3f}; free energy per sequence: self "
+                    f"{lv['free_energy']['self']:.3f}, external {lv['free_energy']['external']:.3f}", ""]
+        if self.stages:
+            out += ["## Stages", "", "| stage | seconds |", "|---|---|"]
+            out += [f"| {k} | {v.get('seconds', float('nan')):.1f} |" for k, v in self.stages.items()]
+            out.append("")
+        out += ["## Versions", "", ", ".join(f"{k} {v}" for k, v in self.versions.items()), ""]
+        return "\n".join(out)
+
+
+def versions() -> dict[str, str]:
+    import jax
+    import matplotlib
+    import scipy
+    from importlib.metadata import version
+    return {"pvrnn": version("pvrnn"), "python": platform.python_version(), "jax": jax.__version__,
+            "numpy": np.__version__, "scipy": scipy.__version__, "matplotlib": matplotlib.__version__,
+            "machine": f"{platform.machine()} {jax.default_backend()}"}
+
+
+def _run_config(run_dir: Path) -> ExperimentConfig:
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"{run_dir}: no config.json; not a pvrnn run directory")
+    return config_from_json(path.read_text())
+
+
+def _stats(t: analysis.PairedTest, a: np.ndarray, b: np.ndarray) -> dict:
+    d = asdict(t)
+    d.update(sd_a=float(np.std(a, ddof=1)), sd_b=float(np.std(b, ddof=1)), values_a=list(map(float, a)),
+             values_b=list(map(float, b)))
+    return d
+
+
+def test_summary(records, config: ExperimentConfig, formula: str = "paper") -> tuple[dict, dict]:
+    """Statistics of test results; also returns the arrays the figures need."""
+    model, test = config.model, config.test
+    spans = analysis.context_spans(test.switch_step, test.length, test.direction)
+    names = [a.name for a in model.areas]
+    mu = {n: np.asarray(x) for n, x in zip(names, records.posterior_mu)}
+    sig = {n: np.asarray(x) for n, x in zip(names, records.prior_sigma)}
+    cm = analysis.test_context_measures(mu, sig, spans, formula)
+    sensory = [s.name for s in model.sensory]
+    resp = analysis.per_network(cm.response, sensory)
+    sigma = analysis.per_network(cm.sigma, sensory)
+    N, T, K = np.asarray(records.free_energy).shape
+    tests, boxes = {}, {"posterior response": resp, "prior sigma": sigma}
+    if N >= 2:
+        for name, v in boxes.items():
+            tests[name] = _stats(analysis.paired_t_test(v["self"], v["external"]), v["self"], v["external"])
+    fe = np.asarray(records.free_energy)
+    fe_means = {c: float(fe[:, a:b].mean()) for c, (a, b) in spans.items()}
+    exe = np.asarray(records.executive_mu)[..., 0] if model.executive_z_units else None
+    flips = 0
+    if exe is not None and test.switch_step < T:
+        s = test.switch_step
+        before = np.sign(exe[:, s - 1]) if s > 0 else np.zeros((N, K))
+        after = exe[:, s:min(s + 30, T)]
+        flips = int(np.sum((np.sign(after) != before[:, None]).any(axis=1) & (before != 0)))
+    summary = {"networks": N, "trials": K, "switch_step": test.switch_step, "spans": spans, "tests": tests,
+               "areas": {a: {"response": {c: float(cm.response[a][c].mean()) for c in spans},
+                             "sigma": {c: float(cm.sigma[a][c].mean()) for c in spans}} for a in names},
+               "per_network": {"posterior response": {c: list(map(float, v)) for c, v in resp.items()},
+                               "prior sigma": {c: list(map(float, v)) for c, v in sigma.items()}},
+               "free_energy_context_means": fe_means, "executive_flips": flips}
+    return summary, {"boxes": boxes, "spans": spans}
+
+
+def learning_summary(history, config: ExperimentConfig) -> dict:
+    """Development measures at the last recorded epoch (history from :mod:`pvrnn.learning`)."""
+    v, is_self = history.values, history.is_self
+    last = {k: x[-1:] for k, x in v.items()}
+    ctx = lambda key: {c: float(a.mean()) for c, a in analysis.development_by_context(last[key], is_self).items()}
+    areas = {a.name: {"response": ctx(f"posterior_response.{a.name}"), "sigma": ctx(f"prior_sigma.{a.name}")}
+             for a in config.model.areas}
+    sens = [s.name for s in config.model.sensory]
+    by = lambda key: analysis.development_by_context(last[key], is_self)
+    r_self = np.mean([by(f"posterior_response.{s}")["self"][0] for s in sens], axis=0)
+    r_ext = np.mean([by(f"posterior_response.{s}")["external"][0] for s in sens], axis=0)
+    dist = float(analysis.executive_distance(last["executive_mu"], is_self).mean()) if config.model.executive_z_units else float("nan")
+    return {"epoch": int(history.epochs[-1]), "networks": int(last["free_energy"].shape[1]), "areas": areas,
+            "attenuation_level": list(map(float, analysis.attenuation_level(r_self, r_ext))),
+            "executive_distance": dist, "prediction_error": ctx("prediction_error"), "free_energy": ctx("free_energy")}
+
+
+def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
+    """The statistics of a run directory (whatever of learning and test it holds)."""
+    from .inference import load_results
+    from .learning import load_history
+    run_dir = Path(run_dir)
+    config = _run_config(run_dir)
+    summary = RunSummary(config=to_dict(config), formula=formula, versions=versions())
+    if (run_dir / "test_results.npz").is_file():
+        records, tconfig, _ = load_results(run_dir / "test_results.npz")
+        if to_dict(tconfig.model) != to_dict(config.model):
+            raise CheckpointError(f"{run_dir / 'test_results.npz'}: results of another architecture than {run_dir / 'config.json'}")
+        summary.test, _ = test_summary(records, tconfig, formula)
+    if (run_dir / "history.npz").is_file():
+        history, _ = load_history(run_dir / "history.npz")
+        summary.learning = learning_summary(history, config)
+    if not summary.test and not summary.learning:
+        raise CheckpointError(f"{run_dir}: neither history.npz nor test_results.npz; nothing to analyse")
+    if (run_dir / "stages.json").is_file():
+        summary.stages = json.loads((run_dir / "stages.json").read_text())
+    return summary
+
+
+def draw_figures(run_dir: str | Path, formula: str = "paper", animation: bool = True) -> dict[str, Path]:
+    """Every figure the run's files allow, into ``run_dir/figures``; returns {name: png}."""
+    from .inference import load_results
+    from .learning import load_history
+    run_dir = Path(run_dir)
+    config = _run_config(run_dir)
+    out = run_dir / "figures"
+    made: dict[str, Path] = {}
+    model = config.model
+    if (run_dir / "test_results.npz").is_file():
+        records, tconfig, _ = load_results(run_dir / "test_results.npz")
+        summary, extra = test_summary(records, tconfig, formula)
+        trial = {"executive_mu": np.asarray(records.executive_mu)[0, :, 0], "hand": np.asarray(records.hand)[0, :, 0],
+                 "object": np.asarray(records.object)[0, :, 0]}
+        for a, q, qs, p, ps in zip(model.areas, records.posterior_mu, records.posterior_sigma, records.prior_mu, records.prior_sigma):
+            trial.update({f"posterior_mu.{a.name}": np.asarray(q)[0, :, 0], f"posterior_sigma.{a.name}": np.asarray(qs)[0, :, 0],
+                          f"prior_mu.{a.name}": np.asarray(p)[0, :, 0], f"prior_sigma.{a.name}": np.asarray(ps)[0, :, 0]})
+        for s, pe in zip(model.sensory, records.prediction_error):
+            trial[f"prediction_error.{s.name}"] = np.asarray(pe)[0, :, 0]
+        made["fig2_trial"] = figures.save_figure(figures.trial_figure(
+            trial, [a.name for a in model.areas], [s.name for s in model.sensory], tconfig.test.switch_step,
+            "network 0, trial 0"), out / "fig2_trial")[0]
+        made["fig3_free_energy"] = figures.save_figure(
+            figures.free_energy_figure(np.asarray(records.free_energy), extra["spans"]), out / "fig3_free_energy")[0]
+        if summary["tests"]:
+            tests = {k: analysis.PairedTest(**{f: v[f] for f in analysis.PairedTest.__dataclass_fields__})
+                     for k, v in summary["tests"].items()}
+            made["fig4ab_boxplots"] = figures.save_figure(figures.paired_boxplots(extra["boxes"], tests), out / "fig4ab_boxplots")[0]
+        if animation:
+            mi, oi = model.sensory_index(tconfig.test.motor_area), model.sensory_index(tconfig.test.object_area)
+            from .arm import forward_kinematics
+            made["video_s1"] = figures.trial_animation(
+                out / "video_s1.gif", np.asarray(records.joints)[0, :, 0], np.asarray(records.object)[0, :, 0],
+                forward_kinematics(np.clip(np.asarray(records.prediction[mi])[0, :, 0], -0.8, 0.8).astype(np.float64)),
+                np.asarray(records.prediction[oi])[0, :, 0], tconfig.test.switch_step)
+    if (run_dir / "history.npz").is_file():
+        history, _ = load_history(run_dir / "history.npz")
+        v, is_self, ep = history.values, history.is_self, history.epochs
+        dev = lambda key: analysis.development_by_context(v[key], is_self)
+        sens = [s.name for s in model.sensory]
+        series = {"posterior_response": {s: dev(f"posterior_response.{s}") for s in sens},
+                  "prior_sigma": {s: dev(f"prior_sigma.{s}") for s in sens}}
+        made["fig4cd_development"] = figures.save_figure(figures.development_figure(ep, series), out / "fig4cd_development")[0]
+        a = model.association.name
+        assoc = {"posterior_response": {a: dev(f"posterior_response.{a}")}, "prior_sigma": {a: dev(f"prior_sigma.{a}")}}
+        made["figS3ab_association"] = figures.save_figure(figures.development_figure(ep, assoc), out / "figS3ab_association")[0]
+        if model.executive_z_units:
+            made["figS3c_executive"] = figures.save_figure(figures.executive_figure(ep, v["executive_mu"], is_self),
+                                                           out / "figS3c_executive")[0]
+        made["figS8_learning"] = figures.save_figure(figures.learning_curves_figure(
+            ep, dev("prediction_error"), dev("free_energy")), out / "figS8_learning")[0]
+    return made
+
+
+def write_report(run_dir: str | Path, formula: str = "paper", animation: bool = True) -> Path:
+    """Figures, ``report.md``, ``summary.json`` and a self-contained ``report.html``."""
+    run_dir = Path(run_dir)
+    summary = analyze_run(run_dir, formula)
+    made = draw_figures(run_dir, formula, animation)
+    md = summary.to_markdown()
+    md_figs = "\n".join(f"![{k}](figures/{p.name})" for k, p in made.items())
+    write_text(run_dir / "report.md", md + "\n## Figures\n\n" + md_figs + "\n")
+    write_text(run_dir / "summary.json", json.dumps(summary.to_dict(), indent=2, default=float))
+    parts = [f"<h1>pvrnn report</h1><p>Run directory: <code>{html.escape(str(run_dir))}</code></p>",
+             "<pre style='white-space:pre-wrap'>" + html.escape(md) + "</pre>"]
+    for name, path in made.items():
+        mime = "image/gif" if path.suffix == ".gif" else "image/png"
+        data = base64.b64encode(path.read_bytes()).decode()
+        parts.append(f"<h2>{html.escape(name)}</h2><img alt='{html.escape(name)}' src='data:{mime};base64,{data}' "
+                     f"style='max-width:100%'>")
+    parts.append("<h2>Configuration</h2><pre>" + html.escape(json.dumps(summary.config, indent=2)) + "</pre>")
+    page = ("<!doctype html><html><head><meta charset='utf-8'><title>pvrnn report</title>"
+            "<style>body{font-family:sans-serif;max-width:1000px;margin:auto}</style></head><body>"
+            + "\n".join(parts) + "</body></html>")
+    return write_text(run_dir / "report.html", page)
