@@ -296,6 +296,13 @@ class ExperimentConfig:
         names = {a.name for a in self.model.areas} | {"executive"}
         for n in self.test.infer_areas:
             _check(n in names, "test.infer_areas", f"unknown area {n!r}; have {sorted(names)}")
+        _check(self.test.window <= self.test.length, "test.window",
+               f"the window ({self.test.window}) is longer than the trial (test.length = {self.test.length})")
+        if self.data.source == "synthetic":
+            _check(self.test.trials <= self.data.test_count, "test.trials",
+                   f"{self.test.trials} trials per network, but data.test_count = {self.data.test_count}")
+            _check(self.test.length <= self.data.length, "test.length",
+                   f"{self.test.length} steps, but the synthetic test trajectories have data.length = {self.data.length}")
         for key in ("motor_area", "object_area"):
             n = getattr(self.test, key)
             _check(n in {s.name for s in self.model.sensory}, f"test.{key}",

@@ -1,0 +1,23 @@
+"""pvrnn: PV-RNN and the sensory-attenuation experiment of Idei et al. (Sci. Rep. 2022).
+
+The modules follow the paper: :mod:`~pvrnn.model` (generative model),
+:mod:`~pvrnn.free_energy`, :mod:`~pvrnn.learning`, :mod:`~pvrnn.arm`,
+:mod:`~pvrnn.inference` (test phase), :mod:`~pvrnn.data`, :mod:`~pvrnn.analysis`,
+:mod:`~pvrnn.figures`, :mod:`~pvrnn.report`, :mod:`~pvrnn.experiment`,
+:mod:`~pvrnn.pipeline`, :mod:`~pvrnn.importer` (optional torch).
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from . import analysis, arm, data, experiment, free_energy, inference, learning, model
+from .config import (AreaConfig, ConfigError, DataConfig, ExperimentConfig, ModelConfig, TestConfig,
+                     TrainConfig, load_config)
+
+try:
+    __version__ = version("pvrnn")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0+unknown"
+
+__all__ = ["AreaConfig", "ConfigError", "DataConfig", "ExperimentConfig", "ModelConfig", "TestConfig",
+           "TrainConfig", "load_config", "analysis", "arm", "data", "experiment", "free_energy", "inference",
+           "learning", "model", "__version__"]
