@@ -127,32 +127,23 @@ def test_free_energy_gradient_matches_finite_differences():
 
         F = jax.jit(F)
         gw, gp = jax.grad(F, argnums=(0, 1))(w, post)
-        eps = 1e-6
         rng = np.random.default_rng(3)
-        # perturb random entries of several leaves, weights and adaptive variables alike
-        leaves_w, tree_w = jax.tree_util.tree_flatten(w)
-        grads_w = jax.tree_util.tree_leaves(gw)
-        for li in range(len(leaves_w)):
-            leaf = np.asarray(leaves_w[li])
-            if leaf.size == 0:
-                continue
-            idx = tuple(rng.integers(0, s) for s in leaf.shape)
-            plus, minus = leaf.copy(), leaf.copy()
-            plus[idx] += eps
-            minus[idx] -= eps
-            lp = leaves_w.copy(); lp[li] = jnp.asarray(plus)
-            lm = leaves_w.copy(); lm[li] = jnp.asarray(minus)
-            fd = (F(jax.tree_util.tree_unflatten(tree_w, lp), post) - F(jax.tree_util.tree_unflatten(tree_w, lm), post)) / (2 * eps)
-            np.testing.assert_allclose(np.asarray(grads_w[li])[idx], fd, rtol=1e-5, atol=1e-7)
-        leaves_p, tree_p = jax.tree_util.tree_flatten(post)
-        grads_p = jax.tree_util.tree_leaves(gp)
-        for li in range(len(leaves_p)):
-            leaf = np.asarray(leaves_p[li])
-            idx = tuple(rng.integers(0, s) for s in leaf.shape)
-            plus, minus = leaf.copy(), leaf.copy()
-            plus[idx] += eps
-            minus[idx] -= eps
-            lp = leaves_p.copy(); lp[li] = jnp.asarray(plus)
-            lm = leaves_p.copy(); lm[li] = jnp.asarray(minus)
-            fd = (F(w, jax.tree_util.tree_unflatten(tree_p, lp)) - F(w, jax.tree_util.tree_unflatten(tree_p, lm))) / (2 * eps)
-            np.testing.assert_allclose(np.asarray(grads_p[li])[idx], fd, rtol=1e-5, atol=1e-7)
+        # perturb a random entry of every leaf, weights and adaptive variables alike
+        _check_finite_differences(lambda tree: F(tree, post), w, gw, rng)
+        _check_finite_differences(lambda tree: F(w, tree), post, gp, rng)
+
+
+def _check_finite_differences(fn, tree, grads, rng, eps=1e-6):
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    for i, (leaf, grad) in enumerate(zip(leaves, jax.tree_util.tree_leaves(grads))):
+        leaf = np.asarray(leaf)
+        if leaf.size == 0:
+            continue
+        idx = tuple(rng.integers(0, s) for s in leaf.shape)
+        shifted = []
+        for sign in (1, -1):
+            x = leaf.copy()
+            x[idx] += sign * eps
+            shifted.append(fn(jax.tree_util.tree_unflatten(treedef, leaves[:i] + [jnp.asarray(x)] + leaves[i + 1:])))
+        fd = (shifted[0] - shifted[1]) / (2 * eps)
+        np.testing.assert_allclose(np.asarray(grad)[idx], fd, rtol=1e-5, atol=1e-7)

@@ -43,6 +43,15 @@ def leaky_recurrence(W: Array, u: Array, h0: Array, d0: Array, keep: Array, gain
     return _lean(W, u, h0, d0, keep, gain)
 
 
+def _unroll(T: int) -> int:
+    """Short loops (the test phase's window) are unrolled: less loop overhead."""
+    return T if T <= UNROLL_UP_TO else 1
+
+
+#: Loops of at most this many steps are fully unrolled.
+UNROLL_UP_TO = 0
+
+
 def _forward(W, u, h0, d0, keep, gain):
     Wg = W.T * gain            # fold 1/τ into the weights and the inputs once
     ug = u * gain
@@ -53,7 +62,7 @@ def _forward(W, u, h0, d0, keep, gain):
         d = jnp.tanh(h)
         return (h, d), (h, d)
 
-    _, (hs, ds) = jax.lax.scan(step, (h0, d0), ug)
+    _, (hs, ds) = jax.lax.scan(step, (h0, d0), ug, unroll=_unroll(u.shape[0]))
     return hs, ds
 
 
@@ -80,7 +89,8 @@ def _lean_bwd(res, cotangents):
         return (total_h, total_h @ Wg), total_h
 
     zeros = jnp.zeros_like(ds[0])
-    (total_h0, g_d0), totals = jax.lax.scan(step, (zeros, zeros), (g_hs, g_ds, dtanh), reverse=True)
+    (total_h0, g_d0), totals = jax.lax.scan(step, (zeros, zeros), (g_hs, g_ds, dtanh), reverse=True,
+                                            unroll=_unroll(ds.shape[0]))
     g_pre = totals * gain                                   # cotangent of W d + u, (T, S, D)
     d_prev = jnp.concatenate([d0[None], ds[:-1]], axis=0)
     g_W = jnp.einsum("tsi,tsj->ij", g_pre, d_prev)
