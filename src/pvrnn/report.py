@@ -53,6 +53,8 @@ class RunSummary:
                     "(mean over the sensory areas and trials):", "",
                     "| measure | self (mean ± sd) | external (mean ± sd) | t | df | p | Cohen d_z | paper |",
                     "|---|---|---|---|---|---|---|---|"]
+            if not t["tests"]:
+                out.append("| (a paired t-test needs at least 2 networks) | | | | | | | |")
             for name, s in t["tests"].items():
                 pt = PAPER_TESTS.get(name)
                 paper = f"t({pt[1]}) = {pt[0]}, p = {pt[2]}" if pt else ""
@@ -86,7 +88,9 @@ class RunSummary:
                     f"{lv['free_energy']['self']:.3f}, external {lv['free_energy']['external']:.3f}", ""]
         if self.stages:
             out += ["## Stages", "", "| stage | seconds |", "|---|---|"]
-            out += [f"| {k} | {v.get('seconds', float('nan')):.1f} |" for k, v in self.stages.items()]
+            for k, v in self.stages.items():
+                sec = v.get("seconds", float("nan"))
+                out.append(f"| {k} | {sec:.1f} |" if np.isfinite(sec) else f"| {k} | (this stage) |")
             out.append("")
         out += ["## Versions", "", ", ".join(f"{k} {v}" for k, v in self.versions.items()), ""]
         return "\n".join(out)
@@ -103,10 +107,14 @@ def versions() -> dict[str, str]:
 
 
 def _run_config(run_dir: Path) -> ExperimentConfig:
+    """The run's config: ``config.json``, else the config stored with its test results."""
     path = run_dir / "config.json"
-    if not path.is_file():
-        raise CheckpointError(f"{run_dir}: no config.json; not a pvrnn run directory")
-    return config_from_json(path.read_text())
+    if path.is_file():
+        return config_from_json(path.read_text())
+    if (run_dir / "test_results.npz").is_file():
+        from .inference import load_results
+        return load_results(run_dir / "test_results.npz")[1]
+    raise CheckpointError(f"{run_dir}: neither config.json nor test_results.npz; not a pvrnn run directory")
 
 
 def _stats(t: analysis.PairedTest, a: np.ndarray, b: np.ndarray) -> dict:
