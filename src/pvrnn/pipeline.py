@@ -20,8 +20,10 @@ import click
 from .checkpoint import write_text
 from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_dict
 
-#: Rough cost of one network-epoch per sequence-step on a 2-core CPU (for estimates).
+#: Rough costs on a 2-core CPU, for the estimates shown: learning per network,
+#: sequence and step of an epoch; the test phase per trial-step-iteration.
 _SECONDS_PER_SEQUENCE_STEP = 1.3e-6
+_SECONDS_PER_TEST_ITERATION = 1.5e-5
 
 
 def default_config(full: bool = False, data_dir: str | None = None) -> ExperimentConfig:
@@ -31,7 +33,7 @@ def default_config(full: bool = False, data_dir: str | None = None) -> Experimen
     else:
         config = ExperimentConfig(
             data=DataConfig(self_count=8, length=200, test_count=4),
-            train=TrainConfig(networks=5, epochs=4000, checkpoint_every=500, chunk=100),
+            train=TrainConfig(networks=5, epochs=8000, checkpoint_every=1000, chunk=100),
             test=TestConfig(trials=4),
         )
     if data_dir is not None:
@@ -101,7 +103,10 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         _say("[3/4] test phase: done already, skipped", progress)
     else:
         k = objects.shape[0] if config.test.trials == -1 else config.test.trials
-        _say(f"[3/4] test phase: {config.train.networks} networks × {k} trials × {config.test.length} steps", progress)
+        n = config.train.networks
+        estimate = max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80 * _SECONDS_PER_TEST_ITERATION
+        _say(f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
+             f"{estimate / 60:.1f} min plus compilation", progress)
         t0 = time.perf_counter()
         test_phase(ckpt, config, objects, results, progress=progress)
         save_stage("test", seconds=time.perf_counter() - t0, key=test_key)
