@@ -55,6 +55,20 @@ def test_reproduce_end_to_end(tmp_path):
     # analyze and report on the existing run
     assert "Paired two-tailed" in run(["analyze", str(out)]).output
     assert "report.html" in run(["report", str(out)]).output
+    # bad input: a truncated results file, results of another architecture
+    import shutil
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    data = (bad / "test_results.npz").read_bytes()
+    (bad / "test_results.npz").write_bytes(data[: len(data) // 2])
+    res = run(["analyze", str(bad)], ok=False)
+    assert res.exit_code == 1 and "test_results.npz: not a readable pvrnn file" in res.output
+    shutil.copy(out / "test_results.npz", bad / "test_results.npz")
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["model"]["association"]["d_units"] = 7
+    (bad / "config.json").write_text(json.dumps(cfg))
+    res = run(["report", str(bad)], ok=False)
+    assert res.exit_code == 1 and "another architecture" in res.output
 
 
 def test_data_synth_train_resume_test_forward(tmp_path):

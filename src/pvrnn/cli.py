@@ -112,6 +112,12 @@ def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, 
         if value is not None:
             extra.append(f"{key}={value}")
     config = _config(config_path, overrides + tuple(extra))
+    from .experiment import experiment_data
+    data_set, _ = experiment_data(config)
+    how = ("the authors' layout: the first half" if config.data.source != "synthetic" and config.data.self_count == -1
+           else f"data.self_count = {int(data_set.is_self.sum())}")
+    click.echo(f"data: {len(data_set.names)} sequences × {data_set.targets.shape[1]} steps from {data_set.source}; "
+               f"self-produced: the first {int(data_set.is_self.sum())} ({how}), then externally produced", err=True)
     state = learn(config, run_dir, resume=resume, progress=not quiet)
     click.echo(f"learned {state.networks} network(s) to epoch {state.epoch}; checkpoints in {Path(run_dir) / 'checkpoints'}")
 
