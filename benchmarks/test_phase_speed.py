@@ -15,7 +15,6 @@ import resource
 import time
 
 import jax
-import numpy as np
 
 from pvrnn.config import ExperimentConfig, TestConfig, TrainConfig
 from pvrnn.data import synthetic_sequences

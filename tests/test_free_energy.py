@@ -1,8 +1,7 @@
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pvrnn.free_energy import free_energy, free_energy_per_step, free_energy_terms, kl_divergence
+from pvrnn.free_energy import kl_divergence
 from pvrnn.model import Gaussian
 
 

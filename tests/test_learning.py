@@ -7,7 +7,6 @@ import pytest
 from conftest import tiny_config
 from pvrnn import learning
 from pvrnn.checkpoint import CheckpointError
-from pvrnn.config import DataConfig, TrainConfig
 from pvrnn.data import load_sequences, synthetic_sequences
 
 

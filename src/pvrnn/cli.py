@@ -12,7 +12,7 @@ from pathlib import Path
 import click
 
 from .checkpoint import CheckpointError
-from .config import ConfigError, ExperimentConfig, load_config, with_overrides
+from .config import ConfigError, ExperimentConfig, load_config
 from .data import DataError
 
 _ERRORS = (ConfigError, DataError, CheckpointError, ImportError, FileExistsError)
@@ -65,9 +65,8 @@ def data_synth(out: str, self_count: int, length: int, test_count: int, seed: in
     """Write synthetic sequences to OUT/training_targets and OUT/test_targets."""
     import numpy as np
 
-    from .arm import forward_kinematics
     from .config import DataConfig
-    from .data import synthetic_joints, synthetic_sequences, write_sequences
+    from .data import synthetic_sequences, write_sequences
     cfg = DataConfig(self_count=self_count, length=length, test_count=test_count, seed=seed)
     cfg.validate()
     out_dir = Path(out)

@@ -36,8 +36,7 @@ from .arm import PID, forward_kinematics, pid_track
 from .checkpoint import CheckpointError, load_arrays, save_arrays
 from .config import ConfigError, ModelConfig, TestConfig
 from .free_energy import free_energy_terms, standard_normal_like, kl_divergence
-from .model import (Gaussian, Noise, Posterior, State, Weights, _pytree, draw_noise, gaussian_from_adaptive,
-                    generate, initial_state, prior_preactivation, zero_noise)
+from .model import (Noise, Posterior, State, Weights, _pytree, draw_noise, generate, initial_state, prior_preactivation, zero_noise)
 
 Array = jax.Array
 

@@ -27,10 +27,10 @@ import optax
 
 from . import analysis
 from .checkpoint import CheckpointError, flatten, load_arrays, save_arrays, unflatten, write_text
-from .config import ConfigError, ExperimentConfig, ModelConfig, TrainConfig, config_from_json, config_to_json, to_dict
+from .config import ConfigError, ExperimentConfig, ModelConfig, TrainConfig, config_from_json, to_dict
 from .data import SequenceSet
 from .free_energy import free_energy, free_energy_per_step, free_energy_terms
-from .model import (Gaussian, Noise, Posterior, Trajectory, Weights, draw_noise, gaussian_from_adaptive,
+from .model import (Noise, Posterior, Trajectory, Weights, draw_noise, gaussian_from_adaptive,
                     generate, generate_from_prior, init_biases, init_weights, initial_posterior,
                     network_key, zero_noise)
 
@@ -469,7 +469,7 @@ def train(config: ExperimentConfig, data: SequenceSet, run_dir: str | Path, resu
                 _prune(run_dir, keep_checkpoints)
                 if progress:
                     bar.write(f"epoch {state.epoch}: F per network " + " ".join(f"{x:.2f}" for x in F[-1])
-                              + f" | PE " + " ".join(f"{x:.2f}" for x in pe[-1]))
+                              + " | PE " + " ".join(f"{x:.2f}" for x in pe[-1]))
     finally:
         bar.close()
     if latest_checkpoint(run_dir) is None:  # epochs = 0: still leave a usable run

@@ -65,7 +65,7 @@ class RunSummary:
             for a, v in t["areas"].items():
                 out.append(f"| {a} | {v['response']['self']:.4f} | {v['response']['external']:.4f} | "
                            f"{v['sigma']['self']:.4f} | {v['sigma']['external']:.4f} |")
-            out += ["", f"Free energy per step, context means over all trials: "
+            out += ["", "Free energy per step, context means over all trials: "
                     + ", ".join(f"{c} {m:.4f}" for c, m in t["free_energy_context_means"].items()),
                     f"Executive posterior mean changes sign within 30 steps after the switch in "
                     f"{t['executive_flips']} of {t['networks'] * t['trials']} trials.", ""]
