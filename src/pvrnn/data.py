@@ -134,8 +134,8 @@ def read_directory(directory: str | Path, columns: int, limit: int | None = None
     lengths = {a.shape[0] for a in arrays}
     if len(lengths) > 1:
         first = arrays[0].shape[0]
-        odd = next(f for f, a in zip(files, arrays) if a.shape[0] != first)
-        raise DataError(f"{odd}: {len(np.loadtxt(odd, ndmin=2))} rows, but {files[0].name} has {first}; "
+        odd, rows = next((f, a.shape[0]) for f, a in zip(files, arrays) if a.shape[0] != first)
+        raise DataError(f"{odd}: {rows} rows, but {files[0].name} has {first}; "
                         "all sequences must have the same length")
     return np.stack(arrays), files
 

@@ -428,32 +428,34 @@ def _starts(posterior: Posterior, is_self: np.ndarray, lower: bool):
 RESULTS_FORMAT = "pvrnn-test-results"
 
 
+def _field_areas(name: str, model: ModelConfig) -> list[str] | None:
+    """Area names of a per-area :class:`Records` field (None for a plain array)."""
+    if name in ("prediction", "prediction_error"):
+        return [a.name for a in model.sensory]
+    if name in ("posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma", "kl"):
+        return [a.name for a in model.areas]
+    return None
+
+
 def records_to_arrays(records: Records, model: ModelConfig) -> dict[str, np.ndarray]:
     """Named arrays of :class:`Records`: per-area fields as ``field.<area>``."""
     out = {}
     for f in dataclasses.fields(Records):
-        value = getattr(records, f.name)
-        if isinstance(value, tuple):
-            names = [a.name for a in (model.areas if len(value) == len(model.areas) and f.name not in
-                                      ("prediction", "prediction_error") else model.sensory)]
-            for n, v in zip(names, value):
-                out[f"{f.name}.{n}"] = np.asarray(v)
-        else:
+        value, names = getattr(records, f.name), _field_areas(f.name, model)
+        if names is None:
             out[f.name] = np.asarray(value)
+        else:
+            out.update({f"{f.name}.{n}": np.asarray(v) for n, v in zip(names, value)})
     return out
 
 
 def arrays_to_records(arrays: dict[str, np.ndarray], model: ModelConfig, source: str) -> Records:
+    """The inverse of :func:`records_to_arrays`; a missing array is a clear error."""
     kw = {}
     for f in dataclasses.fields(Records):
-        if f.name in ("prediction", "prediction_error"):
-            names = [a.name for a in model.sensory]
-        elif f.name in ("posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma", "kl"):
-            names = [a.name for a in model.areas]
-        else:
-            names = None
+        names = _field_areas(f.name, model)
         try:
-            kw[f.name] = tuple(arrays[f"{f.name}.{n}"] for n in names) if names else arrays[f.name]
+            kw[f.name] = arrays[f.name] if names is None else tuple(arrays[f"{f.name}.{n}"] for n in names)
         except KeyError as err:
             raise CheckpointError(f"{source}: missing array {err}; truncated or not a pvrnn test-results file") from None
     return Records(**kw)
