@@ -28,7 +28,7 @@ def tiny():
 
 def test_window_bookkeeping(tiny):
     cfg, train, objects, state, net, areas, exe = tiny
-    model, test = cfg.model, cfg.test
+    model, test = cfg.model, dataclasses.replace(cfg.test, goal="mean")
     H, K = test.window, 2
     objs = jnp.swapaxes(jnp.asarray(objects[:K, :test.length]), 0, 1)
     loop = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0))
@@ -69,8 +69,64 @@ def test_window_bookkeeping(tiny):
 def _with_targets(loop, sensation):
     pos = loop.t - loop.start
     targets = jax.lax.dynamic_update_index_in_dim(loop.targets, sensation, pos, axis=0)
-    return I.LoopState(loop.t, loop.start, loop.carried, loop.window, loop.executive, targets,
-                       loop.joints, loop.key, loop.records)
+    return dataclasses.replace(loop, targets=targets)
+
+
+def test_sampled_goal_comes_from_iteration_zeros_pass(tiny):
+    """goal = "sampled": the goal is the motor prediction of a pass with the noise of
+    inference iteration 0, along which the new step's posterior equals its prior;
+    the inference of that step starts from that posterior."""
+    cfg, train, objects, state, net, areas, exe = tiny
+    model, test = cfg.model, cfg.test
+    assert test.goal == "sampled"
+    H, K = test.window, 2
+    objs = jnp.swapaxes(jnp.asarray(objects[:K, :test.length]), 0, 1)
+    loop = I.start(model, test, areas, exe, K, jax.random.PRNGKey(3))
+    motor = model.sensory_index(test.motor_area)
+    for t in range(H + 2):
+        pos = t - int(loop.start)
+        noise = I.iteration_noise(model, test, loop, 0)
+        window = I.with_new_step_prior(net, model, loop, noise)
+        traj = I._window_pass(net, model, loop, window, loop.executive, noise)
+        goal = I.propose(net, model, test, loop)
+        np.testing.assert_allclose(goal, traj.predictions[motor][pos], rtol=1e-5, atol=1e-6)
+        mean_goal = I.propose(net, model, dataclasses.replace(test, goal="mean"), loop)
+        assert np.abs(np.asarray(goal) - np.asarray(mean_goal)).max() > 1e-4   # the noise moves the arm
+        if t > 0:  # posterior = prior at the new step, along that very pass
+            for q, p in zip(traj.posterior, traj.prior):
+                np.testing.assert_allclose(q.mu[pos], p.mu[pos], rtol=1e-5, atol=1e-6)
+                np.testing.assert_allclose(q.sigma[pos], p.sigma[pos], rtol=1e-5, atol=1e-6)
+        loop = I.step(net, model, test, loop, objs)
+        if t < H - 1:  # no inference yet: the window keeps what the goal's pass set
+            for w_new, w_goal in zip(loop.window, window):
+                np.testing.assert_allclose(w_new[pos], w_goal[pos], rtol=1e-5, atol=1e-6)
+
+
+def test_published_first_window_is_one_pass(tiny):
+    """Under the published quirks the ten goals of the first window are the motor
+    predictions of ONE sampled pass (the noise of step H − 1's iteration 0), along
+    which every later window step's posterior equals its prior."""
+    cfg, train, objects, state, net, areas, exe = tiny
+    model = cfg.model
+    test = dataclasses.replace(cfg.test, published_quirks=True)
+    H, K = test.window, 2
+    objs = jnp.swapaxes(jnp.asarray(objects[:K, :test.length]), 0, 1)
+    loop = I.start(model, test, areas, exe, K, jax.random.PRNGKey(5))
+    goals = []
+    for t in range(H):
+        goals.append(np.asarray(I.propose(net, model, test, loop)))
+        if t < H - 1:
+            loop = I.step(net, model, test, loop, objs)
+    noise = I.iteration_noise(model, test, loop, 0)
+    traj = I._window_pass(net, model, loop, I.with_new_step_prior(net, model, loop, noise), loop.executive, noise)
+    motor = model.sensory_index(test.motor_area)
+    np.testing.assert_allclose(np.stack(goals), traj.predictions[motor], rtol=1e-4, atol=1e-5)
+    for q, p in zip(traj.posterior, traj.prior):
+        np.testing.assert_allclose(q.mu[1:], p.mu[1:], rtol=1e-5, atol=1e-6)
+    # and that pass's noise is the same at every step of the first window
+    early = I.start(model, test, areas, exe, K, jax.random.PRNGKey(5))
+    e0 = I.iteration_noise(model, test, early, 0)
+    np.testing.assert_array_equal(e0.areas[0], noise.areas[0])
 
 
 def test_self_context_object_is_the_hand_and_arm_follows_goal(tiny):
@@ -126,18 +182,16 @@ def test_bad_test_input(tiny):
         dataclasses.replace(cfg.test, switch_step=30).validate()
 
 
-def test_published_network_shows_sensory_attenuation(published):
+def test_published_network_reproduces_the_published_test_phase(published):
     """The authors' network on their 8 test trajectories, with the published code's
-    test-phase quirks: responses and prior sigma several times higher after the switch,
-    and the executive posterior changes sign soon after it.
+    test phase (``published_quirks``, sampled goal): each measure, averaged over the
+    8 trials with the published formulas, is within 30 % of the authors' published
+    trial 0 (Idei et al. 2022; docs/semantics.md), and the executive posterior turns
+    positive within 15 steps after the switch in at least 7 of the 8 trials.
 
-    Published trial 0 (SPEC §9): response P 0.054→0.263, E 0.036→0.293; prior σ
-    P 0.066→0.272, E 0.051→0.264; the executive flips ≈10 steps after the switch.
-    Tolerances: we require the external/self ratio of every trial to exceed 2.5
-    (published trial 0: 4.9–8.1; ours 3.1–13) and the sign change within 30 steps in
-    every trial (the issue's criterion; ours 3–13 steps). The absolute levels are not
-    asserted: ours are lower than the published trial 0 (self-context response P 0.038,
-    E 0.017; after the switch P ≈ 0.14, E ≈ 0.22), a difference reported, not hidden.
+    Measured (8-trial means): response P 0.052 / 0.224, E 0.032 / 0.254; prior σ
+    P 0.069 / 0.235, E 0.051 / 0.224 (self / external); executive positive 2–9 steps
+    after the switch in 7 trials, 20 steps in one.
     """
     pytest.importorskip("torch")
     from pvrnn import analysis
@@ -147,15 +201,20 @@ def test_published_network_shows_sensory_attenuation(published):
     state, config = import_published(d / "model_00200000.pth", d / "generate_00200000.npy")
     objects = load_test_objects(published / "test_targets", 5, slice(3, 5))
     test = dataclasses.replace(config.test, published_quirks=True)
+    assert test.goal == "sampled"
     rec = I.run_trials(state.weights, state.biases, state.posterior, np.arange(48) < 24, config.model, test,
                        objects, state.seeds)
-    for k in (1, 2):
+    # published trial 0: (response self, response external, prior sigma self, prior sigma external)
+    reference = {1: (0.054, 0.263, 0.066, 0.272), 2: (0.036, 0.293, 0.051, 0.264)}
+    for k, ref in reference.items():
         mu = np.swapaxes(np.asarray(rec.posterior_mu[k])[0], 0, 1)        # (8, 200, 1)
         sigma = np.swapaxes(np.asarray(rec.prior_sigma[k])[0], 0, 1)
-        r_self, r_ext = analysis.posterior_response(mu, 0, 100), analysis.posterior_response(mu, 100, 200)
-        s_self, s_ext = analysis.prior_sigma(sigma, 0, 100), analysis.prior_sigma(sigma, 100, 200)
-        assert np.all(r_ext > 2.5 * r_self), (r_self, r_ext)
-        assert np.all(s_ext > 2.5 * s_self), (s_self, s_ext)
+        got = (analysis.posterior_response(mu, 0, 100, "published"), analysis.posterior_response(mu, 100, 200, "published"),
+               analysis.prior_sigma(sigma, 0, 100, "published"), analysis.prior_sigma(sigma, 100, 200, "published"))
+        means = np.array([g.mean() for g in got])
+        np.testing.assert_allclose(means, ref, rtol=0.30, err_msg=f"area {k}: {np.round(means, 3)} vs {ref}")
+        assert np.all(got[1] > 2.5 * got[0]) and np.all(got[3] > 2.5 * got[2])   # every trial attenuates
     exe = np.asarray(rec.executive_mu)[0, :, :, 0]                       # (200, 8)
     assert np.all(exe[90:100] < 0)
-    assert np.all((exe[100:130] > 0).any(axis=0))
+    switched = (exe[100:116] > 0).any(axis=0)
+    assert switched.sum() >= 7, np.argmax(exe[100:] > 0, axis=0)
