@@ -207,7 +207,7 @@ def test_mkdocs_build_strict(tmp_path):
     if missing:
         pytest.skip(f"documentation build not checked: {', '.join(missing)} not installed "
                     "(pip install -e '.[docs]')")
-    run = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-q", "-d", str(tmp_path / "site")],
+    run = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, f"mkdocs build --strict failed:\n{run.stdout}\n{run.stderr}"
     assert (tmp_path / "site" / "model" / "index.html").is_file()
