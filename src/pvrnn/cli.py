@@ -232,5 +232,60 @@ def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
     click.echo(f"done; report: {html}")
 
 
+# --------------------------------------------------------------------- sweeps
+
+
+@main.command()
+@click.argument("sweep_file", type=click.Path(dir_okay=False))
+@set_option
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Sweep directory, one run directory per setting in it (default: results/<sweep file's name>).")
+@click.option("--address", default=None, metavar="ADDR",
+              help="Join a Ray cluster: 'auto' (this machine is a node) or 'ray://HOST:10001'. "
+                   "Default: a local Ray sized to this machine.")
+@click.option("--local", is_flag=True, help="Run the settings one after another in this process, without Ray.")
+@click.option("--full", is_flag=True, help="The paper's scale (10 networks × 200,000 epochs at learning rate 0.001): "
+                                           "the base's profile (e.g. configs/fast.toml) is left out.")
+@click.option("--data", "data_dir", type=click.Path(file_okay=False), default=None,
+              help="Directory of recordings for every setting (replaces the sweep file's base.data).")
+@click.option("--only", multiple=True, metavar="NAME", help="Run only this setting (repeatable).")
+@click.option("--cpus-per-setting", type=float, default=1.0, show_default=True,
+              help="CPUs each Ray task declares (JAX uses every core of its node; this sets how many share one).")
+@click.option("--gpus-per-setting", type=float, default=None,
+              help="GPUs each Ray task declares (default: 1 when the cluster has GPUs, else 0).")
+@click.option("--no-animation", is_flag=True, help="Leave out each setting's video_s1.gif.")
+@_friendly
+def sweep(sweep_file, overrides, out_dir, address, local, full, data_dir, only, cpus_per_setting, gpus_per_setting,
+          no_animation) -> None:
+    """Run the settings of SWEEP_FILE, each a complete `pvrnn reproduce` run, on Ray or --local.
+
+    Settings finished earlier with the same config are skipped; a setting stopped
+    mid-learning continues from its checkpoint. Exit status 1 if any setting failed.
+    """
+    from . import sweep as sw
+    if local and address:
+        raise click.UsageError("--local runs without Ray; leave out --address")
+    spec = sw.load_sweep(sweep_file, full=full, data=data_dir)
+    out = Path(out_dir) if out_dir else Path("results") / Path(sweep_file).stem
+    try:
+        outcome = sw.run_sweep(spec, out, sw.parse_sets(overrides), local=local, address=address,
+                               cpus_per_setting=cpus_per_setting, gpus_per_setting=gpus_per_setting, only=only,
+                               animation=not no_animation, echo=lambda m: click.echo(m, err=True))
+    except ConnectionError as err:
+        raise click.ClickException(str(err)) from None
+    click.echo(sw.sweep_summary(outcome))
+    if not outcome.ok:
+        sys.exit(1)
+
+
+@main.command("sweep-report")
+@click.argument("out_dir", type=click.Path(file_okay=False, exists=True))
+@_friendly
+def sweep_report(out_dir) -> None:
+    """Redraw the figures and report of a sweep directory (also while it runs)."""
+    from .sweep_report import write_sweep_report
+    click.echo(f"sweep report: {write_sweep_report(out_dir)}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
