@@ -245,10 +245,14 @@ def _grid_names(keys: list[str]) -> list[str]:
     ``model.association.z_units`` → ``z_units``; with ``model.sensory[*].z_units``
     beside it, ``association.z_units`` and ``sensory[*].z_units`` (brackets removed).
     """
-    for depth in range(1, max(k.count(".") + 1 for k in keys) + 1):
-        stems = [".".join(k.split(".")[-depth:]) for k in keys]
-        if len(set(stems)) == len(stems):
+    depth = [1] * len(keys)
+    while True:  # lengthen only the stems that collide
+        stems = [".".join(k.split(".")[-d:]) for k, d in zip(keys, depth)]
+        clash = [i for i, st in enumerate(stems) if stems.count(st) > 1 and depth[i] <= keys[i].count(".")]
+        if not clash:
             break
+        for i in clash:
+            depth[i] += 1
     return [re.sub(r"[^A-Za-z0-9._+=-]", "", s.replace("[*]", "").replace("[", ".").replace("]", "")) for s in stems]
 
 
