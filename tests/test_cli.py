@@ -49,6 +49,14 @@ def test_reproduce_end_to_end(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["test"]["tests"]) == {"posterior response", "prior sigma"}
     assert summary["learning"]["epoch"] == 30
+    # the test phase under the other executive-KL weighting, reported side by side
+    assert (out / "test_results_every_step.npz").is_file()
+    assert set(summary["weightings"]) == {"once", "every_step"}
+    for w in summary["weightings"].values():
+        assert set(w["response"]) >= {"self", "external", "t", "p"} and set(w["sigma"]) >= {"self", "external", "t", "p"}
+    assert summary["weightings"]["once"]["response"]["t"] == summary["test"]["tests"]["posterior response"]["t"]
+    assert summary["weightings"]["once"]["response"] != summary["weightings"]["every_step"]["response"]
+    assert "once per window" in md and "at every window step" in md
     # a second run skips what is done
     again = run(["reproduce", "--out", str(out), *TINY])
     assert "learning: done already" in again.output and "test phase: done already" in again.output

@@ -10,13 +10,14 @@ These are what the ``pvrnn`` command runs, usable as they are from a notebook::
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from pathlib import Path
 
 import numpy as np
 
 from .checkpoint import CheckpointError
-from .config import ExperimentConfig
+from .config import ExperimentConfig, TestConfig
 from .data import SequenceSet, load_data
 from .inference import Records, run_trials, save_results
 from .learning import LearningState, latest_checkpoint, load_checkpoint, train
@@ -42,6 +43,29 @@ def file_digest(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()[:16]
+
+
+#: The executive-KL weightings of the test phase, as labels of results files.
+EXECUTIVE_KL_WEIGHTINGS = ("once", "every_step", "published")
+
+
+def executive_kl_label(test: TestConfig) -> str:
+    """The weighting a test config uses: ``"published"`` under the published quirks
+    (steps 0, 2, 4, 6, 8 of the first window, every step later), else ``test.executive_kl``."""
+    return "published" if test.published_quirks else test.executive_kl
+
+
+def executive_kl_variants(test: TestConfig) -> dict[str, TestConfig]:
+    """The test configs that compare executive-KL weightings with ``test``: ``once`` and
+    ``every_step`` (without the published quirks, all else equal), less ``test``'s own."""
+    own = executive_kl_label(test)
+    return {w: dataclasses.replace(test, executive_kl=w, published_quirks=False)
+            for w in ("once", "every_step") if w != own}
+
+
+def variant_results_path(run_dir: str | Path, weighting: str) -> Path:
+    """Where a run directory keeps the test results of another executive-KL weighting."""
+    return Path(run_dir) / f"test_results_{weighting}.npz"
 
 
 def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, objects: np.ndarray | None = None,

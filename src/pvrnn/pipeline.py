@@ -52,7 +52,7 @@ def _say(msg: str, progress: bool) -> None:
 
 def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = True, animation: bool = True) -> Path:
     """Run (or finish) every stage into ``run_dir``; returns the report's path."""
-    from .experiment import experiment_data, file_digest, test_phase
+    from .experiment import executive_kl_variants, experiment_data, file_digest, test_phase, variant_results_path
     from .learning import latest_checkpoint, load_checkpoint, train
     from .report import write_report
 
@@ -110,6 +110,17 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         t0 = time.perf_counter()
         test_phase(ckpt, config, objects, results, progress=progress)
         save_stage("test", seconds=time.perf_counter() - t0, key=test_key)
+    if objects is not None and config.test.compare_executive_kl:
+        # the same test phase under the other executive-KL weightings, for the report's comparison
+        for weighting, variant in executive_kl_variants(config.test).items():
+            path = variant_results_path(run_dir, weighting)
+            key = _digest({"test": to_dict(variant), "checkpoint": file_digest(ckpt)})
+            if path.is_file() and stages.get(f"test_{weighting}", {}).get("key") == key:
+                continue
+            _say(f"[3/4] test phase with the executive KL weighted '{weighting}' (for comparison)", progress)
+            t0 = time.perf_counter()
+            test_phase(ckpt, dataclasses.replace(config, test=variant), objects, path, progress=progress)
+            save_stage(f"test_{weighting}", seconds=time.perf_counter() - t0, key=key)
 
     # 4. analysis and report
     _say("[4/4] analysis and report", progress)

@@ -37,6 +37,7 @@ class RunSummary:
     config: dict
     formula: str
     test: dict = field(default_factory=dict)
+    weightings: dict = field(default_factory=dict)
     learning: dict = field(default_factory=dict)
     stages: dict = field(default_factory=dict)
     versions: dict = field(default_factory=dict)
@@ -69,6 +70,8 @@ class RunSummary:
                     + ", ".join(f"{c} {m:.4f}" for c, m in t["free_energy_context_means"].items()),
                     f"Executive posterior mean changes sign within 30 steps after the switch in "
                     f"{t['executive_flips']} of {t['networks'] * t['trials']} trials.", ""]
+        if len(self.weightings) > 1:
+            out += _weightings_markdown(self.weightings)
         if self.learning:
             lv = self.learning
             out += [f"## Learning (epoch {lv['epoch']}, {lv['networks']} networks; formula: {self.formula})", "",
@@ -96,6 +99,40 @@ class RunSummary:
         return "\n".join(out)
 
 
+#: How each executive-KL weighting of the test phase is described in reports.
+WEIGHTING_NAMES = {"once": "once per window", "every_step": "at every window step",
+                   "published": "published code (steps 0, 2, 4, 6, 8 of the first window, every step later)"}
+
+
+def _weighting_row(test: dict) -> dict:
+    """The headline numbers of one test summary, for the weighting comparison."""
+    row = {"networks": test["networks"], "trials": test["trials"], "executive_flips": test["executive_flips"]}
+    for name, key in (("posterior response", "response"), ("prior sigma", "sigma")):
+        per = test["per_network"][name]
+        row[key] = {"self": float(np.mean(per["self"])), "external": float(np.mean(per["external"]))}
+        st = test["tests"].get(name)
+        row[key].update({"t": st["t"], "df": st["df"], "p": st["p"]} if st else {})
+    return row
+
+
+def _weightings_markdown(weightings: dict) -> list[str]:
+    out = ["## Does the conclusion depend on the executive-KL weighting?", "",
+           "The same networks and test trajectories, with the executive's KL counted in the window's "
+           "free energy in different ways (docs/semantics.md). Sensory means over networks; paired t-tests "
+           "self vs external over networks.", "",
+           "| executive KL counted | response self / external | t, p | prior σ self / external | t, p | "
+           "executive changes sign within 30 steps of the switch |", "|---|---|---|---|---|---|"]
+    for label, w in weightings.items():
+        cells = []
+        for key in ("response", "sigma"):
+            v = w[key]
+            cells.append(f"{v['self']:.4f} / {v['external']:.4f}")
+            cells.append(f"t({v['df']}) = {v['t']:.2f}, p = {v['p']:.3g}" if "t" in v else "(one network)")
+        out.append(f"| {WEIGHTING_NAMES.get(label, label)} | " + " | ".join(cells)
+                   + f" | {w['executive_flips']} of {w['networks'] * w['trials']} trials |")
+    return out + [""]
+
+
 def versions() -> dict[str, str]:
     import jax
     import matplotlib
@@ -110,7 +147,7 @@ def _run_config(run_dir: Path) -> ExperimentConfig:
     """The run's config: ``config.json``, else the config stored with its test results."""
     path = run_dir / "config.json"
     if path.is_file():
-        return config_from_json(path.read_text())
+        return config_from_json(path.read_text(encoding="utf-8", errors="replace"), source=path)
     if (run_dir / "test_results.npz").is_file():
         from .inference import load_results
         return load_results(run_dir / "test_results.npz")[1]
@@ -143,12 +180,7 @@ def test_summary(records, config: ExperimentConfig, formula: str = "paper") -> t
     fe = np.asarray(records.free_energy)
     fe_means = {c: float(fe[:, a:b].mean()) for c, (a, b) in spans.items()}
     exe = np.asarray(records.executive_mu)[..., 0] if model.executive_z_units else None
-    flips = 0
-    if exe is not None and test.switch_step < T:
-        s = test.switch_step
-        before = np.sign(exe[:, s - 1]) if s > 0 else np.zeros((N, K))
-        after = exe[:, s:min(s + 30, T)]
-        flips = int(np.sum((np.sign(after) != before[:, None]).any(axis=1) & (before != 0)))
+    flips = analysis.executive_sign_changes(exe, test.switch_step) if exe is not None else 0
     summary = {"networks": N, "trials": K, "switch_step": test.switch_step, "spans": spans, "tests": tests,
                "areas": {a: {"response": {c: float(cm.response[a][c].mean()) for c in spans},
                              "sigma": {c: float(cm.sigma[a][c].mean()) for c in spans}} for a in names},
@@ -177,6 +209,7 @@ def learning_summary(history, config: ExperimentConfig) -> dict:
 
 def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
     """The statistics of a run directory (whatever of learning and test it holds)."""
+    from .experiment import EXECUTIVE_KL_WEIGHTINGS, executive_kl_label, variant_results_path
     from .inference import load_results
     from .learning import load_history
     run_dir = Path(run_dir)
@@ -187,6 +220,12 @@ def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
         if to_dict(tconfig.model) != to_dict(config.model):
             raise CheckpointError(f"{run_dir / 'test_results.npz'}: results of another architecture than {run_dir / 'config.json'}")
         summary.test, _ = test_summary(records, tconfig, formula)
+        summary.weightings[executive_kl_label(tconfig.test)] = _weighting_row(summary.test)
+        for weighting in EXECUTIVE_KL_WEIGHTINGS:
+            path = variant_results_path(run_dir, weighting)
+            if weighting not in summary.weightings and path.is_file():
+                v_records, v_config, _ = load_results(path)
+                summary.weightings[weighting] = _weighting_row(test_summary(v_records, v_config, formula)[0])
     if (run_dir / "history.npz").is_file():
         history, _ = load_history(run_dir / "history.npz")
         summary.learning = learning_summary(history, config)
