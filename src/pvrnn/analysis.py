@@ -88,6 +88,20 @@ def executive_distance(mu_executive: np.ndarray, is_self: np.ndarray) -> np.ndar
     return np.abs(np.median(mu[..., is_self, :], axis=-2) - np.median(mu[..., ~is_self, :], axis=-2))
 
 
+def executive_sign_changes(exe_mu: np.ndarray, switch: int, horizon: int = 30) -> int:
+    """Trials whose executive posterior mean changes sign within ``horizon`` steps after
+    the switch: ``exe_mu`` (N, T, K) → count. A trial with a NaN or inf in the step
+    before the switch or in the horizon is never counted (NaN is no sign change)."""
+    exe = np.asarray(exe_mu, np.float64)
+    T = exe.shape[1]
+    if not 0 < switch < T:
+        return 0
+    before, after = exe[:, switch - 1], exe[:, switch:min(switch + horizon, T)]
+    valid = np.isfinite(before) & np.isfinite(after).all(axis=1)
+    changed = (np.sign(after) != np.sign(before)[:, None]).any(axis=1) & (before != 0)
+    return int(np.sum(changed & valid))
+
+
 @dataclass(frozen=True)
 class PairedTest:
     """A paired two-tailed t-test of ``a`` against ``b`` over networks.

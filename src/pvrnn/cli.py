@@ -11,23 +11,50 @@ from pathlib import Path
 
 import click
 
-from .checkpoint import CheckpointError
-from .config import ConfigError, ExperimentConfig, load_config
-from .data import DataError
+from .config import ExperimentConfig, load_config
+from .errors import Interrupted, PvrnnError, os_error_line
 
-_ERRORS = (ConfigError, DataError, CheckpointError, ImportError, FileExistsError)
+#: What the commands report as one line (PvrnnError covers ConfigError, DataError,
+#: CheckpointError, OutputError, RunLocked, TrainingDiverged).
+_ERRORS = (PvrnnError, ImportError, FileExistsError)
 
 
 def _friendly(fn):
-    """Turn the project's own errors into one clear line and exit status 1."""
+    """Turn the project's own errors and OS errors into one clear line and exit status 1.
+
+    A learning run stopped by SIGINT/SIGTERM (after writing its checkpoint) exits
+    with 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM).
+    """
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from .learning import TrainingDiverged
         try:
             return fn(*args, **kwargs)
-        except (*_ERRORS, TrainingDiverged) as err:
+        except Interrupted as err:
+            click.echo(str(err), err=True)
+            sys.exit(128 + err.signum)
+        except _ERRORS as err:
             raise click.ClickException(str(err)) from None
+        except OSError as err:
+            raise click.ClickException(os_error_line(err)) from None
+        except KeyboardInterrupt:
+            click.echo("interrupted; files written so far are complete (every write is atomic)", err=True)
+            sys.exit(130)
     return wrapper
+
+
+def _run_dir_of(path: Path) -> Path | None:
+    """The run directory a file lies in (``config.json`` or ``checkpoints/`` beside it), if any."""
+    parent = Path(path).resolve().parent
+    return parent if (parent / "config.json").is_file() or (parent / "checkpoints").is_dir() else None
+
+
+def _writing_into_run(out: Path, command: str):
+    """Hold the lock of the run directory ``out`` lies in (a no-op outside a run)."""
+    import contextlib
+
+    from .runlock import locked
+    run = _run_dir_of(out)
+    return locked(run, command) if run is not None else contextlib.nullcontext()
 
 
 def _config(config_path: str | None, overrides: tuple[str, ...], base: ExperimentConfig | None = None) -> ExperimentConfig:
@@ -104,7 +131,9 @@ def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, 
     from .experiment import learn
     extra = []
     if data_dir is not None:
-        extra += [f"data.source={_toml_str(data_dir)}", f"data.self_count={self_count if self_count is not None else -1}"]
+        # stored absolute: the run's files must find the data from any working directory
+        extra += [f"data.source={_toml_str(str(Path(data_dir).resolve()))}",
+                  f"data.self_count={self_count if self_count is not None else -1}"]
     elif self_count is not None:
         extra.append(f"data.self_count={self_count}")
     for key, value in (("train.networks", networks), ("train.epochs", epochs), ("train.seed", seed)):
@@ -115,8 +144,11 @@ def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, 
     data_set, _ = experiment_data(config)
     how = ("the authors' layout: the first half" if config.data.source != "synthetic" and config.data.self_count == -1
            else f"data.self_count = {int(data_set.is_self.sum())}")
-    click.echo(f"data: {len(data_set.names)} sequences × {data_set.targets.shape[1]} steps from {data_set.source}; "
-               f"self-produced: the first {int(data_set.is_self.sum())} ({how}), then externally produced", err=True)
+    n_self = int(data_set.is_self.sum())
+    names = list(data_set.names)
+    which = (f" ({names[0]} ... {names[n_self - 1]})" if n_self else "")
+    click.echo(f"data: {len(names)} sequences × {data_set.targets.shape[1]} steps from {data_set.source}; "
+               f"self-produced: the first {n_self}{which} ({how}), then externally produced", err=True)
     state = learn(config, run_dir, resume=resume, progress=not quiet)
     click.echo(f"learned {state.networks} network(s) to epoch {state.epoch}; checkpoints in {Path(run_dir) / 'checkpoints'}")
 
@@ -135,7 +167,9 @@ def _toml_str(s: str) -> str:
 @_friendly
 def import_(model_pth, generate_npy, out) -> None:
     """Import the authors' trained network (needs the torch extra)."""
+    from .checkpoint import refuse_overwriting
     from .importer import import_to_checkpoint
+    refuse_overwriting(out, [model_pth, generate_npy])
     path = import_to_checkpoint(model_pth, generate_npy, out)
     click.echo(f"imported {model_pth} into {path}")
 
@@ -151,12 +185,15 @@ def import_(model_pth, generate_npy, out) -> None:
 @_friendly
 def forward(checkpoint, mode, seed, out) -> None:
     """One pass over the training sequences: noise-free, or sampled from posterior or prior."""
-    from .checkpoint import flatten, save_arrays
+    from .checkpoint import ensure_writable, flatten, refuse_overwriting, save_arrays
     from .learning import ensemble_pass, load_checkpoint
+    refuse_overwriting(out, [checkpoint])
     state, config, meta = load_checkpoint(checkpoint)
+    ensure_writable(Path(out).parent, what=str(out))
     traj = ensemble_pass(state, config.model, mode, seed)
-    save_arrays(out, flatten(traj, "trajectory"), {"checkpoint": str(checkpoint), "mode": mode, "seed": seed,
-                                                   "areas": [a.name for a in config.model.areas]})
+    with _writing_into_run(Path(out), "pvrnn forward"):
+        save_arrays(out, flatten(traj, "trajectory"), {"checkpoint": str(checkpoint), "mode": mode, "seed": seed,
+                                                       "areas": [a.name for a in config.model.areas]})
     click.echo(f"wrote the {mode} pass of {state.networks} network(s) to {out}")
 
 
@@ -175,19 +212,32 @@ def forward(checkpoint, mode, seed, out) -> None:
 @_friendly
 def test(checkpoint, config_path, overrides, objects, out, published_quirks, quiet) -> None:
     """Closed-loop test phase (SPEC §6) of every network of CHECKPOINT (file or run directory)."""
+    from .checkpoint import ensure_writable, refuse_overwriting
     from .data import load_test_objects
     from .experiment import test_phase
     from .learning import load_checkpoint
-    _, saved, _ = load_checkpoint(checkpoint)
+    refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
+    state, saved, _ = load_checkpoint(checkpoint)
     extra = ("test.published_quirks=true",) if published_quirks else ()
     config = _config(config_path, overrides + extra, base=saved) if (config_path or overrides or extra) else saved
     obj = None
     if objects is not None:
         m = config.model
         obj = load_test_objects(objects, m.sensory_dim, m.sensory_slices()[m.sensory_index(config.test.object_area)])
-    records, config, meta = test_phase(checkpoint, config, obj, out, progress=not quiet)
+    ensure_writable(Path(out).parent, _results_bytes(config, state.networks, obj), str(out))
+    with _writing_into_run(Path(out), "pvrnn test"):
+        records, config, meta = test_phase(checkpoint, config, obj, out, progress=not quiet)
     n, k = records.free_energy.shape[0], records.free_energy.shape[2]
     click.echo(f"ran {n}×{k} trials of {config.test.length} steps; results in {out}")
+
+
+def _results_bytes(config: ExperimentConfig, networks: int, objects) -> int:
+    """About how large a test-results file will be (float32 per network, step and trial)."""
+    m, t = config.model, config.test
+    trials = len(objects) if objects is not None else (t.trials if t.trials > 0 else config.data.test_count)
+    per_step = (4 * sum(a.z_units for a in m.areas) + 2 * m.executive_z_units + 2 * m.sensory_dim
+                + 3 + 3 + 2 + 2 + len(m.sensory) + len(m.areas) + 2)
+    return 4 * networks * t.length * trials * per_step
 
 
 # -------------------------------------------------------------- analysis etc.
@@ -209,8 +259,14 @@ def analyze(run_dir, formula) -> None:
 @_friendly
 def report(run_dir) -> None:
     """Figures and the HTML/Markdown report of a run directory."""
+    from .checkpoint import ensure_writable
     from .report import write_report
-    html = write_report(run_dir)
+    from .runlock import locked
+    if not Path(run_dir).is_dir():
+        raise click.ClickException(f"{run_dir}: no such run directory")
+    with locked(run_dir, "pvrnn report"):
+        ensure_writable(Path(run_dir) / "figures", 8 << 20, "the figures")
+        html = write_report(run_dir)
     click.echo(f"report: {html}")
 
 
@@ -226,9 +282,11 @@ def report(run_dir) -> None:
 def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
     """data → learning → test → analysis → report, each stage resumable."""
     from .pipeline import default_config, reproduce as run
+    from .runlock import locked
     base = default_config(full=full, data_dir=data_dir)
     config = _config(config_path, overrides, base=base)
-    html = run(config, run_dir, progress=not quiet)
+    with locked(run_dir, "pvrnn reproduce"):
+        html = run(config, run_dir, progress=not quiet)
     click.echo(f"done; report: {html}")
 
 

@@ -19,9 +19,7 @@ from typing import Any
 
 import numpy as np
 
-
-class ConfigError(ValueError):
-    """A configuration value or file is invalid; the message names the field."""
+from .errors import ConfigError
 
 
 def _check(condition: bool, where: str, message: str) -> None:
@@ -240,6 +238,15 @@ class TestConfig:
         Default: the paper's semantics.
       sample: sample the latents (reparameterised) in each iteration; False uses
         the posterior mean.
+      goal: where the motor goal of a new step comes from. ``"sampled"`` (default,
+        as the published code): the motor prediction of the first inference
+        iteration's forward pass of that step, which samples the latents and sets the
+        new step's posterior to its prior along that same pass. ``"mean"``: a
+        noise-free pass. The paper is silent; see docs/semantics.md.
+      compare_executive_kl: ``pvrnn reproduce`` also runs the test phase under the
+        other executive-KL weightings (``once``, ``every_step``, without the published
+        quirks) and reports them side by side: whether the executive infers the
+        context switch can depend on this choice.
       trials: number of test trajectories per network (-1: all available).
       seed: seed of the latent noise.
     """
@@ -260,6 +267,8 @@ class TestConfig:
     executive_kl: str = "once"
     published_quirks: bool = False
     sample: bool = True
+    goal: str = "sampled"
+    compare_executive_kl: bool = True
     trials: int = -1
     seed: int = 0
 
@@ -268,12 +277,18 @@ class TestConfig:
         _check(self.iterations >= 0, f"{where}.iterations", f"expected >= 0, got {self.iterations}")
         _check(self.learning_rate > 0, f"{where}.learning_rate", f"expected > 0, got {self.learning_rate}")
         _check(self.length >= 2, f"{where}.length", f"expected >= 2, got {self.length}")
-        _check(0 <= self.switch_step <= self.length, f"{where}.switch_step",
-               f"expected within the trial [0, {self.length}], got {self.switch_step}")
+        # Both contexts must hold steps: the first needs two (a response is a change
+        # from the step before, and the paper's prior sigma leaves out step 0), the
+        # second at least one; otherwise every context statistic is NaN.
+        _check(2 <= self.switch_step <= self.length - 1, f"{where}.switch_step",
+               f"expected within the trial, 2 ... {self.length - 1} (test.length - 1), so that both contexts "
+               f"hold steps, got {self.switch_step}")
         _check(self.direction in ("self_to_external", "external_to_self"), f"{where}.direction",
                f"expected 'self_to_external' or 'external_to_self', got {self.direction!r}")
         _check(self.executive_kl in ("once", "every_step"), f"{where}.executive_kl",
                f"expected 'once' or 'every_step', got {self.executive_kl!r}")
+        _check(self.goal in ("sampled", "mean"), f"{where}.goal",
+               f"expected 'sampled' or 'mean', got {self.goal!r}")
         _check(self.pid_updates >= 1, f"{where}.pid_updates", f"expected >= 1, got {self.pid_updates}")
         _check(self.trials >= -1 and self.trials != 0, f"{where}.trials",
                f"expected >= 1 or -1 (all), got {self.trials}")
@@ -413,14 +428,21 @@ def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] 
     if path is not None:
         path = Path(path)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8-sig")
         except OSError as err:
             raise ConfigError(f"{path}: cannot read config file ({err.strerror})") from None
+        except UnicodeDecodeError as err:
+            raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.object[err.start]:#04x} at offset "
+                              f"{err.start})") from None
+        kind = "JSON" if path.suffix == ".json" else "TOML"
         try:
             loaded = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
         except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
-            raise ConfigError(f"{path}: not a valid {'JSON' if path.suffix == '.json' else 'TOML'} file: {err}") from None
-        if "model" in loaded and "sensory" in loaded["model"]:
+            raise ConfigError(f"{path}: not a valid {kind} file: {err}") from None
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"{path}: expected a {kind} table of sections (model, data, train, test), "
+                              f"got a {type(loaded).__name__}")
+        if isinstance(loaded.get("model"), dict) and "sensory" in loaded["model"]:
             data["model"]["sensory"] = []  # a given list of sensory areas replaces the default
         try:
             from_dict(ExperimentConfig, _merge(data, loaded)).validate()
@@ -440,8 +462,23 @@ def with_overrides(config: ExperimentConfig, overrides: typing.Iterable[str]) ->
     return from_dict(ExperimentConfig, data).validate()
 
 
-def config_from_json(text: str) -> ExperimentConfig:
-    return from_dict(ExperimentConfig, json.loads(text)).validate()
+def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
+    """A config from JSON text (a run's ``config.json``, a checkpoint's metadata).
+
+    ``source`` names where the text came from in error messages.
+    """
+    where = f"{source}: " if source else ""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"{where}not valid JSON ({err}); the file is truncated or was edited by hand") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}expected a JSON object of sections (model, data, train, test), "
+                          f"got a {type(data).__name__}")
+    try:
+        return from_dict(ExperimentConfig, data).validate()
+    except ConfigError as err:
+        raise ConfigError(f"{where}{err}") from None
 
 
 def config_to_json(config: ExperimentConfig) -> str:

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from .arm import JOINT_LIMIT, SET_POSTURE, forward_kinematics
-from .config import ConfigError, DataConfig
+from .config import DataConfig
+from .errors import ConfigError, DataError
 
 #: Within each block of 8 sequences, externally produced sequence k sees the object
 #: trajectory of self-produced sequence BLOCK_SHUFFLE[k mod 8] of the same block.
@@ -22,10 +23,6 @@ BLOCK_SHUFFLE = (2, 7, 4, 1, 6, 3, 0, 5)
 #: Steps per movement cycle: random movement, return, then holding the set posture.
 CYCLE = 20
 TARGET_PATTERN = re.compile(r"target_(\d+)\.txt$")
-
-
-class DataError(ValueError):
-    """A data file or directory is invalid; the message names the file and line."""
 
 
 @dataclass(frozen=True)
@@ -80,9 +77,10 @@ def read_target_file(path: str | Path, columns: int) -> np.ndarray:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as err:
         raise DataError(f"{path}: cannot read ({err.strerror})") from None
+    text = _decode(path, raw)
     rows = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -106,6 +104,22 @@ def read_target_file(path: str | Path, columns: int) -> np.ndarray:
     return np.asarray(rows, dtype=np.float32)
 
 
+def _decode(path: Path, raw: bytes) -> str:
+    """The text of a data file: UTF-8 (ASCII in practice), a leading BOM accepted."""
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")):
+        raise DataError(f"{path}: a UTF-16 text file; expected UTF-8 (or ASCII) text, e.g. re-save it as UTF-8")
+    nul = raw.find(b"\0")
+    if nul >= 0:
+        raise DataError(f"{path}: holds a NUL byte at offset {nul}; a binary or UTF-16 file, "
+                        "expected UTF-8 text with rows of numbers")
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        line = raw[:err.start].count(b"\n") + 1
+        raise DataError(f"{path}:{line}: byte {raw[err.start]:#04x} at offset {err.start} is not UTF-8; expected "
+                        "UTF-8 (or ASCII) text with rows of numbers (a Latin-1 or binary file?)") from None
+
+
 def _is_float(s: str) -> bool:
     try:
         float(s)
@@ -119,10 +133,25 @@ def target_files(directory: str | Path) -> list[Path]:
     directory = Path(directory)
     if not directory.is_dir():
         raise DataError(f"{directory}: not a directory")
-    files = [p for p in directory.iterdir() if TARGET_PATTERN.search(p.name)]
+    files = [p for p in directory.iterdir() if TARGET_PATTERN.fullmatch(p.name)]
     if not files:
         raise DataError(f"{directory}: no target_*.txt files")
-    return sorted(files, key=lambda p: int(TARGET_PATTERN.search(p.name).group(1)))
+    number = lambda p: int(TARGET_PATTERN.fullmatch(p.name).group(1))
+    files.sort(key=lambda p: (number(p), p.name))
+    for a, b in zip(files, files[1:]):
+        if number(a) == number(b):
+            raise DataError(f"{directory}: {a.name} and {b.name} both have number {number(a)}; keep one of them")
+    # Which files are self-produced follows from their position, so a gap in the
+    # numbering would silently move the boundary between the contexts.
+    first, last = number(files[0]), number(files[-1])
+    if last - first + 1 != len(files):
+        present = {number(p) for p in files}
+        missing = [n for n in range(first, last + 1) if n not in present]
+        shown = ", ".join(map(str, missing[:5])) + (" ..." if len(missing) > 5 else "")
+        raise DataError(f"{directory}: the target files are numbered {first}-{last} but {len(missing)} number(s) "
+                        f"are missing ({shown}); the context of a file follows from its position, so renumber "
+                        "the files without gaps")
+    return files
 
 
 def read_directory(directory: str | Path, columns: int, limit: int | None = None) -> tuple[np.ndarray, list[Path]]:

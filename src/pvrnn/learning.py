@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import signal
+import sys
+import threading
 from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
@@ -25,9 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import analysis
-from .checkpoint import CheckpointError, flatten, load_arrays, save_arrays, unflatten, write_text
-from .config import ConfigError, ExperimentConfig, ModelConfig, TrainConfig, config_from_json, to_dict
+from . import analysis, runlock
+from .checkpoint import (ensure_writable, first_non_finite, flatten, load_arrays, remove_temporaries, save_arrays,
+                         unflatten, write_text)
+from .config import ExperimentConfig, ModelConfig, TrainConfig, config_from_json, to_dict
+from .errors import CheckpointError, ConfigError, Interrupted, OutputError, TrainingDiverged
 from .data import SequenceSet
 from .free_energy import free_energy, free_energy_per_step, free_energy_terms
 from .model import (Noise, Posterior, Trajectory, Weights, draw_noise, gaussian_from_adaptive,
@@ -40,10 +45,6 @@ _NOISE_TAG = 1       # fold_in tags that keep the key streams of different uses 
 _INIT_TAG = 2
 _WEIGHT_TAG = 3
 _HISTORY_TAG = 4
-
-
-class TrainingDiverged(RuntimeError):
-    """The free energy became NaN or infinite."""
 
 
 @dataclass(frozen=True)
@@ -288,9 +289,13 @@ def load_history(path: str | Path) -> tuple[History, dict]:
     arrays, meta = load_arrays(path)
     try:
         values = {k[len("value."):]: v for k, v in arrays.items() if k.startswith("value.")}
-        return History(arrays["epochs"], values, arrays["is_self"].astype(bool)), meta
+        history = History(arrays["epochs"], values, arrays["is_self"].astype(bool))
     except KeyError as err:
         raise CheckpointError(f"{path}: not a learning history (missing {err})") from None
+    bad = first_non_finite(values)
+    if bad is not None:
+        raise CheckpointError(f"{path}: {bad[0]} holds {bad[1]} non-finite value(s); the history is not usable")
+    return history, meta
 
 
 # ------------------------------------------------------------------ checkpoints
@@ -312,12 +317,79 @@ def checkpoint_arrays(state: LearningState) -> dict[str, np.ndarray]:
     return out
 
 
-def save_checkpoint(path: str | Path, state: LearningState, config: ExperimentConfig, extra: dict | None = None) -> Path:
-    """Write a learning state atomically (``.npz``, no pickle) with its config."""
+#: Prefix of the learning-history record a checkpoint carries (the record at its epoch),
+#: so that a checkpoint and its history record are written as one file.
+HISTORY_PREFIX = "history."
+
+
+def save_checkpoint(path: str | Path, state: LearningState, config: ExperimentConfig, extra: dict | None = None,
+                    record: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a learning state atomically (``.npz``, no pickle) with its config.
+
+    ``record``: the learning-history record at this epoch, stored in the same file.
+    Refuses (:class:`TrainingDiverged`) to write a state with any non-finite array.
+    """
     meta = {"format": "pvrnn-checkpoint", "version": 1, "epoch": state.epoch, "seeds": list(state.seeds),
             "config": to_dict(config)}
     meta.update(extra or {})
-    return save_arrays(path, checkpoint_arrays(state), meta)
+    arrays = checkpoint_arrays(state)
+    bad = first_non_finite(arrays)
+    if bad is not None:
+        raise TrainingDiverged(f"{path}: not written: {bad[0]} holds {bad[1]} non-finite value(s) (network(s) "
+                               f"of seed {[state.seeds[i] for i in bad[2]]}) at epoch {state.epoch}")
+    if record is not None:
+        arrays.update({HISTORY_PREFIX + k: np.asarray(v) for k, v in record.items()})
+        meta["history_record"] = True
+    return save_arrays(path, arrays, meta)
+
+
+def _checked_meta(path: Path, meta: dict) -> tuple[int, tuple[int, ...], dict]:
+    """Epoch, seeds and config of a checkpoint's metadata, with one line for what is wrong."""
+    if meta.get("format") != "pvrnn-checkpoint":
+        raise CheckpointError(f"{path}: not a pvrnn checkpoint (metadata format {meta.get('format')!r})")
+    missing = [k for k in ("epoch", "seeds", "config") if k not in meta]
+    if missing:
+        raise CheckpointError(f"{path}: the metadata lack {', '.join(missing)}; the file was edited or damaged")
+    epoch, seeds = meta["epoch"], meta["seeds"]
+    if not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0:
+        raise CheckpointError(f"{path}: metadata epoch is {epoch!r}, expected an integer >= 0")
+    if (not isinstance(seeds, list) or not seeds
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)):
+        raise CheckpointError(f"{path}: metadata seeds is {seeds!r}, expected a non-empty list of integers")
+    if not isinstance(meta["config"], dict):
+        raise CheckpointError(f"{path}: metadata config is a {type(meta['config']).__name__}, expected an object")
+    return epoch, tuple(seeds), meta["config"]
+
+
+def _read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict, int, tuple[int, ...], ExperimentConfig]:
+    arrays, meta = load_arrays(path)
+    epoch, seeds, cfg = _checked_meta(path, meta)
+    try:
+        saved = config_from_json(json.dumps(cfg), source=f"{path} (metadata config)")
+    except ConfigError as err:
+        raise CheckpointError(str(err)) from None
+    bad = first_non_finite(arrays)
+    if bad is not None:
+        nets = ", ".join(str(seeds[i]) if i < len(seeds) else str(i) for i in bad[2])
+        raise CheckpointError(f"{path}: array {bad[0]} holds {bad[1]} non-finite value(s) (network(s) of seed "
+                              f"{nets}); the checkpoint is not usable")
+    return arrays, meta, epoch, seeds, saved
+
+
+def _with_alternative(path: Path, err: CheckpointError) -> CheckpointError:
+    """``err``, plus the newest other checkpoint of the same run that loads, if any."""
+    if path.parent.name != "checkpoints":
+        return err
+    for other in reversed(sorted(path.parent.glob("epoch_*.npz"))):
+        if other == path:
+            continue
+        try:
+            _read_checkpoint(other)
+        except CheckpointError:
+            continue
+        return CheckpointError(f"{err}; the checkpoint {other} is intact: use it instead "
+                               "(pvrnn train --resume falls back to it by itself)")
+    return err
 
 
 def load_checkpoint(path: str | Path, config: ExperimentConfig | None = None) -> tuple[LearningState, ExperimentConfig, dict]:
@@ -325,25 +397,36 @@ def load_checkpoint(path: str | Path, config: ExperimentConfig | None = None) ->
 
     With ``config`` given, its model must match the checkpoint's architecture (sizes,
     areas); otherwise the checkpoint's own config is used. Returns (state, config, meta).
+    A damaged checkpoint, one with hand-edited metadata or with any NaN/inf array is
+    refused with one line (naming an intact older checkpoint of the run, if any).
     """
+    state, config, meta, _ = _load(path, config)
+    return state, config, meta
+
+
+def _load(path: str | Path, config: ExperimentConfig | None = None, suggest: bool = True
+          ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray]]:
     path = Path(path)
     if path.is_dir():
-        path = latest_checkpoint(path)
-        if path is None:
-            raise CheckpointError(f"{path}: no checkpoints")
-    arrays, meta = load_arrays(path)
-    if meta.get("format") != "pvrnn-checkpoint":
-        raise CheckpointError(f"{path}: not a pvrnn checkpoint")
-    saved = config_from_json(json.dumps(meta["config"]))
+        found = latest_checkpoint(path)
+        if found is None:
+            raise CheckpointError(f"{path}: no checkpoints (checkpoints/epoch_*.npz) in this directory; "
+                                  f"learn first with pvrnn train --out {path}")
+        path = found
+    try:
+        arrays, meta, epoch, seeds, saved = _read_checkpoint(path)
+    except CheckpointError as err:
+        raise (_with_alternative(path, err) if suggest else err) from None
     if config is not None and to_dict(config.model) != to_dict(saved.model):
         diffs = _diff(to_dict(saved.model), to_dict(config.model), "model")
         raise CheckpointError(f"{path}: the checkpoint's architecture does not match the config: {'; '.join(diffs)}")
     config = config or saved
-    seeds = tuple(meta["seeds"])
     N = len(seeds)
     T, S = arrays["posterior.areas[0]"].shape[1:3] if "posterior.areas[0]" in arrays else (None, None)
     if T is None:
         raise CheckpointError(f"{path}: no adaptive variables in the file")
+    if "keys" not in arrays or arrays["keys"].shape[0] != N:
+        raise CheckpointError(f"{path}: no PRNG keys for the {N} network(s) the metadata name")
     template = jax.eval_shape(lambda: init_learning_shapes(config, T, S, N))
     weights = unflatten(template[0], arrays, "weights", str(path))
     biases = unflatten(template[1], arrays, "biases", str(path))
@@ -351,8 +434,9 @@ def load_checkpoint(path: str | Path, config: ExperimentConfig | None = None) ->
     opt_state = unflatten(template[3], arrays, "opt_state", str(path))
     to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)
     state = LearningState(to_jnp(weights), to_jnp(biases), to_jnp(posterior), to_jnp(opt_state),
-                          jnp.asarray(arrays["keys"]), seeds, int(meta["epoch"]))
-    return state, config, meta
+                          jnp.asarray(arrays["keys"]), seeds, epoch)
+    record = {k[len(HISTORY_PREFIX):]: v for k, v in arrays.items() if k.startswith(HISTORY_PREFIX)}
+    return state, config, meta, record
 
 
 def init_learning_shapes(config: ExperimentConfig, steps: int, sequences: int, networks: int):
@@ -392,13 +476,149 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
 
 # ------------------------------------------------------------------ the run
 
+#: What a resumed run may change: these alter how learning goes on from the
+#: checkpoint, not what its numbers mean. Everything else (model, data, seeds,
+#: networks, Adam's betas and eps) must match the checkpoint; test.* is not used here.
+RESUMABLE_KEYS = ("train.learning_rate", "train.epochs", "train.checkpoint_every", "train.chunk")
+#: Learning has diverged when a network's free energy exceeds this multiple of its
+#: value at epoch 0 (F >= 0, and learning lowers it): F and every array may still be
+#: finite (F ~ 1e17 at a learning rate of 1), but the state is useless and its
+#: Adam moments overflow within epochs.
+DIVERGENCE_FACTOR = 1000.0
 
-def _resumable(saved: ExperimentConfig, config: ExperimentConfig) -> list[str]:
-    """Differences that forbid resuming (train.epochs may grow)."""
+
+def _resume_changes(saved: ExperimentConfig, config: ExperimentConfig, epoch: int) -> tuple[list[str], list[dict]]:
+    """(differences that forbid resuming, allowed changes as ``{epoch, key, old, new}``).
+
+    The data section is left to the data fingerprint (the numbers learned on), so a
+    data directory spelled or placed differently resumes; its change is recorded.
+    """
     a, b = to_dict(saved), to_dict(config)
-    a["train"].pop("epochs"), b["train"].pop("epochs")
+    changes = []
+    for key in RESUMABLE_KEYS:
+        section, name = key.split(".")
+        old, new = a[section].pop(name), b[section].pop(name)
+        if old != new:
+            changes.append({"epoch": epoch, "key": key, "old": old, "new": new})
+    da, db = a.pop("data"), b.pop("data")
+    for name in sorted(set(da) | set(db)):
+        if da.get(name) != db.get(name):
+            changes.append({"epoch": epoch, "key": f"data.{name}", "old": da.get(name), "new": db.get(name)})
     a.pop("test"), b.pop("test")
-    return _diff(a, b, "config")
+    return _diff(a, b, "config"), changes
+
+
+def _note(message: str) -> None:
+    """Something the user must know although nothing failed (always shown, on stderr)."""
+    print(f"note: {message}", file=sys.stderr, flush=True)
+
+
+def _absolute_sources(config: ExperimentConfig) -> ExperimentConfig:
+    """The config with its data directories as absolute paths, so that the run's files
+    still find the data from another working directory."""
+    d = config.data
+    source = d.source if d.source == "synthetic" else str(Path(d.source).resolve())
+    test = str(Path(d.test_source).resolve()) if d.test_source else ""
+    if (source, test) == (d.source, d.test_source):
+        return config
+    return replace(config, data=replace(d, source=source, test_source=test))
+
+
+@jax.jit
+def _finite_flags(leaves):
+    return [jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1) for x in leaves]
+
+
+def _first_non_finite_leaf(state: LearningState) -> tuple[str, list[int]] | None:
+    """The first array of the learning state holding NaN/inf, and the seeds of the
+    networks concerned (checked on the device; only the flags travel)."""
+    named = {}
+    for prefix, tree in (("weights", state.weights), ("biases", state.biases), ("posterior", state.posterior),
+                         ("opt_state", state.opt_state)):
+        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+            if jnp.issubdtype(leaf.dtype, jnp.floating) and leaf.ndim >= 1:
+                named[prefix + jax.tree_util.keystr(path)] = leaf
+    flags = jax.device_get(_finite_flags(list(named.values())))
+    for name, ok in zip(named, flags):
+        if not np.all(ok):
+            return name, [state.seeds[i] for i in np.nonzero(~np.asarray(ok))[0]]
+    return None
+
+
+def _describe(name: str) -> str:
+    """An array's name in a learning state, with what it is for Adam's moments."""
+    if name.startswith("opt_state") and ".nu" in name:
+        return f"{name} (Adam's second moment)"
+    if name.startswith("opt_state") and ".mu" in name:
+        return f"{name} (Adam's first moment)"
+    return name
+
+
+class _StopRequest:
+    """SIGINT/SIGTERM while learning: finish the chunk, write a checkpoint, then stop.
+
+    A second signal stops at once (every file is written atomically, so the newest
+    checkpoint stays intact). Only the main thread can install signal handlers; in
+    another thread the defaults stay.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> "_StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: finishing the current chunk and writing a checkpoint "
+              "(send it again to stop at once)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+
+
+def _newest_usable(files: list[Path]):
+    """The newest checkpoint that loads, saying which damaged newer ones were skipped."""
+    problems = []
+    for path in reversed(files):
+        try:
+            state, saved, meta, record = _load(path, suggest=False)
+        except CheckpointError as err:
+            problems.append(str(err))
+            continue
+        for p in problems:
+            _note(f"{p}; resuming from the older {path} (epoch {state.epoch}) instead")
+        return state, saved, meta, record, path
+    raise CheckpointError(f"{files[-1].parent}: no usable checkpoint to resume from: " + " | ".join(problems))
+
+
+def _reconcile_history(history_path: Path, state: LearningState, record: dict, config: ExperimentConfig,
+                       targets: np.ndarray) -> History:
+    """The history up to the checkpoint being resumed, its own record included.
+
+    A kill between writing a checkpoint and writing ``history.npz`` leaves the
+    history one record short; the checkpoint carries that record (checkpoints of
+    earlier versions do not: then it is recomputed, deterministically, from the state).
+    """
+    if not history_path.is_file():
+        raise CheckpointError(f"{history_path}: missing, so the learning history before epoch {state.epoch} is "
+                              "lost; put the run's history.npz back, or start a new run")
+    history, _ = load_history(history_path)
+    history = history.upto(state.epoch)
+    if history.epochs.size == 0 or history.epochs[-1] != state.epoch:
+        if not record or (history.values and set(history.values) - set(record)):
+            record = development(state, config, targets)
+        history = history.append(state.epoch, record)
+        _note(f"{history_path}: the record of epoch {state.epoch} was missing (the run stopped between its "
+              "checkpoint and its history); restored from the checkpoint")
+    return history
 
 
 def train(config: ExperimentConfig, data: SequenceSet, run_dir: str | Path, resume: bool = False,
@@ -408,73 +628,158 @@ def train(config: ExperimentConfig, data: SequenceSet, run_dir: str | Path, resu
     ``run_dir`` receives ``config.json``, ``checkpoints/epoch_XXXXXXXX.npz`` every
     ``train.checkpoint_every`` epochs and at the end (the newest ``keep_checkpoints``
     are kept; 0 keeps all), and ``history.npz`` (development records at epoch 0 and
-    at every checkpoint). With ``resume``, learning continues from the newest
-    checkpoint and reaches the same numbers as an uninterrupted run.
+    at every checkpoint; each checkpoint carries its own record too, so a kill
+    between the two files loses nothing). With ``resume``, learning continues from
+    the newest usable checkpoint and reaches the same numbers as an uninterrupted
+    run; :data:`RESUMABLE_KEYS` may change on resume (recorded as ``changes`` in the
+    checkpoints' and the history's metadata), nothing else.
 
-    Raises :class:`TrainingDiverged` when the free energy stops being finite; the
-    last good checkpoint stays in place.
+    The run directory is locked (:mod:`pvrnn.runlock`) while learning runs. On
+    SIGINT/SIGTERM the current chunk is finished, a checkpoint written and
+    :class:`~pvrnn.errors.Interrupted` raised. Raises :class:`TrainingDiverged`
+    when the free energy or any array of the state stops being finite; every
+    checkpoint written is finite.
     """
-    from tqdm.auto import tqdm
-
     run_dir = Path(run_dir)
     targets = np.swapaxes(data.targets, 0, 1)                       # (T, S, D)
-    T, S, D = targets.shape
+    D = targets.shape[2]
     if D != config.model.sensory_dim:
         raise ConfigError(f"model.sensory: the areas predict {config.model.sensory_dim} values per step, "
                           f"but the data ({data.source}) has {D} columns")
-    fingerprint = data_fingerprint(data.targets, data.is_self)
-    latest = latest_checkpoint(run_dir)
+    config = _absolute_sources(config)
+    if resume and not (run_dir / "config.json").is_file() and latest_checkpoint(run_dir) is None:
+        # before the lock, which would create the directory
+        raise CheckpointError(f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
+                              "directory? Leave out --resume to start a new run there")
+    with runlock.locked(run_dir, "pvrnn train"):
+        return _train(config, data, targets, run_dir, resume, progress, keep_checkpoints)
+
+
+def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run_dir: Path, resume: bool,
+           progress: bool, keep_checkpoints: int) -> LearningState:
+    from tqdm.auto import tqdm
+
+    T, S, _ = targets.shape
+    ck_dir = checkpoint_dir(run_dir)
     history_path = run_dir / "history.npz"
-    if latest is not None and not resume:
+    config_path = run_dir / "config.json"
+    removed = remove_temporaries([run_dir, ck_dir])   # we hold the lock: nobody else writes them
+    if removed:
+        _note(f"removed {len(removed)} temporary file(s) an interrupted write left in {run_dir}")
+    fingerprint = data_fingerprint(data.targets, data.is_self)
+    files = sorted(ck_dir.glob("epoch_*.npz"))
+    if files and not resume:
         raise CheckpointError(f"{run_dir}: holds checkpoints already; resume with --resume or choose another directory")
-    if latest is not None:
-        state, saved, meta = load_checkpoint(latest)
-        diffs = _resumable(saved, config)
+    if resume and not files and not config_path.is_file():
+        raise CheckpointError(f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
+                              "directory? Leave out --resume to start a new run there")
+    changes: list[dict] = []
+    if files:
+        state, saved, ck_meta, record, used = _newest_usable(files)
+        diffs, new = _resume_changes(saved, config, state.epoch)
         if diffs:
-            raise CheckpointError(f"{latest}: cannot resume with a different config: {'; '.join(diffs)}")
-        if meta.get("data") != fingerprint:
-            raise CheckpointError(f"{latest}: was learned on other data (fingerprint {meta.get('data')}, now {fingerprint})")
-        history, _ = load_history(history_path)
-        history = history.upto(state.epoch)
+            raise CheckpointError(f"{used}: cannot resume with a different config: {'; '.join(diffs)} (on resume "
+                                  f"only {', '.join(RESUMABLE_KEYS)} and test.* may change)")
+        if ck_meta.get("data") != fingerprint:
+            what = [f"{c['key']} {c['old']!r} -> {c['new']!r}" for c in new if c["key"].startswith("data.")]
+            raise CheckpointError(f"{used}: was learned on other data (fingerprint {ck_meta.get('data')}, now "
+                                  f"{fingerprint}{'; ' + ', '.join(what) if what else ''})")
+        if config.train.epochs < state.epoch:
+            raise CheckpointError(f"{used}: the run is at epoch {state.epoch} already, but train.epochs = "
+                                  f"{config.train.epochs} (the run's own: {saved.train.epochs}); give --epochs "
+                                  f"{state.epoch} or more to continue it; nothing was changed")
+        earlier = ck_meta.get("changes", [])
+        changes = (earlier if isinstance(earlier, list) else []) + new
+        for c in new:
+            _note(f"resuming at epoch {c['epoch']} with {c['key']} {c['old']!r} -> {c['new']!r} "
+                  "(recorded in the run's metadata)")
+        history = _reconcile_history(history_path, state, record, config, targets)
     else:
+        if resume:  # config.json, but the run stopped before its first checkpoint
+            try:
+                saved = config_from_json(config_path.read_text(encoding="utf-8", errors="replace"), source=config_path)
+            except ConfigError as err:
+                raise CheckpointError(f"{err}; nothing to resume from") from None
+            diffs, _ = _resume_changes(saved, config, 0)
+            if diffs:
+                raise CheckpointError(f"{config_path}: cannot resume with a different config: {'; '.join(diffs)}")
+            _note(f"{run_dir}: no checkpoint yet (the run stopped before its first); starting from epoch 0")
         state = init_learning(config, T, S)
         history = History(np.zeros(0, int), {}, data.is_self)
         history = history.append(0, development(state, config, targets))
-    write_text(run_dir / "config.json", json.dumps(to_dict(config), indent=2, sort_keys=True))
-    meta = {"data": fingerprint, "data_source": data.source, "sequence_names": list(data.names),
+    source = Path(data.source).resolve() if Path(data.source).exists() else data.source
+    meta = {"data": fingerprint, "data_source": str(source), "sequence_names": list(data.names),
             "is_self": data.is_self.astype(int).tolist()}
+    if changes:
+        meta["changes"] = changes
+    leaves = jax.tree_util.tree_leaves((state.weights, state.biases, state.posterior, state.opt_state))
+    ensure_writable(ck_dir, int(1.1 * sum(x.size * x.dtype.itemsize for x in leaves)) + (1 << 16), "checkpoints")
+    write_text(config_path, json.dumps(to_dict(config), indent=2, sort_keys=True))
+    save_history(history_path, history, meta)   # epoch 0 (or the reconciled history) before any new checkpoint
+    _prune(run_dir, keep_checkpoints)           # a kill may have come between a checkpoint and its pruning
+
+    def checkpoint(state: LearningState) -> Path:
+        nonlocal history
+        record = development(state, config, targets)
+        path = checkpoint_path(run_dir, state.epoch)
+        try:
+            save_checkpoint(path, state, config, meta, record)   # carries its history record: one unit
+            history = history.append(state.epoch, record)
+            save_history(history_path, history, meta)
+        except OutputError as err:
+            newest = latest_checkpoint(run_dir)
+            raise OutputError(f"{err}; learning stopped at epoch {state.epoch}, newest checkpoint "
+                              f"{newest or 'none'}; make room and continue with --resume") from None
+        _prune(run_dir, keep_checkpoints)
+        return path
 
     tc = config.train
     chunk_fn = make_train_chunk(config, targets)
-    bar = tqdm(total=tc.epochs, initial=state.epoch, unit="epoch", disable=not progress, dynamic_ncols=True)
-    try:
-        while state.epoch < tc.epochs:
-            next_ckpt = (state.epoch // tc.checkpoint_every + 1) * tc.checkpoint_every
-            n = min(tc.chunk, next_ckpt - state.epoch, tc.epochs - state.epoch)
-            new, (F, pe, kl) = train_epochs(state, chunk_fn, n)
-            if not np.all(np.isfinite(F)):
-                bad = [state.seeds[i] for i in np.nonzero(~np.isfinite(F).all(0))[0]]
+    F0 = np.asarray(history.values["free_energy"][0], np.float64).sum(-1)   # (N,) at epoch 0
+    with _StopRequest() as stop:
+        bar = tqdm(total=tc.epochs, initial=state.epoch, unit="epoch", disable=not progress, dynamic_ncols=True)
+        try:
+            while state.epoch < tc.epochs and stop.signum is None:
+                next_ckpt = (state.epoch // tc.checkpoint_every + 1) * tc.checkpoint_every
+                n = min(tc.chunk, next_ckpt - state.epoch, tc.epochs - state.epoch)
+                new, (F, pe, kl) = train_epochs(state, chunk_fn, n)
                 good = latest_checkpoint(run_dir)
-                raise TrainingDiverged(
-                    f"free energy is not finite between epochs {state.epoch} and {new.epoch} for network seed(s) {bad}; "
-                    f"last good checkpoint: {good if good else 'none written yet'}. Lower train.learning_rate or check the data.")
-            state = new
-            bar.update(n)
-            bar.set_postfix_str(f"F {F[-1].mean():.2f} (PE {pe[-1].mean():.2f} KL {kl[-1].mean():.2f}) | F per net "
-                                + " ".join(f"{x:.1f}" for x in F[-1]), refresh=False)
-            if state.epoch % tc.checkpoint_every == 0 or state.epoch == tc.epochs:
-                history = history.append(state.epoch, development(state, config, targets))
-                save_checkpoint(checkpoint_path(run_dir, state.epoch), state, config, meta)
-                save_history(history_path, history, meta)
-                _prune(run_dir, keep_checkpoints)
-                if progress:
-                    bar.write(f"epoch {state.epoch}: F per network " + " ".join(f"{x:.2f}" for x in F[-1])
-                              + " | PE " + " ".join(f"{x:.2f}" for x in pe[-1]))
-    finally:
-        bar.close()
-    if latest_checkpoint(run_dir) is None:  # epochs = 0: still leave a usable run
-        save_checkpoint(checkpoint_path(run_dir, state.epoch), state, config, meta)
-        save_history(history_path, history, meta)
+                advice = (f"last good checkpoint: {good}; resume from it with a lower learning rate "
+                          "(--resume --set train.learning_rate=...) or check the data" if good else
+                          "no checkpoint written yet; start again with a lower train.learning_rate or check the data")
+                if not np.all(np.isfinite(F)):
+                    bad = [state.seeds[i] for i in np.nonzero(~np.isfinite(F).all(0))[0]]
+                    raise TrainingDiverged(f"free energy is not finite between epochs {state.epoch} and {new.epoch} "
+                                           f"for network seed(s) {bad}; {advice}")
+                blown = np.nonzero((F > DIVERGENCE_FACTOR * F0).any(0))[0]
+                if blown.size:
+                    i = int(blown[0])
+                    raise TrainingDiverged(
+                        f"free energy rose above {DIVERGENCE_FACTOR:g} times its value at epoch 0 between epochs "
+                        f"{state.epoch} and {new.epoch} for network seed(s) {[state.seeds[j] for j in blown]} "
+                        f"({F0[i]:.4g} -> {F[:, i].max():.4g}): learning diverged; {advice}")
+                leaf = _first_non_finite_leaf(new)
+                if leaf is not None:
+                    raise TrainingDiverged(f"{_describe(leaf[0])} is not finite between epochs {state.epoch} and {new.epoch} "
+                                           f"for network seed(s) {leaf[1]} (the free energy still is); {advice}")
+                state = new
+                bar.update(n)
+                bar.set_postfix_str(f"F {F[-1].mean():.2f} (PE {pe[-1].mean():.2f} KL {kl[-1].mean():.2f}) | F per net "
+                                    + " ".join(f"{x:.1f}" for x in F[-1]), refresh=False)
+                if state.epoch % tc.checkpoint_every == 0 or state.epoch == tc.epochs or stop.signum is not None:
+                    checkpoint(state)
+                    if progress:
+                        bar.write(f"epoch {state.epoch}: F per network " + " ".join(f"{x:.2f}" for x in F[-1])
+                                  + " | PE " + " ".join(f"{x:.2f}" for x in pe[-1]))
+        finally:
+            bar.close()
+        if latest_checkpoint(run_dir) is None or (stop.signum is not None
+                                                  and not checkpoint_path(run_dir, state.epoch).is_file()):
+            checkpoint(state)   # epochs = 0 still leaves a usable run; a stop before any chunk keeps its epoch
+    if stop.signum is not None:
+        raise Interrupted(f"stopped by {signal.Signals(stop.signum).name} at epoch {state.epoch} of {tc.epochs}: "
+                          f"checkpoint {checkpoint_path(run_dir, state.epoch)} written; continue with the same "
+                          "command and --resume", stop.signum)
     return state
 
 

@@ -1,0 +1,70 @@
+"""The project's error types and the one-line description of operating-system errors.
+
+Every error the project raises on purpose derives from :class:`PvrnnError`, so the
+command line catches one thing and prints its message as one line. The subclasses
+keep the built-in bases they always had (``ValueError`` for bad input,
+``RuntimeError`` for a run that cannot go on), so code written against those keeps
+working. This module imports nothing from the package: every other module may
+import it.
+"""
+
+from __future__ import annotations
+
+import errno as _errno
+
+
+class PvrnnError(Exception):
+    """Base of every error pvrnn raises on purpose; the message is one self-contained line."""
+
+
+class ConfigError(PvrnnError, ValueError):
+    """A configuration value or file is invalid; the message names the field."""
+
+
+class DataError(PvrnnError, ValueError):
+    """A data file or directory is invalid; the message names the file and line."""
+
+
+class CheckpointError(PvrnnError, ValueError):
+    """A checkpoint or result file is missing, corrupt or does not fit the config."""
+
+
+class OutputError(PvrnnError, ValueError):
+    """An output path is unusable: it would overwrite an input, or it cannot be written."""
+
+
+class RunLocked(PvrnnError, RuntimeError):
+    """Another live process writes into the same run directory."""
+
+
+class TrainingDiverged(PvrnnError, RuntimeError):
+    """The free energy, or any array of the learning state, became NaN or infinite."""
+
+
+class Interrupted(PvrnnError, RuntimeError):
+    """Learning stopped on SIGINT/SIGTERM after writing a checkpoint.
+
+    ``signum`` is the signal received; the command line exits with 128 + signum
+    (130 for Ctrl-C, 143 for SIGTERM), the shell convention for a process ended by
+    a signal.
+    """
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+
+
+def os_error_line(err: OSError, action: str = "") -> str:
+    """One line for an OS error: what failed, on which path, and the system's reason.
+
+    ``action`` (e.g. "cannot write") is put first when given. Example:
+    ``cannot write runs/a/history.npz: No space left on device (ENOSPC)``.
+    """
+    reason = err.strerror or str(err) or type(err).__name__
+    code = _errno.errorcode.get(err.errno, "") if err.errno is not None else ""
+    where = err.filename if err.filename is not None else ""
+    if getattr(err, "filename2", None):
+        where = f"{where} -> {err.filename2}"
+    head = " ".join(p for p in (action, str(where)) if p)
+    msg = f"{reason} ({code})" if code else reason
+    return f"{head}: {msg}" if head else msg

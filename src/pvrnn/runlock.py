@@ -1,0 +1,131 @@
+"""One writer per run directory: an exclusive lock held while a command writes into it.
+
+The lock is ``flock`` on ``RUN/.pvrnn.lock``, a file holding the holder's PID and
+command. The kernel releases a flock when its process ends, however it ends, so a
+lock left behind by a killed process is stale by construction: the next writer
+takes it over (and says so). A second live writer gets one line naming the
+holder's PID.
+
+Locks are re-entrant within a process (``pvrnn reproduce`` locks the run and then
+calls learning and the test phase, which lock it again): flock locks belong to an
+open file, so a second ``open`` + ``flock`` in the same process would block itself.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import sys
+import threading
+from pathlib import Path
+from typing import Iterator
+
+from .errors import OutputError, RunLocked, os_error_line
+
+LOCK_NAME = ".pvrnn.lock"
+
+_guard = threading.Lock()
+_held: dict[Path, list] = {}   # resolved run directory -> [fd, depth]
+
+
+def _holder(path: Path) -> tuple[int | None, str]:
+    try:
+        text = path.read_text(errors="replace").split(maxsplit=1)
+    except OSError:
+        return None, ""
+    if not text or not text[0].isdigit():
+        return None, ""
+    return int(text[0]), (text[1].strip() if len(text) > 1 else "")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, belongs to someone else
+        return True
+    return True
+
+
+def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
+    """Lock ``run_dir`` (created if missing) for this process; returns the key for :func:`release`.
+
+    Raises :class:`RunLocked` naming the holder's PID when another process holds it.
+    """
+    run_dir = Path(run_dir)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(os_error_line(err, "cannot create the run directory")) from None
+    key = run_dir.resolve()
+    with _guard:
+        if key in _held:
+            _held[key][1] += 1
+            return key
+        path = key / LOCK_NAME
+        while True:
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as err:
+                raise OutputError(os_error_line(err, "cannot lock the run directory")) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                pid, what = _holder(path)
+                who = f"process {pid}" + (f" ({what})" if what else "") if pid else "another process"
+                raise RunLocked(f"{run_dir}: in use by {who}, which holds {path.name}; wait for it to "
+                                "finish or stop it, or choose another directory") from None
+            # A releasing holder unlinks the file while it holds the lock; if that
+            # happened between our open and flock, we locked a deleted file: retry.
+            try:
+                st, now = os.fstat(fd), os.stat(path)
+                current = (st.st_dev, st.st_ino) == (now.st_dev, now.st_ino)
+            except FileNotFoundError:
+                current = False
+            if current:
+                break
+            os.close(fd)
+        stale, what = _holder(path)
+        if stale is not None and stale != os.getpid() and not _alive(stale):
+            print(f"note: {path} was left by process {stale}" + (f" ({what})" if what else "")
+                  + ", which has ended; taking the run directory over", file=sys.stderr)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()} {command}\n".encode())
+        _held[key] = [fd, 1]
+        return key
+
+
+def release(key: Path) -> None:
+    """Undo one :func:`acquire`; the last one removes the lock file and unlocks."""
+    with _guard:
+        entry = _held.get(key)
+        if entry is None:
+            return
+        entry[1] -= 1
+        if entry[1] > 0:
+            return
+        del _held[key]
+        try:
+            (key / LOCK_NAME).unlink(missing_ok=True)  # while still locked: see acquire's retry
+        except OSError:
+            pass
+        os.close(entry[0])
+
+
+@contextlib.contextmanager
+def locked(run_dir: str | Path, command: str = "pvrnn") -> Iterator[Path]:
+    """``with locked(run_dir, "pvrnn train"):`` — hold the run directory's lock inside the block."""
+    key = acquire(run_dir, command)
+    try:
+        yield key
+    finally:
+        release(key)
+
+
+def holds(run_dir: str | Path) -> bool:
+    """Whether this process holds ``run_dir``'s lock."""
+    with _guard:
+        return Path(run_dir).resolve() in _held
