@@ -152,6 +152,13 @@ def test_overrides_reach_every_area():
     assert [(a.d_units, a.z_units) for a in c.model.sensory] == [(15, 2), (7, 1)]
 
 
+def test_a_task_that_cannot_see_the_sweep_directory_fails_clearly(tmp_path):
+    (tmp_path / sw.TOKEN_FILE).write_text("token-of-another-sweep")
+    result = sw.run_setting("a", "{}", str(tmp_path / "a"), token="this-sweep")
+    assert result["status"] == "failed" and "storage every node sees" in result["error"]
+    assert not (tmp_path / "a").exists()
+
+
 def test_grid_names(tmp_path):
     path = tmp_path / "g.toml"
     path.write_text('[grid]\n"model.association.z_units" = [1, 2]\n"model.sensory[*].z_units" = [1, 3]\n'

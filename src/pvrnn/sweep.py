@@ -669,16 +669,27 @@ class Progress:
         left = sum(self.total[n] - work[n] for n in work if self.status[n] in ("pending", "running"))
         elapsed = time.time() - self.t0
         eta = left / (gained / elapsed) if gained > 0 and elapsed > 0 else (0.0 if left == 0 else float("nan"))
-        running = [f"{n} {work[n] // max(self.networks[n], 1)}/{self.epochs[n]}" for n, v in self.status.items()
-                   if v == "running"]
+        running = [f"{n} {self._stage(n, work[n])}" for n, v in self.status.items() if v == "running"]
         parts = [f"{counts['done']} done", f"{counts['running']} running", f"{counts['failed']} failed",
                  f"{counts['pending']} pending"]
         if self.skipped:
             parts.append(f"{self.skipped} skipped (done earlier)")
         text = ", ".join(parts)
         if running:
-            text += " | epochs: " + ", ".join(running)
-        return f"[sweep {time.strftime('%H:%M:%S')}] {text} | elapsed {_duration(elapsed)}, ETA {_duration(eta)}"
+            text += " | " + ", ".join(running)
+        return (f"[sweep {time.strftime('%H:%M:%S')}] {text} | elapsed {_duration(elapsed)}, "
+                f"learning ETA {_duration(eta)}")
+
+    def _stage(self, name: str, work: int) -> str:
+        """What a running setting does: its learning epoch, else the stage after learning."""
+        epoch = work // max(self.networks[name], 1)
+        if epoch < self.epochs[name]:
+            return f"learning {epoch}/{self.epochs[name]}"
+        try:
+            stages = json.loads((self.out / name / "stages.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            stages = {}
+        return "report" if "test" in stages else "test phase"
 
     def show(self, force: bool = False) -> None:
         text = self.line()
