@@ -14,6 +14,7 @@ nav:
   - Home: index.md
   - The model: model.md
   - Semantics and switches: semantics.md
+  - Sweeps: sweeps.md
   - API reference: api.md
 plugins:
   - search
