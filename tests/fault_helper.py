@@ -40,7 +40,6 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import numpy as np  # noqa: E402
 
 from pvrnn import checkpoint, cli, learning  # noqa: E402
 from pvrnn.config import from_dict, ExperimentConfig  # noqa: E402

@@ -92,8 +92,11 @@ def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
         if stale is not None and stale != os.getpid() and not _alive(stale):
             print(f"note: {path} was left by process {stale}" + (f" ({what})" if what else "")
                   + ", which has ended; taking the run directory over", file=sys.stderr)
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()} {command}\n".encode())
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()} {command}\n".encode())
+        except OSError:
+            pass  # a full disk: the lock holds without the PID note; the write checks report the disk
         _held[key] = [fd, 1]
         return key
 

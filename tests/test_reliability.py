@@ -1,0 +1,396 @@
+"""Hostile use: bad inputs, damaged files, concurrent writers, full and read-only
+disks. Each stops with one line naming the file, field or process — nothing lost,
+nothing silent. (Kills and signals during learning: tests/test_faults.py.)"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import tiny_config
+from pvrnn import analysis, learning, runlock
+from pvrnn.checkpoint import CheckpointError, load_arrays, save_arrays, write_text
+from pvrnn.cli import main
+from pvrnn.config import ConfigError, load_config, to_dict
+from pvrnn.data import DataError, load_sequences
+from pvrnn.errors import OutputError, PvrnnError, RunLocked, TrainingDiverged
+
+
+def cli(args, cwd: Path | None = None):
+    old = os.getcwd()
+    if cwd is not None:
+        os.chdir(cwd)
+    try:
+        return CliRunner().invoke(main, [str(a) for a in args])
+    finally:
+        os.chdir(old)
+
+
+def one_line(result) -> str:
+    """The single ``Error:`` line of a failed command (no traceback)."""
+    assert result.exit_code == 1, result.output
+    assert "Traceback" not in result.output and result.exception is None or isinstance(result.exception, SystemExit)
+    errors = [x for x in result.output.splitlines() if x.startswith("Error:")]
+    assert len(errors) == 1, result.output
+    return errors[0]
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory) -> Path:
+    """Data in the authors' layout and a small run learned from it (20 epochs, both
+    checkpoints kept), made through the command line with a relative --data."""
+    root = tmp_path_factory.mktemp("made")
+    assert cli(["data", "synth", "d", "--self-count", "4", "--length", "20", "--test-count", "2"], cwd=root).exit_code == 0
+    cfg = to_dict(tiny_config(networks=2, epochs=20))
+    cfg["test"]["trials"] = 2
+    (root / "tiny.json").write_text(json.dumps(cfg))
+    res = cli(["train", "--config", "tiny.json", "--data", "d", "--out", "run", "--quiet",
+               "--set", "train.checkpoint_every=10"], cwd=root)
+    assert res.exit_code == 0, res.output
+    return root
+
+
+@pytest.fixture
+def run(made, tmp_path) -> Path:
+    dst = tmp_path / "run"
+    shutil.copytree(made / "run", dst)
+    return dst
+
+
+def _rewrite(path: Path, meta_bytes: bytes | None = None, **replace) -> None:
+    """Rewrite an .npz with other metadata bytes or arrays (a hand edit)."""
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    if meta_bytes is not None:
+        arrays["__meta__"] = np.frombuffer(meta_bytes, np.uint8)
+    arrays.update(replace)
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+# ------------------------------------------------------------------- errors
+
+
+def test_errors_share_one_base_and_keep_their_builtin_bases():
+    from pvrnn.checkpoint import CheckpointError as C2
+    from pvrnn.config import ConfigError as C1
+    from pvrnn.data import DataError as C3
+    for cls in (C1, C2, C3, OutputError):
+        assert issubclass(cls, PvrnnError) and issubclass(cls, ValueError)
+    assert issubclass(TrainingDiverged, RuntimeError) and issubclass(RunLocked, PvrnnError)
+    assert learning.TrainingDiverged is TrainingDiverged
+
+
+# --------------------------------------------------------------------- data
+
+
+def _data_dir(tmp_path: Path, names: list[str], content: bytes = b"0.1 0.2 0.3 0.4 0.5\n" * 3) -> Path:
+    d = tmp_path / "data"
+    d.mkdir()
+    for n in names:
+        (d / n).write_bytes(content)
+    return d
+
+
+@pytest.mark.parametrize("content, message", [
+    ("0.1 0.2 0.3 0.4 0.5 # 10°\n".encode("latin-1"), r"target_0001.txt:1: byte 0xb0 at offset 24 is not UTF-8"),
+    ("0.1 0.2 0.3 0.4 0.5\n".encode("utf-16"), "target_0001.txt: a UTF-16 text file"),
+    ("0.1 0.2 0.3 0.4 0.5\n".encode("utf-16-le"), "target_0001.txt: holds a NUL byte at offset 1"),
+    (bytes(range(256)), "target_0001.txt: holds a NUL byte at offset 0"),
+])
+def test_non_utf8_data_files_are_named(tmp_path, content, message):
+    d = _data_dir(tmp_path, ["target_0000.txt"])
+    (d / "target_0001.txt").write_bytes(content)
+    with pytest.raises(DataError, match=message):
+        load_sequences(d, 5)
+
+
+def test_utf8_bom_is_accepted(tmp_path):
+    d = _data_dir(tmp_path, ["target_0000.txt"])
+    (d / "target_0001.txt").write_bytes(b"\xef\xbb\xbf" + b"0.1 0.2 0.3 0.4 0.5\n" * 3)
+    assert load_sequences(d, 5).targets.shape == (2, 3, 5)
+
+
+def test_gaps_and_duplicates_in_the_numbering_are_refused(tmp_path):
+    d = _data_dir(tmp_path, ["target_0000.txt", "target_0001.txt", "target_0003.txt", "target_0004.txt"])
+    with pytest.raises(DataError, match=r"numbered 0-4 but 1 number\(s\) are missing \(2\)"):
+        load_sequences(d, 5)
+    (d / "target_0002.txt").write_bytes(b"0 0 0 0 0\n" * 3)
+    (d / "target_2.txt").write_bytes(b"0 0 0 0 0\n" * 3)
+    with pytest.raises(DataError, match="target_0002.txt and target_2.txt both have number 2"):
+        load_sequences(d, 5)
+    # through the command line: one line, and no run directory appears
+    res = cli(["train", "--data", d, "--out", tmp_path / "r"])
+    assert "both have number 2" in one_line(res) and not (tmp_path / "r").exists()
+
+
+# ------------------------------------------------------------------- config
+
+
+@pytest.mark.parametrize("name, text, message", [
+    ("c.json", "[1, 2]", "expected a JSON table of sections .* got a list"),
+    ("c.json", '"train"', "got a str"),
+    ("c.toml", "model = 3", "model: expected a table, got int"),
+    ("c.toml", "[test]\nswitch_step = 200\n", r"test.switch_step: expected within the trial, 2 ... 199"),
+])
+def test_config_files_of_the_wrong_shape(tmp_path, name, text, message):
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        load_config(path)
+    assert message.split(":")[0].split(" ")[0] in one_line(cli(["train", "--config", path, "--out", tmp_path / "r"]))
+
+
+def test_switch_must_leave_both_contexts_non_empty():
+    for bad in (0, 1, 20):
+        with pytest.raises(ConfigError, match="switch_step"):
+            load_config(overrides=["test.length=20", "test.switch_step=%d" % bad, "test.window=4"])
+    load_config(overrides=["test.length=20", "test.switch_step=19", "test.window=4"])
+
+
+def test_truncated_run_config_is_one_line(run):
+    text = (run / "config.json").read_text()
+    (run / "config.json").write_text(text[: len(text) // 2])
+    line = one_line(cli(["analyze", run]))
+    assert "config.json: not valid JSON" in line and "truncated" in line
+
+
+# -------------------------------------------------------------- checkpoints
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: {**m, "epoch": "abc"}, "metadata epoch is 'abc', expected an integer"),
+    (lambda m: {k: v for k, v in m.items() if k != "seeds"}, "the metadata lack seeds"),
+    (lambda m: [m], "the metadata .* is a JSON list"),
+    (lambda m: {**m, "config": {**m["config"], "model": 3}}, r"metadata config\): model: expected a table"),
+    (None, "the metadata .* is not valid JSON"),
+])
+def test_hand_edited_checkpoint_metadata(run, tmp_path, edit, message):
+    ck = run / "checkpoints" / "epoch_00000020.npz"
+    _, meta = load_arrays(ck)
+    _rewrite(ck, b'{"epoch": 20, "se' if edit is None else json.dumps(edit(meta)).encode())
+    with pytest.raises(CheckpointError, match=message):
+        learning.load_checkpoint(ck)
+    line = one_line(cli(["test", ck, "--out", tmp_path / "o.npz"]))
+    assert "epoch_00000020.npz" in line and "epoch_00000010.npz is intact" in line
+    assert not (tmp_path / "o.npz").exists()
+
+
+def test_non_finite_checkpoint_is_refused_on_load(run, tmp_path):
+    ck = run / "checkpoints" / "epoch_00000020.npz"
+    arrays, _ = load_arrays(ck)
+    w = arrays["weights.areas[1].recurrent"].copy()
+    w[1, 0, 0] = np.nan
+    _rewrite(ck, **{"weights.areas[1].recurrent": w})
+    for args in (["test", run, "--out", tmp_path / "o.npz"], ["forward", ck, "--out", tmp_path / "f.npz"]):
+        line = one_line(cli(args))
+        assert "epoch_00000020.npz: array weights.areas[1].recurrent holds 1 non-finite value(s) (network(s) of seed 1)" in line
+    assert not (tmp_path / "o.npz").exists() and not (tmp_path / "f.npz").exists()
+
+
+def test_nan_is_never_an_executive_sign_change():
+    exe = np.full((3, 10, 2), -0.5)
+    exe[0, 6:, :] = 0.5          # network 0: both trials change sign after the switch at 5
+    exe[1, 7, 0] = np.nan        # network 1: a NaN is no change of sign
+    exe[2, :, 1] = np.nan        # network 2: NaN throughout
+    assert analysis.executive_sign_changes(exe, 5) == 2
+
+
+def test_non_finite_history_is_refused(run):
+    h = run / "history.npz"
+    arrays, meta = load_arrays(h)
+    arrays["value.free_energy"] = arrays["value.free_energy"].copy()
+    arrays["value.free_energy"][1, 0, 0] = np.inf
+    save_arrays(h, arrays, meta)
+    assert "history.npz: free_energy holds 1 non-finite value(s)" in one_line(cli(["analyze", run]))
+
+
+def test_a_directory_without_checkpoints_is_named(tmp_path):
+    (tmp_path / "R").mkdir()
+    line = one_line(cli(["test", tmp_path / "R", "--out", tmp_path / "x.npz"]))
+    assert f"{tmp_path / 'R'}: no checkpoints" in line and "None" not in line
+
+
+def test_outputs_that_would_overwrite_inputs_are_refused(run, tmp_path):
+    ck = run / "checkpoints" / "epoch_00000020.npz"
+    before = {p: p.read_bytes() for p in [ck, run / "history.npz", run / "config.json"]}
+    cases = [
+        (["test", run, "--out", run / "checkpoints" / "epoch_00000020.npz"], "checkpoints/ directory"),
+        (["test", ck, "--out", run / "config.json"], "a file of the run directory"),
+        (["forward", run, "--out", run / "history.npz"], "is a file of the run directory"),
+        (["forward", ck, "--out", ck], "lies in a run's checkpoints/"),
+    ]
+    for args, message in cases:
+        assert message in one_line(cli(args)), args
+    assert {p: p.read_bytes() for p in before} == before
+
+
+def test_files_follow_the_umask(tmp_path):
+    old = os.umask(0o022)
+    try:
+        for mask, mode in ((0o022, 0o644), (0o077, 0o600), (0o002, 0o664)):
+            os.umask(mask)
+            p = write_text(tmp_path / f"f{mask:o}.txt", "x")
+            assert p.stat().st_mode & 0o777 == mode
+    finally:
+        os.umask(old)
+
+
+# ------------------------------------------------------------------ locking
+
+
+def test_second_writer_is_refused_with_the_holders_pid(tmp_path, capsys):
+    target = tmp_path / "R"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from pvrnn import runlock; "
+         "runlock.acquire(sys.argv[1], 'pvrnn train'); print('locked', flush=True); time.sleep(120)", str(target)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(RunLocked, match=f"in use by process {holder.pid} \\(pvrnn train\\)"):
+            runlock.acquire(target)
+        line = one_line(cli(["train", "--out", target, "--epochs", "0", "--set", "train.networks=1",
+                             "--set", "data.self_count=2", "--set", "data.length=20", "--set", "test.length=20",
+                             "--set", "test.switch_step=10"]))
+        assert f"in use by process {holder.pid}" in line
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder died by SIGKILL: its lock file stays, the lock itself went with it
+    assert (target / runlock.LOCK_NAME).read_text().startswith(str(holder.pid))
+    with runlock.locked(target, "test"):
+        with runlock.locked(target, "nested"):   # re-entrant within a process
+            assert runlock.holds(target)
+    assert f"left by process {holder.pid}" in capsys.readouterr().err
+    assert not (target / runlock.LOCK_NAME).exists()
+
+
+# ----------------------------------------------------- full and read-only disks
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("disk-full tests mount a 6 MiB tmpfs, which needs root")
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a 6 MiB tmpfs for disk-full tests: {res.stderr.strip()}")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def _fill(mnt: Path) -> None:
+    with open(mnt / "filler", "wb", buffering=0) as f:
+        try:
+            while True:
+                f.write(b"\0" * 65536)
+        except OSError:
+            pass
+
+
+def test_full_disk_fails_fast_with_one_line(run, small_disk, monkeypatch):
+    _fill(small_disk)
+    from pvrnn import experiment
+    monkeypatch.setattr(experiment, "test_phase", lambda *a, **k: pytest.fail("the test phase ran on a full disk"))
+    line = one_line(cli(["test", run, "--out", small_disk / "results.npz"]))
+    assert "No space left on device (ENOSPC)" in line or "MiB free" in line
+    assert "nothing was computed" in line
+    line = one_line(cli(["forward", run, "--out", small_disk / "f.npz"]))
+    assert "results" not in line and str(small_disk) in line
+    with pytest.raises(OutputError, match=r"cannot write .*big.txt: No space left on device \(ENOSPC\)"):
+        write_text(small_disk / "big.txt", "x" * (1 << 20))
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]   # no temporary left behind
+
+
+def test_read_only_directory_is_one_line(run, small_disk):
+    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    line = one_line(cli(["forward", run, "--out", small_disk / "f.npz"]))
+    assert "Read-only file system (EROFS)" in line
+    line = one_line(cli(["train", "--out", small_disk / "r", "--epochs", "0"]))
+    assert "cannot create the run directory" in line and "EROFS" in line
+
+
+# ---------------------------------------------------------------- resuming
+
+
+def _train_args(made: Path, run: Path, *extra) -> list:
+    return ["train", "--config", made / "tiny.json", "--data", made / "d", "--out", run, "--quiet",
+            "--set", "train.checkpoint_every=10", *extra]
+
+
+def test_resume_refusals(made, run, tmp_path):
+    # an empty or mistyped directory: nothing to resume, and nothing created
+    line = one_line(cli(_train_args(made, tmp_path / "typo", "--resume")))
+    assert "nothing to resume" in line and not (tmp_path / "typo").exists()
+    config_before = (run / "config.json").read_text()
+    line = one_line(cli(_train_args(made, run, "--resume", "--epochs", "10")))
+    assert "at epoch 20 already, but train.epochs = 10" in line and "--epochs 20 or more" in line
+    line = one_line(cli(_train_args(made, run, "--resume", "--seed", "5")))
+    assert "config.train.seed: checkpoint 0, config 5" in line and "may change" in line
+    line = one_line(cli(_train_args(made, run, "--resume", "--set", "train.beta2=0.99")))
+    assert "config.train.beta2" in line
+    assert (run / "config.json").read_text() == config_before   # refusals change nothing
+
+
+def test_resume_falls_back_past_a_truncated_checkpoint_and_records_changes(made, run, tmp_path):
+    newest = run / "checkpoints" / "epoch_00000020.npz"
+    data = newest.read_bytes()
+    newest.write_bytes(data[: len(data) // 3])
+    (run / "checkpoints" / ".epoch_00000030.npz.abcd1234.tmp").write_bytes(b"half")   # as a kill leaves it
+    line = one_line(cli(["test", run, "--out", tmp_path / "o.npz"]))
+    assert "epoch_00000020.npz: not a readable pvrnn file" in line and "epoch_00000010.npz is intact" in line
+    # resume from another working directory, the data spelled differently (absolute),
+    # with a lower learning rate and more epochs: allowed, said and recorded
+    stored = json.loads((run / "config.json").read_text())["data"]["source"]
+    assert stored == str((made / "d").resolve())
+    res = cli(_train_args(made, run, "--resume", "--epochs", "30", "--set", "train.learning_rate=0.0005"),
+              cwd=tmp_path)
+    assert res.exit_code == 0, res.output
+    assert "resuming from the older" in res.output and "epoch_00000010.npz (epoch 10)" in res.output
+    assert "train.learning_rate 0.001 -> 0.0005" in res.output
+    assert "removed 1 temporary file(s)" in res.output
+    state, config, meta = learning.load_checkpoint(run)
+    assert state.epoch == 30 and config.train.learning_rate == 0.0005
+    assert meta["changes"] == [{"epoch": 10, "key": "train.learning_rate", "old": 0.001, "new": 0.0005},
+                               {"epoch": 10, "key": "train.epochs", "old": 20, "new": 30}]
+    history, hmeta = learning.load_history(run / "history.npz")
+    np.testing.assert_array_equal(history.epochs, [0, 10, 20, 30])
+    assert hmeta["changes"] == meta["changes"]
+    assert not list(run.glob("checkpoints/.*.tmp"))
+
+
+def test_divergence_with_a_finite_but_exploding_free_energy(tmp_path, monkeypatch):
+    cfg = tiny_config(networks=2, epochs=30)
+    from pvrnn.data import synthetic_sequences
+    train, _ = synthetic_sequences(cfg.data)
+    real = learning.train_epochs
+
+    def exploding(state, fn, epochs):  # finite, but a million times the start after epoch 10
+        new, (F, pe, kl) = real(state, fn, epochs)
+        return new, ((F * 1e6 if state.epoch >= 10 else F), pe, kl)
+
+    monkeypatch.setattr(learning, "train_epochs", exploding)
+    with pytest.raises(TrainingDiverged, match=r"rose above 1000 times .* epochs 10 and 15 .*epoch_00000010"):
+        learning.train(cfg, train, tmp_path / "run", progress=False)
+    # a state with an overflowed Adam moment (F still finite) is named, and never written
+    state, _, _ = learning.load_checkpoint(tmp_path / "run")
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(state.opt_state)
+    target = "[0].nu[1].executive"
+    new = [leaf.at[1, 0, 0, 0].set(np.inf) if jax.tree_util.keystr(path) == target else leaf for path, leaf in leaves]
+    inf_state = dataclasses.replace(state, opt_state=jax.tree_util.tree_unflatten(treedef, new))
+    assert learning._first_non_finite_leaf(inf_state) == ("opt_state" + target, [1])
+    with pytest.raises(TrainingDiverged, match=r"not written: opt_state\[0\].nu\[1\].executive holds 1 non-finite"):
+        learning.save_checkpoint(tmp_path / "x.npz", inf_state, cfg)
+    assert not (tmp_path / "x.npz").exists()
