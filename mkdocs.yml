@@ -15,6 +15,7 @@ nav:
   - The model: model.md
   - Semantics and switches: semantics.md
   - Sweeps: sweeps.md
+  - Reliability: reliability.md
   - API reference: api.md
 plugins:
   - search
