@@ -305,7 +305,7 @@ def test_full_disk_fails_fast_with_one_line(run, small_disk, monkeypatch):
     from pvrnn import experiment
     monkeypatch.setattr(experiment, "test_phase", lambda *a, **k: pytest.fail("the test phase ran on a full disk"))
     line = one_line(cli(["test", run, "--out", small_disk / "results.npz"]))
-    assert "No space left on device (ENOSPC)" in line or "MiB free" in line
+    assert "No space left on device (ENOSPC)" in line or "KiB free on that file system" in line
     assert "nothing was computed" in line
     line = one_line(cli(["forward", run, "--out", small_disk / "f.npz"]))
     assert "results" not in line and str(small_disk) in line

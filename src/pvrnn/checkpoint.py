@@ -168,22 +168,29 @@ def ensure_writable(directory: str | Path, nbytes: int = 1 << 16, what: str = "t
         st = os.statvfs(directory)
         free = st.f_bavail * st.f_frsize
         if free < nbytes:
-            raise OutputError(f"cannot write {what} in {directory}: about {nbytes / 2**20:.1f} MiB needed, "
-                              f"{free / 2**20:.1f} MiB free on that file system")
+            raise OutputError(f"cannot write {what} in {directory}: about {_size(nbytes)} needed, "
+                              f"{_size(free)} free on that file system")
         block = b"\0" * min(nbytes, 1 << 20)
-
-        def fill(f):
-            left = nbytes
-            while left > 0:
-                f.write(block[:left])
-                left -= len(block)
-
-        probe = atomic_write(directory / ".pvrnn-write-probe", fill)
-        probe.unlink(missing_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".pvrnn-write-probe.", suffix=".tmp", dir=directory)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                left = nbytes
+                while left > 0:
+                    f.write(block[:left])
+                    left -= len(block)
+                f.flush()
+                os.fsync(f.fileno())
+        finally:
+            Path(probe).unlink(missing_ok=True)
     except OutputError as err:
         raise OutputError(f"{err}; nothing was computed") from None
     except OSError as err:
+        err.filename, err.filename2 = str(directory), None
         raise OutputError(os_error_line(err, f"cannot write {what} in") + "; nothing was computed") from None
+
+
+def _size(n: int) -> str:
+    return f"{n / 2**20:.1f} MiB" if n >= 1 << 20 else f"{n / 1024:.0f} KiB"
 
 
 def refuse_overwriting(out: str | Path, inputs: Iterable[str | Path] = (), what: str = "--out") -> Path:
