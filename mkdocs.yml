@@ -16,7 +16,6 @@ nav:
   - Semantics and switches: semantics.md
   - Sweeps: sweeps.md
   - Reliability: reliability.md
-  - Reliability: reliability.md
   - API reference: api.md
 plugins:
   - search
