@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ModelConfig
-from .recurrence import leaky_recurrence
+from .recurrence import leaky_recurrence, leaky_recurrence_lowrank, native_selected
 
 Array = jax.Array
 
@@ -301,6 +301,52 @@ def recurrence(weights: Weights, config: ModelConfig, drives: tuple[Array, ...],
     return tuple(d_out), tuple(h_out)
 
 
+def recurrence_from_latents(weights: Weights, biases: tuple[Array, ...], config: ModelConfig, z_exe: Array,
+                            zs: tuple[Array, ...], start: State, impl: str = "custom"
+                            ) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
+    """:func:`recurrence` of :func:`latent_drive`'s drives, with the drives formed
+    inside the loop (:func:`pvrnn.recurrence.leaky_recurrence_lowrank`).
+
+    All areas' latents enter as one (T, S, z_C + Σz) array through one (D, z_C + Σz)
+    block matrix (the association rows hold W_dC and W_dz^A, every sensory area's
+    rows its W_dz), the biases as a constant input. The association latents are
+    taken one step ahead, as in :func:`recurrence`. Same arguments and results,
+    besides ``z_exe`` (T, S, z_C) and ``zs`` (per area (T, S, z)) in place of drives.
+    """
+    keep, gain = _leak(config)
+    W = _block_matrix(weights, config)
+    nA = config.association.d_units
+    assoc = weights.areas[0]
+    zc = z_exe.shape[-1]
+    drive0 = zs[0][0] @ assoc.latent.T + biases[0]
+    if zc > 0:
+        drive0 = drive0 + z_exe[0] @ assoc.top_down.T
+    hA0 = keep[:nA] * start.h[0] + gain[:nA] * (start.d[0] @ assoc.recurrent.T + drive0)
+    h0 = jnp.concatenate([hA0, *start.h[1:]], axis=-1)
+    d0 = jnp.concatenate([jnp.tanh(hA0), *start.d[1:]], axis=-1)
+    # Iteration k advances the association area to step k+1 and the sensory areas to k;
+    # the association's input of the last iteration is never used.
+    ahead = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])], axis=0)
+    z_in = jnp.concatenate([ahead(z_exe), ahead(zs[0]), *zs[1:]], axis=-1)       # (T, S, Zall)
+    sizes_d = [a.d_units for a in config.areas]
+    sizes_z = [zc] + [a.z_units for a in config.areas]
+    d_off = np.concatenate([[0], np.cumsum(sizes_d)])
+    z_off = np.concatenate([[0], np.cumsum(sizes_z)])
+    L = jnp.zeros((int(d_off[-1]), int(z_off[-1])), assoc.latent.dtype)
+    L = L.at[:nA, :zc].set(assoc.top_down)
+    for i, aw in enumerate(weights.areas):
+        L = L.at[d_off[i]:d_off[i + 1], z_off[i + 1]:z_off[i + 2]].set(aw.latent)
+    c = jnp.concatenate(biases, axis=-1)
+    hs, ds = leaky_recurrence_lowrank(W, L, z_in, c, h0, d0, keep, gain, impl)
+    d_out = [jnp.concatenate([d0[None, :, :nA], ds[:-1, :, :nA]], axis=0)]
+    h_out = [jnp.concatenate([hA0[None], hs[:-1, :, :nA]], axis=0)]
+    for i in range(1, len(config.areas)):
+        sl = slice(int(d_off[i]), int(d_off[i + 1]))
+        d_out.append(ds[:, :, sl])
+        h_out.append(hs[:, :, sl])
+    return tuple(d_out), tuple(h_out)
+
+
 def shift_previous(d: Array, d_before: Array) -> Array:
     """d_{t−1} for every t: (T, S, d) with ``d_before`` (S, d) at t = 0."""
     return jnp.concatenate([d_before[None], d[:-1]], axis=0)
@@ -321,8 +367,12 @@ def generate(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
     S = posterior.areas[0].shape[1]
     start = initial_state(config, S) if start is None else start
     z_exe, zs, exe_q, qs = posterior_samples(posterior, noise)
-    drives = latent_drive(weights, biases, z_exe, zs)
-    ds, hs = recurrence(weights, config, drives, start, impl=impl)
+    if native_selected(impl, zs[0].dtype):
+        # the native kernel forms the drives in its loop: no (T, S, d) drive arrays
+        ds, hs = recurrence_from_latents(weights, biases, config, z_exe, zs, start, impl=impl)
+    else:
+        drives = latent_drive(weights, biases, z_exe, zs)
+        ds, hs = recurrence(weights, config, drives, start, impl=impl)
     priors = tuple(prior_gaussian(aw, shift_previous(d, d0))
                    for aw, d, d0 in zip(weights.areas, ds, start.d))
     preds = predictions(weights, ds[1:])

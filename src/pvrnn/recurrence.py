@@ -11,15 +11,48 @@ extra small matrix product per step. Here the reverse loop (a ``custom_vjp``) ca
 only the state cotangent, and the weight gradient is a single large product over all
 steps afterwards: two small products per step instead of three. ``impl="autodiff"``
 keeps JAX's own derivative, as a reference for tests.
+
+On the CPU both loops (forward and reverse) run by default in a native kernel
+(:mod:`pvrnn._native`, an XLA FFI custom call built with the system's C++ compiler
+on first use): the whole T-step loop in one call, batched over networks. A step is
+a (S, D) × (D, D) product and an elementwise pass, microseconds of arithmetic, and
+as a ``lax.scan`` every step pays XLA's per-operation overhead several times over.
+The ``lax.scan`` loops stay the portable path: on other platforms (GPU), for other
+dtypes than float32, when the kernel cannot be built, or when chosen. The two agree
+to float32 rounding (the kernel sums the product in another order and has its own
+tanh, within a few ulp of XLA's); each is deterministic.
+
+Which loop runs: ``impl="native"`` or ``impl="scan"`` per call; for the default
+``impl="custom"`` the module switch :data:`CPU_LOOP`, set from the environment
+variable ``PVRNN_RECURRENCE`` (``auto``, the default: native when it builds;
+``native``; ``scan``).
+
+:func:`leaky_recurrence_lowrank` takes the input as ``L z_t + c`` with latents z of
+a few units: the native kernel then forms the input inside the loop, and no
+(T, S, D) input array (nor its cotangent) is ever written — at these sizes
+moving such arrays costs as much as the loop itself.
 """
 
 from __future__ import annotations
 
+import os
+from functools import partial
+
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.custom_derivatives import SymbolicZero
+
+from . import _native
 
 Array = jax.Array
-IMPLS = ("custom", "autodiff")
+IMPLS = ("custom", "autodiff", "native", "scan")
+CPU_LOOPS = ("auto", "native", "scan")
+
+#: The loop behind ``impl="custom"`` on the CPU: "auto" (the native kernel when it
+#: builds, else lax.scan), "native" (the same; warns when it cannot be built) or
+#: "scan". Read at trace time: change it before a function is first compiled.
+CPU_LOOP = os.environ.get("PVRNN_RECURRENCE", "auto").strip().lower() or "auto"
 
 
 def leaky_recurrence(W: Array, u: Array, h0: Array, d0: Array, keep: Array, gain: Array,
@@ -31,16 +64,71 @@ def leaky_recurrence(W: Array, u: Array, h0: Array, d0: Array, keep: Array, gain
       u: (T, S, D) inputs.
       h0, d0: (S, D) state before the first step.
       keep, gain: (D,) per-unit leak factors (not differentiated).
-      impl: ``"custom"`` (lean reverse pass) or ``"autodiff"``.
+      impl: ``"custom"`` (lean reverse pass, loops per :data:`CPU_LOOP`), ``"native"``
+        or ``"scan"`` (the same with the native kernel / ``lax.scan`` loops), or
+        ``"autodiff"`` (a plain scan differentiated by JAX).
     Returns:
       hs, ds: (T, S, D) internal states and outputs of every step.
     """
-    if impl not in IMPLS:
-        raise ValueError(f"recurrence implementation: expected one of {IMPLS}, got {impl!r}")
+    _check_impl(impl)
     keep, gain = jax.lax.stop_gradient(keep), jax.lax.stop_gradient(gain)
     if impl == "autodiff":
         return _forward(W, u, h0, d0, keep, gain)
-    return _lean(W, u, h0, d0, keep, gain)
+    if _loop(impl, u.dtype) == "scan":
+        return _lean(W, u, h0, d0, keep, gain)
+    D = W.shape[0]
+    no_latents = jnp.zeros((D, 0), u.dtype), jnp.zeros(u.shape[:-1] + (0,), u.dtype), jnp.zeros((D,), u.dtype)
+    return _lean_native(W, *no_latents, u, h0, d0, keep, gain)
+
+
+def leaky_recurrence_lowrank(W: Array, L: Array, z: Array, c: Array, h0: Array, d0: Array, keep: Array,
+                             gain: Array, impl: str = "custom") -> tuple[Array, Array]:
+    """The recurrence with the input u_t = L z_t + c:
+
+        h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c),   d_t = tanh(h_t).
+
+    Args:
+      W: (D, D) recurrent matrix (out, in).
+      L: (D, Z) input matrix (out, in); z: (T, S, Z) inputs; c: (D,) constant input.
+      h0, d0, keep, gain, impl: as for :func:`leaky_recurrence`.
+    Returns:
+      hs, ds: (T, S, D).
+
+    The ``lax.scan`` paths compute u = z Lᵀ + c first and run :func:`leaky_recurrence`.
+    """
+    _check_impl(impl)
+    if impl == "autodiff" or _loop(impl, z.dtype) == "scan":
+        return leaky_recurrence(W, z @ L.T + c, h0, d0, keep, gain, "scan" if impl == "custom" else impl)
+    keep, gain = jax.lax.stop_gradient(keep), jax.lax.stop_gradient(gain)
+    return _lean_native(W, L, z, c, None, h0, d0, keep, gain)
+
+
+def native_selected(impl: str = "custom", dtype=jnp.float32) -> bool:
+    """Whether ``impl`` runs the native kernel on the CPU for arrays of ``dtype``."""
+    _check_impl(impl)
+    return impl != "autodiff" and _loop(impl, dtype) == "native"
+
+
+def _check_impl(impl: str) -> None:
+    if impl not in IMPLS:
+        raise ValueError(f"recurrence implementation: expected one of {IMPLS}, got {impl!r}")
+
+
+def _loop(impl: str, dtype) -> str:
+    """"native" or "scan": which loops the lean pass runs."""
+    if impl == "scan":
+        return "scan"
+    if impl == "custom":
+        if CPU_LOOP not in CPU_LOOPS:
+            raise ValueError(f"PVRNN_RECURRENCE: expected one of {CPU_LOOPS}, got {CPU_LOOP!r}")
+        if CPU_LOOP == "scan" or dtype != jnp.float32:
+            return "scan"
+        return "native" if _native.available() else "scan"
+    if dtype != jnp.float32:
+        raise ValueError(f"the native recurrence kernel computes in float32, got {dtype}")
+    if not _native.available():
+        raise RuntimeError(f"impl='native': {_native.status()}")
+    return "native"
 
 
 def _unroll(T: int) -> int:
@@ -50,6 +138,9 @@ def _unroll(T: int) -> int:
 
 #: Loops of at most this many steps are fully unrolled.
 UNROLL_UP_TO = 0
+
+
+# ------------------------------------------------------------ the lax.scan loops
 
 
 def _forward(W, u, h0, d0, keep, gain):
@@ -76,17 +167,17 @@ def _lean_fwd(W, u, h0, d0, keep, gain):
     return (hs, ds), (W, d0, keep, gain, ds)
 
 
-def _lean_bwd(res, cotangents):
-    W, d0, keep, gain, ds = res
-    g_hs, g_ds = cotangents
-    Wg = gain[:, None] * W      # cotangent of d_{t−1} is (gain ⊙ δh_t) W
+def _reverse_lean(W, d0, keep, gain, ds, g_hs, g_ds):
+    """The reverse loop as a lax.scan; the weight gradient is one product afterwards.
+    Returns the cotangents of u (T, S, D), W (D, D), h0 and d0 (S, D)."""
+    Wb = gain[:, None] * W      # cotangent of d_{t−1} is (gain ⊙ δh_t) W
     dtanh = 1.0 - ds * ds
 
     def step(carry, xs):
         total_h, from_next = carry
         g_h, g_d, dt = xs
         total_h = keep * total_h + g_h + (g_d + from_next) * dt
-        return (total_h, total_h @ Wg), total_h
+        return (total_h, total_h @ Wb), total_h
 
     zeros = jnp.zeros_like(ds[0])
     (total_h0, g_d0), totals = jax.lax.scan(step, (zeros, zeros), (g_hs, g_ds, dtanh), reverse=True,
@@ -94,7 +185,93 @@ def _lean_bwd(res, cotangents):
     g_pre = totals * gain                                   # cotangent of W d + u, (T, S, D)
     d_prev = jnp.concatenate([d0[None], ds[:-1]], axis=0)
     g_W = jnp.einsum("tsi,tsj->ij", g_pre, d_prev)
-    return g_W, g_pre, keep * total_h0, g_d0, jnp.zeros_like(keep), jnp.zeros_like(gain)
+    return g_pre, g_W, keep * total_h0, g_d0
+
+
+def _lean_bwd(res, cotangents):
+    W, d0, keep, gain, ds = res
+    g_hs, g_ds = cotangents
+    g_pre, g_W, g_h0, g_d0 = _reverse_lean(W, d0, keep, gain, ds, g_hs, g_ds)
+    return g_W, g_pre, g_h0, g_d0, jnp.zeros_like(keep), jnp.zeros_like(gain)
 
 
 _lean.defvjp(_lean_fwd, _lean_bwd)
+
+
+# ------------------------------------------------------------ the native kernel
+# u is None for the low-rank form (input L z + c), else L, z, c are empty/zero.
+# Each call goes through lax.platform_dependent: only the CPU has the kernel, any
+# other platform lowers the lax.scan equivalent.
+
+
+def _placeholder(dtype):
+    return jnp.zeros((1,), dtype)
+
+
+def _forward_native(W, L, z, c, u, h0, d0, keep, gain):
+    shape = z.shape[:-1] + (W.shape[0],)
+    out = jax.ShapeDtypeStruct(shape, z.dtype)
+    call = jax.ffi.ffi_call(_native.FORWARD, (out, out), vmap_method="broadcast_all")
+    return call(W, L, z, c, _placeholder(z.dtype) if u is None else u, h0, d0, keep, gain,
+                with_u=np.int32(u is not None))
+
+
+def _forward_equivalent(W, L, z, c, u, h0, d0, keep, gain):
+    drive = z @ L.T + c if u is None else u
+    return _forward(W, drive, h0, d0, keep, gain)
+
+
+def _reverse_native(W, L, z, keep, gain, ds, d0, g_hs, g_ds, want_u):
+    like = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
+    g_u_shape = like(ds) if want_u else jax.ShapeDtypeStruct((1,), ds.dtype)
+    call = jax.ffi.ffi_call(_native.BACKWARD, (g_u_shape, like(W), like(L), like(z), like(keep), like(d0), like(d0)),
+                            vmap_method="broadcast_all")
+    ph = _placeholder(ds.dtype)
+    g_u, g_W, g_L, g_z, g_c, g_h0, g_d0 = call(
+        gain[:, None] * W, L, z, keep, gain, ph if g_hs is None else g_hs, ph if g_ds is None else g_ds, ds, d0,
+        with_gh=np.int32(g_hs is not None), with_gd=np.int32(g_ds is not None), with_gu=np.int32(want_u))
+    return (g_u if want_u else None), g_W, g_L, g_z, g_c, g_h0, g_d0
+
+
+def _reverse_equivalent(W, L, z, keep, gain, ds, d0, g_hs, g_ds, want_u):
+    g_hs = jnp.zeros_like(ds) if g_hs is None else g_hs
+    g_ds = jnp.zeros_like(ds) if g_ds is None else g_ds
+    g_u, g_W, g_h0, g_d0 = _reverse_lean(W, d0, keep, gain, ds, g_hs, g_ds)
+    g_L = jnp.einsum("tsi,tsk->ik", g_u, z)
+    return (g_u if want_u else None), g_W, g_L, g_u @ L, g_u.sum((0, 1)), g_h0, g_d0
+
+
+@partial(jax.custom_vjp)
+def _lean_native(W, L, z, c, u, h0, d0, keep, gain):
+    return jax.lax.platform_dependent(W, L, z, c, u, h0, d0, keep, gain, cpu=_forward_native,
+                                      default=_forward_equivalent)
+
+
+def _lean_native_fwd(W, L, z, c, u, h0, d0, keep, gain):
+    # symbolic_zeros=True: the arguments come wrapped (value, perturbed)
+    W, L, z, c, u, h0, d0, keep, gain = (None if a is None else a.value for a in (W, L, z, c, u, h0, d0, keep, gain))
+    hs, ds = _lean_native.fun(W, L, z, c, u, h0, d0, keep, gain)
+    return (hs, ds), (W, L, z, keep, gain, ds, d0, u is not None)
+
+
+def _lean_native_bwd(res, cotangents):
+    W, L, z, keep, gain, ds, d0, want_u = res
+    # A symbolic zero (in learning: the cotangent of hs, which nothing uses) stays
+    # None: the kernel then does not read a T × S × D array of zeros.
+    g_hs, g_ds = (None if isinstance(c, SymbolicZero) else c for c in cotangents)
+    present = (g_hs is not None, g_ds is not None)
+
+    def with_given(reverse):
+        def run(W, L, z, keep, gain, ds, d0, *given):
+            it = iter(given)
+            gh, gd = (next(it) if p else None for p in present)
+            return reverse(W, L, z, keep, gain, ds, d0, gh, gd, want_u)
+        return run
+
+    given = [g for g in (g_hs, g_ds) if g is not None]
+    g_u, g_W, g_L, g_z, g_c, g_h0, g_d0 = jax.lax.platform_dependent(
+        W, L, z, keep, gain, ds, d0, *given, cpu=with_given(_reverse_native), default=with_given(_reverse_equivalent))
+    return g_W, g_L, g_z, g_c, g_u, g_h0, g_d0, jnp.zeros_like(keep), jnp.zeros_like(gain)
+
+
+_lean_native.defvjp(_lean_native_fwd, _lean_native_bwd, symbolic_zeros=True)

@@ -1,0 +1,128 @@
+"""The native CPU kernel of the recurrence: built on first use, cached, optional.
+
+``recurrence.cc`` (beside this file) is compiled with the system's C++ compiler
+(``$CXX``, else ``g++``, else ``c++``) against the XLA FFI headers that ship with
+jaxlib, into a cache directory (``$PVRNN_NATIVE_CACHE``, else
+``$XDG_CACHE_HOME/pvrnn``, else ``~/.cache/pvrnn``), and registered with JAX as
+the custom calls ``pvrnn_leaky_forward`` / ``pvrnn_leaky_backward``. It is built
+for the machine it runs on (``-march=native``); the cache name encodes the source,
+the compiler, jaxlib and the CPU, so a change of any of them builds anew.
+
+Nothing here may break the package: without a compiler, or when the build or the
+loading fails, :func:`available` returns False (once, with a warning naming the
+reason) and :mod:`pvrnn.recurrence` runs its ``lax.scan`` loops instead.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+FORWARD = "pvrnn_leaky_forward"
+BACKWARD = "pvrnn_leaky_backward"
+
+_SOURCE = Path(__file__).with_name("recurrence.cc")
+_FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-w"]  # -w: the FFI headers warn
+_lock = threading.Lock()
+_state: dict = {}
+
+
+def cache_dir() -> Path:
+    if os.environ.get("PVRNN_NATIVE_CACHE"):
+        return Path(os.environ["PVRNN_NATIVE_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "pvrnn"
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CXX"), "g++", "c++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cpu_signature() -> str:
+    """What -march=native depends on: the CPU's model and feature flags."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        lines = [l for l in text.splitlines() if l.startswith(("model name", "flags", "Features", "CPU part"))]
+        return "\n".join(sorted(set(lines)))
+    except OSError:
+        return platform.processor() or platform.machine()
+
+
+def _library_path(cxx: str, include: str) -> Path:
+    import jaxlib
+
+    version = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=60).stdout
+    h = hashlib.sha256()
+    for part in (_SOURCE.read_bytes(), version.encode(), " ".join(_FLAGS).encode(), include.encode(),
+                 jaxlib.__version__.encode(), platform.machine().encode(), _cpu_signature().encode()):
+        h.update(part)
+        h.update(b"\0")
+    return cache_dir() / f"pvrnn_recurrence_{h.hexdigest()[:20]}.so"
+
+
+def _build(cxx: str, include: str, target: Path) -> None:
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # Compile into a temporary name and rename: concurrent processes never load a
+    # half-written library.
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        cmd = [cxx, *_FLAGS, f"-I{include}", str(_SOURCE), "-o", tmp]
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        if out.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _load() -> None:
+    import jax
+
+    if os.environ.get("PVRNN_NATIVE", "1") == "0":
+        raise RuntimeError("disabled by PVRNN_NATIVE=0")
+    cxx = _compiler()
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found ($CXX, g++, c++)")
+    include = jax.ffi.include_dir()
+    target = _library_path(cxx, include)
+    if not target.exists():
+        _build(cxx, include, target)
+    lib = ctypes.CDLL(str(target))
+    jax.ffi.register_ffi_target(FORWARD, jax.ffi.pycapsule(lib.PvrnnLeakyForward), platform="cpu")
+    jax.ffi.register_ffi_target(BACKWARD, jax.ffi.pycapsule(lib.PvrnnLeakyBackward), platform="cpu")
+    _state["library"] = target
+
+
+def available() -> bool:
+    """Whether the native kernel is built, loaded and registered (tries once)."""
+    with _lock:
+        if "ok" not in _state:
+            try:
+                _load()
+                _state["ok"] = True
+            except Exception as err:  # any failure: fall back, never break the package
+                _state["ok"] = False
+                _state["error"] = f"{type(err).__name__}: {err}"
+                warnings.warn(f"pvrnn: the native recurrence kernel is unavailable, using lax.scan "
+                              f"(slower): {_state['error']}", RuntimeWarning, stacklevel=3)
+        return _state["ok"]
+
+
+def status() -> str:
+    """One line: where the library is, or why it is not used."""
+    if not available():
+        return f"native kernel unavailable: {_state.get('error')}"
+    return f"native kernel {_state['library']}"

@@ -1,0 +1,586 @@
+// The leaky-integrator recurrence of pvrnn.recurrence, forward and reverse, as
+// XLA FFI custom calls for the CPU.
+//
+//   forward:  h_t = keep ⊙ h_{t−1} + d_{t−1} Wg + gain ⊙ u_t,   d_t = tanh(h_t)
+//             with Wg = Wᵀ diag(gain), the same folding of 1/τ as the lax.scan
+//   reverse:  δ_t = keep ⊙ δ_{t+1} + gh_t + (gd_t + δ_{t+1} Wb) ⊙ (1 − d_t²)
+//
+// Why native code: one step is a (S, D) × (D, D) product with D ≈ 45 and S ≈ 48
+// plus an elementwise pass — microseconds of arithmetic. Run as a lax.scan, every
+// step pays XLA's per-operation overhead several times, which costs more than the
+// arithmetic. Here the whole loop runs inside one call, batched over every leading
+// axis (networks under vmap), with the product and the elementwise pass kept in
+// registers and L1.
+//
+// With low-rank inputs (the latents of every area, Z ≪ D) the drive is formed in
+// the loop, so that no (T, S, D) input array exists at all:
+//   h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c [+ u_t])
+//
+// Layouts (row-major, all float32). B is the product of all leading axes.
+//   Fwd(w (B,D,D) [out, in], lat (B,D,Z) [out, in], zs (B,T,S,Z), c (B,D), u (B,T,S,D),
+//       h0 (B,S,D), d0 (B,S,D), keep (B,D), gain (B,D); with_u) -> hs, ds (B,T,S,D)
+//   Bwd(wb = diag(gain) W (B,D,D), lat, zs, keep, gain, gh, gd, ds (B,T,S,D), d0 (B,S,D);
+//       with_gh, with_gd, with_gu)
+//       -> gu (B,T,S,D) = gain ⊙ δ_t (the cotangent of u), gw (B,D,D), glat (B,D,Z),
+//          gz (B,T,S,Z), gc (B,D), gh0 = keep ⊙ δ_0, gd0 = δ_0 Wb (B,S,D)
+//   where gh, gd are the cotangents of hs, ds. A flag of 0 says that an operand is
+//   zero or unused (a placeholder of any shape is passed then): in learning nothing
+//   depends on hs, and reading a zero array costs as much as a real one.
+// Deterministic: the result does not depend on threads or on the batch size.
+
+#include <atomic>
+#include <cmath>
+#include <condition_variable>
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <algorithm>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// 16 floats: one AVX-512 register; GCC lowers it to two AVX2 registers (or four
+// SSE ones) on machines without AVX-512, so the code stays portable.
+constexpr int kLanes = 16;
+typedef float vf __attribute__((vector_size(kLanes * sizeof(float))));
+typedef int32_t vi __attribute__((vector_size(kLanes * sizeof(int32_t))));
+
+inline vf splat(float x) { return vf{} + x; }
+
+inline vf load(const float* p) {
+  vf v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+
+inline void store(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
+
+// The first n (< kLanes) floats; the other lanes are zero.
+inline vf load_part(const float* p, int n) {
+  vf v = {};
+  std::memcpy(&v, p, n * sizeof(float));
+  return v;
+}
+
+inline void store_part(float* p, vf v, int n) { std::memcpy(p, &v, n * sizeof(float)); }
+
+inline vf select(vi mask, vf a, vf b) { return mask ? a : b; }
+
+// e^y for 0 ≤ y ≤ 20 (or NaN): y = n ln2 + r, |r| ≤ ln2/2, e^r by its Taylor
+// polynomial to r^7 (truncation ≈ 5e-9 relative), 2^n through the exponent bits.
+inline vf exp_small(vf y) {
+  const vf n = __builtin_convertvector(__builtin_convertvector(y * 1.44269504088896341f + 0.5f, vi), vf);
+  const vf r = (y - n * 0.693145751953125f) - n * 1.42860682030941723212e-6f;  // ln 2 in two parts
+  vf p = splat(1.0f / 5040.0f);
+  p = p * r + 1.0f / 720.0f;
+  p = p * r + 1.0f / 120.0f;
+  p = p * r + 1.0f / 24.0f;
+  p = p * r + 1.0f / 6.0f;
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+  vf scale;
+  std::memcpy(&scale, &bits, sizeof scale);
+  return p * scale;
+}
+
+// tanh, accurate to a few float32 ulp, branch-free so that it runs 16 lanes at a
+// time. |x| < 0.55: the odd Taylor series to x^17 (the next term is < 6e-9
+// relative there). Otherwise 1 − 2/(e^{2|x|} + 1) with the sign of x; |x| is capped
+// at 10 (tanh rounds to 1 in float32 from 9.01 on). NaN stays NaN (the divergence check needs it).
+inline vf tanh_v(vf x) {
+  vi bits;
+  std::memcpy(&bits, &x, sizeof bits);
+  const vi sign = bits & static_cast<int32_t>(0x80000000u);
+  const vi abs_bits = bits & 0x7fffffff;
+  vf a;
+  std::memcpy(&a, &abs_bits, sizeof a);
+
+  const vf x2 = x * x;
+  vf p = splat(6404582.0f / 10854718875.0f);
+  p = p * x2 - 929569.0f / 638512875.0f;
+  p = p * x2 + 21844.0f / 6081075.0f;
+  p = p * x2 - 1382.0f / 155925.0f;
+  p = p * x2 + 62.0f / 2835.0f;
+  p = p * x2 - 17.0f / 315.0f;
+  p = p * x2 + 2.0f / 15.0f;
+  p = p * x2 - 1.0f / 3.0f;
+  const vf small = x + x * (x2 * p);
+
+  const vf capped = select(a > 10.0f, splat(10.0f), a);  // NaN > 10 is false: NaN stays
+  const vf e = exp_small(capped + capped);
+  const vf big_abs = 1.0f - 2.0f / (e + 1.0f);
+  vi big_bits;
+  std::memcpy(&big_bits, &big_abs, sizeof big_bits);
+  big_bits |= sign;
+  vf big;
+  std::memcpy(&big, &big_bits, sizeof big);
+  return select(a < 0.55f, small, big);
+}
+
+// out (S, ·) = x (S, K) × M (K, ·) + x2 (S, K2) × M2 (K2, ·), with M and M2 given
+// as rows of NV zero-padded vectors; x rows are ldx apart, x2 rows ldx2, out rows
+// ldo. Rows are stored in increasing order with whole-vector stores: a row's
+// overhang (zeros) lands in the next row's start, which that row then overwrites,
+// and in the slack of ``out`` (≥ kLanes floats) after the last row.
+template <int NV>
+void times_matrix(const float* x, int S, int K, int ldx, const vf* M, const float* x2, int K2, int ldx2,
+                  const vf* M2, float* out, int ldo) {
+  constexpr int R = 4;  // rows per block: R × NV accumulators stay in registers
+  int s = 0;
+  for (; s + R <= S; s += R) {
+    vf acc[R][NV] = {};
+    const float* xs = x + static_cast<int64_t>(s) * ldx;
+    for (int j = 0; j < K; ++j) {
+      const vf* m = M + j * NV;
+      for (int r = 0; r < R; ++r) {
+        const vf xr = splat(xs[r * ldx + j]);
+        for (int v = 0; v < NV; ++v) acc[r][v] += xr * m[v];
+      }
+    }
+    const float* xs2 = x2 + static_cast<int64_t>(s) * ldx2;
+    for (int j = 0; j < K2; ++j) {
+      const vf* m = M2 + j * NV;
+      for (int r = 0; r < R; ++r) {
+        const vf xr = splat(xs2[r * ldx2 + j]);
+        for (int v = 0; v < NV; ++v) acc[r][v] += xr * m[v];
+      }
+    }
+    for (int r = 0; r < R; ++r)
+      for (int v = 0; v < NV; ++v) store(out + static_cast<int64_t>(s + r) * ldo + v * kLanes, acc[r][v]);
+  }
+  for (; s < S; ++s) {
+    vf acc[NV] = {};
+    const float* xs = x + static_cast<int64_t>(s) * ldx;
+    for (int j = 0; j < K; ++j) {
+      const vf xr = splat(xs[j]);
+      for (int v = 0; v < NV; ++v) acc[v] += xr * M[j * NV + v];
+    }
+    const float* xs2 = x2 + static_cast<int64_t>(s) * ldx2;
+    for (int j = 0; j < K2; ++j) {
+      const vf xr = splat(xs2[j]);
+      for (int v = 0; v < NV; ++v) acc[v] += xr * M2[j * NV + v];
+    }
+    for (int v = 0; v < NV; ++v) store(out + static_cast<int64_t>(s) * ldo + v * kLanes, acc[v]);
+  }
+}
+
+// Any width: the same product with the vector count at run time (slower, rarely used).
+void times_matrix_any(const float* x, int S, int K, int ldx, const vf* M, const float* x2, int K2, int ldx2,
+                      const vf* M2, float* out, int ldo, int nv) {
+  std::vector<vf> acc(nv);
+  for (int s = 0; s < S; ++s) {
+    for (auto& a : acc) a = vf{};
+    for (int j = 0; j < K; ++j) {
+      const vf xr = splat(x[static_cast<int64_t>(s) * ldx + j]);
+      for (int v = 0; v < nv; ++v) acc[v] += xr * M[j * nv + v];
+    }
+    for (int j = 0; j < K2; ++j) {
+      const vf xr = splat(x2[static_cast<int64_t>(s) * ldx2 + j]);
+      for (int v = 0; v < nv; ++v) acc[v] += xr * M2[j * nv + v];
+    }
+    for (int v = 0; v < nv; ++v) store(out + static_cast<int64_t>(s) * ldo + v * kLanes, acc[v]);
+  }
+}
+
+void product2(const float* x, int S, int K, int ldx, const vf* M, const float* x2, int K2, int ldx2,
+              const vf* M2, float* out, int ldo, int nv) {
+  switch (nv) {
+    case 0: return;
+    case 1: return times_matrix<1>(x, S, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
+    case 2: return times_matrix<2>(x, S, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
+    case 3: return times_matrix<3>(x, S, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
+    case 4: return times_matrix<4>(x, S, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
+    default: return times_matrix_any(x, S, K, ldx, M, x2, K2, ldx2, M2, out, ldo, nv);
+  }
+}
+
+// out (S, D) = x (S, D) × M (D, D).
+void product(const float* x, int S, int D, int nv, const vf* M, float* out) {
+  product2(x, S, D, D, M, nullptr, 0, 0, nullptr, out, D, nv);
+}
+
+// A (D, D) row-major matrix as D rows of nv zero-padded vectors.
+void pad_rows(const float* m, int D, int nv, vf* out) {
+  for (int j = 0; j < D; ++j)
+    for (int v = 0; v < nv; ++v) {
+      const int n = D - v * kLanes;
+      out[j * nv + v] = n >= kLanes ? load(m + j * D + v * kLanes) : load_part(m + j * D + v * kLanes, n);
+    }
+}
+
+struct Sizes {
+  int64_t B, T, S, D, Z;
+};
+
+// Mᵀ diag(scale) of a (D, K) [out, in] matrix as K rows of nv zero-padded vectors
+// (nv vectors cover the D outputs).
+void pad_scaled_transpose(const float* m, const float* scale, int D, int K, int nv, vf* out) {
+  for (int j = 0; j < K; ++j)
+    for (int v = 0; v < nv; ++v) {
+      float row[kLanes] = {};
+      for (int l = 0; l < kLanes && v * kLanes + l < D; ++l) {
+        const int i = v * kLanes + l;
+        row[l] = m[static_cast<int64_t>(i) * K + j] * scale[i];
+      }
+      out[j * nv + v] = load(row);
+    }
+}
+
+// S rows of width W (ld apart) as S rows of nv zero-padded vectors.
+void pad_rows_of(const float* x, int S, int W, int ld, int nv, vf* out) {
+  for (int s = 0; s < S; ++s)
+    for (int v = 0; v < nv; ++v) {
+      const int m = W - v * kLanes;
+      const float* p = x + static_cast<int64_t>(s) * ld + v * kLanes;
+      out[s * nv + v] = m >= kLanes ? load(p) : load_part(p, m);
+    }
+}
+
+int vectors(int64_t width) { return static_cast<int>((width + kLanes - 1) / kLanes); }
+
+// Per-unit rows tiled S times: (S, D) copies of a (D,) vector, for flat passes.
+std::vector<float> tiled(const float* row, int S, int D) {
+  std::vector<float> out(static_cast<size_t>(S) * D);
+  for (int s = 0; s < S; ++s) std::memcpy(&out[static_cast<size_t>(s) * D], row, D * sizeof(float));
+  return out;
+}
+
+// One batch element of the forward loop:
+//   h_t = keep ⊙ h_{t−1} + d_{t−1} Wᵀdiag(gain) + z_t Lᵀdiag(gain) + gain ⊙ c [+ gain ⊙ u_t].
+void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, const float* zs, const float* c,
+                 const float* us, const float* h0, const float* d0, const float* keep, const float* gain,
+                 float* hs, float* ds) {
+  const int S = z.S, D = z.D, Z = z.Z, nv = vectors(D);
+  const int64_t n = static_cast<int64_t>(S) * D;
+  const float* g = gain + b * D;
+  std::vector<vf> M(static_cast<size_t>(D) * nv), ML(static_cast<size_t>(Z) * nv);
+  pad_scaled_transpose(w + b * D * D, g, D, D, nv, M.data());
+  pad_scaled_transpose(lat + b * D * Z, g, D, Z, nv, ML.data());
+  std::vector<float> bias(D);
+  for (int i = 0; i < D; ++i) bias[i] = g[i] * c[b * D + i];
+  const std::vector<float> keep_t = tiled(keep + b * D, S, D), gain_t = tiled(g, S, D), bias_t = tiled(bias.data(), S, D);
+  std::vector<float> acc(n + kLanes);
+  const float* h_prev = h0 + b * n;
+  const float* d_prev = d0 + b * n;
+  for (int64_t t = 0; t < z.T; ++t) {
+    const int64_t at = (b * z.T + t) * n;
+    product2(d_prev, S, D, D, M.data(), zs + (b * z.T + t) * S * Z, Z, Z, ML.data(), acc.data(), D, nv);
+    const float* u = us ? us + at : nullptr;
+    float* h = hs + at;
+    float* d = ds + at;
+    for (int64_t k = 0; k < n; k += kLanes) {
+      const int r = static_cast<int>(std::min<int64_t>(kLanes, n - k));
+      auto ld = [r](const float* p) { return r == kLanes ? load(p) : load_part(p, r); };
+      vf hk = ld(&keep_t[k]) * ld(h_prev + k) + ld(&acc[k]) + ld(&bias_t[k]);
+      if (u) hk += ld(u + k) * ld(&gain_t[k]);
+      const vf dk = tanh_v(hk);
+      if (r == kLanes) {
+        store(h + k, hk);
+        store(d + k, dk);
+      } else {
+        store_part(h + k, hk, r);
+        store_part(d + k, dk, r);
+      }
+    }
+    h_prev = h;
+    d_prev = d;
+  }
+}
+
+// G (D rows of nv vectors) += g (S, D)^T × x (S, nv vectors): a weight gradient's
+// share of one step, an outer-product sum over the S rows. Four rows of G at a time
+// stay in registers while the S rows stream past.
+template <int NV>
+void add_outer(const float* g, const vf* x, int S, int D, vf* G) {
+  constexpr int R = 4;
+  int i = 0;
+  for (; i + R <= D; i += R) {
+    vf acc[R][NV];
+    for (int r = 0; r < R; ++r)
+      for (int v = 0; v < NV; ++v) acc[r][v] = G[(i + r) * NV + v];
+    for (int s = 0; s < S; ++s) {
+      const vf* xs = x + s * NV;
+      for (int r = 0; r < R; ++r) {
+        const vf gr = splat(g[static_cast<int64_t>(s) * D + i + r]);
+        for (int v = 0; v < NV; ++v) acc[r][v] += gr * xs[v];
+      }
+    }
+    for (int r = 0; r < R; ++r)
+      for (int v = 0; v < NV; ++v) G[(i + r) * NV + v] = acc[r][v];
+  }
+  for (; i < D; ++i)
+    for (int s = 0; s < S; ++s) {
+      const vf gr = splat(g[static_cast<int64_t>(s) * D + i]);
+      for (int v = 0; v < NV; ++v) G[i * NV + v] += gr * x[s * NV + v];
+    }
+}
+
+void add_outer_any(const float* g, const vf* x, int S, int D, int nv, vf* G) {
+  for (int i = 0; i < D; ++i)
+    for (int s = 0; s < S; ++s) {
+      const vf gr = splat(g[static_cast<int64_t>(s) * D + i]);
+      for (int v = 0; v < nv; ++v) G[i * nv + v] += gr * x[s * nv + v];
+    }
+}
+
+void outer(const float* g, const vf* x, int S, int D, int nv, vf* G) {
+  switch (nv) {
+    case 0: return;
+    case 1: return add_outer<1>(g, x, S, D, G);
+    case 2: return add_outer<2>(g, x, S, D, G);
+    case 3: return add_outer<3>(g, x, S, D, G);
+    case 4: return add_outer<4>(g, x, S, D, G);
+    default: return add_outer_any(g, x, S, D, nv, G);
+  }
+}
+
+// A sum over steps kept in two levels: each step's share is summed apart and then
+// added, so that rounding grows with T + S additions rather than T·S.
+struct StepSum {
+  std::vector<vf> total, step;
+  explicit StepSum(size_t n) : total(n), step(n) {}
+  void begin() { for (auto& x : step) x = vf{}; }
+  void end() { for (size_t i = 0; i < total.size(); ++i) total[i] += step[i]; }
+};
+
+// (rows, width) out of rows of nv padded vectors.
+void unpad(const std::vector<vf>& G, int rows, int width, int nv, float* out) {
+  for (int i = 0; i < rows; ++i)
+    for (int v = 0; v < nv; ++v) {
+      const int m = width - v * kLanes;
+      float* p = out + static_cast<int64_t>(i) * width + v * kLanes;
+      if (m >= kLanes) store(p, G[i * nv + v]); else store_part(p, G[i * nv + v], m);
+    }
+}
+
+// One batch element of the reverse loop. Per step t (from the last): the state
+// cotangent δ_t, the drive cotangent gu_t = gain ⊙ δ_t, the weight gradients' shares
+// gu_tᵀ d_{t−1} and gu_tᵀ z_t, the latents' cotangent gu_t L, and δ_t Wb, the
+// cotangent passed to step t − 1.
+void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, const float* zs,
+                  const float* keep, const float* gain, const float* gh, const float* gd, const float* ds,
+                  const float* d0, float* gu_out, float* gw, float* glat, float* gz, float* gc, float* gh0,
+                  float* gd0) {
+  const int S = z.S, D = z.D, Z = z.Z, nv = vectors(D), nz = vectors(Z);
+  const int64_t n = static_cast<int64_t>(S) * D;
+  std::vector<vf> M(static_cast<size_t>(D) * nv), ML(static_cast<size_t>(D) * nz);
+  pad_rows_of(wb + b * D * D, D, D, D, nv, M.data());
+  pad_rows_of(lat + b * D * Z, D, Z, Z, nz, ML.data());
+  StepSum G(static_cast<size_t>(D) * nv), GL(static_cast<size_t>(D) * nz);
+  std::vector<vf> d_pad(static_cast<size_t>(S) * nv), z_pad(static_cast<size_t>(S) * nz);
+  const std::vector<float> keep_t = tiled(keep + b * D, S, D), gain_t = tiled(gain + b * D, S, D);
+  std::vector<float> from_next(n + kLanes, 0.0f), total(n, 0.0f), gu(n), gz_step(static_cast<size_t>(S) * Z + kLanes);
+  std::vector<double> gc_sum(D, 0.0);
+  std::vector<float> gc_step(D);
+  for (int64_t t = z.T - 1; t >= 0; --t) {
+    const int64_t at = (b * z.T + t) * n;
+    const float* d = ds + at;
+    for (int64_t k = 0; k < n; k += kLanes) {
+      const int r = static_cast<int>(std::min<int64_t>(kLanes, n - k));
+      auto ld = [r](const float* p) { return r == kLanes ? load(p) : load_part(p, r); };
+      const vf dk = ld(d + k);
+      vf rest = ld(&from_next[k]);
+      if (gd) rest += ld(gd + at + k);
+      vf v = ld(&keep_t[k]) * ld(&total[k]);
+      if (gh) v += ld(gh + at + k);
+      v += rest * (1.0f - dk * dk);
+      const vf g = v * ld(&gain_t[k]);
+      if (r == kLanes) {
+        store(&total[k], v);
+        store(&gu[k], g);
+      } else {
+        store_part(&total[k], v, r);
+        store_part(&gu[k], g, r);
+      }
+    }
+    if (gu_out) std::memcpy(gu_out + at, gu.data(), n * sizeof(float));
+    const float* d_prev = t > 0 ? ds + at - n : d0 + b * n;
+    pad_rows_of(d_prev, S, D, D, nv, d_pad.data());
+    G.begin();
+    outer(gu.data(), d_pad.data(), S, D, nv, G.step.data());
+    G.end();
+    if (Z > 0) {
+      const float* z_t = zs + (b * z.T + t) * S * Z;
+      pad_rows_of(z_t, S, Z, Z, nz, z_pad.data());
+      GL.begin();
+      outer(gu.data(), z_pad.data(), S, D, nz, GL.step.data());
+      GL.end();
+      product2(gu.data(), S, D, D, ML.data(), nullptr, 0, 0, nullptr, gz_step.data(), Z, nz);
+      std::memcpy(gz + (b * z.T + t) * S * Z, gz_step.data(), static_cast<size_t>(S) * Z * sizeof(float));
+    }
+    std::fill(gc_step.begin(), gc_step.end(), 0.0f);
+    for (int s = 0; s < S; ++s)
+      for (int i = 0; i < D; ++i) gc_step[i] += gu[static_cast<size_t>(s) * D + i];
+    for (int i = 0; i < D; ++i) gc_sum[i] += gc_step[i];
+    product(total.data(), S, D, nv, M.data(), from_next.data());
+  }
+  unpad(G.total, D, D, nv, gw + b * D * D);
+  if (Z > 0) unpad(GL.total, D, Z, nz, glat + b * D * Z);
+  for (int i = 0; i < D; ++i) gc[b * D + i] = static_cast<float>(gc_sum[i]);
+  for (int64_t k = 0; k < n; ++k) gh0[b * n + k] = keep_t[k] * total[k];
+  std::memcpy(gd0 + b * n, from_next.data(), n * sizeof(float));
+}
+
+// Runs fn(b) for b in [0, B) on the calling thread and on XLA's intra-op pool.
+// Batch elements are independent, so the split does not change any result. The
+// caller takes work too, and waits only for elements a helper has started, so a
+// busy pool delays nothing; the shared state outlives late helpers.
+template <typename F>
+void parallel_for(ffi::ThreadPool& pool, int64_t B, F fn) {
+  struct Shared {
+    std::atomic<int64_t> next{0};
+    std::atomic<int64_t> done{0};
+    std::mutex mu;
+    std::condition_variable cv;
+  };
+  const int64_t helpers = std::min<int64_t>(pool.num_threads(), B - 1);
+  if (helpers <= 0) {
+    for (int64_t b = 0; b < B; ++b) fn(b);
+    return;
+  }
+  auto shared = std::make_shared<Shared>();
+  auto work = [shared, B, fn]() {
+    for (int64_t b; (b = shared->next.fetch_add(1)) < B;) {
+      fn(b);
+      if (shared->done.fetch_add(1) + 1 == B) {
+        std::lock_guard<std::mutex> lock(shared->mu);
+        shared->cv.notify_all();
+      }
+    }
+  };
+  for (int64_t i = 0; i < helpers; ++i) {
+    auto task = work;
+    pool.Schedule(std::move(task));
+  }
+  work();
+  std::unique_lock<std::mutex> lock(shared->mu);
+  shared->cv.wait(lock, [&] { return shared->done.load() == B; });
+}
+
+int64_t leading(ffi::Span<const int64_t> dims, size_t trailing) {
+  int64_t b = 1;
+  for (size_t i = 0; i + trailing < dims.size(); ++i) b *= dims[i];
+  return b;
+}
+
+// Sizes from the states (..., T, S, D) and the latents (..., T, S, Z); checks that
+// every operand has the element count these sizes imply.
+ffi::Error sizes_of(ffi::Span<const int64_t> seq, ffi::Span<const int64_t> lat_seq, Sizes* z) {
+  const size_t r = seq.size();
+  if (r < 3 || lat_seq.size() != r)
+    return ffi::Error::InvalidArgument("pvrnn recurrence: states and latents need (..., T, S, D|Z)");
+  *z = Sizes{leading(seq, 3), seq[r - 3], seq[r - 2], seq[r - 1], lat_seq[r - 1]};
+  if (z->D <= 0 || z->S <= 0 || z->T < 0 || z->Z < 0) return ffi::Error::InvalidArgument("pvrnn recurrence: bad sizes");
+  return ffi::Error::Success();
+}
+
+ffi::Error expect(bool ok, const char* what) {
+  if (ok) return ffi::Error::Success();
+  return ffi::Error::InvalidArgument(std::string("pvrnn recurrence: wrong shape of ") + what);
+}
+
+#define PVRNN_CHECK(cond, what)                  \
+  do {                                           \
+    ffi::Error e_ = expect((cond), (what));      \
+    if (e_.failure()) return e_;                 \
+  } while (0)
+
+using F32 = ffi::Buffer<ffi::F32>;
+using R32 = ffi::ResultBuffer<ffi::F32>;
+
+ffi::Error Forward(ffi::ThreadPool pool, F32 w, F32 lat, F32 zs, F32 c, F32 u, F32 h0, F32 d0, F32 keep, F32 gain,
+                   R32 hs, R32 ds, int32_t with_u) {
+  Sizes z;
+  ffi::Error err = sizes_of(hs->dimensions(), zs.dimensions(), &z);
+  if (err.failure()) return err;
+  const size_t B = z.B, T = z.T, S = z.S, D = z.D, Z = z.Z;
+  PVRNN_CHECK(w.element_count() == B * D * D, "w");
+  PVRNN_CHECK(lat.element_count() == B * D * Z, "the latent matrix");
+  PVRNN_CHECK(zs.element_count() == B * T * S * Z, "the latents");
+  PVRNN_CHECK(c.element_count() == B * D && keep.element_count() == B * D && gain.element_count() == B * D, "c, keep or gain");
+  PVRNN_CHECK(!with_u || u.element_count() == B * T * S * D, "u");
+  PVRNN_CHECK(h0.element_count() == B * S * D && d0.element_count() == B * S * D, "h0 or d0");
+  PVRNN_CHECK(ds->element_count() == B * T * S * D, "ds");
+  const float *wp = w.typed_data(), *lp = lat.typed_data(), *zp = zs.typed_data(), *cp = c.typed_data(),
+              *up = with_u ? u.typed_data() : nullptr, *h = h0.typed_data(), *d = d0.typed_data(),
+              *k = keep.typed_data(), *g = gain.typed_data();
+  float *ho = hs->typed_data(), *dout = ds->typed_data();
+  parallel_for(pool, z.B, [=](int64_t b) { forward_one(z, b, wp, lp, zp, cp, up, h, d, k, g, ho, dout); });
+  return ffi::Error::Success();
+}
+
+ffi::Error Backward(ffi::ThreadPool pool, F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd, F32 ds,
+                    F32 d0, R32 gu, R32 gw, R32 glat, R32 gz, R32 gc, R32 gh0, R32 gd0, int32_t with_gh,
+                    int32_t with_gd, int32_t with_gu) {
+  Sizes z;
+  ffi::Error err = sizes_of(ds.dimensions(), zs.dimensions(), &z);
+  if (err.failure()) return err;
+  const size_t B = z.B, T = z.T, S = z.S, D = z.D, Z = z.Z, seq = B * T * S * D;
+  PVRNN_CHECK(wb.element_count() == B * D * D && gw->element_count() == B * D * D, "wb or gw");
+  PVRNN_CHECK(lat.element_count() == B * D * Z && glat->element_count() == B * D * Z, "the latent matrix");
+  PVRNN_CHECK(gz->element_count() == B * T * S * Z, "the latents' cotangent");
+  PVRNN_CHECK(keep.element_count() == B * D && gain.element_count() == B * D && gc->element_count() == B * D,
+              "keep, gain or gc");
+  PVRNN_CHECK((!with_gh || gh.element_count() == seq) && (!with_gd || gd.element_count() == seq), "gh or gd");
+  PVRNN_CHECK(!with_gu || gu->element_count() == seq, "gu");
+  PVRNN_CHECK(d0.element_count() == B * S * D && gh0->element_count() == B * S * D &&
+              gd0->element_count() == B * S * D, "d0, gh0 or gd0");
+  const float *w = wb.typed_data(), *l = lat.typed_data(), *zp = zs.typed_data(), *k = keep.typed_data(),
+              *g = gain.typed_data(), *g_h = with_gh ? gh.typed_data() : nullptr,
+              *g_d = with_gd ? gd.typed_data() : nullptr, *d = ds.typed_data(), *dz = d0.typed_data();
+  float *g_u = with_gu ? gu->typed_data() : nullptr, *g_w = gw->typed_data(), *g_l = glat->typed_data(),
+        *g_z = gz->typed_data(), *g_c = gc->typed_data(), *g_h0 = gh0->typed_data(), *g_d0 = gd0->typed_data();
+  parallel_for(pool, z.B, [=](int64_t b) {
+    backward_one(z, b, w, l, zp, k, g, g_h, g_d, d, dz, g_u, g_w, g_l, g_z, g_c, g_h0, g_d0);
+  });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLeakyForward, Forward,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<F32>()   // w (B,D,D)
+                                  .Arg<F32>()   // lat (B,D,Z)
+                                  .Arg<F32>()   // zs (B,T,S,Z)
+                                  .Arg<F32>()   // c (B,D)
+                                  .Arg<F32>()   // u (B,T,S,D), read only with_u
+                                  .Arg<F32>()   // h0 (B,S,D)
+                                  .Arg<F32>()   // d0 (B,S,D)
+                                  .Arg<F32>()   // keep (B,D)
+                                  .Arg<F32>()   // gain (B,D)
+                                  .Ret<F32>()   // hs (B,T,S,D)
+                                  .Ret<F32>()   // ds (B,T,S,D)
+                                  .Attr<int32_t>("with_u"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLeakyBackward, Backward,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<F32>()   // wb (B,D,D) = diag(gain) W
+                                  .Arg<F32>()   // lat (B,D,Z)
+                                  .Arg<F32>()   // zs (B,T,S,Z)
+                                  .Arg<F32>()   // keep (B,D)
+                                  .Arg<F32>()   // gain (B,D)
+                                  .Arg<F32>()   // gh (B,T,S,D), read only with_gh
+                                  .Arg<F32>()   // gd (B,T,S,D), read only with_gd
+                                  .Arg<F32>()   // ds (B,T,S,D)
+                                  .Arg<F32>()   // d0 (B,S,D)
+                                  .Ret<F32>()   // gu (B,T,S,D), written only with_gu
+                                  .Ret<F32>()   // gw (B,D,D)
+                                  .Ret<F32>()   // glat (B,D,Z)
+                                  .Ret<F32>()   // gz (B,T,S,Z)
+                                  .Ret<F32>()   // gc (B,D)
+                                  .Ret<F32>()   // gh0 (B,S,D)
+                                  .Ret<F32>()   // gd0 (B,S,D)
+                                  .Attr<int32_t>("with_gh")
+                                  .Attr<int32_t>("with_gd")
+                                  .Attr<int32_t>("with_gu"));

@@ -1,0 +1,139 @@
+"""The native recurrence kernel against the lax.scan loops (float32 rounding), its
+fallback, and the model's two paths."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import tiny_config
+from pvrnn import _native, recurrence
+from pvrnn import model as M
+from pvrnn.free_energy import free_energy, free_energy_terms
+from pvrnn.recurrence import leaky_recurrence, leaky_recurrence_lowrank
+
+needs_native = pytest.mark.skipif(not _native.available(), reason=f"{_native.status()}")
+
+
+def _problem(rng, N, T, S, D, Z=0):
+    W = jnp.asarray(rng.uniform(-1, 1, size=(N, D, D)) / np.sqrt(D), jnp.float32)
+    u = jnp.asarray(rng.normal(size=(N, T, S, D)) * 3, jnp.float32)
+    L = jnp.asarray(rng.uniform(-1, 1, size=(N, D, Z)), jnp.float32)
+    z = jnp.asarray(rng.normal(size=(N, T, S, Z)), jnp.float32)
+    c = jnp.asarray(rng.normal(size=(N, D)) * 3, jnp.float32)
+    h0 = jnp.asarray(rng.normal(size=(N, S, D)) * 0.3, jnp.float32)
+    d0 = jnp.tanh(h0)
+    keep = jnp.asarray(np.r_[np.full(D // 2, 0.75), np.full(D - D // 2, 0.5)], jnp.float32)
+    ch = jnp.asarray(rng.normal(size=(N, T, S, D)), jnp.float32)
+    cd = jnp.asarray(rng.normal(size=(N, T, S, D)), jnp.float32)
+    return W, u, L, z, c, h0, d0, keep, 1 - keep, ch, cd
+
+
+def _close(a, b, rtol=5e-6):
+    """Equal to float32 rounding, relative to the array's scale."""
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape
+    scale = max(np.max(np.abs(b)), 1e-30)
+    assert np.max(np.abs(a - b)) <= rtol * scale, np.max(np.abs(a - b)) / scale
+
+
+@needs_native
+@pytest.mark.parametrize("N,T,S,D", [(3, 200, 48, 45), (2, 10, 8, 45), (1, 7, 5, 17), (2, 9, 3, 70)])
+def test_native_equals_scan_values_and_gradients(rng, N, T, S, D):
+    W, u, _, _, _, h0, d0, keep, gain, ch, cd = _problem(rng, N, T, S, D)
+
+    def grads(impl):
+        def f(W, u, h0, d0, ch, cd):
+            hs, ds = leaky_recurrence(W, u, h0, d0, keep, gain, impl)
+            return jnp.sum(hs * ch) + jnp.sum(jnp.sin(ds) * cd), (hs, ds)
+        return jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1, 2, 3), has_aux=True)))(W, u, h0, d0, ch, cd)
+
+    g_native, out_native = grads("native")
+    g_scan, out_scan = grads("scan")
+    for a, b in zip(out_native + g_native, out_scan + g_scan):
+        _close(a, b)
+
+
+@needs_native
+def test_lowrank_native_equals_scan_and_skips_zero_cotangents(rng):
+    N, T, S, D, Z = 2, 30, 6, 33, 5
+    W, _, L, z, c, h0, d0, keep, gain, _, cd = _problem(rng, N, T, S, D, Z)
+
+    def grads(impl):
+        # only ds is used: the cotangent of hs is a symbolic zero
+        def f(W, L, z, c, h0, d0):
+            _, ds = leaky_recurrence_lowrank(W, L, z, c, h0, d0, keep, gain, impl)
+            return jnp.sum(jnp.sin(ds) * cd[0])
+        return jax.jit(jax.vmap(jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4, 5))))(W, L, z, c, h0, d0)
+
+    (v1, g1), (v2, g2) = grads("native"), grads("scan")
+    _close(v1, v2)
+    for a, b in zip(g1, g2):
+        _close(a, b)
+
+
+@needs_native
+def test_native_tanh_is_accurate_and_keeps_nan():
+    x = jnp.linspace(-12, 12, 100001, dtype=jnp.float32)
+    one = jnp.ones(1)
+    _, ds = leaky_recurrence(jnp.zeros((1, 1)), x.reshape(1, -1, 1), jnp.zeros((x.size, 1)), jnp.zeros((x.size, 1)),
+                             jnp.zeros(1), one, "native")
+    ref = np.tanh(np.asarray(x, np.float64))
+    ulp = np.abs(np.asarray(ds).ravel() - ref) / np.spacing(np.abs(ref).astype(np.float32))
+    assert ulp.max() <= 2.0
+    special = jnp.array([np.nan, np.inf, -np.inf], jnp.float32).reshape(1, 3, 1)
+    _, ds = leaky_recurrence(jnp.zeros((1, 1)), special, jnp.zeros((3, 1)), jnp.zeros((3, 1)), jnp.zeros(1), one, "native")
+    out = np.asarray(ds).ravel()
+    assert np.isnan(out[0]) and out[1] == 1.0 and out[2] == -1.0
+
+
+@needs_native
+def test_model_paths_agree():
+    cfg = tiny_config().model
+    T, S = 12, 3
+    key = jax.random.PRNGKey(2)
+    w = M.init_weights(key, cfg)
+    b = M.init_biases(1, cfg)
+    post = M.initial_posterior(w, b, cfg, jax.random.fold_in(key, 1), S, T)
+    noise = M.draw_noise(jax.random.fold_in(key, 2), cfg, T, S)
+    targets = jnp.asarray(np.random.default_rng(0).uniform(-0.8, 0.8, size=(T, S, cfg.sensory_dim)), jnp.float32)
+
+    def F(w, p, impl):
+        traj = M.generate(w, b, cfg, p, noise, impl=impl)
+        return free_energy(free_energy_terms(traj, targets, cfg), cfg), traj
+
+    (F1, t1), g1 = jax.jit(jax.value_and_grad(lambda w, p: F(w, p, "native"), argnums=(0, 1), has_aux=True))(w, post)
+    (F2, t2), g2 = jax.jit(jax.value_and_grad(lambda w, p: F(w, p, "scan"), argnums=(0, 1), has_aux=True))(w, post)
+    _close(F1, F2)
+    for a, b_ in zip(jax.tree_util.tree_leaves((t1, g1)), jax.tree_util.tree_leaves((t2, g2))):
+        _close(a, b_, rtol=2e-5)
+
+
+def test_scan_switch_and_bad_values(monkeypatch):
+    monkeypatch.setattr(recurrence, "CPU_LOOP", "scan")
+    assert not recurrence.native_selected("custom")
+    monkeypatch.setattr(recurrence, "CPU_LOOP", "bogus")
+    with pytest.raises(ValueError, match="PVRNN_RECURRENCE"):
+        recurrence.native_selected("custom")
+    with pytest.raises(ValueError, match="recurrence implementation"):
+        leaky_recurrence(jnp.zeros((2, 2)), jnp.zeros((3, 1, 2)), jnp.zeros((1, 2)), jnp.zeros((1, 2)),
+                         jnp.ones(2), jnp.ones(2), impl="fast")
+
+
+def test_float64_uses_scan():
+    assert not recurrence.native_selected("custom", jnp.float64)
+
+
+def test_missing_compiler_falls_back_with_a_warning(monkeypatch, tmp_path):
+    # a fresh loader state, no compiler on the PATH, an empty cache: scan, one warning
+    monkeypatch.setattr(_native, "_state", {})
+    monkeypatch.setenv("PVRNN_NATIVE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CXX", "")
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.warns(RuntimeWarning, match="native recurrence kernel is unavailable"):
+        assert not _native.available()
+    assert not recurrence.native_selected("custom")
+    assert "no C++ compiler" in _native.status()
+    hs, ds = leaky_recurrence(jnp.zeros((2, 2)), jnp.ones((3, 1, 2)), jnp.zeros((1, 2)), jnp.zeros((1, 2)),
+                              jnp.full(2, 0.5), jnp.full(2, 0.5))
+    assert np.isfinite(np.asarray(ds)).all()
