@@ -779,7 +779,7 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
     if stop.signum is not None:
         raise Interrupted(f"stopped by {signal.Signals(stop.signum).name} at epoch {state.epoch} of {tc.epochs}: "
                           f"checkpoint {checkpoint_path(run_dir, state.epoch)} written; continue with the same "
-                          "command and --resume", stop.signum)
+                          "pvrnn train command plus --resume (pvrnn reproduce: the same command again)", stop.signum)
     return state
 
 
