@@ -140,6 +140,12 @@ def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, 
         if value is not None:
             extra.append(f"{key}={value}")
     config = _config(config_path, overrides + tuple(extra))
+    if config.data.source != "synthetic":
+        from .data import resolve_data_dirs
+        data_dirs = {Path(config.data.source).resolve(), resolve_data_dirs(config.data.source)[0].resolve()}
+        if Path(run_dir).resolve() in data_dirs:
+            raise click.ClickException(f"--out {run_dir}: is the data directory; the run's files would mix with "
+                                       "the data, choose another directory")
     from .experiment import experiment_data
     data_set, _ = experiment_data(config)
     how = ("the authors' layout: the first half" if config.data.source != "synthetic" and config.data.self_count == -1
@@ -286,6 +292,8 @@ def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
     base = default_config(full=full, data_dir=data_dir)
     config = _config(config_path, overrides, base=base)
     with locked(run_dir, "pvrnn reproduce"):
+        from .checkpoint import ensure_writable
+        ensure_writable(Path(run_dir), 8 << 20, "the run")
         html = run(config, run_dir, progress=not quiet)
     click.echo(f"done; report: {html}")
 
