@@ -39,7 +39,9 @@ def cli(args, cwd: Path | None = None):
 def one_line(result) -> str:
     """The single ``Error:`` line of a failed command (no traceback)."""
     assert result.exit_code == 1, result.output
-    assert "Traceback" not in result.output and result.exception is None or isinstance(result.exception, SystemExit)
+    # an unhandled exception also exits 1 under CliRunner: insist on the handled kind
+    assert isinstance(result.exception, SystemExit), repr(result.exception)
+    assert "Traceback" not in result.output
     errors = [x for x in result.output.splitlines() if x.startswith("Error:")]
     assert len(errors) == 1, result.output
     return errors[0]
@@ -341,6 +343,8 @@ def test_resume_refusals(made, run, tmp_path):
     assert "config.train.seed: checkpoint 0, config 5" in line and "may change" in line
     line = one_line(cli(_train_args(made, run, "--resume", "--set", "train.beta2=0.99")))
     assert "config.train.beta2" in line
+    line = one_line(cli(["train", "--data", made / "d", "--out", made / "d"]))
+    assert "is the data directory" in line
     assert (run / "config.json").read_text() == config_before   # refusals change nothing
 
 
