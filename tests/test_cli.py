@@ -63,6 +63,15 @@ def test_reproduce_end_to_end(tmp_path):
     # analyze and report on the existing run
     assert "Paired two-tailed" in run(["analyze", str(out)]).output
     assert "report.html" in run(["report", str(out)]).output
+    # export for publishing: markdown, summary, PNG figures and the command; no checkpoints or GIF
+    pub = tmp_path / "docs" / "results" / "tiny"
+    run(["report", str(out), "--export", str(pub), "--command", "pvrnn reproduce --out run"])
+    assert "pvrnn reproduce --out run" in (pub / "README.md").read_text()
+    assert json.loads((pub / "summary.json").read_text()) == json.loads((out / "summary.json").read_text())
+    exported = (pub / "report.md").read_text()
+    assert sorted(p.name for p in (pub / "figures").iterdir()) == sorted(f"{n}.png" for n in names)
+    assert ".gif" not in exported and all(f"figures/{n}.png" in exported for n in names)
+    assert not list(pub.rglob("*.npz"))
     # bad input: a truncated results file, results of another architecture
     import shutil
     bad = tmp_path / "bad"

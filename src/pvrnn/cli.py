@@ -262,8 +262,11 @@ def analyze(run_dir, formula) -> None:
 
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False))
+@click.option("--export", "export_dir", type=click.Path(file_okay=False), default=None,
+              help="Also copy report.md, summary.json and the PNG figures here (e.g. docs/results/NAME).")
+@click.option("--command", "run_command", default="", help="With --export: the command that made the run, for its README.")
 @_friendly
-def report(run_dir) -> None:
+def report(run_dir, export_dir, run_command) -> None:
     """Figures and the HTML/Markdown report of a run directory."""
     from .checkpoint import ensure_writable
     from .report import write_report
@@ -274,6 +277,9 @@ def report(run_dir) -> None:
         ensure_writable(Path(run_dir) / "figures", 8 << 20, "the figures")
         html = write_report(run_dir)
     click.echo(f"report: {html}")
+    if export_dir is not None:
+        from .report import export_report
+        click.echo(f"exported: {export_report(run_dir, export_dir, run_command)}")
 
 
 @main.command()

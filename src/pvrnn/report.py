@@ -311,3 +311,30 @@ def write_report(run_dir: str | Path, formula: str = "paper", animation: bool = 
             "<style>body{font-family:sans-serif;max-width:1000px;margin:auto}</style></head><body>"
             + "\n".join(parts) + "</body></html>")
     return write_text(run_dir / "report.html", page)
+
+
+def export_report(run_dir: str | Path, dest: str | Path, command: str = "") -> Path:
+    """Copy a run's report into ``dest`` for publishing beside the code (e.g. under
+    ``docs/results/``): ``report.md``, ``summary.json``, the figures as PNG and
+    ``README.md`` with the command that made the run. Checkpoints, results files and
+    the training data stay where they are. Returns the exported ``report.md``.
+    """
+    run_dir, dest = Path(run_dir), Path(dest)
+    if not (run_dir / "report.md").is_file():
+        raise CheckpointError(f"{run_dir}: no report.md; run `pvrnn report {run_dir}` first")
+    (dest / "figures").mkdir(parents=True, exist_ok=True)
+    md = (run_dir / "report.md").read_text()
+    for png in sorted((run_dir / "figures").glob("*.png")):
+        (dest / "figures" / png.name).write_bytes(png.read_bytes())
+    # the animation stays out of the repository; its link would dangle
+    md = "\n".join(line for line in md.splitlines() if not line.endswith(".gif)"))
+    write_text(dest / "summary.json", (run_dir / "summary.json").read_text())
+    stages = json.loads((run_dir / "stages.json").read_text()) if (run_dir / "stages.json").is_file() else {}
+    lines = [f"# {dest.name}", "", "Made with:", "", "```bash", command or "(command not recorded)", "```", ""]
+    if stages:
+        lines += ["Stage times (seconds): " + ", ".join(f"{k} {v.get('seconds', float('nan')):.0f}"
+                                                      for k, v in stages.items()), ""]
+    lines += ["See [report.md](report.md) for the statistics and figures, [summary.json](summary.json) for every "
+              "number. Checkpoints and test results are not kept in the repository; the command above remakes them.", ""]
+    write_text(dest / "README.md", "\n".join(lines))
+    return write_text(dest / "report.md", md + "\n")
