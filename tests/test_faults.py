@@ -62,6 +62,7 @@ def _files(run: Path) -> dict[str, tuple[dict, dict]]:
     return out
 
 
+@pytest.mark.slow
 def test_sigkill_at_20_moments_ends_bit_identical(tmp_path, jax_cache):
     config = tiny_config(networks=2, epochs=300)
     plan = {"mode": "faults", "config": to_dict(config), "cache": str(jax_cache),

@@ -322,6 +322,8 @@ def test_read_only_directory_is_one_line(run, small_disk):
     assert "Read-only file system (EROFS)" in line
     line = one_line(cli(["train", "--out", small_disk / "r", "--epochs", "0"]))
     assert "cannot create the run directory" in line and "EROFS" in line
+    line = one_line(cli(["data", "synth", small_disk / "s", "--self-count", "2", "--length", "20"]))
+    assert str(small_disk / "s") in line and "Read-only file system (EROFS)" in line   # any OS error: one line
 
 
 # ---------------------------------------------------------------- resuming
