@@ -53,7 +53,7 @@ def _say(msg: str, progress: bool) -> None:
 def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = True, animation: bool = True) -> Path:
     """Run (or finish) every stage into ``run_dir``; returns the report's path."""
     from .experiment import executive_kl_variants, experiment_data, file_digest, test_phase, variant_results_path
-    from .learning import latest_checkpoint, load_checkpoint, train
+    from .learning import latest_checkpoint, train
     from .report import write_report
 
     run_dir = Path(run_dir)
@@ -83,7 +83,8 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         if ckpt is not None and done.get("key") not in (None, learn_key):
             raise FileExistsError(f"{run_dir}: holds a learning run of another config; use another --out")
         n, E = config.train.networks, config.train.epochs
-        already = load_checkpoint(ckpt)[0].epoch if ckpt is not None else 0
+        # the epoch from the name: a damaged newest checkpoint is left to train's fallback to an older one
+        already = int(ckpt.stem.split("_")[-1]) if ckpt is not None else 0
         estimate = (E - already) * n * S * T * _SECONDS_PER_SEQUENCE_STEP
         _say(f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {estimate / 60:.1f} min "
              "on a 2-core CPU", progress)
