@@ -78,6 +78,10 @@ def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
                 who = f"process {pid}" + (f" ({what})" if what else "") if pid else "another process"
                 raise RunLocked(f"{run_dir}: in use by {who}, which holds {path.name}; wait for it to "
                                 "finish or stop it, or choose another directory") from None
+            except OSError as err:  # a file system without flock (some network mounts)
+                os.close(fd)
+                err.filename = str(path)
+                raise OutputError(os_error_line(err, "cannot lock the run directory")) from None
             # A releasing holder unlinks the file while it holds the lock; if that
             # happened between our open and flock, we locked a deleted file: retry.
             try:
