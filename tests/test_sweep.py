@@ -48,7 +48,7 @@ def sweep_file(tmp_path_factory):
 @pytest.fixture(scope="module")
 def ray_session():
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
 
@@ -127,6 +127,13 @@ def test_without_ray_one_clear_error(sweep_file, tmp_path, monkeypatch):
     res = invoke(["sweep", sweep_file, "--out", tmp_path / "out"])
     assert res.exit_code == 1
     assert "pip install 'pvrnn[ray]'" in res.output and "--local" in res.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_unreachable_cluster_one_line_nothing_written(sweep_file, tmp_path):
+    pytest.importorskip("ray")
+    res = invoke(["sweep", sweep_file, "--out", tmp_path / "out", "--address", "127.0.0.1:1"])
+    assert res.exit_code == 1 and "no Ray cluster answers at 127.0.0.1:1" in res.output
     assert not (tmp_path / "out").exists()
 
 

@@ -561,7 +561,7 @@ def run_setting(name: str, config_json: str, run_dir: str, token: str | None = N
                 raise FileNotFoundError(f"{run.parent} is not the sweep's directory on host {host}; put --out on "
                                         "storage every node sees under the same path")
         run.mkdir(parents=True, exist_ok=True)
-        write_text(run / TASK_FILE, json.dumps({"host": host, "pid": os.getpid(), "started": t0}))
+        write_text(run / TASK_FILE, json.dumps({"host": host, "pid": os.getpid(), "started": t0, "token": token}))
         reproduce(config_from_json(config_json), run, progress=progress, animation=animation)
     except Exception as err:  # noqa: BLE001 - reported as the setting's one-line error
         return {"name": name, "status": "failed", "error": _one_line(err), "seconds": time.time() - t0, "host": host}
@@ -745,6 +745,68 @@ def run_sweep(spec: SweepSpec, out: str | Path, cli: tuple[tuple[str, Any], ...]
     chosen = plan(spec, cli, only)
     out = Path(out).resolve()
     ray = None if local else _ray()
+    earlier = SweepState.load(out) if (out / STATE_FILE).is_file() else None
+    to_run = [s for s, c in chosen if earlier is None or not earlier.finished(s.name, config_digest(c), out / s.name)]
+    # Ray is reached before anything is written (a cluster that cannot be reached leaves
+    # no trace), and not at all when every setting is done already
+    started_ray = _connect(ray, address) if ray is not None and to_run else False
+    try:
+        return _run(spec, out, chosen, ray, local, cpus_per_setting, gpus_per_setting, animation, poll_seconds,
+                    line_every, echo)
+    finally:
+        if started_ray:
+            ray.shutdown()
+
+
+def _connect(ray, address: str | None) -> bool:
+    """Start or join Ray unless this process has already; True when started here."""
+    import logging
+    if ray.is_initialized():
+        return False
+    if address not in (None, "auto") and not address.startswith("ray://"):
+        _check_reachable(address, address)
+    if address == "auto":  # ray.init would wait minutes for a cluster that has gone; look first
+        current = os.environ.get("RAY_ADDRESS") or _current_cluster()
+        if current is None:
+            raise ConnectionError("--address auto: no Ray cluster runs on this machine; start one with "
+                                  "'ray start --head', or leave out --address for a local Ray")
+        if not current.startswith("ray://"):
+            _check_reachable(current, "--address auto")
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
+    if address is None:
+        kwargs["num_cpus"] = os.cpu_count() or 1
+    if address is not None and address.startswith("ray://"):
+        kwargs.pop("include_dashboard")  # not a client option
+    try:  # "local": a new instance even where a cluster runs (or a stale one is on record)
+        ray.init(address=address or "local", **kwargs)
+    except Exception as err:  # noqa: BLE001 - a cluster that cannot be reached: one line
+        raise ConnectionError(f"Ray at {address or 'a new local instance'}: {_one_line(err)}") from None
+    return True
+
+
+def _current_cluster() -> str | None:
+    """The GCS address of the cluster ``ray start`` last started on this machine, if any."""
+    import tempfile
+    path = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+    try:
+        return path.read_text().strip() or None
+    except OSError:
+        return None
+
+
+def _check_reachable(address: str, what: str, timeout: float = 5.0) -> None:
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except (OSError, ValueError):
+        raise ConnectionError(f"{what}: no Ray cluster answers at {address} (stopped? start it with "
+                              "'ray start --head', or leave out --address for a local Ray)") from None
+
+
+def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting: float,
+         gpus_per_setting: float | None, animation: bool, poll_seconds: float, line_every: float,
+         echo: Callable[[str], None]) -> SweepOutcome:
     out.mkdir(parents=True, exist_ok=True)
     state = SweepState.load(out)
     state.doc.update(_spec_record(spec, chosen))
@@ -786,7 +848,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, cli: tuple[tuple[str, Any], ...]
                 state.save()
                 record(run_setting(s.name, config_to_json(c), str(out / s.name), progress=True, animation=animation))
         elif todo:
-            _run_on_ray(ray, out, todo, state, progress, record, address, cpus_per_setting, gpus_per_setting,
+            _run_on_ray(ray, out, todo, state, progress, record, cpus_per_setting, gpus_per_setting,
                         animation, poll_seconds, line_every, echo)
     finally:  # a killed sweep leaves no setting marked running
         for name, entry in state.settings.items():
@@ -800,21 +862,10 @@ def run_sweep(spec: SweepSpec, out: str | Path, cli: tuple[tuple[str, Any], ...]
                         skipped=tuple(skipped), report=report, errors={n: results[n]["error"] for n in failed})
 
 
-def _run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, record, address, cpus: float,
+def _run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, record, cpus: float,
                 gpus: float | None, animation: bool, poll_seconds: float, line_every: float, echo) -> None:
     """Submit one task per setting and follow them until every one has ended."""
-    import logging
-    started_here = False
-    if not ray.is_initialized():
-        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
-                                  "logging_level": logging.WARNING}
-        if address is None:
-            kwargs["num_cpus"] = os.cpu_count() or 1
-        try:
-            ray.init(address=address, **kwargs)
-        except Exception as err:  # noqa: BLE001 - a cluster that cannot be reached: one line
-            raise ConnectionError(f"Ray at {address or 'a new local instance'}: {_one_line(err)}") from None
-        started_here = True
+    refs: dict = {}
     try:
         nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
         most_cpus = max((r.get("CPU", 0) for r in nodes), default=0)
@@ -832,7 +883,6 @@ def _run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, rec
         task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=1)(run_setting)
         refs = {task.remote(s.name, config_to_json(c), str(out / s.name), token, False, animation): s.name
                 for s, c in todo}
-        submitted = time.time()
         last_line = 0.0
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1, timeout=poll_seconds)
@@ -844,14 +894,14 @@ def _run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, rec
                     result = {"name": name, "status": "failed", "error": _one_line(err), "seconds": float("nan"),
                               "host": ""}
                 record(result)
-            for name in refs.values():  # a task has started when its marker (of this sweep) appears
+            for name in refs.values():  # a task has started when its marker with this run's token appears
                 if progress.status[name] == "pending":
                     marker = out / name / TASK_FILE
                     try:
                         info = json.loads(marker.read_text()) if marker.is_file() else {}
                     except (OSError, json.JSONDecodeError):
                         info = {}
-                    if info.get("started", 0) >= submitted - 1:
+                    if info.get("token") == token:  # a token, not a time: the nodes' clocks may differ
                         progress.status[name] = "running"
                         state.settings[name].update(status="running", host=info.get("host", ""))
                         state.save()
@@ -860,8 +910,11 @@ def _run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, rec
             if force:
                 last_line = time.time()
     finally:
-        if started_here:
-            ray.shutdown()
+        for ref in refs:  # stopped (Ctrl-C): the unfinished tasks go too; a rerun resumes them
+            try:
+                ray.cancel(ref, force=True)
+            except Exception:  # noqa: BLE001 - already ended, or the cluster has gone
+                pass
 
 
 def sweep_summary(outcome: SweepOutcome) -> str:
