@@ -674,8 +674,10 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
         raise CheckpointError(f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
                               "directory? Leave out --resume to start a new run there")
     changes: list[dict] = []
+    last_good: Path | None = None     # the newest checkpoint known to load: for the divergence message
     if files:
         state, saved, ck_meta, record, used = _newest_usable(files)
+        last_good = used
         diffs, new = _resume_changes(saved, config, state.epoch)
         if diffs:
             raise CheckpointError(f"{used}: cannot resume with a different config: {'; '.join(diffs)} (on resume "
@@ -719,11 +721,12 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
     _prune(run_dir, keep_checkpoints)           # a kill may have come between a checkpoint and its pruning
 
     def checkpoint(state: LearningState) -> Path:
-        nonlocal history
+        nonlocal history, last_good
         record = development(state, config, targets)
         path = checkpoint_path(run_dir, state.epoch)
         try:
             save_checkpoint(path, state, config, meta, record)   # carries its history record: one unit
+            last_good = path
             history = history.append(state.epoch, record)
             save_history(history_path, history, meta)
         except OutputError as err:
@@ -743,9 +746,8 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
                 next_ckpt = (state.epoch // tc.checkpoint_every + 1) * tc.checkpoint_every
                 n = min(tc.chunk, next_ckpt - state.epoch, tc.epochs - state.epoch)
                 new, (F, pe, kl) = train_epochs(state, chunk_fn, n)
-                good = latest_checkpoint(run_dir)
-                advice = (f"last good checkpoint: {good}; resume from it with a lower learning rate "
-                          "(--resume --set train.learning_rate=...) or check the data" if good else
+                advice = (f"last good checkpoint: {last_good}; resume from it with a lower learning rate "
+                          "(--resume --set train.learning_rate=...) or check the data" if last_good else
                           "no checkpoint written yet; start again with a lower train.learning_rate or check the data")
                 if not np.all(np.isfinite(F)):
                     bad = [state.seeds[i] for i in np.nonzero(~np.isfinite(F).all(0))[0]]
