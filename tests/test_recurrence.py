@@ -137,3 +137,29 @@ def test_missing_compiler_falls_back_with_a_warning(monkeypatch, tmp_path):
     hs, ds = leaky_recurrence(jnp.zeros((2, 2)), jnp.ones((3, 1, 2)), jnp.zeros((1, 2)), jnp.zeros((1, 2)),
                               jnp.full(2, 0.5), jnp.full(2, 0.5))
     assert np.isfinite(np.asarray(ds)).all()
+
+
+@needs_native
+@pytest.mark.parametrize("shape", [(200, 48, 6), (10, 8, 6), (7,), (33, 1001)])
+def test_native_normal_draws_are_jax_random_normal(shape):
+    from pvrnn._native.normal import native_used, standard_normal
+
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.PRNGKey(s), 99))(jnp.arange(3))
+    assert native_used(keys[0])
+    a = np.asarray(jax.jit(jax.vmap(lambda k: standard_normal(k, shape)))(keys))
+    b = np.asarray(jax.jit(jax.vmap(lambda k: jax.random.normal(k, shape)))(keys))
+    # the same threefry bits and uniforms; erfinv within a few ulp of XLA's
+    ulp = np.abs(a - b) / np.spacing(np.abs(b))
+    assert ulp.max() <= 4
+    assert np.mean(a == b) > 0.8
+
+
+def test_noise_switch_uses_jax_random(monkeypatch):
+    from pvrnn._native import normal
+
+    monkeypatch.setattr(normal, "NOISE", "jax")
+    key = jax.random.PRNGKey(4)
+    np.testing.assert_array_equal(normal.standard_normal(key, (5, 3)), jax.random.normal(key, (5, 3)))
+    monkeypatch.setattr(normal, "NOISE", "bogus")
+    with pytest.raises(ValueError, match="PVRNN_NOISE"):
+        normal.standard_normal(key, (2,))

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._native.normal import standard_normal
 from .config import ModelConfig
 from .recurrence import leaky_recurrence, leaky_recurrence_lowrank, native_selected
 
@@ -172,9 +173,11 @@ def network_key(seed: int) -> Array:
 
 
 def draw_noise(key: Array, config: ModelConfig, steps: int, sequences: int) -> Noise:
-    """Fresh ε for every step, sequence and latent unit (one draw for all areas)."""
+    """Fresh ε for every step, sequence and latent unit (one draw for all areas):
+    ``jax.random.normal(key, (steps, sequences, Σz))``, on the CPU built natively to
+    the same numbers (:mod:`pvrnn._native.normal`), split per area."""
     sizes = [config.executive_z_units] + [a.z_units for a in config.areas]
-    eps = jax.random.normal(key, (steps, sequences, sum(sizes)))
+    eps = standard_normal(key, (steps, sequences, sum(sizes)))
     parts = jnp.split(eps, np.cumsum(sizes)[:-1], axis=-1)
     return Noise(parts[0], tuple(parts[1:]))
 

@@ -1,10 +1,11 @@
-"""The native CPU kernel of the recurrence: built on first use, cached, optional.
+"""The native CPU kernels (the recurrence, normal draws): built on first use, cached,
+optional.
 
-``recurrence.cc`` (beside this file) is compiled with the system's C++ compiler
+``recurrence.cc`` and ``normal.cc`` (beside this file) are compiled with the system's C++ compiler
 (``$CXX``, else ``g++``, else ``c++``) against the XLA FFI headers that ship with
 jaxlib, into a cache directory (``$PVRNN_NATIVE_CACHE``, else
 ``$XDG_CACHE_HOME/pvrnn``, else ``~/.cache/pvrnn``), and registered with JAX as
-the custom calls ``pvrnn_leaky_forward`` / ``pvrnn_leaky_backward``. It is built
+the custom calls ``pvrnn_leaky_forward`` / ``pvrnn_leaky_backward`` / ``pvrnn_normal``. It is built
 for the machine it runs on (``-march=native``); the cache name encodes the source,
 the compiler, jaxlib and the CPU, so a change of any of them builds anew.
 
@@ -28,8 +29,9 @@ from pathlib import Path
 
 FORWARD = "pvrnn_leaky_forward"
 BACKWARD = "pvrnn_leaky_backward"
+NORMAL = "pvrnn_normal"
 
-_SOURCE = Path(__file__).with_name("recurrence.cc")
+_SOURCES = [Path(__file__).with_name(name) for name in ("recurrence.cc", "normal.cc")]
 _FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-w"]  # -w: the FFI headers warn
 _lock = threading.Lock()
 _state: dict = {}
@@ -64,7 +66,7 @@ def _library_path(cxx: str, include: str) -> Path:
 
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=60).stdout
     h = hashlib.sha256()
-    for part in (_SOURCE.read_bytes(), version.encode(), " ".join(_FLAGS).encode(), include.encode(),
+    for part in (*(src.read_bytes() for src in _SOURCES), version.encode(), " ".join(_FLAGS).encode(), include.encode(),
                  jaxlib.__version__.encode(), platform.machine().encode(), _cpu_signature().encode()):
         h.update(part)
         h.update(b"\0")
@@ -78,7 +80,7 @@ def _build(cxx: str, include: str, target: Path) -> None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
     try:
-        cmd = [cxx, *_FLAGS, f"-I{include}", str(_SOURCE), "-o", tmp]
+        cmd = [cxx, *_FLAGS, f"-I{include}", *map(str, _SOURCES), "-o", tmp]
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if out.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
@@ -103,6 +105,7 @@ def _load() -> None:
     lib = ctypes.CDLL(str(target))
     jax.ffi.register_ffi_target(FORWARD, jax.ffi.pycapsule(lib.PvrnnLeakyForward), platform="cpu")
     jax.ffi.register_ffi_target(BACKWARD, jax.ffi.pycapsule(lib.PvrnnLeakyBackward), platform="cpu")
+    jax.ffi.register_ffi_target(NORMAL, jax.ffi.pycapsule(lib.PvrnnNormal), platform="cpu")
     _state["library"] = target
 
 
@@ -116,8 +119,8 @@ def available() -> bool:
             except Exception as err:  # any failure: fall back, never break the package
                 _state["ok"] = False
                 _state["error"] = f"{type(err).__name__}: {err}"
-                warnings.warn(f"pvrnn: the native recurrence kernel is unavailable, using lax.scan "
-                              f"(slower): {_state['error']}", RuntimeWarning, stacklevel=3)
+                warnings.warn(f"pvrnn: the native recurrence kernel is unavailable, using lax.scan and "
+                              f"jax.random (slower): {_state['error']}", RuntimeWarning, stacklevel=3)
         return _state["ok"]
 
 

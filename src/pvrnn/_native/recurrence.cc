@@ -433,21 +433,26 @@ void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, 
 // Batch elements are independent, so the split does not change any result. The
 // caller takes work too, and waits only for elements a helper has started, so a
 // busy pool delays nothing; the shared state outlives late helpers.
+// Below this many multiply-adds a call runs on the calling thread alone: handing
+// work to a pool thread (waking it, waiting for it) costs tens of microseconds, more
+// than it saves for the test phase's short windows.
+constexpr double kParallelWork = 4e6;
+
 template <typename F>
-void parallel_for(ffi::ThreadPool& pool, int64_t B, F fn) {
+void parallel_for(ffi::ThreadPool& pool, int64_t B, double work, F fn) {
   struct Shared {
     std::atomic<int64_t> next{0};
     std::atomic<int64_t> done{0};
     std::mutex mu;
     std::condition_variable cv;
   };
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), B - 1);
+  const int64_t helpers = work < kParallelWork ? 0 : std::min<int64_t>(pool.num_threads(), B - 1);
   if (helpers <= 0) {
     for (int64_t b = 0; b < B; ++b) fn(b);
     return;
   }
   auto shared = std::make_shared<Shared>();
-  auto work = [shared, B, fn]() {
+  auto drain = [shared, B, fn]() {
     for (int64_t b; (b = shared->next.fetch_add(1)) < B;) {
       fn(b);
       if (shared->done.fetch_add(1) + 1 == B) {
@@ -457,10 +462,10 @@ void parallel_for(ffi::ThreadPool& pool, int64_t B, F fn) {
     }
   };
   for (int64_t i = 0; i < helpers; ++i) {
-    auto task = work;
+    auto task = drain;
     pool.Schedule(std::move(task));
   }
-  work();
+  drain();
   std::unique_lock<std::mutex> lock(shared->mu);
   shared->cv.wait(lock, [&] { return shared->done.load() == B; });
 }
@@ -513,7 +518,8 @@ ffi::Error Forward(ffi::ThreadPool pool, F32 w, F32 lat, F32 zs, F32 c, F32 u, F
               *up = with_u ? u.typed_data() : nullptr, *h = h0.typed_data(), *d = d0.typed_data(),
               *k = keep.typed_data(), *g = gain.typed_data();
   float *ho = hs->typed_data(), *dout = ds->typed_data();
-  parallel_for(pool, z.B, [=](int64_t b) { forward_one(z, b, wp, lp, zp, cp, up, h, d, k, g, ho, dout); });
+  const double work = static_cast<double>(B) * T * S * D * (D + Z);
+  parallel_for(pool, z.B, work, [=](int64_t b) { forward_one(z, b, wp, lp, zp, cp, up, h, d, k, g, ho, dout); });
   return ffi::Error::Success();
 }
 
@@ -538,7 +544,8 @@ ffi::Error Backward(ffi::ThreadPool pool, F32 wb, F32 lat, F32 zs, F32 keep, F32
               *g_d = with_gd ? gd.typed_data() : nullptr, *d = ds.typed_data(), *dz = d0.typed_data();
   float *g_u = with_gu ? gu->typed_data() : nullptr, *g_w = gw->typed_data(), *g_l = glat->typed_data(),
         *g_z = gz->typed_data(), *g_c = gc->typed_data(), *g_h0 = gh0->typed_data(), *g_d0 = gd0->typed_data();
-  parallel_for(pool, z.B, [=](int64_t b) {
+  const double work = 2.0 * B * T * S * D * (D + Z);
+  parallel_for(pool, z.B, work, [=](int64_t b) {
     backward_one(z, b, w, l, zp, k, g, g_h, g_d, d, dz, g_u, g_w, g_l, g_z, g_c, g_h0, g_d0);
   });
   return ffi::Error::Success();

@@ -1,0 +1,51 @@
+"""Standard-normal draws: ``jax.random.normal`` or, on the CPU, the native kernel
+that builds the same numbers (``normal.cc``: the same threefry bits and uniforms,
+erfinv to a few float32 ulp of XLA's) at a fraction of the cost.
+
+:data:`NOISE` (environment variable ``PVRNN_NOISE``): ``auto`` (the kernel when it
+builds and the key is a plain threefry2x32 key with JAX's partitionable counters,
+else ``jax.random.normal``) or ``jax``. Read at trace time.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import NORMAL, available
+
+NOISE = os.environ.get("PVRNN_NOISE", "auto").strip().lower() or "auto"
+NOISE_CHOICES = ("auto", "jax")
+
+
+def _raw_threefry(key: jax.Array) -> jax.Array | None:
+    """The key as uint32[2] when it is a threefry2x32 key, else None."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if "threefry" not in str(jax.random.key_impl(key)):
+            return None
+        return jax.random.key_data(key)
+    if key.dtype == jnp.uint32 and key.shape == (2,) and jax.config.jax_default_prng_impl == "threefry2x32":
+        return key
+    return None
+
+
+def native_used(key: jax.Array) -> bool:
+    if NOISE not in NOISE_CHOICES:
+        raise ValueError(f"PVRNN_NOISE: expected one of {NOISE_CHOICES}, got {NOISE!r}")
+    return (NOISE == "auto" and jax.config.jax_threefry_partitionable and _raw_threefry(key) is not None
+            and available())
+
+
+def standard_normal(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """float32 N(0, 1) draws of ``shape``, as ``jax.random.normal(key, shape)``."""
+    if not native_used(key):
+        return jax.random.normal(key, shape)
+    raw = _raw_threefry(key)
+    call = jax.ffi.ffi_call(NORMAL, jax.ShapeDtypeStruct(tuple(shape), jnp.float32), vmap_method="broadcast_all")
+    # Only the CPU has the kernel; other platforms lower jax.random.normal.
+    return jax.lax.platform_dependent(raw, cpu=call, default=lambda k: jax.random.normal(
+        jax.random.wrap_key_data(k, impl="threefry2x32") if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else k,
+        shape))
