@@ -45,6 +45,32 @@ def sweep_file(tmp_path_factory):
     return root / "sweep.toml"
 
 
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache(tmp_path_factory):
+    """A persistent JAX compilation cache for this module only: the --local sweep and the
+    rerun reuse what the Ray workers compiled for the same settings (about half of a
+    tiny setting's time is compilation). The Ray workers inherit it through the
+    environment; it is removed again afterwards."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache as cc
+    cache = str(tmp_path_factory.mktemp("jax-cache"))
+    env = {"JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    saved = {k: os.environ.get(k) for k in env}
+    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    os.environ.update(env)
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    yield
+    jax.config.update("jax_compilation_cache_dir", before[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+    cc.reset_cache()
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
 @pytest.fixture(scope="module")
 def ray_session():
     ray = pytest.importorskip("ray")
@@ -232,6 +258,7 @@ def test_rerun_skips_finished_and_resumes_a_killed_setting(local_run, tmp_path):
     state["settings"][killed]["status"] = "running"
     (out / "sweep.json").write_text(json.dumps(state))
     untouched = {f: (out / done / f).stat().st_mtime_ns for f in ("stages.json", "report.html", "summary.json")}
+    kept = ckpts[0].stat().st_mtime_ns
 
     res = invoke(["sweep", out.parent / "nowhere.toml", "--out", out, "--local"])   # a missing file: one line
     assert res.exit_code == 1 and "cannot read sweep file" in res.output
@@ -239,7 +266,7 @@ def test_rerun_skips_finished_and_resumes_a_killed_setting(local_run, tmp_path):
     res = invoke(["sweep", sweep_file, "--out", out, "--local", "--no-animation", "--only", done, "--only", killed])
     assert res.exit_code == 0, res.output
     assert f"{done}: done already with this config, skipped" in res.output
-    assert "(from epoch 10)" in res.output                                    # resumed from its checkpoint
+    assert ckpts[0].stat().st_mtime_ns == kept and ckpts[1].is_file()        # resumed from its checkpoint
     assert {f: (out / done / f).stat().st_mtime_ns for f in untouched} == untouched
     state = json.loads((out / "sweep.json").read_text())
     assert state["settings"][killed]["status"] == "done" and state["settings"]["broken"]["status"] == "failed"
