@@ -744,6 +744,8 @@ def run_sweep(spec: SweepSpec, out: str | Path, cli: tuple[tuple[str, Any], ...]
     """
     chosen = plan(spec, cli, only)
     out = Path(out).resolve()
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
     ray = None if local else _ray()
     earlier = SweepState.load(out) if (out / STATE_FILE).is_file() else None
     to_run = [s for s, c in chosen if earlier is None or not earlier.finished(s.name, config_digest(c), out / s.name)]
