@@ -53,6 +53,7 @@ fails with a clear line when it cannot see ``OUT``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import itertools
@@ -60,7 +61,9 @@ import json
 import math
 import os
 import re
+import signal
 import socket
+import threading
 import time
 import tomllib
 import uuid
@@ -746,6 +749,32 @@ def run_sweep(spec: SweepSpec, out: str | Path, cli: tuple[tuple[str, Any], ...]
     out = Path(out).resolve()
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")
+    with _terminate_as_interrupt():
+        return _start(spec, out, chosen, local, address, cpus_per_setting, gpus_per_setting, animation,
+                      poll_seconds, line_every, echo)
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """SIGTERM (a batch system, ``kill``) stops the sweep as Ctrl-C does: its tasks are
+    cancelled and its running settings marked interrupted. Only in the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _start(spec: SweepSpec, out: Path, chosen, local: bool, address: str | None, cpus_per_setting: float,
+           gpus_per_setting: float | None, animation: bool, poll_seconds: float, line_every: float,
+           echo: Callable[[str], None]) -> SweepOutcome:
     ray = None if local else _ray()
     earlier = SweepState.load(out) if (out / STATE_FILE).is_file() else None
     to_run = [s for s, c in chosen if earlier is None or not earlier.finished(s.name, config_digest(c), out / s.name)]
