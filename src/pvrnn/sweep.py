@@ -856,6 +856,7 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
         echo(f"[sweep] {n}: done already with this config, skipped")
     progress = Progress(out, todo, len(skipped), echo)
     results: dict[str, dict] = {}
+    from .sweep_report import write_sweep_report
 
     def record(result: dict) -> None:
         name = result["name"]
@@ -870,6 +871,11 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
         else:
             echo(f"[sweep] {name}: done in {_duration(result.get('seconds', float('nan')))} on {result.get('host')}")
         progress.show()
+        if result["status"] == "done" and len(results) < len(todo):  # the report grows as settings finish
+            try:
+                write_sweep_report(out)
+            except Exception as err:  # noqa: BLE001 - a report problem must not stop the sweep
+                echo(f"[sweep] the sweep report could not be drawn yet: {_one_line(err)}")
 
     try:
         if todo and local:
@@ -886,7 +892,6 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
             if entry.get("status") == "running" and name not in results:
                 entry["status"] = "interrupted"
         state.save()
-    from .sweep_report import write_sweep_report
     report = write_sweep_report(out)
     failed = tuple(n for n, r in results.items() if r["status"] == "failed")
     return SweepOutcome(done=tuple(n for n, r in results.items() if r["status"] == "done"), failed=failed,
