@@ -183,6 +183,9 @@ def test_overrides_reach_every_area():
                            ("model.sensory[0]", {"z_units": 2})))
     c = sw.setting_config(spec, one)
     assert [(a.d_units, a.z_units) for a in c.model.sensory] == [(15, 2), (7, 1)]
+    # a relative data directory is taken from here, as pvrnn reproduce takes it, and sent on absolute
+    c = sw.setting_config(spec, sw.Setting("x"), sw.parse_sets(["data.source=some/recordings"]))
+    assert c.data.source == os.path.join(os.getcwd(), "some", "recordings")
 
 
 def test_a_task_that_cannot_see_the_sweep_directory_fails_clearly(tmp_path):

@@ -509,6 +509,12 @@ def setting_config(spec: SweepSpec, setting: Setting, cli: tuple[tuple[str, Any]
     for group in (spec.base_overrides, setting.overrides, cli):
         for key, value in group:
             apply_override(data, key, value, where)
+    # Relative data paths mean what they mean here, as for pvrnn reproduce; a Ray
+    # worker runs in another working directory, so it gets them absolute.
+    for key in ("source", "test_source"):
+        value = data.get("data", {}).get(key)
+        if isinstance(value, str) and value not in ("", "synthetic") and not os.path.isabs(value):
+            data["data"][key] = os.path.abspath(value)
     try:
         config = from_dict(ExperimentConfig, data).validate()
     except ConfigError as err:
