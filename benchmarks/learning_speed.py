@@ -1,18 +1,27 @@
 """Milliseconds per network-epoch of learning (48 sequences × 200 steps, baseline sizes).
 
-Usage: python benchmarks/learning_speed.py [--networks 1 10] [--epochs 20] [--repeats 5]
+Usage: python benchmarks/learning_speed.py [--networks 1 10 20] [--epochs 20] [--repeats 5]
+       [--compare]
 
 Reports, for each ensemble size: time to the first chunk (compilation included),
 then the min and median over repeats of a chunk of ``--epochs`` epochs, per epoch
-and per network-epoch; the machine's large float32 matrix-product rate measured in
-the same run (NumPy/BLAS and XLA); and the process's peak resident memory.
+and per network-epoch, in wall-clock and in process CPU time (all threads: less
+sensitive to other load on a shared machine); the machine's large float32
+matrix-product rate measured in the same run (NumPy/BLAS and XLA), before and
+after; and the process's peak resident memory.
+
+``--compare`` also times the portable path — the ``lax.scan`` loops and
+``jax.random.normal``, as before the native kernels — in the same process, its
+chunks interleaved with the default path's, so that both see the same load.
+(The XLA options of :func:`pvrnn._native.tune_xla` apply to both.)
 The published implementations need 40.5 ms (C++) and 570 ms (PyTorch) per
-network-epoch on a 2-core machine (SPEC §12).
+network-epoch on a 2-core machine (the paper's authors' code, see docs/).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
 import time
@@ -21,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pvrnn import _native, recurrence
+from pvrnn._native import normal
 from pvrnn.config import ExperimentConfig, TrainConfig
 from pvrnn.data import synthetic_sequences
 from pvrnn.learning import init_learning, make_train_chunk, train_epochs
@@ -44,36 +55,58 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
+def _paths(compare: bool):
+    """(name, recurrence loop, noise) of the paths to time."""
+    paths = [("default", recurrence.CPU_LOOP, normal.NOISE)]
+    if compare:
+        paths.append(("portable (lax.scan, jax.random)", "scan", "jax"))
+    return paths
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--networks", type=int, nargs="+", default=[1, 10])
+    parser.add_argument("--networks", type=int, nargs="+", default=[1, 10, 20])
     parser.add_argument("--epochs", type=int, default=20, help="epochs per timed chunk")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--compare", action="store_true", help="also time the portable path, interleaved")
     args = parser.parse_args()
 
     print(f"jax {jax.__version__} on {jax.default_backend()} ({jax.devices()[0].device_kind}), "
-          f"{jax.local_device_count()} device(s)")
+          f"{jax.local_device_count()} device(s); {_native.status()}; "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     rate_np, rate_xla = matmul_rate()
     print(f"large float32 matmul (2048²): NumPy/BLAS {rate_np:.1f} GFLOP/s, XLA {rate_xla:.1f} GFLOP/s")
     for n in args.networks:
         config = ExperimentConfig(train=TrainConfig(networks=n))
         train_set, _ = synthetic_sequences(config.data)
         targets = np.swapaxes(train_set.targets, 0, 1)
-        t0 = time.perf_counter()
-        state = init_learning(config, *targets.shape[:2])
-        chunk = make_train_chunk(config, targets)
-        state, _ = train_epochs(state, chunk, args.epochs)
-        first = time.perf_counter() - t0
-        times = []
+        runs = []
+        for name, loop, noise in _paths(args.compare):
+            # both switches are read when a function is traced: a new chunk function each
+            recurrence.CPU_LOOP, normal.NOISE = loop, noise
+            t0 = time.perf_counter()
+            state = init_learning(config, *targets.shape[:2])
+            chunk = make_train_chunk(config, targets)
+            state, _ = train_epochs(state, chunk, args.epochs)
+            runs.append({"name": name, "state": state, "chunk": chunk, "first": time.perf_counter() - t0,
+                         "wall": [], "cpu": []})
         for _ in range(args.repeats):
-            t = time.perf_counter()
-            state, (F, _, _) = train_epochs(state, chunk, args.epochs)
-            times.append((time.perf_counter() - t) / args.epochs)
-        best, med = min(times), statistics.median(times)
-        print(f"networks={n:3d}: first chunk of {args.epochs} epochs (init + compile + run) {first:.1f} s; "
-              f"per epoch min {best * 1e3:.1f} ms, median {med * 1e3:.1f} ms; "
-              f"per network-epoch min {best / n * 1e3:.2f} ms, median {med / n * 1e3:.2f} ms "
-              f"(F of network 0 now {F[-1, 0]:.1f})")
+            for run in runs:
+                t, c = time.perf_counter(), time.process_time()
+                run["state"], (F, _, _) = train_epochs(run["state"], run["chunk"], args.epochs)
+                run["wall"].append((time.perf_counter() - t) / args.epochs)
+                run["cpu"].append((time.process_time() - c) / args.epochs)
+                run["F"] = F[-1, 0]
+        for run in runs:
+            best, med = min(run["wall"]), statistics.median(run["wall"])
+            cpu = min(run["cpu"])
+            print(f"networks={n:3d} {run['name']}: first chunk of {args.epochs} epochs (init + compile + run) "
+                  f"{run['first']:.1f} s; per epoch min {best * 1e3:.1f} ms, median {med * 1e3:.1f} ms; "
+                  f"per network-epoch min {best / n * 1e3:.2f} ms, median {med / n * 1e3:.2f} ms, "
+                  f"CPU time {cpu / n * 1e3:.2f} ms (F of network 0 now {run['F']:.1f})")
+    recurrence.CPU_LOOP, normal.NOISE = _paths(False)[0][1:]
+    rate_np, rate_xla = matmul_rate()
+    print(f"large float32 matmul (2048²) after: NumPy/BLAS {rate_np:.1f} GFLOP/s, XLA {rate_xla:.1f} GFLOP/s")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak resident memory of this process: {peak:.0f} MiB")
 

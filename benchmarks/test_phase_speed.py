@@ -1,21 +1,31 @@
 """Seconds for the paper's whole test phase: N networks × 8 trials × 200 steps
 (window 10, 50 Adam iterations per step), in one compiled program.
 
-Usage: python benchmarks/test_phase_speed.py [--networks 10] [--trials 8] [--repeats 2]
+Usage: python benchmarks/test_phase_speed.py [--networks 10] [--trials 8] [--repeats 2] [--compare]
 
 Uses freshly initialised baseline networks (the speed does not depend on the weights)
-and synthetic test trajectories. The published implementations need 0.34 s (C++, one
-core, open loop) and 304 s (PyTorch) per trial on a 2-core machine (SPEC §12).
+and synthetic test trajectories. Reports wall-clock and process CPU time (all threads).
+``--compare`` runs the measurement in fresh processes, alternately with the default
+path and with the portable one (``PVRNN_RECURRENCE=scan PVRNN_NOISE=jax``: the
+``lax.scan`` loops and ``jax.random.normal``), twice each — the test phase is one
+compiled program, so the two cannot share a process. The published implementations
+need 0.34 s (C++, one core, open loop) and 304 s (PyTorch) per trial on a 2-core
+machine (the paper's authors' code, see docs/).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
+import subprocess
+import sys
 import time
 
 import jax
 
+from pvrnn import _native, recurrence
+from pvrnn._native import normal
 from pvrnn.config import ExperimentConfig, TestConfig, TrainConfig
 from pvrnn.data import synthetic_sequences
 from pvrnn.inference import run_trials
@@ -27,11 +37,22 @@ def main() -> None:
     parser.add_argument("--networks", type=int, default=10)
     parser.add_argument("--trials", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--compare", action="store_true", help="default vs portable path, in fresh processes")
     args = parser.parse_args()
+    if args.compare:
+        base = [sys.executable, __file__, "--networks", str(args.networks), "--trials", str(args.trials),
+                "--repeats", str(args.repeats)]
+        portable = dict(os.environ, PVRNN_RECURRENCE="scan", PVRNN_NOISE="jax")
+        for _ in range(2):
+            for name, env in (("default", dict(os.environ)), ("portable (lax.scan, jax.random)", portable)):
+                print(f"--- {name}", flush=True)
+                subprocess.run(base, env=env, check=True)
+        return
     config = ExperimentConfig(train=TrainConfig(networks=args.networks), test=TestConfig(trials=args.trials))
     train, objects = synthetic_sequences(config.data)
     state = init_learning(config, train.targets.shape[1], train.targets.shape[0])
-    print(f"jax {jax.__version__} on {jax.default_backend()}; {args.networks} networks × {args.trials} trials × "
+    print(f"jax {jax.__version__} on {jax.default_backend()}; {_native.status()}; "
+          f"recurrence {recurrence.CPU_LOOP}, noise {normal.NOISE}; {args.networks} networks × {args.trials} trials × "
           f"{config.test.length} steps, window {config.test.window}, {config.test.iterations} iterations")
 
     def once():
@@ -43,14 +64,15 @@ def main() -> None:
     t = time.perf_counter()
     once()
     first = time.perf_counter() - t
-    times = []
+    times, cpu = [], []
     for _ in range(args.repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         once()
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     n = args.networks * args.trials
     print(f"first run (compile + run) {first:.1f} s; then min {min(times):.2f} s for {n} trials "
-          f"({min(times) / n * 1e3:.0f} ms per trial)")
+          f"({min(times) / n * 1e3:.0f} ms per trial), CPU time {min(cpu):.2f} s")
     print(f"peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

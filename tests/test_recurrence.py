@@ -163,3 +163,11 @@ def test_noise_switch_uses_jax_random(monkeypatch):
     monkeypatch.setattr(normal, "NOISE", "bogus")
     with pytest.raises(ValueError, match="PVRNN_NOISE"):
         normal.standard_normal(key, (2,))
+
+
+def test_xla_flags_are_left_alone_once_the_backend_runs(monkeypatch):
+    jnp.zeros(1).block_until_ready()  # the backend has started
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    assert _native.tune_xla() == []
+    import os
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"

@@ -129,3 +129,33 @@ def status() -> str:
     if not available():
         return f"native kernel unavailable: {_state.get('error')}"
     return f"native kernel {_state['library']}"
+
+
+#: XLA CPU options this package sets before JAX starts its CPU backend (only for the
+#: jaxlib releases they were measured with; unknown flags abort XLA). Not fusing the
+#: many tiny matrix products of a pass into YNNPACK calls saves about 15 % of a
+#: learning epoch's work at the paper's sizes; results agree to float32 rounding.
+_XLA_FLAGS = {"0.10": ("--xla_cpu_experimental_ynn_fusion_type=",)}
+
+
+def tune_xla() -> list[str]:
+    """Add :data:`_XLA_FLAGS` to ``XLA_FLAGS`` if the CPU backend has not started
+    yet, the user has not set these flags and ``PVRNN_XLA_FLAGS`` is not ``0``.
+    Returns the flags added."""
+    import jaxlib
+
+    if os.environ.get("PVRNN_XLA_FLAGS", "1") == "0":
+        return []
+    try:
+        from jax._src import xla_bridge
+
+        if getattr(xla_bridge, "_backends", None):
+            return []  # too late: the backend has read its flags
+    except ImportError:
+        return []
+    flags = _XLA_FLAGS.get(".".join(jaxlib.__version__.split(".")[:2]), ())
+    current = os.environ.get("XLA_FLAGS", "")
+    added = [f for f in flags if f.split("=")[0] not in current]
+    if added:
+        os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
+    return added

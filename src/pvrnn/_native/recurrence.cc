@@ -125,51 +125,51 @@ inline vf tanh_v(vf x) {
   return select(a < 0.55f, small, big);
 }
 
+// Rows s .. s+R−1 of times_matrix: R × NV accumulators stay in registers.
+template <int R, int NV>
+inline void rows_times_matrix(const float* x, int s, int K, int ldx, const vf* M, const float* x2, int K2,
+                              int ldx2, const vf* M2, float* out, int ldo) {
+  vf acc[R][NV] = {};
+  const float* xs = x + static_cast<int64_t>(s) * ldx;
+  for (int j = 0; j < K; ++j) {
+    const vf* m = M + j * NV;
+    for (int r = 0; r < R; ++r) {
+      const vf xr = splat(xs[r * ldx + j]);
+      for (int v = 0; v < NV; ++v) acc[r][v] += xr * m[v];
+    }
+  }
+  const float* xs2 = x2 + static_cast<int64_t>(s) * ldx2;
+  for (int j = 0; j < K2; ++j) {
+    const vf* m = M2 + j * NV;
+    for (int r = 0; r < R; ++r) {
+      const vf xr = splat(xs2[r * ldx2 + j]);
+      for (int v = 0; v < NV; ++v) acc[r][v] += xr * m[v];
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v) store(out + static_cast<int64_t>(s + r) * ldo + v * kLanes, acc[r][v]);
+}
+
+// Rows per register block: four rows of up to four vectors stay in registers
+// (blocks of eight rows measured slower with GCC 12 on AVX-512).
+template <int NV>
+constexpr int big_block() {
+  return 4;
+}
+
 // out (S, ·) = x (S, K) × M (K, ·) + x2 (S, K2) × M2 (K2, ·), with M and M2 given
 // as rows of NV zero-padded vectors; x rows are ldx apart, x2 rows ldx2, out rows
 // ldo. Rows are stored in increasing order with whole-vector stores: a row's
-// overhang (zeros) lands in the next row's start, which that row then overwrites,
-// and in the slack of ``out`` (≥ kLanes floats) after the last row.
+// overhang lands in the next row's start, which that row then overwrites, and in
+// the slack of ``out`` (≥ kLanes floats) after the last row.
 template <int NV>
 void times_matrix(const float* x, int S, int K, int ldx, const vf* M, const float* x2, int K2, int ldx2,
                   const vf* M2, float* out, int ldo) {
-  constexpr int R = 4;  // rows per block: R × NV accumulators stay in registers
+  constexpr int R = big_block<NV>();
   int s = 0;
-  for (; s + R <= S; s += R) {
-    vf acc[R][NV] = {};
-    const float* xs = x + static_cast<int64_t>(s) * ldx;
-    for (int j = 0; j < K; ++j) {
-      const vf* m = M + j * NV;
-      for (int r = 0; r < R; ++r) {
-        const vf xr = splat(xs[r * ldx + j]);
-        for (int v = 0; v < NV; ++v) acc[r][v] += xr * m[v];
-      }
-    }
-    const float* xs2 = x2 + static_cast<int64_t>(s) * ldx2;
-    for (int j = 0; j < K2; ++j) {
-      const vf* m = M2 + j * NV;
-      for (int r = 0; r < R; ++r) {
-        const vf xr = splat(xs2[r * ldx2 + j]);
-        for (int v = 0; v < NV; ++v) acc[r][v] += xr * m[v];
-      }
-    }
-    for (int r = 0; r < R; ++r)
-      for (int v = 0; v < NV; ++v) store(out + static_cast<int64_t>(s + r) * ldo + v * kLanes, acc[r][v]);
-  }
-  for (; s < S; ++s) {
-    vf acc[NV] = {};
-    const float* xs = x + static_cast<int64_t>(s) * ldx;
-    for (int j = 0; j < K; ++j) {
-      const vf xr = splat(xs[j]);
-      for (int v = 0; v < NV; ++v) acc[v] += xr * M[j * NV + v];
-    }
-    const float* xs2 = x2 + static_cast<int64_t>(s) * ldx2;
-    for (int j = 0; j < K2; ++j) {
-      const vf xr = splat(xs2[j]);
-      for (int v = 0; v < NV; ++v) acc[v] += xr * M2[j * NV + v];
-    }
-    for (int v = 0; v < NV; ++v) store(out + static_cast<int64_t>(s) * ldo + v * kLanes, acc[v]);
-  }
+  for (; s + R <= S; s += R) rows_times_matrix<R, NV>(x, s, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
+  for (; s + 4 <= S; s += 4) rows_times_matrix<4, NV>(x, s, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
+  for (; s < S; ++s) rows_times_matrix<1, NV>(x, s, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
 }
 
 // Any width: the same product with the vector count at run time (slower, rarely used).
@@ -207,15 +207,6 @@ void product(const float* x, int S, int D, int nv, const vf* M, float* out) {
   product2(x, S, D, D, M, nullptr, 0, 0, nullptr, out, D, nv);
 }
 
-// A (D, D) row-major matrix as D rows of nv zero-padded vectors.
-void pad_rows(const float* m, int D, int nv, vf* out) {
-  for (int j = 0; j < D; ++j)
-    for (int v = 0; v < nv; ++v) {
-      const int n = D - v * kLanes;
-      out[j * nv + v] = n >= kLanes ? load(m + j * D + v * kLanes) : load_part(m + j * D + v * kLanes, n);
-    }
-}
-
 struct Sizes {
   int64_t B, T, S, D, Z;
 };
@@ -234,14 +225,24 @@ void pad_scaled_transpose(const float* m, const float* scale, int D, int K, int 
     }
 }
 
-// S rows of width W (ld apart) as S rows of nv zero-padded vectors.
+// S rows of width W (ld apart) as S rows of nv vectors, of which the first W lanes
+// count. Rows whose last vector ends inside the S·ld floats are read whole (their
+// extra lanes hold the next row's values: callers ignore lanes ≥ W); the last rows
+// are read lane by lane and zero-filled, never past the array. (A byte copy of
+// variable length per row cost more than the arithmetic it feeds.)
 void pad_rows_of(const float* x, int S, int W, int ld, int nv, vf* out) {
-  for (int s = 0; s < S; ++s)
-    for (int v = 0; v < nv; ++v) {
-      const int m = W - v * kLanes;
-      const float* p = x + static_cast<int64_t>(s) * ld + v * kLanes;
-      out[s * nv + v] = m >= kLanes ? load(p) : load_part(p, m);
+  const int64_t avail = static_cast<int64_t>(S) * ld;
+  for (int s = 0; s < S; ++s) {
+    const float* row = x + static_cast<int64_t>(s) * ld;
+    if (static_cast<int64_t>(s) * ld + static_cast<int64_t>(nv) * kLanes <= avail) {
+      for (int v = 0; v < nv; ++v) out[s * nv + v] = load(row + v * kLanes);
+    } else {
+      for (int v = 0; v < nv; ++v) {
+        const int m = W - v * kLanes;
+        out[s * nv + v] = m >= kLanes ? load(row + v * kLanes) : load_part(row + v * kLanes, m);
+      }
     }
+  }
 }
 
 int vectors(int64_t width) { return static_cast<int>((width + kLanes - 1) / kLanes); }
@@ -295,32 +296,32 @@ void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, co
   }
 }
 
-// G (D rows of nv vectors) += g (S, D)^T × x (S, nv vectors): a weight gradient's
-// share of one step, an outer-product sum over the S rows. Four rows of G at a time
-// stay in registers while the S rows stream past.
+// Rows i .. i+R−1 of G (rows of NV vectors) += g (S, D)ᵀ × x (S rows of NV
+// vectors): a weight gradient's share of one step, an outer-product sum over the
+// S rows, with the R × NV block of G in registers while the rows stream past.
+template <int R, int NV>
+inline void rows_add_outer(const float* g, const vf* x, int S, int D, int i, vf* G) {
+  vf acc[R][NV];
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v) acc[r][v] = G[(i + r) * NV + v];
+  for (int s = 0; s < S; ++s) {
+    const vf* xs = x + s * NV;
+    for (int r = 0; r < R; ++r) {
+      const vf gr = splat(g[static_cast<int64_t>(s) * D + i + r]);
+      for (int v = 0; v < NV; ++v) acc[r][v] += gr * xs[v];
+    }
+  }
+  for (int r = 0; r < R; ++r)
+    for (int v = 0; v < NV; ++v) G[(i + r) * NV + v] = acc[r][v];
+}
+
 template <int NV>
 void add_outer(const float* g, const vf* x, int S, int D, vf* G) {
-  constexpr int R = 4;
+  constexpr int R = big_block<NV>();
   int i = 0;
-  for (; i + R <= D; i += R) {
-    vf acc[R][NV];
-    for (int r = 0; r < R; ++r)
-      for (int v = 0; v < NV; ++v) acc[r][v] = G[(i + r) * NV + v];
-    for (int s = 0; s < S; ++s) {
-      const vf* xs = x + s * NV;
-      for (int r = 0; r < R; ++r) {
-        const vf gr = splat(g[static_cast<int64_t>(s) * D + i + r]);
-        for (int v = 0; v < NV; ++v) acc[r][v] += gr * xs[v];
-      }
-    }
-    for (int r = 0; r < R; ++r)
-      for (int v = 0; v < NV; ++v) G[(i + r) * NV + v] = acc[r][v];
-  }
-  for (; i < D; ++i)
-    for (int s = 0; s < S; ++s) {
-      const vf gr = splat(g[static_cast<int64_t>(s) * D + i]);
-      for (int v = 0; v < NV; ++v) G[i * NV + v] += gr * x[s * NV + v];
-    }
+  for (; i + R <= D; i += R) rows_add_outer<R, NV>(g, x, S, D, i, G);
+  for (; i + 4 <= D; i += 4) rows_add_outer<4, NV>(g, x, S, D, i, G);
+  for (; i < D; ++i) rows_add_outer<1, NV>(g, x, S, D, i, G);
 }
 
 void add_outer_any(const float* g, const vf* x, int S, int D, int nv, vf* G) {
