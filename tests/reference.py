@@ -1,4 +1,4 @@
-"""A plain NumPy (float64) transcription of SPEC §4, written step by step with
+"""A plain NumPy (float64) transcription of docs/model.md#one-time-step, written step by step with
 per-area loops, as an independent reference for the JAX model."""
 
 from __future__ import annotations

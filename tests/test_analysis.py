@@ -76,7 +76,7 @@ def test_paired_t_test_against_scipy_and_by_hand(rng):
 
 def test_published_training_reference_numbers(published):
     """The development measures, with the published formulas, on the authors' own
-    learning-phase record equal SPEC §9 (to the 3 decimals given there)."""
+    learning-phase record equal docs/semantics.md#reference-numbers-of-the-published-network (to the 3 decimals given there)."""
     pytest.importorskip("torch")
     from pvrnn.importer import read_published
     d = published / "trained_model"

@@ -17,7 +17,7 @@ def test_synthetic_statistics_resemble_the_recordings(published):
     # sequences differ in vigour about as much (real 0.285–0.343) within ±0.04
     assert abs(s["move_per_sequence_min"] - r["move_per_sequence_min"]) < 0.04
     assert abs(s["move_per_sequence_max"] - r["move_per_sequence_max"]) < 0.04
-    # hold phases 17–19: nearly still (SPEC: |Δm| ≤ 0.035), spread ≤ 0.08
+    # hold phases 17–19: nearly still (docs/model.md#the-published-recordings: |Δm| ≤ 0.035), spread ≤ 0.08
     assert s["hold_mean_abs_step"] <= 0.035 and r["hold_mean_abs_step"] <= 0.035
     assert s["hold_spread"] <= 0.08
     # the held posture is the set posture, within 0.02 per joint

@@ -19,7 +19,7 @@ def imported(published):
 
 
 def _reference_from_state_dict(sd, res):
-    """SPEC §4 applied to the raw published arrays (float64, noise-free)."""
+    """docs/model.md#one-time-step applied to the raw published arrays (float64, noise-free)."""
     def area(prefix, bias, out=None):
         p = {"dd": sd[f"{prefix}.d_to_h.weight"], "dz": sd[f"{prefix}.z_to_h.weight"],
              "top": sd[f"{prefix}.hd_to_h.weight"], "prior": sd[f"{prefix}.d_to_z.weight"], "bias": bias}

@@ -1,4 +1,4 @@
-"""The simulated 3-joint arm and its PID controller (SPEC §3).
+"""The simulated 3-joint arm and its PID controller (docs/model.md#the-arm).
 
 Pure functions usable from NumPy and JAX alike (``xp`` is inferred from the input).
 Joint angles are in the network's normalised units m ∈ [-0.8, 0.8].
@@ -16,7 +16,7 @@ import numpy as np
 LINKS = (0.1, 0.3, 0.5)
 #: Normalised joint range of the robot arm.
 JOINT_LIMIT = 0.8
-#: The set posture held at the end of every 20-step cycle (SPEC §2.1).
+#: The set posture held at the end of every 20-step cycle (docs/model.md#the-published-recordings).
 SET_POSTURE = (-0.757, -0.698, -0.551)
 
 

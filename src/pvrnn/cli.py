@@ -127,7 +127,7 @@ def data_synth(out: str, self_count: int, length: int, test_count: int, seed: in
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_friendly
 def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, quiet) -> None:
-    """Learn an ensemble of networks (SPEC §4–5), checkpointing into --out."""
+    """Learn an ensemble of networks (docs/model.md#learning), checkpointing into --out."""
     from .experiment import learn
     extra = []
     if data_dir is not None:
@@ -217,7 +217,7 @@ def forward(checkpoint, mode, seed, out) -> None:
 @click.option("--quiet", is_flag=True)
 @_friendly
 def test(checkpoint, config_path, overrides, objects, out, published_quirks, quiet) -> None:
-    """Closed-loop test phase (SPEC §6) of every network of CHECKPOINT (file or run directory)."""
+    """Closed-loop test phase (docs/model.md#test-phase) of every network of CHECKPOINT (file or run directory)."""
     from .checkpoint import ensure_writable, refuse_overwriting
     from .data import load_test_objects
     from .experiment import test_phase

@@ -1,6 +1,6 @@
 """Typed, frozen configuration of the model, the data, learning and the test phase.
 
-Every architectural and protocol value of SPEC §2–6 lives here, with the paper's
+Every architectural and protocol value of docs/model.md lives here, with the paper's
 values as defaults. Configurations are read from TOML (or plain dicts) with strict
 checking: an unknown key, a value of the wrong type or a value out of range raises
 :class:`ConfigError` naming the field, e.g. ``model.association.d_units``.
@@ -88,7 +88,7 @@ def _default_sensory() -> tuple[AreaConfig, ...]:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The PV-RNN hierarchy: executive → association → sensory areas (SPEC §4).
+    """The PV-RNN hierarchy: executive → association → sensory areas (docs/model.md#the-hierarchy).
 
     Attributes:
       executive_z_units: latent units of the executive area; 0 removes the area.
@@ -96,7 +96,7 @@ class ModelConfig:
       association: the association area.
       sensory: the sensory areas, in the column order of the data files.
       pe_factor: factor before the squared prediction error. 1.0 is the published
-        code; 0.5 is the paper's equation (and the C++ port), see SPEC §5.
+        code; 0.5 is the paper's equation (and the C++ port), see docs/semantics.md#the-prediction-error-factor.
     """
 
     executive_z_units: int = 1
@@ -148,7 +148,7 @@ class DataConfig:
 
     Attributes:
       source: ``"synthetic"`` (the embedded default) or a directory of
-        ``target_*.txt`` files in the authors' layout (SPEC §2.1).
+        ``target_*.txt`` files in the authors' layout (docs/model.md#the-published-recordings).
       test_source: directory of test ``target_*.txt`` files (object columns used);
         empty means synthetic test trajectories.
       self_count: number of self-produced sequences; for a directory, the first
@@ -179,7 +179,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Learning (SPEC §5): one Adam step per epoch over all sequences.
+    """Learning (docs/model.md#learning): one Adam step per epoch over all sequences.
 
     Attributes:
       networks: number of networks (seeds ``seed .. seed+networks-1``) learned at once.
@@ -215,7 +215,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class TestConfig:
-    """The closed-loop test phase (SPEC §3, §6).
+    """The closed-loop test phase (docs/model.md#the-arm, docs/model.md#test-phase).
 
     Attributes:
       window: length H of the sliding inference window.
@@ -232,7 +232,7 @@ class TestConfig:
       executive_kl: where the executive KL counts in the window: ``"once"`` (the
         paper: once per window, like once per sequence in learning) or
         ``"every_step"`` (at every step of the window).
-      published_quirks: reproduce the published code's test-phase quirks (SPEC §10):
+      published_quirks: reproduce the published code's test-phase quirks (docs/semantics.md#summary):
         executive KL at steps 0,2,4,6,8 of the first window and every step later
         (overrides ``executive_kl``), PID restart from angle 0, lower median.
         Default: the paper's semantics.

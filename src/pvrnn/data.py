@@ -1,4 +1,4 @@
-"""Sensorimotor sequences: the published recordings and the synthetic default (SPEC §2).
+"""Sensorimotor sequences: the published recordings and the synthetic default (docs/model.md#the-data).
 
 A data row holds the sensations of every sensory area, concatenated in the order of
 ``ModelConfig.sensory`` (baseline: 3 joint angles, then the object's x, y).

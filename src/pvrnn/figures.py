@@ -1,4 +1,4 @@
-"""The paper's figures (SPEC §8) from learning histories and test results.
+"""The paper's figures (docs/model.md#figures) from learning histories and test results.
 
 Each function takes plain NumPy data and returns a matplotlib ``Figure``;
 :func:`save_figure` writes it as PNG and SVG. Colours: self-produced context blue,

@@ -1,4 +1,4 @@
-"""Variational free energy (SPEC §5): prediction error (accuracy) and the KL
+"""Variational free energy (docs/model.md#free-energy): prediction error (accuracy) and the KL
 (complexity) of every area, weighted by the meta-priors.
 
 F = Σ_s Σ_t [ pe_factor · Σ_k ‖x_k − x̂_k‖²/dim_k + Σ_areas W · KL_t/z + W_C · KL_C/z_C·[t = 0] ]

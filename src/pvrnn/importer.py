@@ -1,4 +1,4 @@
-"""Import the authors' trained network (``model_*.pth`` + ``generate_*.npy``, SPEC §11).
+"""Import the authors' trained network (``model_*.pth`` + ``generate_*.npy``, docs/semantics.md#the-authors-files).
 
 Needs PyTorch, only to unpickle the authors' files (the optional extra
 ``pip install 'pvrnn[torch]'``). The core package never imports torch.

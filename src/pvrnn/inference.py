@@ -1,4 +1,4 @@
-"""Online inference with active inference: the closed-loop test phase (SPEC §6).
+"""Online inference with active inference: the closed-loop test phase (docs/model.md#test-phase).
 
 The weights are fixed. At every step t the network
 

@@ -1,4 +1,4 @@
-"""The learning phase (SPEC §5): free-energy minimisation over weights and adaptive
+"""The learning phase (docs/model.md#learning): free-energy minimisation over weights and adaptive
 variables for an ensemble of networks at once.
 
 Every array of a :class:`LearningState` has a leading network axis N. One epoch is one
@@ -218,7 +218,7 @@ def ensemble_pass(state: LearningState, model: ModelConfig, mode: str = "mean", 
 
 def development(state: LearningState, config: ExperimentConfig, targets: np.ndarray,
                 formula: str = "paper") -> dict[str, np.ndarray]:
-    """The development measures of SPEC §7 on the training sequences, per network and
+    """The development measures of docs/model.md#analyses on the training sequences, per network and
     sequence (N, S), from a pass sampled with a noise stream of its own (fixed per epoch).
 
     ``targets``: (T, S, D). Keys: ``posterior_response.<area>``, ``prior_sigma.<area>``,

@@ -1,4 +1,4 @@
-"""Analysis of a run directory and its report (SPEC §7–8).
+"""Analysis of a run directory and its report (docs/model.md#analyses, docs/model.md#figures).
 
 A run directory may hold ``config.json``, ``history.npz`` (learning), ``test_results.npz``
 (test phase) and ``stages.json`` (timings written by :mod:`pvrnn.pipeline`).
@@ -21,9 +21,9 @@ from . import analysis, figures
 from .checkpoint import CheckpointError, write_text
 from .config import ExperimentConfig, config_from_json, to_dict
 
-#: The paper's statistics over 10 networks (SPEC §7).
+#: The paper's statistics over 10 networks (docs/model.md#statistics).
 PAPER_TESTS = {"posterior response": (-3.38, 9, 0.0082), "prior sigma": (-3.32, 9, 0.0089)}
-#: The published network on its training data at epoch 200,000 (SPEC §9, published formulas).
+#: The published network on its training data at epoch 200,000 (docs/semantics.md#reference-numbers-of-the-published-network, published formulas).
 PUBLISHED_TRAINING = {
     "posterior response": {"proprioception": (0.038, 0.270), "exteroception": (0.018, 0.265)},
     "prior sigma": {"proprioception": (0.065, 0.290), "exteroception": (0.045, 0.255)},
@@ -75,7 +75,7 @@ class RunSummary:
         if self.learning:
             lv = self.learning
             out += [f"## Learning (epoch {lv['epoch']}, {lv['networks']} networks; formula: {self.formula})", "",
-                    "| area | response self | response external | prior σ self | prior σ external | published network (SPEC §9) |",
+                    "| area | response self | response external | prior σ self | prior σ external | published network (epoch 200,000) |",
                     "|---|---|---|---|---|---|"]
             for a, v in lv["areas"].items():
                 ref = PUBLISHED_TRAINING["posterior response"].get(a)
