@@ -93,6 +93,18 @@ def local_run(sweep_file, tmp_path_factory):
     return out, res
 
 
+def _differences(a, b, where=""):
+    """The first few paths where two JSON trees differ, with both values."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = [f"{where}.{k}: only one side" for k in set(a) ^ set(b)]
+        for k in sorted(set(a) & set(b)):
+            out += _differences(a[k], b[k], f"{where}.{k}")
+        return out[:5]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _differences(x, y, f"{where}[{i}]")][:5]
+    return [] if a == b else [f"{where}: {a!r} vs {b!r}"]
+
+
 def _summary(out, name):
     return json.loads((out / name / "summary.json").read_text())
 
@@ -235,7 +247,8 @@ def test_local_sweep_gives_the_same_numbers(ray_run, local_run):
     assert res.exit_code == 1 and "sweep: 2 done" in res.output
     for name in SETTINGS:
         a, b = _summary(ray_out, name), _summary(local_out, name)
-        assert a["test"] == b["test"] and a["learning"] == b["learning"], name
+        for part in ("test", "learning"):
+            assert a[part] == b[part], f"{name}: {part} differs: {_differences(a[part], b[part])}"
         ha, hb = (np.load(o / name / "history.npz") for o in (ray_out, local_out))
         for k in ha.files:
             if k != "__meta__":
