@@ -55,9 +55,12 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
+_DEFAULT = (recurrence.CPU_LOOP, normal.NOISE)   # as set by the environment
+
+
 def _paths(compare: bool):
     """(name, recurrence loop, noise) of the paths to time."""
-    paths = [("default", recurrence.CPU_LOOP, normal.NOISE)]
+    paths = [("default", *_DEFAULT)]
     if compare:
         paths.append(("portable (lax.scan, jax.random)", "scan", "jax"))
     return paths
@@ -104,7 +107,7 @@ def main() -> None:
                   f"{run['first']:.1f} s; per epoch min {best * 1e3:.1f} ms, median {med * 1e3:.1f} ms; "
                   f"per network-epoch min {best / n * 1e3:.2f} ms, median {med / n * 1e3:.2f} ms, "
                   f"CPU time {cpu / n * 1e3:.2f} ms (F of network 0 now {run['F']:.1f})")
-    recurrence.CPU_LOOP, normal.NOISE = _paths(False)[0][1:]
+    recurrence.CPU_LOOP, normal.NOISE = _DEFAULT
     rate_np, rate_xla = matmul_rate()
     print(f"large float32 matmul (2048²) after: NumPy/BLAS {rate_np:.1f} GFLOP/s, XLA {rate_xla:.1f} GFLOP/s")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
