@@ -22,8 +22,8 @@ from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_di
 
 #: Rough costs on a 2-core CPU, for the estimates shown: learning per network,
 #: sequence and step of an epoch; the test phase per trial-step-iteration.
-_SECONDS_PER_SEQUENCE_STEP = 1.3e-6
-_SECONDS_PER_TEST_ITERATION = 1.5e-5
+_SECONDS_PER_SEQUENCE_STEP = 9e-7
+_SECONDS_PER_TEST_ITERATION = 9e-6
 
 
 def default_config(full: bool = False, data_dir: str | None = None) -> ExperimentConfig:
