@@ -36,7 +36,6 @@ moving such arrays costs as much as the loop itself.
 from __future__ import annotations
 
 import os
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +43,10 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 from . import _native
+
+# Before any JAX computation of the package: XLA reads its CPU options when the
+# backend starts (see pvrnn._native.tune_xla; PVRNN_XLA_FLAGS=0 leaves them alone).
+_native.tune_xla()
 
 Array = jax.Array
 IMPLS = ("custom", "autodiff", "native", "scan")
@@ -241,7 +244,7 @@ def _reverse_equivalent(W, L, z, keep, gain, ds, d0, g_hs, g_ds, want_u):
     return (g_u if want_u else None), g_W, g_L, g_u @ L, g_u.sum((0, 1)), g_h0, g_d0
 
 
-@partial(jax.custom_vjp)
+@jax.custom_vjp
 def _lean_native(W, L, z, c, u, h0, d0, keep, gain):
     return jax.lax.platform_dependent(W, L, z, c, u, h0, d0, keep, gain, cpu=_forward_native,
                                       default=_forward_equivalent)
