@@ -30,19 +30,19 @@ def default_config(full: bool = False, data_dir: str | None = None) -> Experimen
     """The embedded default (minutes on 2 cores) or the paper's scale (``full``).
 
     The embedded default keeps the paper's model, sequence length and test phase and
-    shrinks what costs time: 8 + 8 synthetic sequences (instead of 24 + 24), 8
-    networks, 4 test trials each, and 10,000 epochs at a learning rate of 0.01
-    (instead of 200,000 at 0.001). At 0.005 for 8,000–16,000 epochs the prior
-    precision had separated in only some networks (test-phase prior-sigma t-test
-    p = 0.13–0.39); at 0.01 for 10,000 epochs both measures of sensory attenuation
-    differ between the contexts over the 8 networks (docs/semantics.md#the-embedded-default).
+    shrinks what costs time: 8 + 8 synthetic sequences (instead of 24 + 24), 4 test
+    trials per network, and 12,000 epochs at a learning rate of 0.01 (instead of
+    200,000 at 0.001), for the paper's 10 networks. At 0.005 for 8,000–16,000 epochs
+    the prior precision had separated in only some networks (test-phase prior-sigma
+    t-test p = 0.087–0.39); at 0.01 both measures of sensory attenuation differ between
+    the contexts (docs/semantics.md#the-embedded-default).
     """
     if full:
         config = ExperimentConfig()
     else:
         config = ExperimentConfig(
             data=DataConfig(self_count=8, length=200, test_count=4),
-            train=TrainConfig(networks=8, epochs=10_000, learning_rate=0.01, checkpoint_every=1000, chunk=100),
+            train=TrainConfig(networks=10, epochs=12_000, learning_rate=0.01, checkpoint_every=1000, chunk=100),
             test=TestConfig(trials=4),
         )
     if data_dir is not None:
