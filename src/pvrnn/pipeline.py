@@ -20,10 +20,12 @@ import click
 from .checkpoint import write_text
 from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_dict
 
-#: Rough costs on a 2-core CPU, for the estimates shown: learning per network,
-#: sequence and step of an epoch; the test phase per trial-step-iteration.
-_SECONDS_PER_SEQUENCE_STEP = 9e-7
-_SECONDS_PER_TEST_ITERATION = 9e-6
+#: Rough costs on a 2-core CPU with the native kernel, for the estimates shown:
+#: learning per network, sequence and step of an epoch (4.4 ms per network-epoch of
+#: 48 × 200, median, quiet machine; about twice that on a busy one); the test phase
+#: per trial-step-iteration (6.4 s for 80 trials). ``--full``: about 2.5 h of learning.
+_SECONDS_PER_SEQUENCE_STEP = 4.6e-7
+_SECONDS_PER_TEST_ITERATION = 8e-6
 
 
 def default_config(full: bool = False, data_dir: str | None = None) -> ExperimentConfig:
