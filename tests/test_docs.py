@@ -196,7 +196,9 @@ def test_config_keys_resolve(page, key, value):
 
 
 def test_docs_are_self_contained():
-    for p in PAGES + [ROOT / "mkdocs.yml"]:
+    """Code, help, configs, tests and pages cite the paper and docs/, never a file
+    outside the repository."""
+    for p in CITING:
         assert "SPEC" not in _text(p), f"{p.relative_to(ROOT)} points at SPEC, a file outside the repository"
 
 

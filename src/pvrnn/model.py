@@ -1,4 +1,4 @@
-"""The PV-RNN generative model (SPEC §4): parameters, latents, the multiple-timescale
+"""The PV-RNN generative model (docs/model.md#one-time-step): parameters, latents, the multiple-timescale
 recurrence, priors and predictions.
 
 Arrays are time-major, as ``lax.scan`` runs: (T, S, ...) with T time steps and S
@@ -63,7 +63,7 @@ class Weights:
 
 @_pytree
 class Posterior:
-    """Adaptive variables a of the approximate posterior (SPEC §4).
+    """Adaptive variables a of the approximate posterior (docs/model.md#posterior-and-prior).
 
     Attributes:
       executive: (S, 2, z_C) — [0] pre-activation of μ (μ = tanh a), [1] log σ.
@@ -128,7 +128,7 @@ def _uniform(key: Array, shape: tuple[int, int]) -> Array:
 
 
 def init_weights(key: Array, config: ModelConfig) -> Weights:
-    """Random weights of a network (SPEC §4: U(±1/√fan_in), no bias terms)."""
+    """Random weights of a network (docs/model.md#parameters-and-initialisation: U(±1/√fan_in), no bias terms)."""
     areas, readouts = [], []
     above = config.executive_z_units
     for area in config.areas:
@@ -432,7 +432,7 @@ def generate_from_prior(weights: Weights, biases: tuple[Array, ...], config: Mod
 def initial_posterior(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
                       key: Array, sequences: int, steps: int) -> Posterior:
     """Adaptive variables at the start of learning: the prior's pre-activations along a
-    pass sampled from the prior, so that posterior = prior; executive a = 0 (SPEC §4)."""
+    pass sampled from the prior, so that posterior = prior; executive a = 0 (docs/model.md#parameters-and-initialisation)."""
     zc = config.executive_z_units
     exe = jnp.zeros((sequences, 2, zc))
     noise = draw_noise(key, config, steps, sequences)
