@@ -16,6 +16,9 @@ nav:
   - Semantics and switches: semantics.md
   - Sweeps: sweeps.md
   - Reliability: reliability.md
+  - Results:
+      - "Published recordings, fast profile": results/fast-published/README.md
+      - "Its report": results/fast-published/report.md
   - API reference: api.md
 plugins:
   - search
