@@ -108,7 +108,8 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
 
     # 3. test phase
     results = run_dir / "test_results.npz"
-    test_key = _digest({"test": to_dict(config.test), "checkpoint": file_digest(ckpt)})
+    checkpoint_digest = file_digest(ckpt)
+    test_key = _digest({"test": to_dict(config.test), "checkpoint": checkpoint_digest})
     if objects is None:
         _say("[3/4] test phase: no test trajectories in the data; skipped", progress)
     elif results.is_file() and stages.get("test", {}).get("key") == test_key:
@@ -126,7 +127,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         # the same test phase under the other executive-KL weightings, for the report's comparison
         for weighting, variant in executive_kl_variants(config.test).items():
             path = variant_results_path(run_dir, weighting)
-            key = _digest({"test": to_dict(variant), "checkpoint": file_digest(ckpt)})
+            key = _digest({"test": to_dict(variant), "checkpoint": checkpoint_digest})
             if path.is_file() and stages.get(f"test_{weighting}", {}).get("key") == key:
                 continue
             _say(f"[3/4] test phase with the executive KL weighted '{weighting}' (for comparison)", progress)
