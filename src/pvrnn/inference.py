@@ -3,7 +3,10 @@
 The weights are fixed. At every step t the network
 
 1. *proposes*: regenerates its window and predicts step t; the motor area's
-   prediction is the arm's goal (:func:`propose`);
+   prediction is the arm's goal (:func:`propose`). By default (``test.goal =
+   "sampled"``, as the published code) that is the pass of the step's first
+   inference iteration, which samples the latents and starts the new step's
+   posterior at its prior along that pass;
 2. the environment acts and senses — here the PID-driven arm of :mod:`pvrnn.arm`,
    the object being the hand or a recorded trajectory (:func:`arm_sensation`);
 3. *observes*: the sensation enters the window, the adaptive variables of the
@@ -19,7 +22,8 @@ The weights are fixed. At every step t the network
 
 Shapes: N networks, K trials per network, T steps, H window, D sensations.
 Recorded arrays are (T, K, ...) per network, (N, T, K, ...) from :func:`run_trials`.
-Postdicted values come from a posterior-mean (noise-free) pass over the window.
+Postdicted values come from a posterior-mean (noise-free) pass over the window, or
+from a sampled pass under ``test.published_quirks`` (docs/semantics.md).
 """
 
 from __future__ import annotations
