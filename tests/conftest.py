@@ -35,7 +35,7 @@ def tiny_config(networks: int = 2, epochs: int = 20, **train) -> ExperimentConfi
         data=DataConfig(self_count=4, length=20, test_count=2),
         train=TrainConfig(networks=networks, epochs=epochs, checkpoint_every=10, chunk=5, **train),
         test=TestConfig(length=20, switch_step=10, window=4, iterations=5),
-    ).validate()
+    )
 
 
 @pytest.fixture

@@ -1,10 +1,23 @@
+"""The configuration: the paper's defaults, TOML/JSON loading and overrides, and
+checks that run whenever a config is built (construction, dataclasses.replace,
+files, --set)."""
+
+import dataclasses
+import json
+import pickle
+import typing
+
+import numpy as np
 import pytest
 
-from pvrnn.config import ConfigError, ExperimentConfig, load_config, parse_override, with_overrides
+from pvrnn import config as C   # TestConfig through the module: pytest would try to collect the class
+from pvrnn.config import (AreaConfig, ConfigError, DataConfig, ExperimentConfig, ModelConfig, TrainConfig, choices,
+                          config_from_json, config_to_json, from_dict, load_config, parse_override, to_dict,
+                          with_overrides)
 
 
 def test_defaults_are_the_papers():
-    c = ExperimentConfig().validate()
+    c = ExperimentConfig()
     assert c.model.association.d_units == 15 and c.model.association.z_units == 3
     assert c.model.association.tau_counts == (7, 8)
     assert [s.name for s in c.model.sensory] == ["proprioception", "exteroception"]
@@ -49,7 +62,14 @@ epochs = 10
     ("[model.association]\nname='association'\nd_units = -4\n", "model.association.d_units: expected >= 1, got -4"),
     ("[train]\nnetworks = 'ten'\n", "train.networks: expected an integer"),
     ("[test]\nswitch_step = 500\n", "test.switch_step: expected within the trial"),
-    ("[[model.sensory]]\nname='a'\ndim=0\n", r"model.sensory\[0\].dim"),
+    ("[[model.sensory]]\nname='a'\ndim=0\n", r"model.sensory\[0\].dim: a sensory area needs dim >= 1, got 0"),
+    ("[[model.sensory]]\nname='a'\ndim=2\n[[model.sensory]]\nd_units=-1\n", r"model.sensory\[1\].name: required"),
+    ("[[model.sensory]]\nname='a'\ndim=2\n[[model.sensory]]\nname='b'\ndim=1\nz_units=0\n",
+     r"model.sensory\[1\].z_units: expected >= 1, got 0"),
+    ("[model.association]\ntau = [4.0, 'x']\n", r"model.association.tau\[1\]: expected a number, got 'x'"),
+    ("[train]\nlearning_rate = nan\n", "train.learning_rate: expected a finite number, got nan"),
+    ("[test]\ngoal = 'median'\n", "test.goal: expected one of 'sampled', 'mean', got 'median'"),
+    ("[test]\nwindow = 0\n", "test.window: expected >= 1, got 0"),
     ("[model\n", "not a valid TOML"),
 ])
 def test_bad_configs_name_the_field(tmp_path, text, field):
@@ -57,13 +77,172 @@ def test_bad_configs_name_the_field(tmp_path, text, field):
     path.write_text(text)
     with pytest.raises(ConfigError, match=field) as err:
         load_config(path)
-    assert "bad.toml" in str(err.value)
+    assert str(err.value).startswith(f"{path}: ")
 
 
-def test_override_errors():
+def test_bad_json_config_names_the_file_and_key(tmp_path):
+    data = to_dict(ExperimentConfig())
+    data["test"]["executive_kl"] = "twice"
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ConfigError, match=r"bad.json: test.executive_kl: expected one of 'once', 'every_step', "
+                                          r"got 'twice'"):
+        load_config(path)
+    with pytest.raises(ConfigError, match=r"^run/config.json: test.executive_kl: expected one of"):
+        config_from_json(json.dumps(data), "run/config.json")
+
+
+def test_override_errors_name_the_key():
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         parse_override("train.epochs")
+    with pytest.raises(ConfigError, match="dotted KEY"):
+        parse_override("train..epochs=3")
     with pytest.raises(ConfigError, match="train.bogus: unknown key"):
         with_overrides(ExperimentConfig(), ["train.bogus=1"])
-    with pytest.raises(ConfigError, match="test.infer_areas"):
+    with pytest.raises(ConfigError, match=r"^test.window: expected >= 1, got -3$"):
+        with_overrides(ExperimentConfig(), ["test.window=-3"])
+    with pytest.raises(ConfigError, match=r"^test.executive_kl: expected one of 'once', 'every_step', got 'never'$"):
+        load_config(overrides=["test.executive_kl=never"])
+    with pytest.raises(ConfigError, match=r"^test.infer_areas\[0\]: unknown area 'nowhere'"):
         with_overrides(ExperimentConfig(), ["test.infer_areas=['nowhere']"])
+    with pytest.raises(ConfigError, match=r"^test.sample: expected true/false, got 1$"):
+        with_overrides(ExperimentConfig(), ["test.sample=1"])
+
+
+def test_overrides_are_checked_together():
+    """Values that must agree change together; load_config and with_overrides agree."""
+    overrides = ["test.length=20", "test.switch_step=10", "test.window=4"]
+    a = with_overrides(ExperimentConfig(), overrides)
+    b = load_config(overrides=overrides)
+    assert a == b and (a.test.length, a.test.switch_step, a.test.window) == (20, 10, 4)
+    base = with_overrides(ExperimentConfig(), ["train.epochs=7"])
+    assert load_config(overrides=["train.networks=2"], base=base) == with_overrides(base, ["train.networks=2"])
+
+
+def test_replace_with_a_bad_value_raises_naming_the_field():
+    config = ExperimentConfig()
+    with pytest.raises(ConfigError, match=r"^test.window: expected >= 1, got -3$"):
+        dataclasses.replace(config.test, window=-3)
+    with pytest.raises(ConfigError, match=r"^train.beta2: expected in \[0, 1\), got 1.0$"):
+        dataclasses.replace(config.train, beta2=1.0)
+    with pytest.raises(ConfigError, match=r"^data.self_count: expected >= 1, got 0$"):
+        DataConfig(self_count=0)
+    with pytest.raises(ConfigError, match=r"^model.areas\[exteroception\].d_units: expected >= 1, got 0$"):
+        dataclasses.replace(config.model.sensory[1], d_units=0)
+    with pytest.raises(ConfigError, match=r"^model.sensory\[1\].dim: a sensory area needs dim >= 1, got 0$"):
+        dataclasses.replace(config.model, sensory=(config.model.sensory[0], AreaConfig("touch")))
+    with pytest.raises(ConfigError, match=r"^model.association.dim: the association area predicts no sensation"):
+        ModelConfig(association=AreaConfig("association", dim=2))
+    with pytest.raises(ConfigError, match=r"^test.kd: expected a number, got '0.1'$"):
+        C.TestConfig(kd="0.1")
+    with pytest.raises(ConfigError, match=r"^model: expected a ModelConfig .* got dict$"):
+        ExperimentConfig(model={})
+
+
+def test_a_bad_choice_lists_the_choices():
+    with pytest.raises(ConfigError, match=r"^test.direction: expected one of 'self_to_external', "
+                                          r"'external_to_self', got 'sideways'$"):
+        C.TestConfig(direction="sideways")
+    with pytest.raises(ConfigError, match=r"^test.goal: expected one of 'sampled', 'mean', got 3$"):
+        dataclasses.replace(C.TestConfig(), goal=3)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, window=30, length=20, switch_step=10)),
+     r"^test.window: the window \(30\) is longer than the trial \(test.length = 20\)$"),
+    (lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, motor_area="association")),
+     r"^test.motor_area: 'association' is not a sensory area; have \['proprioception', 'exteroception'\]$"),
+    (lambda c: dataclasses.replace(c, data=dataclasses.replace(c.data, test_count=2),
+                                   test=dataclasses.replace(c.test, trials=3)),
+     r"^test.trials: 3 trials per network, but data.test_count = 2$"),
+    (lambda c: dataclasses.replace(c, data=dataclasses.replace(c.data, length=100)),
+     r"^test.length: 200 steps, but the synthetic test trajectories have data.length = 100$"),
+    (lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, infer_areas=("executive", "elsewhere"))),
+     r"^test.infer_areas\[1\]: unknown area 'elsewhere'"),
+])
+def test_cross_section_checks(change, message):
+    with pytest.raises(ConfigError, match=message):
+        change(ExperimentConfig())
+
+
+def test_cross_section_checks_depend_on_the_data_source():
+    """A directory's files define the length and count, so the synthetic limits do not apply."""
+    c = ExperimentConfig(data=DataConfig(source="recordings", self_count=-1, length=100),
+                         test=C.TestConfig(trials=12))
+    assert c.test.trials == 12 and c.data.length == 100
+
+
+def test_area_names_are_unique_and_not_the_executive():
+    m = ModelConfig()
+    with pytest.raises(ConfigError, match=r"^model.sensory: area names repeat"):
+        dataclasses.replace(m, sensory=(m.sensory[0], m.sensory[0]))
+    with pytest.raises(ConfigError, match=r"^model.sensory\[1\].name: 'executive' names the executive area"):
+        dataclasses.replace(m, sensory=(m.sensory[0], dataclasses.replace(m.sensory[1], name="executive")))
+
+
+def test_values_are_stored_canonically():
+    """numpy numbers, ints in float fields and lists in tuple fields are stored as the
+    plain Python values a config file would give (hashable, JSON-ready)."""
+    t = C.TestConfig(window=np.int64(5), kp=1, infer_areas=["executive"], sample=np.bool_(False))
+    assert type(t.window) is int and type(t.kp) is float and t.infer_areas == ("executive",)
+    assert type(t.sample) is bool
+    hash(t)
+    assert json.loads(json.dumps(to_dict(t)))["window"] == 5
+    with pytest.raises(ConfigError, match=r"^train.epochs: expected an integer, got 10.0$"):
+        TrainConfig(epochs=10.0)
+    with pytest.raises(ConfigError, match=r"^train.networks: expected an integer, got True$"):
+        TrainConfig(networks=True)
+
+
+def test_round_trip_is_unchanged():
+    c = load_config(overrides=["test.length=20", "test.switch_step=10", "test.window=4", "test.goal=mean",
+                               "test.infer_areas=['executive', 'association']", "train.eps=1e-6",
+                               "model.association.tau=[3, 1.5]"])
+    d = to_dict(c)
+    assert from_dict(ExperimentConfig, d) == c
+    assert config_from_json(config_to_json(c)) == c
+    assert to_dict(config_from_json(config_to_json(c))) == d
+    assert isinstance(d["test"]["infer_areas"], list) and isinstance(d["model"]["sensory"], list)
+    assert c.model.association.tau == (3.0, 1.5)
+
+
+def test_old_config_json_still_loads():
+    """The JSON format of saved checkpoints and run directories is unchanged."""
+    old = json.dumps({
+        "model": {"executive_z_units": 1, "executive_meta_prior": 0.005, "pe_factor": 1.0,
+                  "association": {"name": "association", "d_units": 15, "z_units": 3, "tau": [4.0, 2.0],
+                                  "meta_prior": 0.005, "dim": 0},
+                  "sensory": [{"name": "proprioception", "d_units": 15, "z_units": 1, "tau": [4.0, 2.0],
+                               "meta_prior": 0.005, "dim": 3},
+                              {"name": "exteroception", "d_units": 15, "z_units": 1, "tau": [4.0, 2.0],
+                               "meta_prior": 0.005, "dim": 2}]},
+        "data": {"source": "synthetic", "test_source": "", "self_count": 24, "length": 200, "test_count": 8,
+                 "seed": 0},
+        "train": {"networks": 10, "seed": 0, "epochs": 200000, "learning_rate": 0.001, "beta1": 0.9,
+                  "beta2": 0.999, "eps": 1e-08, "checkpoint_every": 5000, "chunk": 100},
+        "test": {"window": 10, "iterations": 50, "learning_rate": 0.09, "switch_step": 100, "length": 200,
+                 "direction": "self_to_external", "infer_areas": [], "motor_area": "proprioception",
+                 "object_area": "exteroception", "kp": 0.3, "ki": 0.3, "kd": 0.02, "pid_updates": 49,
+                 "executive_kl": "once", "published_quirks": False, "sample": True, "goal": "sampled",
+                 "compare_executive_kl": True, "trials": -1, "seed": 0},
+    }, sort_keys=True)
+    assert config_from_json(old) == ExperimentConfig()
+    assert json.loads(config_to_json(ExperimentConfig())) == json.loads(old)
+
+
+def test_choices_come_from_the_annotation():
+    assert choices(C.TestConfig, "executive_kl") == ("once", "every_step")
+    assert choices(C.TestConfig, "direction") == ("self_to_external", "external_to_self")
+    assert choices(C.TestConfig, "goal") == typing.get_args(typing.get_type_hints(C.TestConfig)["goal"])
+    with pytest.raises(ConfigError, match="TestConfig.window is not a choice field"):
+        choices(C.TestConfig, "window")
+    with pytest.raises(ConfigError, match="TestConfig has no field 'windows'"):
+        choices(C.TestConfig, "windows")
+
+
+def test_field_errors_cross_process_boundaries():
+    """A check's error pickles (a Ray worker sends it back) as a ConfigError with its message."""
+    with pytest.raises(ConfigError) as err:
+        C.TestConfig(window=0)
+    back = pickle.loads(pickle.dumps(err.value))
+    assert isinstance(back, ConfigError) and str(back) == str(err.value)

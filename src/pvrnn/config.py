@@ -1,30 +1,173 @@
 """Typed, frozen configuration of the model, the data, learning and the test phase.
 
 Every architectural and protocol value of docs/model.md lives here, with the paper's
-values as defaults. Configurations are read from TOML (or plain dicts) with strict
-checking: an unknown key, a value of the wrong type or a value out of range raises
-:class:`ConfigError` naming the field, e.g. ``model.association.d_units``.
+values as defaults. A configuration cannot exist in an invalid state: every dataclass
+checks itself in ``__post_init__``, so direct construction, ``dataclasses.replace``,
+:func:`from_dict`, :func:`load_config` (TOML/JSON files) and :func:`with_overrides`
+(``--set KEY=VALUE``) all raise :class:`ConfigError` on an unknown key, a value of the
+wrong type, a choice outside its ``Literal`` or a value out of range. The message names
+the field by its dotted path, e.g. ``model.association.d_units: expected >= 1, got -4``
+or ``test.window: the window (12) is longer than the trial (test.length = 10)``.
+
+A string choice is written once, as a ``typing.Literal`` annotation; :func:`choices`
+reads it back (e.g. for the command line's ``click.Choice``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
+import numbers
 import tomllib
-import types
 import typing
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from .errors import ConfigError
 
+__all__ = [
+    "AreaConfig", "ConfigError", "DataConfig", "ExperimentConfig", "ModelConfig", "TestConfig", "TrainConfig",
+    "choices", "config_from_json", "config_to_json", "from_dict", "load_config", "parse_override", "to_dict",
+    "with_overrides",
+]
 
-def _check(condition: bool, where: str, message: str) -> None:
-    if not condition:
-        raise ConfigError(f"{where}: {message}")
+
+# ------------------------------------------------------------------ checking
+
+
+def _join(prefix: str, name: str) -> str:
+    """``("model", "sensory[1].dim")`` → ``"model.sensory[1].dim"``; an empty prefix adds nothing."""
+    if not prefix:
+        return name
+    return f"{prefix}{name}" if name.startswith("[") else f"{prefix}.{name}"
+
+
+class _FieldError(ConfigError):
+    """A failed check of one field, named relative to the dataclass that checked it.
+
+    ``section`` is where that dataclass usually sits (``"test"``); :func:`from_dict`,
+    which knows the path the values were read from (``"model.sensory[1]"``), names the
+    field by that path instead (:meth:`at`).
+    """
+
+    def __init__(self, section: str, field_name: str, detail: str):
+        super().__init__(f"{_join(section, field_name)}: {detail}")
+        self.field_name = field_name
+        self.detail = detail
+
+    def at(self, where: str) -> ConfigError:
+        """The same failure as a plain :class:`ConfigError`, the field named below ``where``."""
+        return ConfigError(f"{_join(where, self.field_name)}: {self.detail}")
+
+    def __reduce__(self):
+        # Unpickles (e.g. from a Ray worker) as the plain ConfigError it reads as.
+        return ConfigError, (str(self),)
+
+
+def _checker(section: str) -> Callable[[bool, str, str], None]:
+    """``require(condition, field_name, detail)``, raising :class:`_FieldError` in ``section``."""
+
+    def require(condition: bool, field_name: str, detail: str) -> None:
+        if not condition:
+            raise _FieldError(section, field_name, detail)
+
+    return require
+
+
+@functools.cache
+def _field_types(cls: type) -> dict[str, Any]:
+    """The resolved annotation of every field of config dataclass ``cls`` (the module
+    uses postponed annotations, so ``cls.__annotations__`` holds strings)."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _describe_choices(allowed: tuple[str, ...]) -> str:
+    return ", ".join(repr(a) for a in allowed)
+
+
+def _canonical(tp: Any, value: Any, require: Callable[[bool, str, str], None], name: str) -> Any:
+    """``value`` checked against annotation ``tp`` and in its canonical form.
+
+    Integers become ``int`` (so that numpy integers serialise to JSON), numbers of a
+    float field become ``float``, a list of a tuple field becomes a tuple (the configs
+    are hashable). Raises :class:`_FieldError` through ``require`` for field ``name``.
+    """
+    origin = typing.get_origin(tp)
+    if origin is Literal:
+        allowed = typing.get_args(tp)
+        require(isinstance(value, str) and value in allowed, name,
+                f"expected one of {_describe_choices(allowed)}, got {value!r}")
+        return value
+    if origin is tuple:
+        require(isinstance(value, (tuple, list)), name, f"expected a list, got {value!r}")
+        item_type = typing.get_args(tp)[0]   # tuple[X, ...]: the only tuple form used here
+        return tuple(_canonical(item_type, v, require, f"{name}[{i}]") for i, v in enumerate(value))
+    if dataclasses.is_dataclass(tp):
+        require(isinstance(value, tp), name,
+                f"expected a {tp.__name__} (a table in a config file), got {type(value).__name__}")
+        return value
+    if tp is bool:
+        require(isinstance(value, (bool, np.bool_)), name, f"expected true/false, got {value!r}")
+        return bool(value)
+    if tp is int:
+        require(isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)), name,
+                f"expected an integer, got {value!r}")
+        return int(value)
+    if tp is float:
+        require(isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)), name,
+                f"expected a number, got {value!r}")
+        require(math.isfinite(value), name, f"expected a finite number, got {value!r}")
+        return float(value)
+    if tp is str:
+        require(isinstance(value, str), name, f"expected a string, got {value!r}")
+        return str(value)
+    raise TypeError(f"config field {name}: unsupported annotation {tp!r}")  # a programming error
+
+
+def _check_types(obj: Any, section: str) -> None:
+    """Check every field of dataclass ``obj`` against its annotation and store its
+    canonical form (see :func:`_canonical`); the one place types and choices are checked."""
+    require = _checker(section)
+    for name, tp in _field_types(type(obj)).items():
+        value = getattr(obj, name)
+        canonical = _canonical(tp, value, require, name)
+        if canonical is not value:
+            object.__setattr__(obj, name, canonical)  # frozen: the documented way in __post_init__
+
+
+def choices(cls: type, field_name: str) -> tuple[str, ...]:
+    """The allowed values of a choice field, read from its ``Literal`` annotation.
+
+    Example: ``choices(TestConfig, "executive_kl") == ("once", "every_step")``.
+    Raises :class:`ConfigError` when ``cls`` has no such field or it is not a choice.
+    """
+    if not dataclasses.is_dataclass(cls):
+        raise ConfigError(f"choices: {cls!r} is not a config dataclass")
+    types_ = _field_types(cls)
+    if field_name not in types_:
+        raise ConfigError(f"{cls.__name__} has no field {field_name!r}; expected one of {sorted(types_)}")
+    tp = types_[field_name]
+    if typing.get_origin(tp) is not Literal:
+        raise ConfigError(f"{cls.__name__}.{field_name} is not a choice field (its type is {tp!r})")
+    return typing.get_args(tp)
+
+
+# ------------------------------------------------------------------ sections
+
+
+def _area_section(name: Any) -> str:
+    """Where an area is named when it is checked on its own: ``model.areas[exteroception]``
+    (the key syntax of sweep files; an area does not know whether it is the association
+    or which sensory area it is, :class:`ModelConfig` checks that)."""
+    label = name if isinstance(name, str) and name.isidentifier() else repr(name)
+    return f"model.areas[{label}]"
 
 
 @dataclass(frozen=True)
@@ -39,7 +182,8 @@ class AreaConfig:
         ``len(tau)`` consecutive groups, the last group taking the remainder
         (15 units with ``(4, 2)`` gives 7 units of tau 4, then 8 of tau 2).
       meta_prior: weight W of this area's KL term.
-      dim: sensory dimension predicted by this area (0 for the association area).
+      dim: sensory dimension predicted by this area (0 for the association area;
+        :class:`ModelConfig` checks each area's dim against its role).
     """
 
     name: str
@@ -49,22 +193,19 @@ class AreaConfig:
     meta_prior: float = 0.005
     dim: int = 0
 
-    def validate(self, where: str, sensory: bool) -> None:
-        _check(bool(self.name) and self.name.isidentifier(), f"{where}.name",
-               f"expected an identifier, got {self.name!r}")
-        _check(self.d_units >= 1, f"{where}.d_units", f"expected >= 1, got {self.d_units}")
-        _check(self.z_units >= 1, f"{where}.z_units", f"expected >= 1, got {self.z_units}")
-        _check(len(self.tau) >= 1, f"{where}.tau", "expected at least one time constant")
-        _check(len(self.tau) <= self.d_units, f"{where}.tau",
-               f"{len(self.tau)} time constants for {self.d_units} units")
+    def __post_init__(self) -> None:
+        section = _area_section(self.name)
+        _check_types(self, section)
+        require = _checker(section)
+        require(self.name.isidentifier(), "name", f"expected an identifier, got {self.name!r}")
+        require(self.d_units >= 1, "d_units", f"expected >= 1, got {self.d_units}")
+        require(self.z_units >= 1, "z_units", f"expected >= 1, got {self.z_units}")
+        require(len(self.tau) >= 1, "tau", "expected at least one time constant")
+        require(len(self.tau) <= self.d_units, "tau", f"{len(self.tau)} time constants for {self.d_units} units")
         for t in self.tau:
-            _check(t >= 1.0, f"{where}.tau", f"time constants must be >= 1, got {t}")
-        _check(self.meta_prior >= 0.0, f"{where}.meta_prior",
-               f"expected >= 0, got {self.meta_prior}")
-        if sensory:
-            _check(self.dim >= 1, f"{where}.dim", f"a sensory area needs dim >= 1, got {self.dim}")
-        else:
-            _check(self.dim == 0, f"{where}.dim", "the association area predicts no sensation")
+            require(t >= 1.0, "tau", f"time constants must be >= 1, got {t}")
+        require(self.meta_prior >= 0.0, "meta_prior", f"expected >= 0, got {self.meta_prior}")
+        require(self.dim >= 0, "dim", f"expected >= 0, got {self.dim}")
 
     @property
     def tau_counts(self) -> tuple[int, ...]:
@@ -86,6 +227,10 @@ def _default_sensory() -> tuple[AreaConfig, ...]:
     )
 
 
+#: The name ``test.infer_areas`` uses for the executive area, so no other area may take it.
+_EXECUTIVE = "executive"
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """The PV-RNN hierarchy: executive → association → sensory areas (docs/model.md#the-hierarchy).
@@ -105,18 +250,24 @@ class ModelConfig:
     sensory: tuple[AreaConfig, ...] = field(default_factory=_default_sensory)
     pe_factor: float = 1.0
 
-    def validate(self, where: str = "model") -> None:
-        _check(self.executive_z_units >= 0, f"{where}.executive_z_units",
-               f"expected >= 0, got {self.executive_z_units}")
-        _check(self.executive_meta_prior >= 0, f"{where}.executive_meta_prior",
-               f"expected >= 0, got {self.executive_meta_prior}")
-        _check(self.pe_factor > 0, f"{where}.pe_factor", f"expected > 0, got {self.pe_factor}")
-        self.association.validate(f"{where}.association", sensory=False)
-        _check(len(self.sensory) >= 1, f"{where}.sensory", "expected at least one sensory area")
-        names = [self.association.name] + [s.name for s in self.sensory]
-        _check(len(set(names)) == len(names), f"{where}.sensory", f"area names repeat: {names}")
+    def __post_init__(self) -> None:
+        _check_types(self, "model")
+        require = _checker("model")
+        require(self.executive_z_units >= 0, "executive_z_units", f"expected >= 0, got {self.executive_z_units}")
+        require(self.executive_meta_prior >= 0, "executive_meta_prior",
+                f"expected >= 0, got {self.executive_meta_prior}")
+        require(self.pe_factor > 0, "pe_factor", f"expected > 0, got {self.pe_factor}")
+        require(self.association.dim == 0, "association.dim",
+                f"the association area predicts no sensation, expected 0, got {self.association.dim}")
+        require(len(self.sensory) >= 1, "sensory", "expected at least one sensory area")
         for i, s in enumerate(self.sensory):
-            s.validate(f"{where}.sensory[{i}]", sensory=True)
+            require(s.dim >= 1, f"sensory[{i}].dim", f"a sensory area needs dim >= 1, got {s.dim}")
+        names = [a.name for a in self.areas]
+        require(len(set(names)) == len(names), "sensory", f"area names repeat: {names}")
+        for path, area in (("association", self.association),
+                           *((f"sensory[{i}]", s) for i, s in enumerate(self.sensory))):
+            require(area.name != _EXECUTIVE, f"{path}.name",
+                    f"{_EXECUTIVE!r} names the executive area (in test.infer_areas); choose another name")
 
     @property
     def areas(self) -> tuple[AreaConfig, ...]:
@@ -125,6 +276,7 @@ class ModelConfig:
 
     @property
     def sensory_dim(self) -> int:
+        """Columns of a data row: the sum of the sensory areas' ``dim``."""
         return sum(s.dim for s in self.sensory)
 
     def sensory_slices(self) -> tuple[slice, ...]:
@@ -136,6 +288,7 @@ class ModelConfig:
         return tuple(out)
 
     def sensory_index(self, name: str) -> int:
+        """Position of the sensory area ``name`` in :attr:`sensory`; ConfigError if absent."""
         for i, s in enumerate(self.sensory):
             if s.name == name:
                 return i
@@ -166,15 +319,18 @@ class DataConfig:
     test_count: int = 8
     seed: int = 0
 
-    def validate(self, where: str = "data") -> None:
-        _check(self.source != "", f"{where}.source", "expected 'synthetic' or a directory")
+    def __post_init__(self) -> None:
+        _check_types(self, "data")
+        require = _checker("data")
+        require(self.source != "", "source", "expected 'synthetic' or a directory, got ''")
         if self.source == "synthetic":
-            _check(self.self_count >= 1, f"{where}.self_count", f"expected >= 1, got {self.self_count}")
+            require(self.self_count >= 1, "self_count", f"expected >= 1, got {self.self_count}")
         else:
-            _check(self.self_count >= -1, f"{where}.self_count",
-                   f"expected >= 0 (or -1 for half of the files), got {self.self_count}")
-        _check(self.length >= 2, f"{where}.length", f"expected >= 2, got {self.length}")
-        _check(self.test_count >= 1, f"{where}.test_count", f"expected >= 1, got {self.test_count}")
+            require(self.self_count >= -1, "self_count",
+                    f"expected >= 0 (or -1 for half of the files), got {self.self_count}")
+        require(self.length >= 2, "length", f"expected >= 2, got {self.length}")
+        require(self.test_count >= 1, "test_count", f"expected >= 1, got {self.test_count}")
+        require(self.seed >= 0, "seed", f"expected >= 0, got {self.seed}")
 
 
 @dataclass(frozen=True)
@@ -201,16 +357,18 @@ class TrainConfig:
     checkpoint_every: int = 5_000
     chunk: int = 100
 
-    def validate(self, where: str = "train") -> None:
-        _check(self.networks >= 1, f"{where}.networks", f"expected >= 1, got {self.networks}")
-        _check(self.seed >= 0, f"{where}.seed", f"expected >= 0, got {self.seed}")
-        _check(self.epochs >= 0, f"{where}.epochs", f"expected >= 0, got {self.epochs}")
-        _check(self.learning_rate > 0, f"{where}.learning_rate", f"expected > 0, got {self.learning_rate}")
-        _check(0 <= self.beta1 < 1 and 0 <= self.beta2 < 1, f"{where}.beta1/beta2", "expected in [0, 1)")
-        _check(self.eps > 0, f"{where}.eps", f"expected > 0, got {self.eps}")
-        _check(self.checkpoint_every >= 1, f"{where}.checkpoint_every",
-               f"expected >= 1, got {self.checkpoint_every}")
-        _check(self.chunk >= 1, f"{where}.chunk", f"expected >= 1, got {self.chunk}")
+    def __post_init__(self) -> None:
+        _check_types(self, "train")
+        require = _checker("train")
+        require(self.networks >= 1, "networks", f"expected >= 1, got {self.networks}")
+        require(self.seed >= 0, "seed", f"expected >= 0, got {self.seed}")
+        require(self.epochs >= 0, "epochs", f"expected >= 0, got {self.epochs}")
+        require(self.learning_rate > 0, "learning_rate", f"expected > 0, got {self.learning_rate}")
+        require(0 <= self.beta1 < 1, "beta1", f"expected in [0, 1), got {self.beta1}")
+        require(0 <= self.beta2 < 1, "beta2", f"expected in [0, 1), got {self.beta2}")
+        require(self.eps > 0, "eps", f"expected > 0, got {self.eps}")
+        require(self.checkpoint_every >= 1, "checkpoint_every", f"expected >= 1, got {self.checkpoint_every}")
+        require(self.chunk >= 1, "chunk", f"expected >= 1, got {self.chunk}")
 
 
 @dataclass(frozen=True)
@@ -256,7 +414,7 @@ class TestConfig:
     learning_rate: float = 0.09
     switch_step: int = 100
     length: int = 200
-    direction: str = "self_to_external"
+    direction: Literal["self_to_external", "external_to_self"] = "self_to_external"
     infer_areas: tuple[str, ...] = ()
     motor_area: str = "proprioception"
     object_area: str = "exteroception"
@@ -264,115 +422,107 @@ class TestConfig:
     ki: float = 0.3
     kd: float = 0.02
     pid_updates: int = 49
-    executive_kl: str = "once"
+    executive_kl: Literal["once", "every_step"] = "once"
     published_quirks: bool = False
     sample: bool = True
-    goal: str = "sampled"
+    goal: Literal["sampled", "mean"] = "sampled"
     compare_executive_kl: bool = True
     trials: int = -1
     seed: int = 0
 
-    def validate(self, where: str = "test") -> None:
-        _check(self.window >= 1, f"{where}.window", f"expected >= 1, got {self.window}")
-        _check(self.iterations >= 0, f"{where}.iterations", f"expected >= 0, got {self.iterations}")
-        _check(self.learning_rate > 0, f"{where}.learning_rate", f"expected > 0, got {self.learning_rate}")
-        _check(self.length >= 2, f"{where}.length", f"expected >= 2, got {self.length}")
+    def __post_init__(self) -> None:
+        _check_types(self, "test")
+        require = _checker("test")
+        require(self.window >= 1, "window", f"expected >= 1, got {self.window}")
+        require(self.iterations >= 0, "iterations", f"expected >= 0, got {self.iterations}")
+        require(self.learning_rate > 0, "learning_rate", f"expected > 0, got {self.learning_rate}")
+        require(self.length >= 2, "length", f"expected >= 2, got {self.length}")
         # Both contexts must hold steps: the first needs two (a response is a change
         # from the step before, and the paper's prior sigma leaves out step 0), the
         # second at least one; otherwise every context statistic is NaN.
-        _check(2 <= self.switch_step <= self.length - 1, f"{where}.switch_step",
-               f"expected within the trial, 2 ... {self.length - 1} (test.length - 1), so that both contexts "
-               f"hold steps, got {self.switch_step}")
-        _check(self.direction in ("self_to_external", "external_to_self"), f"{where}.direction",
-               f"expected 'self_to_external' or 'external_to_self', got {self.direction!r}")
-        _check(self.executive_kl in ("once", "every_step"), f"{where}.executive_kl",
-               f"expected 'once' or 'every_step', got {self.executive_kl!r}")
-        _check(self.goal in ("sampled", "mean"), f"{where}.goal",
-               f"expected 'sampled' or 'mean', got {self.goal!r}")
-        _check(self.pid_updates >= 1, f"{where}.pid_updates", f"expected >= 1, got {self.pid_updates}")
-        _check(self.trials >= -1 and self.trials != 0, f"{where}.trials",
-               f"expected >= 1 or -1 (all), got {self.trials}")
+        require(2 <= self.switch_step <= self.length - 1, "switch_step",
+                f"expected within the trial, 2 ... {self.length - 1} (test.length - 1), so that both contexts "
+                f"hold steps, got {self.switch_step}")
+        for gain in ("kp", "ki", "kd"):
+            require(getattr(self, gain) >= 0, gain, f"expected >= 0, got {getattr(self, gain)}")
+        require(self.pid_updates >= 1, "pid_updates", f"expected >= 1, got {self.pid_updates}")
+        require(self.trials >= -1 and self.trials != 0, "trials", f"expected >= 1 or -1 (all), got {self.trials}")
+        require(self.seed >= 0, "seed", f"expected >= 0, got {self.seed}")
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """Everything one run needs: model, data, learning and test phase."""
+    """Everything one run needs: model, data, learning and test phase.
+
+    Each section checks itself; this class checks what needs two sections (the test
+    phase's areas exist in the model, the window fits the trial, the synthetic test
+    trajectories are long and many enough).
+    """
 
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     test: TestConfig = field(default_factory=TestConfig)
 
-    def validate(self) -> "ExperimentConfig":
-        self.model.validate("model")
-        self.data.validate("data")
-        self.train.validate("train")
-        self.test.validate("test")
-        names = {a.name for a in self.model.areas} | {"executive"}
-        for n in self.test.infer_areas:
-            _check(n in names, "test.infer_areas", f"unknown area {n!r}; have {sorted(names)}")
-        _check(self.test.window <= self.test.length, "test.window",
-               f"the window ({self.test.window}) is longer than the trial (test.length = {self.test.length})")
-        if self.data.source == "synthetic":
-            _check(self.test.trials <= self.data.test_count, "test.trials",
-                   f"{self.test.trials} trials per network, but data.test_count = {self.data.test_count}")
-            _check(self.test.length <= self.data.length, "test.length",
-                   f"{self.test.length} steps, but the synthetic test trajectories have data.length = {self.data.length}")
+    def __post_init__(self) -> None:
+        _check_types(self, "")
+        require = _checker("")
+        model, data, test = self.model, self.data, self.test
+        names = {a.name for a in model.areas} | {_EXECUTIVE}
+        for i, n in enumerate(test.infer_areas):
+            require(n in names, f"test.infer_areas[{i}]", f"unknown area {n!r}; have {sorted(names)}")
+        require(test.window <= test.length, "test.window",
+                f"the window ({test.window}) is longer than the trial (test.length = {test.length})")
+        if data.source == "synthetic":
+            require(test.trials <= data.test_count, "test.trials",
+                    f"{test.trials} trials per network, but data.test_count = {data.test_count}")
+            require(test.length <= data.length, "test.length",
+                    f"{test.length} steps, but the synthetic test trajectories have data.length = {data.length}")
+        sensory = [s.name for s in model.sensory]
         for key in ("motor_area", "object_area"):
-            n = getattr(self.test, key)
-            _check(n in {s.name for s in self.model.sensory}, f"test.{key}",
-                   f"{n!r} is not a sensory area; have {[s.name for s in self.model.sensory]}")
-        return self
+            n = getattr(test, key)
+            require(n in sensory, f"test.{key}", f"{n!r} is not a sensory area; have {sensory}")
 
 
 # --------------------------------------------------------------------------- I/O
 
 
-def _convert(tp: Any, value: Any, where: str) -> Any:
-    origin = typing.get_origin(tp)
+def _structure(tp: Any, value: Any, where: str) -> Any:
+    """Tables of ``value`` built into the dataclasses ``tp`` calls for (lists of tables
+    into tuples of them); anything else is passed on for the dataclass to check."""
     if dataclasses.is_dataclass(tp):
-        _check(isinstance(value, dict), where, f"expected a table, got {type(value).__name__}")
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
         return from_dict(tp, value, where)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        _check(isinstance(value, (list, tuple)), where, f"expected a list, got {value!r}")
-        item = args[0]
-        return tuple(_convert(item, v, f"{where}[{i}]") for i, v in enumerate(value))
-    if origin in (typing.Union, types.UnionType):
-        raise ConfigError(f"{where}: unsupported type {tp}")
-    if tp is bool:
-        _check(isinstance(value, bool), where, f"expected true/false, got {value!r}")
-        return value
-    if tp is int:
-        _check(isinstance(value, int) and not isinstance(value, bool), where,
-               f"expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        _check(isinstance(value, (int, float)) and not isinstance(value, bool), where,
-               f"expected a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        _check(isinstance(value, str), where, f"expected a string, got {value!r}")
-        return value
-    raise ConfigError(f"{where}: unsupported type {tp}")
+    if typing.get_origin(tp) is tuple and isinstance(value, (list, tuple)):
+        item_type = typing.get_args(tp)[0]
+        return tuple(_structure(item_type, v, f"{where}[{i}]") for i, v in enumerate(value))
+    return value
 
 
 def from_dict(cls: type, data: dict, where: str = "") -> Any:
-    """Build dataclass ``cls`` from a nested dict, rejecting unknown keys."""
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
+    """Build config dataclass ``cls`` from a nested dict (the form of :func:`to_dict`).
+
+    ``where`` is the dotted path of ``data`` in the whole config (``"model.sensory[1]"``);
+    errors name fields by it. Unknown keys, missing required keys and invalid values
+    raise :class:`ConfigError`; missing optional keys keep their defaults.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or cls.__name__}: expected a table, got {type(data).__name__}")
+    types_ = _field_types(cls)
     for key in data:
-        path = f"{where}.{key}" if where else key
-        _check(key in known, path, f"unknown key; expected one of {sorted(known)}")
-    kwargs = {}
+        if key not in types_:
+            raise ConfigError(f"{_join(where, str(key))}: unknown key; expected one of {sorted(types_)}")
     for f in dataclasses.fields(cls):
-        if f.name in data:
-            path = f"{where}.{f.name}" if where else f.name
-            kwargs[f.name] = _convert(hints[f.name], data[f.name], path)
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        if required and f.name not in data:
+            raise ConfigError(f"{_join(where, f.name)}: required key missing")
+    kwargs = {name: _structure(types_[name], value, _join(where, name)) for name, value in data.items()}
     try:
         return cls(**kwargs)
-    except TypeError as err:  # a required field (e.g. an area's name) is missing
-        raise ConfigError(f"{where or cls.__name__}: {err}") from None
+    except _FieldError as err:
+        # At the top (where == "") the section's own name is the path already.
+        raise (err.at(where) if where else err) from None
 
 
 def to_dict(obj: Any) -> dict:
@@ -389,6 +539,8 @@ def to_dict(obj: Any) -> dict:
 
 
 def _merge(base: dict, override: dict) -> dict:
+    """``base`` with ``override`` laid over it: tables merge, anything else replaces
+    (so a given list, e.g. ``model.sensory``, replaces the whole list)."""
     out = dict(base)
     for k, v in override.items():
         if isinstance(v, dict) and isinstance(out.get(k), dict):
@@ -405,61 +557,71 @@ def parse_override(text: str) -> dict:
         raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. train.epochs=100")
     key, raw = text.split("=", 1)
     key, raw = key.strip(), raw.strip()
+    parts = [p.strip() for p in key.split(".")]
+    if not all(parts):
+        raise ConfigError(f"override {text!r}: expected a dotted KEY before '=', e.g. train.epochs=100")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
     out: dict = {}
     node = out
-    parts = key.split(".")
     for p in parts[:-1]:
         node = node.setdefault(p, {})
     node[parts[-1]] = value
     return out
 
 
-def load_config(path: str | Path | None = None, overrides: typing.Iterable[str] = (),
-                base: ExperimentConfig | None = None) -> ExperimentConfig:
-    """Read a TOML or JSON config file (optional), apply ``KEY=VALUE`` overrides, validate.
+def _read_config_file(path: Path) -> dict:
+    """The table of sections of a TOML or JSON (``.json``) config file."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config file ({err.strerror})") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.object[err.start]:#04x} at offset "
+                          f"{err.start})") from None
+    kind = "JSON" if path.suffix == ".json" else "TOML"
+    try:
+        loaded = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
+        raise ConfigError(f"{path}: not a valid {kind} file: {err}") from None
+    if not isinstance(loaded, dict):
+        raise ConfigError(f"{path}: expected a {kind} table of sections (model, data, train, test), "
+                          f"got a {type(loaded).__name__}")
+    return loaded
 
-    Missing keys keep their defaults (those of ``base`` when given).
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
+                base: ExperimentConfig | None = None) -> ExperimentConfig:
+    """Read a TOML or JSON config file (optional), then apply ``KEY=VALUE`` overrides
+    with :func:`with_overrides`.
+
+    Keys the file leaves out keep their values in ``base`` (the defaults when None); a
+    list the file gives (e.g. ``[[model.sensory]]``) replaces the whole list. Errors in
+    the file name it: ``c.toml: train.networks: expected an integer, got 'ten'``.
     """
-    data = to_dict(base if base is not None else ExperimentConfig())
+    config = base if base is not None else ExperimentConfig()
     if path is not None:
         path = Path(path)
+        loaded = _read_config_file(path)
         try:
-            text = path.read_text(encoding="utf-8-sig")
-        except OSError as err:
-            raise ConfigError(f"{path}: cannot read config file ({err.strerror})") from None
-        except UnicodeDecodeError as err:
-            raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.object[err.start]:#04x} at offset "
-                              f"{err.start})") from None
-        kind = "JSON" if path.suffix == ".json" else "TOML"
-        try:
-            loaded = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
-        except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
-            raise ConfigError(f"{path}: not a valid {kind} file: {err}") from None
-        if not isinstance(loaded, dict):
-            raise ConfigError(f"{path}: expected a {kind} table of sections (model, data, train, test), "
-                              f"got a {type(loaded).__name__}")
-        if isinstance(loaded.get("model"), dict) and "sensory" in loaded["model"]:
-            data["model"]["sensory"] = []  # a given list of sensory areas replaces the default
-        try:
-            from_dict(ExperimentConfig, _merge(data, loaded)).validate()
+            config = from_dict(ExperimentConfig, _merge(to_dict(config), loaded))
         except ConfigError as err:
             raise ConfigError(f"{path}: {err}") from None
-        data = _merge(data, loaded)
-    for o in overrides:
-        data = _merge(data, parse_override(o))
-    return from_dict(ExperimentConfig, data).validate()
+    return with_overrides(config, overrides)
 
 
-def with_overrides(config: ExperimentConfig, overrides: typing.Iterable[str]) -> ExperimentConfig:
-    """``config`` with ``KEY=VALUE`` overrides applied and validated."""
+def with_overrides(config: ExperimentConfig, overrides: Iterable[str]) -> ExperimentConfig:
+    """``config`` with ``KEY=VALUE`` overrides (see :func:`parse_override`) applied.
+
+    All overrides are applied before the result is checked, so that values that must
+    agree (e.g. ``test.length`` and ``test.switch_step``) can change together.
+    """
     data = to_dict(config)
     for o in overrides:
         data = _merge(data, parse_override(o))
-    return from_dict(ExperimentConfig, data).validate()
+    return from_dict(ExperimentConfig, data)
 
 
 def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
@@ -476,10 +638,11 @@ def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
         raise ConfigError(f"{where}expected a JSON object of sections (model, data, train, test), "
                           f"got a {type(data).__name__}")
     try:
-        return from_dict(ExperimentConfig, data).validate()
+        return from_dict(ExperimentConfig, data)
     except ConfigError as err:
         raise ConfigError(f"{where}{err}") from None
 
 
 def config_to_json(config: ExperimentConfig) -> str:
+    """``config`` as indented JSON with sorted keys (stable, so it can be hashed)."""
     return json.dumps(to_dict(config), indent=2, sort_keys=True)
