@@ -41,11 +41,11 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pvrnn import checkpoint, cli, learning  # noqa: E402
+from pvrnn import cli, files, learning  # noqa: E402
 from pvrnn.config import from_dict, ExperimentConfig  # noqa: E402
 from pvrnn.data import synthetic_sequences  # noqa: E402
 
-CONFIG = from_dict(ExperimentConfig, plan["config"])
+CONFIG = from_dict(ExperimentConfig, plan["config"]).validate()
 DATA, _ = synthetic_sequences(CONFIG.data)
 
 
@@ -69,7 +69,7 @@ def _arm(kill: dict, events_fd: int) -> None:
     learning.train_epochs = train_epochs
     if kill["kind"] not in ("checkpoint", "history"):
         return
-    real_write = checkpoint.atomic_write
+    real_write = files.atomic_write
     seen = [0]
 
     def atomic_write(path, write, suffix=""):
@@ -95,7 +95,7 @@ def _arm(kill: dict, events_fd: int) -> None:
 
         return real_write(path, partial, suffix)
 
-    checkpoint.atomic_write = atomic_write
+    files.atomic_write = atomic_write
 
 
 def attempt(run_dir: str, kill: dict | None) -> dict:

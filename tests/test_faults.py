@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from conftest import tiny_config
-from pvrnn.checkpoint import load_arrays
+from pvrnn.files import load_arrays
 from pvrnn.config import to_dict
 
 HELPER = Path(__file__).with_name("fault_helper.py")

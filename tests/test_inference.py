@@ -10,7 +10,7 @@ from pvrnn import inference as I
 from pvrnn.arm import forward_kinematics
 from pvrnn.config import ConfigError
 from pvrnn.data import synthetic_sequences
-from pvrnn.learning import init_learning
+from pvrnn.ensemble import init_learning
 from pvrnn.model import prior_preactivation
 
 
@@ -179,7 +179,7 @@ def test_bad_test_input(tiny):
     with pytest.raises(ConfigError, match="test.trials = 5"):
         run(dataclasses.replace(cfg.test, trials=5), objects)
     with pytest.raises(ConfigError, match="switch_step"):
-        dataclasses.replace(cfg.test, switch_step=30)
+        dataclasses.replace(cfg.test, switch_step=30).validate()
 
 
 def test_published_network_reproduces_the_published_test_phase(published):

@@ -6,7 +6,10 @@ import pytest
 
 from conftest import tiny_config
 from pvrnn import learning
-from pvrnn.checkpoint import CheckpointError
+from pvrnn.checkpoint import load_checkpoint
+from pvrnn.ensemble import init_learning
+from pvrnn.history import load_history
+from pvrnn.errors import CheckpointError, TrainingDiverged
 from pvrnn.data import load_sequences, synthetic_sequences
 
 
@@ -24,8 +27,8 @@ def _targets(train):
 def test_network_in_ensemble_equals_network_alone(tiny_data):
     cfg, train = tiny_data
     T, S = train.targets.shape[1], train.targets.shape[0]
-    ens = learning.init_learning(cfg, T, S, seeds=(3, 4, 5))
-    alone = learning.init_learning(cfg, T, S, seeds=(4,))
+    ens = init_learning(cfg, T, S, seeds=(3, 4, 5))
+    alone = init_learning(cfg, T, S, seeds=(4,))
     # the initial weights are bit for bit the same, the initial posterior (from a
     # compiled prior pass) to float32 rounding
     for a, b in zip(jax.tree_util.tree_leaves((ens.weights, ens.biases)),
@@ -47,7 +50,7 @@ def test_network_in_ensemble_equals_network_alone(tiny_data):
 
 def test_short_learning_lowers_free_energy_on_synthetic_data(tiny_data):
     cfg, train = tiny_data
-    state = learning.init_learning(cfg, train.targets.shape[1], train.targets.shape[0])
+    state = init_learning(cfg, train.targets.shape[1], train.targets.shape[0])
     fn = learning.make_train_chunk(cfg, _targets(train))
     state, (F, pe, kl) = learning.train_epochs(state, fn, 200)
     assert np.all(F[-1] < 0.6 * F[0])
@@ -61,7 +64,7 @@ def test_short_learning_lowers_free_energy_on_published_data(published):
         base.model, association=dataclasses.replace(base.model.association, d_units=15, z_units=3)))
     train = load_sequences(published / "training_targets", 5)
     assert train.targets.shape == (48, 200, 5) and train.is_self.sum() == 24
-    state = learning.init_learning(cfg, 200, 48, seeds=(0,))
+    state = init_learning(cfg, 200, 48, seeds=(0,))
     fn = learning.make_train_chunk(cfg, _targets(train))
     state, (F, _, _) = learning.train_epochs(state, fn, 30)
     assert F[-1, 0] < 0.8 * F[0, 0]
@@ -77,8 +80,8 @@ def test_resume_equals_uninterrupted(tmp_path, tiny_data):
     for a, b in zip(jax.tree_util.tree_leaves((full.weights, full.posterior, full.opt_state)),
                     jax.tree_util.tree_leaves((resumed.weights, resumed.posterior, resumed.opt_state))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    h_full, _ = learning.load_history(tmp_path / "full" / "history.npz")
-    h_split, _ = learning.load_history(tmp_path / "split" / "history.npz")
+    h_full, _ = load_history(tmp_path / "full" / "history.npz")
+    h_split, _ = load_history(tmp_path / "split" / "history.npz")
     np.testing.assert_array_equal(h_full.epochs, [0, 10, 20])
     np.testing.assert_array_equal(h_split.epochs, h_full.epochs)
     for k in h_full.values:
@@ -88,11 +91,11 @@ def test_resume_equals_uninterrupted(tmp_path, tiny_data):
 def test_checkpoint_round_trip_and_history_contents(tmp_path, tiny_data):
     cfg, train = tiny_data
     state = learning.train(cfg, train, tmp_path / "run", progress=False)
-    loaded, loaded_cfg, meta = learning.load_checkpoint(tmp_path / "run")
+    loaded, loaded_cfg, meta = load_checkpoint(tmp_path / "run")
     assert loaded.epoch == 20 and loaded.seeds == state.seeds and loaded_cfg == cfg
     for a, b in zip(jax.tree_util.tree_leaves(state.weights), jax.tree_util.tree_leaves(loaded.weights)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    hist, _ = learning.load_history(tmp_path / "run" / "history.npz")
+    hist, _ = load_history(tmp_path / "run" / "history.npz")
     N, S = cfg.train.networks, train.targets.shape[0]
     for area in cfg.model.areas:
         assert hist.values[f"posterior_response.{area.name}"].shape == (3, N, S)
@@ -112,7 +115,7 @@ def test_refuses_to_overwrite_and_to_resume_other_architecture(tmp_path, tiny_da
     with pytest.raises(CheckpointError, match="model.association.d_units"):
         learning.train(other, train, tmp_path / "run", resume=True, progress=False)
     with pytest.raises(CheckpointError, match="architecture does not match"):
-        learning.load_checkpoint(tmp_path / "run", other)
+        load_checkpoint(tmp_path / "run", other)
 
 
 def test_divergence_stops_with_clear_message_and_keeps_last_checkpoint(tmp_path, tiny_data, monkeypatch):
@@ -127,19 +130,19 @@ def test_divergence_stops_with_clear_message_and_keeps_last_checkpoint(tmp_path,
         return new, (F, pe, kl)
 
     monkeypatch.setattr(learning, "train_epochs", diverging)
-    with pytest.raises(learning.TrainingDiverged, match=r"not finite.*seed\(s\) \[1\].*epoch_00000010"):
+    with pytest.raises(TrainingDiverged, match=r"not finite.*seed\(s\) \[1\].*epoch_00000010"):
         learning.train(cfg, train, tmp_path / "run", progress=False)
     files = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
     assert files == ["epoch_00000010.npz"]
-    state, _, _ = learning.load_checkpoint(tmp_path / "run")
+    state, _, _ = load_checkpoint(tmp_path / "run")
     assert state.epoch == 10
-    hist, _ = learning.load_history(tmp_path / "run" / "history.npz")
+    hist, _ = load_history(tmp_path / "run" / "history.npz")
     np.testing.assert_array_equal(hist.epochs, [0, 10])
 
 
 def test_forward_passes(tiny_data):
     cfg, train = tiny_data
-    state = learning.init_learning(cfg, train.targets.shape[1], train.targets.shape[0])
+    state = init_learning(cfg, train.targets.shape[1], train.targets.shape[0])
     mean1 = learning.ensemble_pass(state, cfg.model, "mean")
     mean2 = learning.ensemble_pass(state, cfg.model, "mean", seed=7)
     np.testing.assert_array_equal(mean1.predictions[0], mean2.predictions[0])

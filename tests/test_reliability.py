@@ -19,7 +19,10 @@ from click.testing import CliRunner
 
 from conftest import tiny_config
 from pvrnn import analysis, learning, runlock
-from pvrnn.checkpoint import CheckpointError, load_arrays, save_arrays, write_text
+from pvrnn.checkpoint import load_checkpoint, save_checkpoint
+from pvrnn.errors import CheckpointError
+from pvrnn.files import load_arrays, save_arrays, write_text
+from pvrnn.history import load_history
 from pvrnn.cli import main
 from pvrnn.config import ConfigError, load_config, to_dict
 from pvrnn.data import DataError, load_sequences
@@ -84,13 +87,12 @@ def _rewrite(path: Path, meta_bytes: bytes | None = None, **replace) -> None:
 
 
 def test_errors_share_one_base_and_keep_their_builtin_bases():
-    from pvrnn.checkpoint import CheckpointError as C2
+    from pvrnn.errors import CheckpointError as C2
     from pvrnn.config import ConfigError as C1
     from pvrnn.data import DataError as C3
     for cls in (C1, C2, C3, OutputError):
         assert issubclass(cls, PvrnnError) and issubclass(cls, ValueError)
     assert issubclass(TrainingDiverged, RuntimeError) and issubclass(RunLocked, PvrnnError)
-    assert learning.TrainingDiverged is TrainingDiverged
 
 
 # --------------------------------------------------------------------- data
@@ -182,7 +184,7 @@ def test_hand_edited_checkpoint_metadata(run, tmp_path, edit, message):
     _, meta = load_arrays(ck)
     _rewrite(ck, b'{"epoch": 20, "se' if edit is None else json.dumps(edit(meta)).encode())
     with pytest.raises(CheckpointError, match=message):
-        learning.load_checkpoint(ck)
+        load_checkpoint(ck)
     line = one_line(cli(["test", ck, "--out", tmp_path / "o.npz"]))
     assert "epoch_00000020.npz" in line and "epoch_00000010.npz is intact" in line
     assert not (tmp_path / "o.npz").exists()
@@ -367,11 +369,11 @@ def test_resume_falls_back_past_a_truncated_checkpoint_and_records_changes(made,
     assert "resuming from the older" in res.output and "epoch_00000010.npz (epoch 10)" in res.output
     assert "train.learning_rate 0.001 -> 0.0005" in res.output
     assert "removed 1 temporary file(s)" in res.output
-    state, config, meta = learning.load_checkpoint(run)
+    state, config, meta = load_checkpoint(run)
     assert state.epoch == 30 and config.train.learning_rate == 0.0005
     assert meta["changes"] == [{"epoch": 10, "key": "train.learning_rate", "old": 0.001, "new": 0.0005},
                                {"epoch": 10, "key": "train.epochs", "old": 20, "new": 30}]
-    history, hmeta = learning.load_history(run / "history.npz")
+    history, hmeta = load_history(run / "history.npz")
     np.testing.assert_array_equal(history.epochs, [0, 10, 20, 30])
     assert hmeta["changes"] == meta["changes"]
     assert not list(run.glob("checkpoints/.*.tmp"))
@@ -391,12 +393,12 @@ def test_divergence_with_a_finite_but_exploding_free_energy(tmp_path, monkeypatc
     with pytest.raises(TrainingDiverged, match=r"rose above 1000 times .* epochs 10 and 15 .*epoch_00000010"):
         learning.train(cfg, train, tmp_path / "run", progress=False)
     # a state with an overflowed Adam moment (F still finite) is named, and never written
-    state, _, _ = learning.load_checkpoint(tmp_path / "run")
+    state, _, _ = load_checkpoint(tmp_path / "run")
     leaves, treedef = jax.tree_util.tree_flatten_with_path(state.opt_state)
     target = "[0].nu[1].executive"
     new = [leaf.at[1, 0, 0, 0].set(np.inf) if jax.tree_util.keystr(path) == target else leaf for path, leaf in leaves]
     inf_state = dataclasses.replace(state, opt_state=jax.tree_util.tree_unflatten(treedef, new))
     assert learning._first_non_finite_leaf(inf_state) == ("opt_state" + target, [1])
     with pytest.raises(TrainingDiverged, match=r"not written: opt_state\[0\].nu\[1\].executive holds 1 non-finite"):
-        learning.save_checkpoint(tmp_path / "x.npz", inf_state, cfg)
+        save_checkpoint(tmp_path / "x.npz", inf_state, cfg)
     assert not (tmp_path / "x.npz").exists()

@@ -1,228 +1,248 @@
-"""Safe, atomic files: pytrees of arrays in ``.npz`` (no pickle) with JSON metadata.
+"""The checkpoint format: a learning state on disk, and the checkpoints of a run directory.
 
-A file holds named arrays (pytree paths such as ``weights.areas[0].recurrent``) and
-one JSON document under the key ``__meta__``. Writes go to a temporary file in the
-same directory, are flushed to disk and renamed over the target, so a killed run
-never leaves a half-written file; a kill can leave only a hidden temporary
-(``.NAME.XXXX.tmp``), which :func:`remove_temporaries` clears. Files get the mode
-the process's umask allows, like any file the user creates.
+A checkpoint is an ``.npz`` file of :func:`pvrnn.files.save_arrays` (written
+atomically, read without pickle). Its arrays are the state's pytrees flattened
+under the prefixes ``weights``, ``biases``, ``posterior`` and ``opt_state``, the
+root PRNG ``keys``, and, since learning writes the two as one unit, the
+learning-history record of its epoch under ``history.`` (:data:`HISTORY_PREFIX`).
+Its metadata (JSON) holds ``format`` = :data:`FORMAT`, ``version`` =
+:data:`VERSION`, ``epoch``, ``seeds``, ``config`` (the whole experiment config),
+``history_record`` when the record is present, and what learning adds (``data``:
+the data fingerprint, ``data_source``, ``sequence_names``, ``is_self``,
+``changes`` on resume).
+
+A run directory keeps its checkpoints as ``checkpoints/epoch_XXXXXXXX.npz``
+(:func:`checkpoint_path`); the newest is the one to resume from or test.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import re
-import tempfile
 from pathlib import Path
-from typing import Any, Iterable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from .errors import CheckpointError, OutputError, os_error_line
+from .config import ExperimentConfig, config_from_json, to_dict
+from .ensemble import LearningState, state_shapes
+from .errors import CheckpointError, ConfigError, TrainingDiverged
+from .files import array_digest, first_non_finite, flatten, load_arrays, save_arrays, unflatten
 
-META_KEY = "__meta__"
-#: The temporary files of :func:`atomic_write`: hidden, the target's name, a random part.
-TEMPORARY = re.compile(r"^\..+\.[^.]+\.tmp$")
+__all__ = ["FORMAT", "VERSION", "HISTORY_PREFIX", "data_fingerprint", "checkpoint_arrays",
+           "save_checkpoint", "load_checkpoint", "load_checkpoint_record", "newest_usable_checkpoint",
+           "checkpoint_dir", "checkpoint_path", "list_checkpoints", "latest_checkpoint", "prune_checkpoints",
+           "config_differences"]
 
-
-def _umask() -> int:
-    # os.umask can only be read by setting it; set it straight back.
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def flatten(tree: Any, prefix: str) -> dict[str, np.ndarray]:
-    """Named leaves of a pytree: ``{prefix + path: array}``."""
-    leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {prefix + jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in leaves}
-
-
-def unflatten(template: Any, arrays: dict[str, np.ndarray], prefix: str, source: str) -> Any:
-    """Fill ``template``'s structure from named arrays, checking names and shapes."""
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
-    out = []
-    for path, leaf in leaves:
-        name = prefix + jax.tree_util.keystr(path)
-        if name not in arrays:
-            raise CheckpointError(f"{source}: no array {name!r}; the file was written for another "
-                                  "architecture or by another program")
-        value = arrays[name]
-        expected = tuple(np.shape(leaf))
-        if value.shape != expected:
-            raise CheckpointError(f"{source}: {name} has shape {value.shape}, the config expects {expected} "
-                                  "(checkpoint from another architecture?)")
-        out.append(value)
-    return jax.tree_util.tree_unflatten(treedef, out)
+#: ``meta["format"]`` of every checkpoint.
+FORMAT = "pvrnn-checkpoint"
+#: ``meta["version"]`` of the checkpoints written now (every version so far: 1).
+VERSION = 1
+#: Prefix of the learning-history record a checkpoint carries (the record at its epoch),
+#: so that a checkpoint and its history record are written as one file.
+HISTORY_PREFIX = "history."
 
 
-def atomic_write(path: str | Path, write: Any, suffix: str = "") -> Path:
-    """Call ``write(fileobj)`` on a temporary file, then rename it to ``path``.
+def data_fingerprint(targets: np.ndarray, is_self: np.ndarray) -> str:
+    """The digest of the training data a checkpoint was learned on (``meta["data"]``).
 
-    An OS error (disk full, read-only directory, no permission) becomes an
-    :class:`OutputError` with one line naming ``path``; the temporary is removed.
+    ``targets`` (S, T, D) as float32, then ``is_self`` (S,) as bool, so the data read
+    from text files with other spellings of the same numbers gives the same digest.
     """
-    path = Path(path)
-    tmp = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or ".tmp", dir=path.parent)
-        # mkstemp creates 0600; results are meant to be shared like any file the user writes
-        os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except OSError as err:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
-        err.filename, err.filename2 = str(path), None
-        raise OutputError(os_error_line(err, "cannot write")) from None
-    except BaseException:
-        if tmp is not None:
-            Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return array_digest(np.asarray(targets, np.float32), np.asarray(is_self, bool))
 
 
-def save_arrays(path: str | Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
-    """Atomically write named arrays plus a JSON ``meta`` dict to an ``.npz`` file."""
-    payload = dict(arrays)
-    payload[META_KEY] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
-    return atomic_write(path, lambda f: np.savez(f, **payload))
-
-
-def load_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Read an ``.npz`` file written by :func:`save_arrays` (never unpickles)."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such file")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except Exception as err:  # zipfile/format errors of a truncated file
-        raise CheckpointError(f"{path}: not a readable pvrnn file ({type(err).__name__}: {err})") from None
-    if META_KEY not in arrays:
-        raise CheckpointError(f"{path}: no metadata; not written by pvrnn")
-    try:
-        meta = json.loads(arrays.pop(META_KEY).tobytes().decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise CheckpointError(f"{path}: the metadata ({META_KEY}) is not valid JSON ({err}); "
-                              "the file was edited or damaged") from None
-    if not isinstance(meta, dict):
-        raise CheckpointError(f"{path}: the metadata ({META_KEY}) is a JSON {type(meta).__name__}, "
-                              "expected an object")
-    return arrays, meta
-
-
-def first_non_finite(arrays: dict[str, np.ndarray]) -> tuple[str, int, list[int]] | None:
-    """The first floating-point array holding NaN or ±inf: (name, count, networks).
-
-    ``networks`` lists the indices along the leading axis that hold the bad values
-    (every array of a learning state has the network axis first). None when all are
-    finite.
-    """
-    for name in sorted(arrays):
-        a = np.asarray(arrays[name])
-        if not np.issubdtype(a.dtype, np.floating):
-            continue
-        bad = ~np.isfinite(a)
-        if bad.any():
-            nets = np.nonzero(bad.reshape(a.shape[0], -1).any(1))[0].tolist() if a.ndim else []
-            return name, int(bad.sum()), nets
-    return None
-
-
-def remove_temporaries(directories: Iterable[str | Path]) -> list[Path]:
-    """Delete the temporaries a killed :func:`atomic_write` left in ``directories``.
-
-    Only call this while holding the directory's lock (:mod:`pvrnn.runlock`): a
-    live writer's temporary looks the same. Returns what was removed.
-    """
-    removed = []
-    for d in directories:
-        d = Path(d)
-        if not d.is_dir():
-            continue
-        for p in d.iterdir():
-            if TEMPORARY.match(p.name) and p.is_file():
-                p.unlink(missing_ok=True)
-                removed.append(p)
-    return removed
-
-
-def ensure_writable(directory: str | Path, nbytes: int = 1 << 16, what: str = "the output") -> None:
-    """Check, before long work, that ``directory`` takes a file of about ``nbytes``.
-
-    Writes and deletes a temporary of that size (capped at 256 MiB), so a full disk,
-    a read-only directory or missing permission are found in a second, not after a
-    test phase of an hour. Raises :class:`OutputError` with one line.
-    """
-    directory = Path(directory)
-    nbytes = int(min(max(nbytes, 4096), 256 << 20))
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        st = os.statvfs(directory)
-        free = st.f_bavail * st.f_frsize
-        if free < nbytes:
-            raise OutputError(f"cannot write {what} in {directory}: about {_size(nbytes)} needed, "
-                              f"{_size(free)} free on that file system")
-        block = b"\0" * min(nbytes, 1 << 20)
-        fd, probe = tempfile.mkstemp(prefix=".pvrnn-write-probe.", suffix=".tmp", dir=directory)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                left = nbytes
-                while left > 0:
-                    f.write(block[:left])
-                    left -= len(block)
-                f.flush()
-                os.fsync(f.fileno())
-        finally:
-            Path(probe).unlink(missing_ok=True)
-    except OutputError as err:
-        raise OutputError(f"{err}; nothing was computed") from None
-    except OSError as err:
-        err.filename, err.filename2 = str(directory), None
-        raise OutputError(os_error_line(err, f"cannot write {what} in") + "; nothing was computed") from None
-
-
-def _size(n: int) -> str:
-    return f"{n / 2**20:.1f} MiB" if n >= 1 << 20 else f"{n / 1024:.0f} KiB"
-
-
-def refuse_overwriting(out: str | Path, inputs: Iterable[str | Path] = (), what: str = "--out") -> Path:
-    """Refuse an output path that would replace an input or a run's own files.
-
-    Protected: every path in ``inputs`` (and, for an input that is a run directory,
-    its files), and in any run directory the output lies in: ``config.json``,
-    ``history.npz``, ``stages.json`` and everything under ``checkpoints/``.
-    Returns ``out`` as a Path.
-    """
-    out = Path(out)
-    target = out.resolve()
-    protected: dict[Path, str] = {}
-    for item in inputs:
-        p = Path(item).resolve()
-        protected[p] = "an input of this command"
-        if p.is_dir():
-            for name in ("config.json", "history.npz", "stages.json"):
-                protected[p / name] = "a file of the input run"
-    parent = target.parent
-    if parent.name == "checkpoints":
-        raise OutputError(f"{what} {out}: lies in a run's checkpoints/ directory; choose a path outside it")
-    if (parent / "config.json").is_file() or (parent / "checkpoints").is_dir():  # the output lies in a run
-        for name in ("config.json", "history.npz", "stages.json"):
-            protected[parent / name] = "a file of the run directory"
-    for p, why in protected.items():
-        same = p == target or (p.exists() and target.exists() and os.path.samefile(p, target))
-        if same:
-            raise OutputError(f"{what} {out}: is {why} and would be overwritten; choose another path")
+def checkpoint_arrays(state: LearningState) -> dict[str, np.ndarray]:
+    """The named arrays of a learning state, as a checkpoint stores them."""
+    out = {}
+    out.update(flatten(state.weights, "weights"))
+    out.update(flatten(state.biases, "biases"))
+    out.update(flatten(state.posterior, "posterior"))
+    out.update(flatten(state.opt_state, "opt_state"))
+    typed_keys = jnp.issubdtype(state.keys.dtype, jax.dtypes.prng_key)
+    out["keys"] = np.asarray(jax.random.key_data(state.keys)) if typed_keys else np.asarray(state.keys)
     return out
 
 
-def write_text(path: str | Path, text: str) -> Path:
-    """Atomically write a text file."""
-    return atomic_write(path, lambda f: f.write(text.encode()))
+def save_checkpoint(path: str | Path, state: LearningState, config: ExperimentConfig, extra: dict | None = None,
+                    record: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a learning state atomically (``.npz``, no pickle) with its config.
+
+    ``extra``: more metadata (learning's data fingerprint, sequence names, ...).
+    ``record``: the learning-history record at this epoch, stored in the same file.
+    Refuses (:class:`TrainingDiverged`) to write a state with any non-finite array.
+    """
+    meta = {"format": FORMAT, "version": VERSION, "epoch": state.epoch, "seeds": list(state.seeds),
+            "config": to_dict(config)}
+    meta.update(extra or {})
+    arrays = checkpoint_arrays(state)
+    bad = first_non_finite(arrays)
+    if bad is not None:
+        raise TrainingDiverged(f"{path}: not written: {bad[0]} holds {bad[1]} non-finite value(s) (network(s) "
+                               f"of seed {[state.seeds[i] for i in bad[2]]}) at epoch {state.epoch}")
+    if record is not None:
+        arrays.update({HISTORY_PREFIX + k: np.asarray(v) for k, v in record.items()})
+        meta["history_record"] = True
+    return save_arrays(path, arrays, meta)
+
+
+def _checked_meta(path: Path, meta: dict) -> tuple[int, tuple[int, ...], dict]:
+    """Epoch, seeds and config of a checkpoint's metadata, with one line for what is wrong."""
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not a pvrnn checkpoint (metadata format {meta.get('format')!r})")
+    missing = [k for k in ("epoch", "seeds", "config") if k not in meta]
+    if missing:
+        raise CheckpointError(f"{path}: the metadata lack {', '.join(missing)}; the file was edited or damaged")
+    epoch, seeds = meta["epoch"], meta["seeds"]
+    if not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0:
+        raise CheckpointError(f"{path}: metadata epoch is {epoch!r}, expected an integer >= 0")
+    if (not isinstance(seeds, list) or not seeds
+            or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)):
+        raise CheckpointError(f"{path}: metadata seeds is {seeds!r}, expected a non-empty list of integers")
+    if not isinstance(meta["config"], dict):
+        raise CheckpointError(f"{path}: metadata config is a {type(meta['config']).__name__}, expected an object")
+    return epoch, tuple(seeds), meta["config"]
+
+
+def _read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict, int, tuple[int, ...], ExperimentConfig]:
+    """(arrays, meta, epoch, seeds, the checkpoint's own config), every part checked."""
+    arrays, meta = load_arrays(path)
+    epoch, seeds, cfg = _checked_meta(path, meta)
+    try:
+        saved = config_from_json(json.dumps(cfg), source=f"{path} (metadata config)")
+    except ConfigError as err:
+        raise CheckpointError(str(err)) from None
+    bad = first_non_finite(arrays)
+    if bad is not None:
+        nets = ", ".join(str(seeds[i]) if i < len(seeds) else str(i) for i in bad[2])
+        raise CheckpointError(f"{path}: array {bad[0]} holds {bad[1]} non-finite value(s) (network(s) of seed "
+                              f"{nets}); the checkpoint is not usable")
+    return arrays, meta, epoch, seeds, saved
+
+
+def _with_alternative(path: Path, err: CheckpointError) -> CheckpointError:
+    """``err``, plus the newest other checkpoint of the same run that loads, if any."""
+    if path.parent.name != "checkpoints":
+        return err
+    for other in reversed(sorted(path.parent.glob("epoch_*.npz"))):
+        if other == path:
+            continue
+        try:
+            _read_checkpoint(other)
+        except CheckpointError:
+            continue
+        return CheckpointError(f"{err}; the checkpoint {other} is intact: use it instead "
+                               "(pvrnn train --resume falls back to it by itself)")
+    return err
+
+
+def load_checkpoint(path: str | Path, config: ExperimentConfig | None = None) -> tuple[LearningState, ExperimentConfig, dict]:
+    """Read a checkpoint file (or the latest checkpoint of a run directory).
+
+    With ``config`` given, its model must match the checkpoint's architecture (sizes,
+    areas); otherwise the checkpoint's own config is used. Returns (state, config, meta).
+    A damaged checkpoint, one with hand-edited metadata or with any NaN/inf array is
+    refused with one line (naming an intact older checkpoint of the run, if any).
+    """
+    state, config, meta, _ = load_checkpoint_record(path, config)
+    return state, config, meta
+
+
+def load_checkpoint_record(path: str | Path, config: ExperimentConfig | None = None, suggest: bool = True
+                           ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray]]:
+    """:func:`load_checkpoint` plus the history record the checkpoint carries (``{}`` in
+    checkpoints without one). ``suggest``: name an intact older checkpoint in the error."""
+    path = Path(path)
+    if path.is_dir():
+        found = latest_checkpoint(path)
+        if found is None:
+            raise CheckpointError(f"{path}: no checkpoints (checkpoints/epoch_*.npz) in this directory; "
+                                  f"learn first with pvrnn train --out {path}")
+        path = found
+    try:
+        arrays, meta, epoch, seeds, saved = _read_checkpoint(path)
+    except CheckpointError as err:
+        raise (_with_alternative(path, err) if suggest else err) from None
+    if config is not None and to_dict(config.model) != to_dict(saved.model):
+        diffs = config_differences(to_dict(saved.model), to_dict(config.model), "model")
+        raise CheckpointError(f"{path}: the checkpoint's architecture does not match the config: {'; '.join(diffs)}")
+    config = config or saved
+    N = len(seeds)
+    if "posterior.areas[0]" not in arrays:
+        raise CheckpointError(f"{path}: no adaptive variables in the file")
+    T, S = arrays["posterior.areas[0]"].shape[1:3]
+    if "keys" not in arrays or arrays["keys"].shape[0] != N:
+        raise CheckpointError(f"{path}: no PRNG keys for the {N} network(s) the metadata name")
+    template = jax.eval_shape(lambda: state_shapes(config, T, S, N))
+    weights, biases, posterior, opt_state = (unflatten(t, arrays, prefix, str(path)) for t, prefix in
+                                             zip(template, ("weights", "biases", "posterior", "opt_state")))
+    to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)
+    state = LearningState(to_jnp(weights), to_jnp(biases), to_jnp(posterior), to_jnp(opt_state),
+                          jnp.asarray(arrays["keys"]), seeds, epoch)
+    record = {k[len(HISTORY_PREFIX):]: v for k, v in arrays.items() if k.startswith(HISTORY_PREFIX)}
+    return state, config, meta, record
+
+
+def newest_usable_checkpoint(files: list[Path]
+                             ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray], Path, list[str]]:
+    """The newest of ``files`` (sorted oldest first) that loads.
+
+    Returns (state, its config, meta, history record, path, the errors of the damaged
+    newer files skipped). Raises :class:`CheckpointError` listing every error when none loads.
+    """
+    problems = []
+    for path in reversed(files):
+        try:
+            state, saved, meta, record = load_checkpoint_record(path, suggest=False)
+        except CheckpointError as err:
+            problems.append(str(err))
+            continue
+        return state, saved, meta, record, path, problems
+    raise CheckpointError(f"{files[-1].parent}: no usable checkpoint to resume from: " + " | ".join(problems))
+
+
+def config_differences(a: dict, b: dict, where: str) -> list[str]:
+    """Every leaf where the config dicts ``a`` (the checkpoint's) and ``b`` (the config) differ,
+    as ``"<where>.<key>: checkpoint <a>, config <b>"``."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        if a.get(k) != b.get(k):
+            if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
+                out += config_differences(a[k], b[k], f"{where}.{k}")
+            else:
+                out.append(f"{where}.{k}: checkpoint {a.get(k)!r}, config {b.get(k)!r}")
+    return out
+
+
+# ------------------------------------------------------------------ a run's checkpoints
+
+
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    """Where a run directory keeps its checkpoints."""
+    return Path(run_dir) / "checkpoints"
+
+
+def checkpoint_path(run_dir: str | Path, epoch: int) -> Path:
+    """The checkpoint of ``epoch`` in a run directory (``checkpoints/epoch_XXXXXXXX.npz``)."""
+    return checkpoint_dir(run_dir) / f"epoch_{epoch:08d}.npz"
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """A run directory's checkpoint files, oldest first (the zero-padded names sort by epoch)."""
+    return sorted(checkpoint_dir(run_dir).glob("epoch_*.npz"))
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """A run directory's newest checkpoint file, or None."""
+    files = list_checkpoints(run_dir)
+    return files[-1] if files else None
+
+
+def prune_checkpoints(run_dir: str | Path, keep: int) -> list[Path]:
+    """Delete all but the newest ``keep`` checkpoints (``keep`` <= 0 keeps all); returns the deleted."""
+    if keep <= 0:
+        return []
+    old = list_checkpoints(run_dir)[:-keep]
+    for f in old:
+        f.unlink(missing_ok=True)
+    return old

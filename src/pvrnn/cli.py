@@ -95,6 +95,7 @@ def data_synth(out: str, self_count: int, length: int, test_count: int, seed: in
     from .config import DataConfig
     from .data import synthetic_sequences, write_sequences
     cfg = DataConfig(self_count=self_count, length=length, test_count=test_count, seed=seed)
+    cfg.validate()
     out_dir = Path(out)
     if (out_dir / "training_targets").exists():
         raise FileExistsError(f"{out_dir / 'training_targets'} exists already; choose another directory")
@@ -172,7 +173,7 @@ def _toml_str(s: str) -> str:
 @_friendly
 def import_(model_pth, generate_npy, out) -> None:
     """Import the authors' trained network (needs the torch extra)."""
-    from .checkpoint import refuse_overwriting
+    from .files import refuse_overwriting
     from .importer import import_to_checkpoint
     refuse_overwriting(out, [model_pth, generate_npy])
     path = import_to_checkpoint(model_pth, generate_npy, out)
@@ -190,8 +191,9 @@ def import_(model_pth, generate_npy, out) -> None:
 @_friendly
 def forward(checkpoint, mode, seed, out) -> None:
     """One pass over the training sequences: noise-free, or sampled from posterior or prior."""
-    from .checkpoint import ensure_writable, flatten, refuse_overwriting, save_arrays
-    from .learning import ensemble_pass, load_checkpoint
+    from .checkpoint import load_checkpoint
+    from .files import ensure_writable, flatten, refuse_overwriting, save_arrays
+    from .learning import ensemble_pass
     refuse_overwriting(out, [checkpoint])
     state, config, meta = load_checkpoint(checkpoint)
     ensure_writable(Path(out).parent, what=str(out))
@@ -217,10 +219,10 @@ def forward(checkpoint, mode, seed, out) -> None:
 @_friendly
 def test(checkpoint, config_path, overrides, objects, out, published_quirks, quiet) -> None:
     """Closed-loop test phase (docs/model.md#test-phase) of every network of CHECKPOINT (file or run directory)."""
-    from .checkpoint import ensure_writable, refuse_overwriting
+    from .files import ensure_writable, refuse_overwriting
     from .data import load_test_objects
     from .experiment import test_phase
-    from .learning import load_checkpoint
+    from .checkpoint import load_checkpoint
     refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
     state, saved, _ = load_checkpoint(checkpoint)
     extra = ("test.published_quirks=true",) if published_quirks else ()
@@ -267,7 +269,7 @@ def analyze(run_dir, formula) -> None:
 @_friendly
 def report(run_dir, export_dir, run_command) -> None:
     """Figures and the HTML/Markdown report of a run directory."""
-    from .checkpoint import ensure_writable
+    from .files import ensure_writable
     from .report import write_report
     from .runlock import locked
     if not Path(run_dir).is_dir():
@@ -297,7 +299,7 @@ def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
     base = default_config(full=full, data_dir=data_dir)
     config = _config(config_path, overrides, base=base)
     with locked(run_dir, "pvrnn reproduce"):
-        from .checkpoint import ensure_writable
+        from .files import ensure_writable
         ensure_writable(Path(run_dir), 8 << 20, "the run")
         html = run(config, run_dir, progress=not quiet)
     click.echo(f"done; report: {html}")

@@ -16,11 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .checkpoint import CheckpointError
+from .checkpoint import latest_checkpoint, load_checkpoint
 from .config import ExperimentConfig, TestConfig
 from .data import SequenceSet, load_data
 from .inference import Records, run_trials, save_results
-from .learning import LearningState, latest_checkpoint, load_checkpoint, train
+from .ensemble import LearningState
+from .errors import CheckpointError
+from .learning import train
 
 
 def experiment_data(config: ExperimentConfig) -> tuple[SequenceSet, np.ndarray | None]:

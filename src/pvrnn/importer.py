@@ -17,9 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .checkpoint import CheckpointError
+from .checkpoint import save_checkpoint
 from .config import ExperimentConfig, ModelConfig
-from .learning import LearningState, optimizer, save_checkpoint
+from .ensemble import LearningState, optimizer
+from .errors import CheckpointError
 from .model import AreaWeights, Posterior, Weights, network_key
 
 #: (prefix of the area in the state_dict, prefix of its results in generate_*.npy)

@@ -37,7 +37,8 @@ import numpy as np
 import optax
 
 from .arm import PID, forward_kinematics, pid_track
-from .checkpoint import CheckpointError, load_arrays, save_arrays
+from .errors import CheckpointError
+from .files import load_arrays, save_arrays
 from .config import ConfigError, ModelConfig, TestConfig
 from .free_energy import free_energy_terms, standard_normal_like, kl_divergence
 from .model import (Noise, Posterior, State, Weights, _pytree, draw_noise, generate, initial_state, prior_preactivation, zero_noise)

@@ -1,24 +1,24 @@
 """The learning phase (docs/model.md#learning): free-energy minimisation over weights and adaptive
-variables for an ensemble of networks at once.
+variables for an ensemble of networks at once, and the training loop of a run directory.
 
-Every array of a :class:`LearningState` has a leading network axis N. One epoch is one
-Adam step of every network on all sequences (full BPTT). Networks are independent:
-``vmap`` runs them in one program, and network ``seed`` inside an ensemble computes
-what it computes alone.
+One epoch is one Adam step of every network of a :class:`~pvrnn.ensemble.LearningState`
+on all sequences (full BPTT). Networks are independent: ``vmap`` runs them in one
+program, and network ``seed`` inside an ensemble computes what it computes alone.
 
 Randomness is a pure function of (seed, epoch): the noise of epoch e for the network
-of seed s is drawn from ``fold_in(PRNGKey(s), e)``, so resuming needs no RNG state
-beyond the epoch (the root keys are stored anyway).
+of seed s is drawn from ``fold_in(fold_in(PRNGKey(s), NOISE_TAG), e)``
+(:mod:`pvrnn.ensemble`), so resuming needs no RNG state beyond the epoch (the root
+keys are stored anyway). The state is stored by :mod:`pvrnn.checkpoint`, measured
+by :mod:`pvrnn.history`.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import signal
 import sys
 import threading
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Callable
@@ -28,85 +28,23 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import analysis, runlock
-from .checkpoint import (ensure_writable, first_non_finite, flatten, load_arrays, remove_temporaries, save_arrays,
-                         unflatten, write_text)
-from .config import ExperimentConfig, ModelConfig, TrainConfig, config_from_json, to_dict
-from .errors import CheckpointError, ConfigError, Interrupted, OutputError, TrainingDiverged
+from . import runlock
+from .checkpoint import (checkpoint_dir, checkpoint_path, config_differences, data_fingerprint, latest_checkpoint,
+                         list_checkpoints, newest_usable_checkpoint, prune_checkpoints, save_checkpoint)
+from .config import ExperimentConfig, ModelConfig, config_from_json, to_dict
 from .data import SequenceSet
-from .free_energy import free_energy, free_energy_per_step, free_energy_terms
-from .model import (Noise, Posterior, Trajectory, Weights, draw_noise, gaussian_from_adaptive,
-                    generate, generate_from_prior, init_biases, init_weights, initial_posterior,
-                    network_key, zero_noise)
+from .ensemble import NOISE_TAG, LearningState, init_learning, optimizer
+from .errors import CheckpointError, ConfigError, Interrupted, OutputError, TrainingDiverged
+from .files import ensure_writable, remove_temporaries, write_text
+from .free_energy import free_energy, free_energy_terms
+from .history import History, development, load_history, save_history
+from .model import (Noise, Posterior, Trajectory, Weights, draw_noise, gaussian_from_adaptive, generate,
+                    generate_from_prior, zero_noise)
+
+__all__ = ["network_free_energy", "epoch_noise", "make_train_chunk", "train_epochs", "PASS_MODES", "ensemble_pass",
+           "RESUMABLE_KEYS", "DIVERGENCE_FACTOR", "train"]
 
 Array = jax.Array
-
-_NOISE_TAG = 1       # fold_in tags that keep the key streams of different uses apart
-_INIT_TAG = 2
-_WEIGHT_TAG = 3
-_HISTORY_TAG = 4
-
-
-@dataclass(frozen=True)
-class LearningState:
-    """An ensemble of networks during learning (every leaf has a leading axis N).
-
-    Attributes:
-      weights: trainable weights.
-      biases: fixed biases per area (N, d).
-      posterior: adaptive variables (N, T, S, ...) (executive (N, S, 2, z_C)).
-      opt_state: Adam's state for (weights, posterior).
-      keys: (N, 2) root PRNG keys of the networks.
-      seeds: the networks' seeds.
-      epoch: epochs completed.
-    """
-
-    weights: Weights
-    biases: tuple[Array, ...]
-    posterior: Posterior
-    opt_state: optax.OptState
-    keys: Array
-    seeds: tuple[int, ...]
-    epoch: int
-
-    @property
-    def networks(self) -> int:
-        return len(self.seeds)
-
-
-def optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    return optax.adam(config.learning_rate, b1=config.beta1, b2=config.beta2, eps=config.eps)
-
-
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
-
-
-@partial(jax.jit, static_argnums=(2, 3, 4))
-def _init_networks(keys: Array, biases: tuple[Array, ...], model: ModelConfig, steps: int, sequences: int):
-    def one(key, b):
-        weights = init_weights(jax.random.fold_in(key, _WEIGHT_TAG), model)
-        posterior = initial_posterior(weights, b, model, jax.random.fold_in(key, _INIT_TAG), sequences, steps)
-        return weights, posterior
-
-    return jax.vmap(one)(keys, biases)
-
-
-def init_learning(config: ExperimentConfig, steps: int, sequences: int,
-                  seeds: tuple[int, ...] | None = None) -> LearningState:
-    """The ensemble at epoch 0. Seeds default to ``train.seed + range(train.networks)``.
-
-    Network ``s``: weights from ``fold_in(PRNGKey(s), ·)``, biases from a NumPy
-    generator seeded with ``s`` (:func:`pvrnn.model.init_biases`), adaptive
-    variables = the prior's pre-activations along a pass sampled from the prior.
-    """
-    if seeds is None:
-        seeds = tuple(config.train.seed + i for i in range(config.train.networks))
-    keys = jnp.stack([network_key(s) for s in seeds])
-    biases = _stack([init_biases(s, config.model) for s in seeds])
-    weights, posterior = _init_networks(keys, biases, config.model, steps, sequences)
-    opt_state = jax.vmap(optimizer(config.train).init)((weights, posterior))
-    return LearningState(weights, biases, posterior, opt_state, keys, tuple(seeds), 0)
 
 
 # ------------------------------------------------------------------ one epoch
@@ -126,7 +64,7 @@ def network_free_energy(trainable: tuple[Weights, Posterior], biases: tuple[Arra
 
 def epoch_noise(key: Array, epoch: Array, model: ModelConfig, steps: int, sequences: int) -> Noise:
     """The latent noise network ``key`` uses in ``epoch``."""
-    return draw_noise(jax.random.fold_in(jax.random.fold_in(key, _NOISE_TAG), epoch), model, steps, sequences)
+    return draw_noise(jax.random.fold_in(jax.random.fold_in(key, NOISE_TAG), epoch), model, steps, sequences)
 
 
 def make_train_chunk(config: ExperimentConfig, targets: np.ndarray) -> Callable:
@@ -213,267 +151,6 @@ def ensemble_pass(state: LearningState, model: ModelConfig, mode: str = "mean", 
     return _ensemble_pass(state.weights, state.biases, state.posterior, keys, model, mode)
 
 
-# ------------------------------------------------------------ learning history
-
-
-def development(state: LearningState, config: ExperimentConfig, targets: np.ndarray,
-                formula: str = "paper") -> dict[str, np.ndarray]:
-    """The development measures of docs/model.md#analyses on the training sequences, per network and
-    sequence (N, S), from a pass sampled with a noise stream of its own (fixed per epoch).
-
-    ``targets``: (T, S, D). Keys: ``posterior_response.<area>``, ``prior_sigma.<area>``,
-    ``kl.<area>`` (unweighted, / z, summed over steps), ``prediction_error.<area>``,
-    ``prediction_error``, ``kl.executive``, ``free_energy``, and ``executive_mu`` (N, S, z_C).
-    """
-    traj, terms, F = _evaluate(state.weights, state.biases, state.posterior, state.keys,
-                               jnp.asarray(state.epoch), jnp.asarray(targets), config.model)
-    model = config.model
-    out: dict[str, np.ndarray] = {}
-    for area, q, p, kl in zip(model.areas, traj.posterior, traj.prior, terms.kl):
-        # (N, T, S, z) → (N, S, T, z): time on the second-to-last axis for analysis.
-        out[f"posterior_response.{area.name}"] = analysis.posterior_response(
-            np.swapaxes(np.asarray(q.mu), 1, 2), formula=formula)
-        out[f"prior_sigma.{area.name}"] = analysis.prior_sigma(
-            np.swapaxes(np.asarray(p.sigma), 1, 2), formula=formula)
-        out[f"kl.{area.name}"] = np.asarray(kl.sum(1))
-    for area, pe in zip(model.sensory, terms.prediction_error):
-        out[f"prediction_error.{area.name}"] = np.asarray(pe.sum(1))
-    out["prediction_error"] = sum(out[f"prediction_error.{a.name}"] for a in model.sensory)
-    out["kl.executive"] = np.asarray(terms.kl_executive)
-    out["free_energy"] = np.asarray(F)
-    out["executive_mu"] = np.asarray(traj.executive_posterior.mu)
-    return out
-
-
-@partial(jax.jit, static_argnums=(6,))
-def _evaluate(weights, biases, posterior, keys, epoch, targets, model):
-    T, S = targets.shape[:2]
-
-    def one(w, b, p, key):
-        noise = draw_noise(jax.random.fold_in(jax.random.fold_in(key, _HISTORY_TAG), epoch), model, T, S)
-        traj = generate(w, b, model, p, noise)
-        terms = free_energy_terms(traj, targets, model)
-        return traj, terms, free_energy_per_step(terms, model).sum(0)
-
-    return jax.vmap(one)(weights, biases, posterior, keys)
-
-
-@dataclass(frozen=True)
-class History:
-    """Development records: ``epochs`` (R,), and ``values[name]`` of shape (R, N, S[, z])."""
-
-    epochs: np.ndarray
-    values: dict[str, np.ndarray]
-    is_self: np.ndarray
-
-    def append(self, epoch: int, record: dict[str, np.ndarray]) -> "History":
-        if not self.values:
-            values = {k: v[None] for k, v in record.items()}
-        else:
-            values = {k: np.concatenate([self.values[k], record[k][None]]) for k in self.values}
-        return History(np.append(self.epochs, epoch), values, self.is_self)
-
-    def upto(self, epoch: int) -> "History":
-        keep = self.epochs <= epoch
-        return History(self.epochs[keep], {k: v[keep] for k, v in self.values.items()}, self.is_self)
-
-
-def save_history(path: Path, history: History, meta: dict) -> None:
-    arrays = {"epochs": history.epochs, "is_self": history.is_self}
-    arrays.update({f"value.{k}": v for k, v in history.values.items()})
-    save_arrays(path, arrays, meta)
-
-
-def load_history(path: str | Path) -> tuple[History, dict]:
-    """Read ``history.npz`` of a run directory."""
-    arrays, meta = load_arrays(path)
-    try:
-        values = {k[len("value."):]: v for k, v in arrays.items() if k.startswith("value.")}
-        history = History(arrays["epochs"], values, arrays["is_self"].astype(bool))
-    except KeyError as err:
-        raise CheckpointError(f"{path}: not a learning history (missing {err})") from None
-    bad = first_non_finite(values)
-    if bad is not None:
-        raise CheckpointError(f"{path}: {bad[0]} holds {bad[1]} non-finite value(s); the history is not usable")
-    return history, meta
-
-
-# ------------------------------------------------------------------ checkpoints
-
-
-def data_fingerprint(targets: np.ndarray, is_self: np.ndarray) -> str:
-    h = hashlib.sha256(np.ascontiguousarray(targets, np.float32).tobytes())
-    h.update(np.asarray(is_self, bool).tobytes())
-    return h.hexdigest()[:16]
-
-
-def checkpoint_arrays(state: LearningState) -> dict[str, np.ndarray]:
-    out = {}
-    out.update(flatten(state.weights, "weights"))
-    out.update(flatten(state.biases, "biases"))
-    out.update(flatten(state.posterior, "posterior"))
-    out.update(flatten(state.opt_state, "opt_state"))
-    out["keys"] = np.asarray(jax.random.key_data(state.keys)) if jnp.issubdtype(state.keys.dtype, jax.dtypes.prng_key) else np.asarray(state.keys)
-    return out
-
-
-#: Prefix of the learning-history record a checkpoint carries (the record at its epoch),
-#: so that a checkpoint and its history record are written as one file.
-HISTORY_PREFIX = "history."
-
-
-def save_checkpoint(path: str | Path, state: LearningState, config: ExperimentConfig, extra: dict | None = None,
-                    record: dict[str, np.ndarray] | None = None) -> Path:
-    """Write a learning state atomically (``.npz``, no pickle) with its config.
-
-    ``record``: the learning-history record at this epoch, stored in the same file.
-    Refuses (:class:`TrainingDiverged`) to write a state with any non-finite array.
-    """
-    meta = {"format": "pvrnn-checkpoint", "version": 1, "epoch": state.epoch, "seeds": list(state.seeds),
-            "config": to_dict(config)}
-    meta.update(extra or {})
-    arrays = checkpoint_arrays(state)
-    bad = first_non_finite(arrays)
-    if bad is not None:
-        raise TrainingDiverged(f"{path}: not written: {bad[0]} holds {bad[1]} non-finite value(s) (network(s) "
-                               f"of seed {[state.seeds[i] for i in bad[2]]}) at epoch {state.epoch}")
-    if record is not None:
-        arrays.update({HISTORY_PREFIX + k: np.asarray(v) for k, v in record.items()})
-        meta["history_record"] = True
-    return save_arrays(path, arrays, meta)
-
-
-def _checked_meta(path: Path, meta: dict) -> tuple[int, tuple[int, ...], dict]:
-    """Epoch, seeds and config of a checkpoint's metadata, with one line for what is wrong."""
-    if meta.get("format") != "pvrnn-checkpoint":
-        raise CheckpointError(f"{path}: not a pvrnn checkpoint (metadata format {meta.get('format')!r})")
-    missing = [k for k in ("epoch", "seeds", "config") if k not in meta]
-    if missing:
-        raise CheckpointError(f"{path}: the metadata lack {', '.join(missing)}; the file was edited or damaged")
-    epoch, seeds = meta["epoch"], meta["seeds"]
-    if not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0:
-        raise CheckpointError(f"{path}: metadata epoch is {epoch!r}, expected an integer >= 0")
-    if (not isinstance(seeds, list) or not seeds
-            or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)):
-        raise CheckpointError(f"{path}: metadata seeds is {seeds!r}, expected a non-empty list of integers")
-    if not isinstance(meta["config"], dict):
-        raise CheckpointError(f"{path}: metadata config is a {type(meta['config']).__name__}, expected an object")
-    return epoch, tuple(seeds), meta["config"]
-
-
-def _read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict, int, tuple[int, ...], ExperimentConfig]:
-    arrays, meta = load_arrays(path)
-    epoch, seeds, cfg = _checked_meta(path, meta)
-    try:
-        saved = config_from_json(json.dumps(cfg), source=f"{path} (metadata config)")
-    except ConfigError as err:
-        raise CheckpointError(str(err)) from None
-    bad = first_non_finite(arrays)
-    if bad is not None:
-        nets = ", ".join(str(seeds[i]) if i < len(seeds) else str(i) for i in bad[2])
-        raise CheckpointError(f"{path}: array {bad[0]} holds {bad[1]} non-finite value(s) (network(s) of seed "
-                              f"{nets}); the checkpoint is not usable")
-    return arrays, meta, epoch, seeds, saved
-
-
-def _with_alternative(path: Path, err: CheckpointError) -> CheckpointError:
-    """``err``, plus the newest other checkpoint of the same run that loads, if any."""
-    if path.parent.name != "checkpoints":
-        return err
-    for other in reversed(sorted(path.parent.glob("epoch_*.npz"))):
-        if other == path:
-            continue
-        try:
-            _read_checkpoint(other)
-        except CheckpointError:
-            continue
-        return CheckpointError(f"{err}; the checkpoint {other} is intact: use it instead "
-                               "(pvrnn train --resume falls back to it by itself)")
-    return err
-
-
-def load_checkpoint(path: str | Path, config: ExperimentConfig | None = None) -> tuple[LearningState, ExperimentConfig, dict]:
-    """Read a checkpoint file (or the latest checkpoint of a run directory).
-
-    With ``config`` given, its model must match the checkpoint's architecture (sizes,
-    areas); otherwise the checkpoint's own config is used. Returns (state, config, meta).
-    A damaged checkpoint, one with hand-edited metadata or with any NaN/inf array is
-    refused with one line (naming an intact older checkpoint of the run, if any).
-    """
-    state, config, meta, _ = _load(path, config)
-    return state, config, meta
-
-
-def _load(path: str | Path, config: ExperimentConfig | None = None, suggest: bool = True
-          ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray]]:
-    path = Path(path)
-    if path.is_dir():
-        found = latest_checkpoint(path)
-        if found is None:
-            raise CheckpointError(f"{path}: no checkpoints (checkpoints/epoch_*.npz) in this directory; "
-                                  f"learn first with pvrnn train --out {path}")
-        path = found
-    try:
-        arrays, meta, epoch, seeds, saved = _read_checkpoint(path)
-    except CheckpointError as err:
-        raise (_with_alternative(path, err) if suggest else err) from None
-    if config is not None and to_dict(config.model) != to_dict(saved.model):
-        diffs = _diff(to_dict(saved.model), to_dict(config.model), "model")
-        raise CheckpointError(f"{path}: the checkpoint's architecture does not match the config: {'; '.join(diffs)}")
-    config = config or saved
-    N = len(seeds)
-    T, S = arrays["posterior.areas[0]"].shape[1:3] if "posterior.areas[0]" in arrays else (None, None)
-    if T is None:
-        raise CheckpointError(f"{path}: no adaptive variables in the file")
-    if "keys" not in arrays or arrays["keys"].shape[0] != N:
-        raise CheckpointError(f"{path}: no PRNG keys for the {N} network(s) the metadata name")
-    template = jax.eval_shape(lambda: init_learning_shapes(config, T, S, N))
-    weights = unflatten(template[0], arrays, "weights", str(path))
-    biases = unflatten(template[1], arrays, "biases", str(path))
-    posterior = unflatten(template[2], arrays, "posterior", str(path))
-    opt_state = unflatten(template[3], arrays, "opt_state", str(path))
-    to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)
-    state = LearningState(to_jnp(weights), to_jnp(biases), to_jnp(posterior), to_jnp(opt_state),
-                          jnp.asarray(arrays["keys"]), seeds, epoch)
-    record = {k[len(HISTORY_PREFIX):]: v for k, v in arrays.items() if k.startswith(HISTORY_PREFIX)}
-    return state, config, meta, record
-
-
-def init_learning_shapes(config: ExperimentConfig, steps: int, sequences: int, networks: int):
-    """Shapes of (weights, biases, posterior, opt_state) of an ensemble (for eval_shape)."""
-    model = config.model
-    w = jax.vmap(lambda k: init_weights(k, model))(jax.random.split(jax.random.PRNGKey(0), networks))
-    b = tuple(jnp.zeros((networks, a.d_units)) for a in model.areas)
-    p = Posterior(jnp.zeros((networks, sequences, 2, model.executive_z_units)),
-                  tuple(jnp.zeros((networks, steps, sequences, 2, a.z_units)) for a in model.areas))
-    o = jax.vmap(optimizer(config.train).init)((w, p))
-    return w, b, p, o
-
-
-def _diff(a: dict, b: dict, where: str) -> list[str]:
-    out = []
-    for k in sorted(set(a) | set(b)):
-        if a.get(k) != b.get(k):
-            if isinstance(a.get(k), dict) and isinstance(b.get(k), dict):
-                out += _diff(a[k], b[k], f"{where}.{k}")
-            else:
-                out.append(f"{where}.{k}: checkpoint {a.get(k)!r}, config {b.get(k)!r}")
-    return out
-
-
-def checkpoint_dir(run_dir: Path) -> Path:
-    return Path(run_dir) / "checkpoints"
-
-
-def checkpoint_path(run_dir: Path, epoch: int) -> Path:
-    return checkpoint_dir(run_dir) / f"epoch_{epoch:08d}.npz"
-
-
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    files = sorted(checkpoint_dir(Path(run_dir)).glob("epoch_*.npz"))
-    return files[-1] if files else None
-
-
 # ------------------------------------------------------------------ the run
 
 #: What a resumed run may change: these alter how learning goes on from the
@@ -505,7 +182,7 @@ def _resume_changes(saved: ExperimentConfig, config: ExperimentConfig, epoch: in
         if da.get(name) != db.get(name):
             changes.append({"epoch": epoch, "key": f"data.{name}", "old": da.get(name), "new": db.get(name)})
     a.pop("test"), b.pop("test")
-    return _diff(a, b, "config"), changes
+    return config_differences(a, b, "config"), changes
 
 
 def _note(message: str) -> None:
@@ -584,21 +261,6 @@ class _StopRequest:
             signal.signal(sig, previous)
 
 
-def _newest_usable(files: list[Path]):
-    """The newest checkpoint that loads, saying which damaged newer ones were skipped."""
-    problems = []
-    for path in reversed(files):
-        try:
-            state, saved, meta, record = _load(path, suggest=False)
-        except CheckpointError as err:
-            problems.append(str(err))
-            continue
-        for p in problems:
-            _note(f"{p}; resuming from the older {path} (epoch {state.epoch}) instead")
-        return state, saved, meta, record, path
-    raise CheckpointError(f"{files[-1].parent}: no usable checkpoint to resume from: " + " | ".join(problems))
-
-
 def _reconcile_history(history_path: Path, state: LearningState, record: dict, config: ExperimentConfig,
                        targets: np.ndarray) -> History:
     """The history up to the checkpoint being resumed, its own record included.
@@ -667,7 +329,7 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
     if removed:
         _note(f"removed {len(removed)} temporary file(s) an interrupted write left in {run_dir}")
     fingerprint = data_fingerprint(data.targets, data.is_self)
-    files = sorted(ck_dir.glob("epoch_*.npz"))
+    files = list_checkpoints(run_dir)
     if files and not resume:
         raise CheckpointError(f"{run_dir}: holds checkpoints already; resume with --resume or choose another directory")
     if resume and not files and not config_path.is_file():
@@ -676,7 +338,9 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
     changes: list[dict] = []
     last_good: Path | None = None     # the newest checkpoint known to load: for the divergence message
     if files:
-        state, saved, ck_meta, record, used = _newest_usable(files)
+        state, saved, ck_meta, record, used, skipped = newest_usable_checkpoint(files)
+        for problem in skipped:
+            _note(f"{problem}; resuming from the older {used} (epoch {state.epoch}) instead")
         last_good = used
         diffs, new = _resume_changes(saved, config, state.epoch)
         if diffs:
@@ -718,7 +382,7 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
     ensure_writable(ck_dir, int(1.1 * sum(x.size * x.dtype.itemsize for x in leaves)) + (1 << 16), "checkpoints")
     write_text(config_path, json.dumps(to_dict(config), indent=2, sort_keys=True))
     save_history(history_path, history, meta)   # epoch 0 (or the reconciled history) before any new checkpoint
-    _prune(run_dir, keep_checkpoints)           # a kill may have come between a checkpoint and its pruning
+    prune_checkpoints(run_dir, keep_checkpoints)   # a kill may have come between a checkpoint and its pruning
 
     def checkpoint(state: LearningState) -> Path:
         nonlocal history, last_good
@@ -733,7 +397,7 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
             newest = latest_checkpoint(run_dir)
             raise OutputError(f"{err}; learning stopped at epoch {state.epoch}, newest checkpoint "
                               f"{newest or 'none'}; make room and continue with --resume") from None
-        _prune(run_dir, keep_checkpoints)
+        prune_checkpoints(run_dir, keep_checkpoints)
         return path
 
     tc = config.train
@@ -783,11 +447,3 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
                           f"checkpoint {checkpoint_path(run_dir, state.epoch)} written; continue with the same "
                           "pvrnn train command plus --resume (pvrnn reproduce: the same command again)", stop.signum)
     return state
-
-
-def _prune(run_dir: Path, keep: int) -> None:
-    if keep <= 0:
-        return
-    files = sorted(checkpoint_dir(run_dir).glob("epoch_*.npz"))
-    for f in files[:-keep]:
-        f.unlink(missing_ok=True)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import click
 
-from .checkpoint import write_text
+from .files import write_text
 from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_dict
 
 #: Rough costs on a 2-core CPU with the native kernel, for the estimates shown:
@@ -49,7 +49,7 @@ def default_config(full: bool = False, data_dir: str | None = None) -> Experimen
         )
     if data_dir is not None:
         config = dataclasses.replace(config, data=dataclasses.replace(config.data, source=str(data_dir), self_count=-1))
-    return config
+    return config.validate()
 
 
 def _digest(obj) -> str:
@@ -64,7 +64,8 @@ def _say(msg: str, progress: bool) -> None:
 def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = True, animation: bool = True) -> Path:
     """Run (or finish) every stage into ``run_dir``; returns the report's path."""
     from .experiment import executive_kl_variants, experiment_data, file_digest, test_phase, variant_results_path
-    from .learning import latest_checkpoint, train
+    from .checkpoint import latest_checkpoint
+    from .learning import train
     from .report import write_report
 
     run_dir = Path(run_dir)

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from . import analysis, figures
-from .checkpoint import CheckpointError, write_text
+from .errors import CheckpointError
+from .files import write_text
 from .config import ExperimentConfig, config_from_json, to_dict
 
 #: The paper's statistics over 10 networks (docs/model.md#statistics).
@@ -211,7 +212,7 @@ def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
     """The statistics of a run directory (whatever of learning and test it holds)."""
     from .experiment import EXECUTIVE_KL_WEIGHTINGS, executive_kl_label, variant_results_path
     from .inference import load_results
-    from .learning import load_history
+    from .history import load_history
     run_dir = Path(run_dir)
     config = _run_config(run_dir)
     summary = RunSummary(config=to_dict(config), formula=formula, versions=versions())
@@ -239,7 +240,7 @@ def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
 def draw_figures(run_dir: str | Path, formula: str = "paper", animation: bool = True) -> dict[str, Path]:
     """Every figure the run's files allow, into ``run_dir/figures``; returns {name: png}."""
     from .inference import load_results
-    from .learning import load_history
+    from .history import load_history
     run_dir = Path(run_dir)
     config = _run_config(run_dir)
     out = run_dir / "figures"

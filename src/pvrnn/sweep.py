@@ -71,7 +71,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .checkpoint import write_text
+from .files import write_text
 from .config import ConfigError, ExperimentConfig, config_from_json, config_to_json, from_dict, load_config, \
     parse_override, to_dict
 
@@ -516,7 +516,7 @@ def setting_config(spec: SweepSpec, setting: Setting, cli: tuple[tuple[str, Any]
         if isinstance(value, str) and value not in ("", "synthetic") and not os.path.isabs(value):
             data["data"][key] = os.path.abspath(value)
     try:
-        config = from_dict(ExperimentConfig, data)
+        config = from_dict(ExperimentConfig, data).validate()
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from None
     return config

@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from . import analysis, figures
-from .checkpoint import CheckpointError, write_text
+from .errors import CheckpointError
+from .files import write_text
 from .config import ConfigError, ExperimentConfig, config_from_json
 
 plt = figures.plt
@@ -66,7 +67,7 @@ def load_state(out: Path) -> dict:
 
 def setting_data(run_dir: Path) -> SettingData | None:
     """The learning measures of one run directory, or None without a learning history."""
-    from .learning import load_history
+    from .history import load_history
     if not (run_dir / "history.npz").is_file() or not (run_dir / "config.json").is_file():
         return None
     config: ExperimentConfig = config_from_json((run_dir / "config.json").read_text())
