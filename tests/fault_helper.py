@@ -45,7 +45,7 @@ from pvrnn import cli, files, learning  # noqa: E402
 from pvrnn.config import from_dict, ExperimentConfig  # noqa: E402
 from pvrnn.data import synthetic_sequences  # noqa: E402
 
-CONFIG = from_dict(ExperimentConfig, plan["config"]).validate()
+CONFIG = from_dict(ExperimentConfig, plan["config"])
 DATA, _ = synthetic_sequences(CONFIG.data)
 
 

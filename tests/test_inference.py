@@ -179,7 +179,7 @@ def test_bad_test_input(tiny):
     with pytest.raises(ConfigError, match="test.trials = 5"):
         run(dataclasses.replace(cfg.test, trials=5), objects)
     with pytest.raises(ConfigError, match="switch_step"):
-        dataclasses.replace(cfg.test, switch_step=30).validate()
+        dataclasses.replace(cfg.test, switch_step=30)
 
 
 def test_published_network_reproduces_the_published_test_phase(published):

@@ -95,7 +95,6 @@ def data_synth(out: str, self_count: int, length: int, test_count: int, seed: in
     from .config import DataConfig
     from .data import synthetic_sequences, write_sequences
     cfg = DataConfig(self_count=self_count, length=length, test_count=test_count, seed=seed)
-    cfg.validate()
     out_dir = Path(out)
     if (out_dir / "training_targets").exists():
         raise FileExistsError(f"{out_dir / 'training_targets'} exists already; choose another directory")

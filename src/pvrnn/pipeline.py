@@ -49,7 +49,7 @@ def default_config(full: bool = False, data_dir: str | None = None) -> Experimen
         )
     if data_dir is not None:
         config = dataclasses.replace(config, data=dataclasses.replace(config.data, source=str(data_dir), self_count=-1))
-    return config.validate()
+    return config
 
 
 def _digest(obj) -> str:

@@ -516,7 +516,7 @@ def setting_config(spec: SweepSpec, setting: Setting, cli: tuple[tuple[str, Any]
         if isinstance(value, str) and value not in ("", "synthetic") and not os.path.isabs(value):
             data["data"][key] = os.path.abspath(value)
     try:
-        config = from_dict(ExperimentConfig, data).validate()
+        config = from_dict(ExperimentConfig, data)
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from None
     return config
