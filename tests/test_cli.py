@@ -41,7 +41,7 @@ def test_reproduce_end_to_end(tmp_path):
         img = mpimg.imread(png)
         assert img.shape[0] > 200 and img.shape[1] > 200
         assert img[..., :3].std() > 0.02, f"{name} looks blank"
-        assert f"<h2>{name}</h2>" in html and f"figures/{name}.png" in md
+        assert f'<figure id="{name}">' in html and f"figures/{name}.png" in md
         assert "<svg" in svg.read_text()[:2000]
     assert (figs / "video_s1.gif").stat().st_size > 10_000
     assert html.count("data:image/png;base64,") == len(names)
@@ -101,8 +101,71 @@ def test_data_synth_train_resume_test_forward(tmp_path):
     res = run(["test", str(tmp_path / "run"), "--out", str(tmp_path / "results.npz"), "--quiet"])
     assert "2×2 trials" in res.output
     res = run(["forward", str(tmp_path / "run"), "--mode", "prior", "--out", str(tmp_path / "prior.npz")])
+    # named by area, as the test results are: (N, T, S, ...) per area, (N, S, z_C) for the executive
+    areas, sensory = ["association", "proprioception", "exteroception"], ["proprioception", "exteroception"]
+    expected = ({f"{f}.{a}" for f in ("d", "h", "posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma")
+                 for a in areas} | {f"prediction.{a}" for a in sensory} | {"executive_mu", "executive_sigma"})
     with np.load(tmp_path / "prior.npz") as z:
-        assert any(k.startswith("trajectory") for k in z.files)
+        assert set(z.files) - {"__meta__"} == expected
+        assert z["prediction.exteroception"].shape == (2, 40, 8, 2)
+        assert z["d.association"].shape == (2, 40, 8, 6)
+        # a prior pass: its posterior is its prior
+        np.testing.assert_array_equal(z["posterior_mu.proprioception"], z["prior_mu.proprioception"])
+    with np.load(tmp_path / "results.npz") as results:
+        assert {k for k in expected if k.split(".")[0] in ("posterior_mu", "prediction")} <= set(results.files)
+
+
+def test_data_synth_defaults_come_from_the_data_config(tmp_path):
+    from pvrnn.config import DataConfig
+    from pvrnn.data import read_directory
+    default = DataConfig()
+    out = tmp_path / "default"
+    res = run(["data", "synth", str(out)])
+    train, _ = read_directory(out / "training_targets", 5)
+    test, _ = read_directory(out / "test_targets", 5)
+    assert train.shape == (2 * default.self_count, default.length, 5)
+    assert test.shape == (default.test_count, default.length, 5)
+    assert f"{default.self_count} self-produced" in res.output
+    # --set and --config set the data section; an option overrides both (and only the
+    # data section is built from them: test.length need not follow --length)
+    cfg = tmp_path / "data.toml"
+    cfg.write_text("[data]\nself_count = 2\nseed = 5\n")
+    run(["data", "synth", str(tmp_path / "a"), "--config", str(cfg), "--set", "data.test_count=3"])
+    run(["data", "synth", str(tmp_path / "b"), "--config", str(cfg), "--test-count", "3", "--length", "12"])
+    a, _ = read_directory(tmp_path / "a" / "training_targets", 5)
+    b, _ = read_directory(tmp_path / "b" / "training_targets", 5)
+    assert a.shape == (4, default.length, 5) and b.shape == (4, 12, 5)
+    assert len(list((tmp_path / "a" / "test_targets").glob("target_*.txt"))) == 3
+    # the same config writes the same numbers as the library's synthetic default
+    from pvrnn.data import synthetic_sequences
+    expected, _ = synthetic_sequences(DataConfig(self_count=2, test_count=3, seed=5))
+    np.testing.assert_allclose(a, expected.targets, atol=1e-6)
+    res = run(["data", "synth", str(tmp_path / "a")], ok=False)
+    assert res.exit_code == 1 and "exists already" in res.output
+    res = run(["data", "synth", str(tmp_path / "c"), "--set", "train.epochs=3"], ok=False)
+    assert res.exit_code == 1 and "data.* keys only" in res.output
+    res = run(["data", "synth", str(tmp_path / "c"), "--self-count", "0"], ok=False)
+    assert res.exit_code == 1 and "data.self_count" in res.output and not (tmp_path / "c").exists()
+
+
+def test_reproduce_reports_its_stages_through_logging(tmp_path, caplog, capsys):
+    """pvrnn.pipeline prints nothing itself: its stage lines go to the ``pvrnn.pipeline`` logger."""
+    import logging
+
+    from conftest import tiny_config
+    from pvrnn import pipeline
+    run_dir = tmp_path / "run"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "epoch_00000010.npz").write_bytes(b"")
+    (run_dir / "stages.json").write_text(json.dumps({"learn": {"key": "of another config"}}))
+    caplog.set_level(logging.INFO, logger="pvrnn.pipeline")
+    with pytest.raises(FileExistsError, match="another config"):
+        pipeline.reproduce(tiny_config(networks=1), run_dir, progress=False)
+    lines = [(r.name, r.levelno, r.getMessage()) for r in caplog.records]
+    assert lines == [("pvrnn.pipeline", logging.INFO, "[1/4] data: 8 sequences × 20 steps (4 self-produced) "
+                                                      "from synthetic(seed=0)")]
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err == ""
 
 
 def test_bad_input_gives_one_clear_line(tmp_path):

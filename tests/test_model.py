@@ -5,6 +5,7 @@ import pytest
 
 from conftest import tiny_model
 from pvrnn import model as M
+from pvrnn.errors import ConfigError
 from pvrnn.free_energy import free_energy, free_energy_terms
 from pvrnn.recurrence import leaky_recurrence
 from reference import run as reference_run
@@ -147,3 +148,28 @@ def _check_finite_differences(fn, tree, grads, rng, eps=1e-6):
             shifted.append(fn(jax.tree_util.tree_unflatten(treedef, leaves[:i] + [jnp.asarray(x)] + leaves[i + 1:])))
         fd = (shifted[0] - shifted[1]) / (2 * eps)
         np.testing.assert_allclose(np.asarray(grad)[idx], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_trajectory_arrays_are_keyed_by_area_name():
+    cfg = tiny_model()
+    w, b, post, noise = _random_network(5, cfg, T=7, S=2)
+    traj = M.generate(w, b, cfg, post, noise)
+    arrays = M.trajectory_arrays(traj, cfg)
+    areas = ["association", "proprioception", "exteroception"]
+    per_area = ("d", "h", "posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma")
+    assert set(arrays) == ({f"{f}.{a}" for f in per_area for a in areas}
+                           | {"prediction.proprioception", "prediction.exteroception", "executive_mu", "executive_sigma"})
+    assert all(isinstance(x, np.ndarray) for x in arrays.values())
+    # each name holds its own area's values
+    for k, area in enumerate(areas):
+        np.testing.assert_array_equal(arrays[f"d.{area}"], traj.d[k])
+        np.testing.assert_array_equal(arrays[f"posterior_sigma.{area}"], traj.posterior[k].sigma)
+        np.testing.assert_array_equal(arrays[f"prior_mu.{area}"], traj.prior[k].mu)
+    assert arrays["prediction.exteroception"].shape == (7, 2, 2)
+    assert arrays["posterior_mu.association"].shape == (7, 2, 2)
+    np.testing.assert_array_equal(arrays["executive_mu"], traj.executive_posterior.mu)
+    # a config of other areas does not fit the trajectory
+    other = tiny_model(sensory=cfg.sensory[:1])
+    with pytest.raises(ConfigError, match="3 areas"):
+        M.trajectory_arrays(traj, other)
+

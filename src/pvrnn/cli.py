@@ -1,18 +1,30 @@
 """The ``pvrnn`` command: a thin layer over :mod:`pvrnn.experiment`, :mod:`pvrnn.pipeline`
-and friends. Every command takes ``--config FILE`` (TOML or JSON) and repeated
-``--set KEY=VALUE`` overrides (e.g. ``--set model.association.z_units=5``).
+and friends.
+
+``data synth``, ``train``, ``test`` and ``reproduce`` take ``--config FILE`` (TOML or
+JSON) and repeated ``--set KEY=VALUE`` overrides (e.g. ``--set model.association.z_units=5``);
+``sweep`` takes ``--set`` (its settings come from the sweep file); ``forward``,
+``analyze`` and ``report`` work from what a checkpoint or run directory records. The
+library reports its stages through :mod:`logging` (logger ``pvrnn``); the commands
+print those lines to stderr unless ``--quiet``.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 import sys
 from pathlib import Path
 
 import click
 
-from .config import ExperimentConfig, load_config
-from .errors import Interrupted, PvrnnError, os_error_line
+from .analysis import FORMULAS
+from .config import DataConfig, ExperimentConfig, load_config
+from .data import SequenceSet
+from .errors import ConfigError, Interrupted, PvrnnError, os_error_line
+from .learning import PASS_MODES
+
+__all__ = ["main"]
 
 #: What the commands report as one line (PvrnnError covers ConfigError, DataError,
 #: CheckpointError, OutputError, RunLocked, TrainingDiverged).
@@ -61,6 +73,37 @@ def _config(config_path: str | None, overrides: tuple[str, ...], base: Experimen
     return load_config(config_path, overrides, base=base)
 
 
+def _option_overrides(options: dict[str, object]) -> tuple[str, ...]:
+    """``--set`` overrides for the command-line options that were given: {config key: value or None}."""
+    return tuple(f"{key}={value}" for key, value in options.items() if value is not None)
+
+
+class _EchoHandler(logging.Handler):
+    """Prints log records to the stderr of the moment (click's, so that test runners capture it)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            click.echo(self.format(record), err=True)
+        except Exception:  # noqa: BLE001 - logging must never stop the command
+            self.handleError(record)
+
+
+#: The one handler the command line puts on the package's logger.
+_ECHO_HANDLER = _EchoHandler()
+
+
+def _stop_reporting() -> None:
+    """Take the command line's handler off the package's logger and leave its level to the root's."""
+    logger = logging.getLogger("pvrnn")
+    logger.removeHandler(_ECHO_HANDLER)
+    logger.setLevel(logging.NOTSET)
+
+
+def _report_stages(quiet: bool) -> None:
+    """Print the library's INFO lines (stages, what is skipped) to stderr, or only warnings with --quiet."""
+    logging.getLogger("pvrnn").setLevel(logging.WARNING if quiet else logging.INFO)
+
+
 config_option = click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
                              help="TOML or JSON config file (defaults: the paper's values).")
 set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -71,6 +114,13 @@ set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALU
 @click.version_option(package_name="pvrnn")
 def main() -> None:
     """PV-RNN and the sensory-attenuation experiment of Idei et al. (Sci. Rep. 2022)."""
+    # warnings only, until a command that reports its stages asks for more (_report_stages);
+    # undone when the command ends, so that a process calling main() keeps its own logging
+    logger = logging.getLogger("pvrnn")
+    if _ECHO_HANDLER not in logger.handlers:
+        logger.addHandler(_ECHO_HANDLER)
+    logger.setLevel(logging.WARNING)
+    click.get_current_context().call_on_close(_stop_reporting)
 
 
 # ---------------------------------------------------------------------- data
@@ -83,28 +133,40 @@ def data() -> None:
 
 @data.command("synth")
 @click.argument("out", type=click.Path(file_okay=False))
-@click.option("--self-count", type=int, default=24, show_default=True, help="Self-produced sequences (as many external).")
-@click.option("--length", type=int, default=200, show_default=True, help="Steps per sequence.")
-@click.option("--test-count", type=int, default=8, show_default=True, help="Test object trajectories.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@config_option
+@set_option
+@click.option("--self-count", type=int, default=None, help="Self-produced sequences, as many externally produced "
+              "(default: data.self_count of the config).")
+@click.option("--length", type=int, default=None, help="Steps per sequence (default: data.length).")
+@click.option("--test-count", type=int, default=None, help="Test object trajectories (default: data.test_count).")
+@click.option("--seed", type=int, default=None, help="Seed of the synthetic data (default: data.seed).")
 @_friendly
-def data_synth(out: str, self_count: int, length: int, test_count: int, seed: int) -> None:
+def data_synth(out: str, config_path, overrides, self_count, length, test_count, seed) -> None:
     """Write synthetic sequences to OUT/training_targets and OUT/test_targets."""
-    import numpy as np
+    from .data import write_synthetic
+    options = _option_overrides({"data.self_count": self_count, "data.length": length,
+                                 "data.test_count": test_count, "data.seed": seed})
+    cfg = _data_config(config_path, overrides + options)
+    train_files, test_files = write_synthetic(cfg, out)
+    click.echo(f"wrote {len(train_files)} training sequences ({cfg.self_count} self-produced, then {cfg.self_count} "
+               f"externally produced) and {len(test_files)} test trajectories of {cfg.length} steps to {out}")
 
-    from .config import DataConfig
-    from .data import synthetic_sequences, write_sequences
-    cfg = DataConfig(self_count=self_count, length=length, test_count=test_count, seed=seed)
-    out_dir = Path(out)
-    if (out_dir / "training_targets").exists():
-        raise FileExistsError(f"{out_dir / 'training_targets'} exists already; choose another directory")
-    train, test_objects = synthetic_sequences(cfg)
-    # test files keep the authors' 5 columns; only the object columns are used
-    rows = np.concatenate([np.zeros(test_objects.shape[:2] + (3,), np.float32), test_objects], axis=-1)
-    write_sequences(out_dir / "training_targets", train.targets)
-    write_sequences(out_dir / "test_targets", rows)
-    click.echo(f"wrote {len(train.targets)} training sequences ({self_count} self-produced, then {self_count} "
-               f"externally produced) and {len(rows)} test trajectories of {length} steps to {out_dir}")
+
+def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataConfig:
+    """The ``data`` section of a config file (checked whole) with ``data.*`` overrides.
+
+    Only the data section is built from the overrides, so that the other sections'
+    checks against it (e.g. ``test.length`` against ``data.length``) do not stop a
+    command that writes data alone.
+    """
+    from .config import from_dict, parse_override, to_dict
+    section = to_dict(_config(config_path, ()).data)
+    for text in overrides:
+        parsed = parse_override(text)
+        if set(parsed) != {"data"} or not isinstance(parsed["data"], dict):
+            raise ConfigError(f"--set {text}: this command takes data.* keys only")
+        section.update(parsed["data"])
+    return from_dict(DataConfig, section, "data")
 
 
 # --------------------------------------------------------------------- learn
@@ -127,35 +189,37 @@ def data_synth(out: str, self_count: int, length: int, test_count: int, seed: in
 @_friendly
 def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, quiet) -> None:
     """Learn an ensemble of networks (docs/model.md#learning), checkpointing into --out."""
-    from .experiment import learn
-    extra = []
+    from .experiment import experiment_data
+    from .learning import train as learn
+    extra = {"data.self_count": self_count}
     if data_dir is not None:
         # stored absolute: the run's files must find the data from any working directory
-        extra += [f"data.source={_toml_str(str(Path(data_dir).resolve()))}",
-                  f"data.self_count={self_count if self_count is not None else -1}"]
-    elif self_count is not None:
-        extra.append(f"data.self_count={self_count}")
-    for key, value in (("train.networks", networks), ("train.epochs", epochs), ("train.seed", seed)):
-        if value is not None:
-            extra.append(f"{key}={value}")
-    config = _config(config_path, overrides + tuple(extra))
+        extra = {"data.source": _toml_str(str(Path(data_dir).resolve())),
+                 "data.self_count": self_count if self_count is not None else -1}
+    extra.update({"train.networks": networks, "train.epochs": epochs, "train.seed": seed})
+    config = _config(config_path, overrides + _option_overrides(extra))
     if config.data.source != "synthetic":
         from .data import resolve_data_dirs
         data_dirs = {Path(config.data.source).resolve(), resolve_data_dirs(config.data.source)[0].resolve()}
         if Path(run_dir).resolve() in data_dirs:
             raise click.ClickException(f"--out {run_dir}: is the data directory; the run's files would mix with "
                                        "the data, choose another directory")
-    from .experiment import experiment_data
+    # read once: the summary and learning share the sequences (experiment.learn would read them again)
     data_set, _ = experiment_data(config)
-    how = ("the authors' layout: the first half" if config.data.source != "synthetic" and config.data.self_count == -1
-           else f"data.self_count = {int(data_set.is_self.sum())}")
-    n_self = int(data_set.is_self.sum())
-    names = list(data_set.names)
-    which = (f" ({names[0]} ... {names[n_self - 1]})" if n_self else "")
-    click.echo(f"data: {len(names)} sequences × {data_set.targets.shape[1]} steps from {data_set.source}; "
-               f"self-produced: the first {n_self}{which} ({how}), then externally produced", err=True)
-    state = learn(config, run_dir, resume=resume, progress=not quiet)
+    click.echo(_data_summary(config, data_set), err=True)
+    state = learn(config, data_set, run_dir, resume=resume, progress=not quiet)
     click.echo(f"learned {state.networks} network(s) to epoch {state.epoch}; checkpoints in {Path(run_dir) / 'checkpoints'}")
+
+
+def _data_summary(config: ExperimentConfig, data_set: SequenceSet) -> str:
+    """One line on the training sequences: how many, where from, which are self-produced and why."""
+    n_self = int(data_set.is_self.sum())
+    how = ("the authors' layout: the first half" if config.data.source != "synthetic" and config.data.self_count == -1
+           else f"data.self_count = {n_self}")
+    names = list(data_set.names)
+    which = f" ({names[0]} ... {names[n_self - 1]})" if n_self else ""
+    return (f"data: {len(names)} sequences × {data_set.targets.shape[1]} steps from {data_set.source}; "
+            f"self-produced: the first {n_self}{which} ({how}), then externally produced")
 
 
 def _toml_str(s: str) -> str:
@@ -184,22 +248,25 @@ def import_(model_pth, generate_npy, out) -> None:
 
 @main.command()
 @click.argument("checkpoint", type=click.Path())
-@click.option("--mode", type=click.Choice(["mean", "posterior", "prior", "prior_mean"]), default="mean", show_default=True)
+@click.option("--mode", type=click.Choice(PASS_MODES), default=PASS_MODES[0], show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--out", type=click.Path(dir_okay=False), required=True, help="Output .npz (time-major arrays).")
+@click.option("--out", type=click.Path(dir_okay=False), required=True,
+              help="Output .npz: arrays (N, T, S, ...) named by area as in the test results.")
 @_friendly
 def forward(checkpoint, mode, seed, out) -> None:
     """One pass over the training sequences: noise-free, or sampled from posterior or prior."""
     from .checkpoint import load_checkpoint
-    from .files import ensure_writable, flatten, refuse_overwriting, save_arrays
+    from .files import ensure_writable, refuse_overwriting, save_arrays
     from .learning import ensemble_pass
+    from .model import trajectory_arrays
     refuse_overwriting(out, [checkpoint])
     state, config, meta = load_checkpoint(checkpoint)
     ensure_writable(Path(out).parent, what=str(out))
     traj = ensemble_pass(state, config.model, mode, seed)
     with _writing_into_run(Path(out), "pvrnn forward"):
-        save_arrays(out, flatten(traj, "trajectory"), {"checkpoint": str(checkpoint), "mode": mode, "seed": seed,
-                                                       "areas": [a.name for a in config.model.areas]})
+        save_arrays(out, trajectory_arrays(traj, config.model),
+                    {"checkpoint": str(checkpoint), "mode": mode, "seed": seed,
+                     "areas": [a.name for a in config.model.areas]})
     click.echo(f"wrote the {mode} pass of {state.networks} network(s) to {out}")
 
 
@@ -214,7 +281,7 @@ def forward(checkpoint, mode, seed, out) -> None:
               help="Directory of test target_*.txt files (object = last two columns).")
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Results file (.npz).")
 @click.option("--published-quirks", is_flag=True, help="Reproduce the published code's test-phase quirks.")
-@click.option("--quiet", is_flag=True)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
 @_friendly
 def test(checkpoint, config_path, overrides, objects, out, published_quirks, quiet) -> None:
     """Closed-loop test phase (docs/model.md#test-phase) of every network of CHECKPOINT (file or run directory)."""
@@ -223,6 +290,8 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
     from .experiment import test_phase
     from .checkpoint import load_checkpoint
     refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
+    # the checkpoint's config is the base of the overrides, its size that of the results;
+    # test_phase reads the checkpoint once more (it cannot take a loaded one yet)
     state, saved, _ = load_checkpoint(checkpoint)
     extra = ("test.published_quirks=true",) if published_quirks else ()
     config = _config(config_path, overrides + extra, base=saved) if (config_path or overrides or extra) else saved
@@ -232,8 +301,8 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
         obj = load_test_objects(objects, m.sensory_dim, m.sensory_slices()[m.sensory_index(config.test.object_area)])
     ensure_writable(Path(out).parent, _results_bytes(config, state.networks, obj), str(out))
     with _writing_into_run(Path(out), "pvrnn test"):
-        records, config, meta = test_phase(checkpoint, config, obj, out, progress=not quiet)
-    n, k = records.free_energy.shape[0], records.free_energy.shape[2]
+        results, config, meta = test_phase(checkpoint, config, obj, out, progress=not quiet)
+    n, _, k = results.records.free_energy.shape[:3]
     click.echo(f"ran {n}×{k} trials of {config.test.length} steps; results in {out}")
 
 
@@ -251,7 +320,7 @@ def _results_bytes(config: ExperimentConfig, networks: int, objects) -> int:
 
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False))
-@click.option("--formula", type=click.Choice(["paper", "published"]), default="paper", show_default=True)
+@click.option("--formula", type=click.Choice(FORMULAS), default=FORMULAS[0], show_default=True)
 @_friendly
 def analyze(run_dir, formula) -> None:
     """Metrics and paired t-tests of a run directory (learning history and test results)."""
@@ -289,12 +358,13 @@ def report(run_dir, export_dir, run_command) -> None:
 @click.option("--data", "data_dir", type=click.Path(), default=None,
               help="Use recordings (a directory with training_targets/ and test_targets/).")
 @click.option("--out", "run_dir", type=click.Path(file_okay=False), default="results/reproduce", show_default=True)
-@click.option("--quiet", is_flag=True)
+@click.option("--quiet", is_flag=True, help="No stage lines, no progress bars.")
 @_friendly
 def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
     """data → learning → test → analysis → report, each stage resumable."""
     from .pipeline import default_config, reproduce as run
     from .runlock import locked
+    _report_stages(quiet)
     base = default_config(full=full, data_dir=data_dir)
     config = _config(config_path, overrides, base=base)
     with locked(run_dir, "pvrnn reproduce"):

@@ -273,6 +273,32 @@ def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) 
     return paths
 
 
+def write_synthetic(config: DataConfig, directory: str | Path) -> tuple[list[Path], list[Path]]:
+    """Write the synthetic data of ``config`` in the authors' layout under ``directory``.
+
+    ``directory/training_targets/`` receives the 2·``self_count`` training sequences
+    (self-produced first), ``directory/test_targets/`` the ``test_count`` test
+    trajectories, each (``length``, 5): the object columns hold the trajectory and
+    the joint columns zeros, since the test phase reads only the object (the
+    authors' test files have the same 5 columns). ``config.source`` is ignored.
+
+    Returns the training and the test files written. Raises :class:`ConfigError` for a
+    ``self_count`` below 1 and :class:`OutputError` when ``training_targets/`` exists
+    already (files of another data set would mix with these).
+    """
+    from .errors import OutputError
+    if config.self_count < 1:
+        raise ConfigError(f"data.self_count: synthetic data need >= 1 self-produced sequence, got {config.self_count}")
+    directory = Path(directory)
+    train_dir, test_dir = directory / "training_targets", directory / "test_targets"
+    if train_dir.exists():
+        raise OutputError(f"{train_dir} exists already; choose another directory")
+    train, test_objects = synthetic_sequences(config)
+    joints = np.zeros(test_objects.shape[:2] + (3,), np.float32)
+    test_rows = np.concatenate([joints, test_objects], axis=-1)
+    return write_sequences(train_dir, train.targets), write_sequences(test_dir, test_rows)
+
+
 def cycle_statistics(joints: np.ndarray) -> dict[str, float]:
     """Statistics that characterise the recordings (used to check synthetic data).
 

@@ -25,9 +25,23 @@ import numpy as np
 
 from ._native.normal import standard_normal
 from .config import ModelConfig
+from .errors import ConfigError
 from .recurrence import leaky_recurrence, leaky_recurrence_lowrank, native_selected
 
+__all__ = [
+    "AreaWeights", "Weights", "Posterior", "State", "Noise", "Gaussian", "Trajectory",
+    "init_weights", "init_biases", "network_key", "draw_noise", "zero_noise", "initial_state",
+    "gaussian_from_adaptive", "prior_preactivation", "prior_gaussian", "sample", "posterior_samples",
+    "latent_drive", "recurrence", "predictions", "generate", "generate_from_prior", "initial_posterior",
+    "trajectory_arrays",
+]
+
 Array = jax.Array
+
+#: Second word of the NumPy seed of a network's fixed biases, ``[seed, _BIAS_STREAM]``:
+#: it keeps the bias draws a stream apart from any other NumPy stream seeded with the
+#: network's seed alone (the weights and latents use JAX keys, not NumPy).
+_BIAS_STREAM = 0xB1A5
 
 
 def _pytree(cls):
@@ -118,6 +132,34 @@ class Trajectory:
     predictions: tuple[Array, ...]
 
 
+def trajectory_arrays(traj: Trajectory, config: ModelConfig) -> dict[str, np.ndarray]:
+    """Named NumPy arrays of a trajectory, keyed by area name as the test results are.
+
+    Keys: ``d.<area>``, ``h.<area>``, ``posterior_mu.<area>``, ``posterior_sigma.<area>``,
+    ``prior_mu.<area>``, ``prior_sigma.<area>`` for every area (association first),
+    ``prediction.<sensory area>`` for every sensory area, and ``executive_mu``,
+    ``executive_sigma``. Shapes are the trajectory's own, leading axes included: e.g.
+    (N, T, S, z) for ``posterior_mu.<area>`` of an ensemble pass, (N, S, z_C) for
+    ``executive_mu``. Raises :class:`~pvrnn.errors.ConfigError` when the trajectory
+    has another number of areas than ``config``.
+    """
+    areas = [a.name for a in config.areas]
+    sensory = [a.name for a in config.sensory]
+    if len(traj.d) != len(areas) or len(traj.predictions) != len(sensory):
+        raise ConfigError(f"model: the trajectory has {len(traj.d)} areas and {len(traj.predictions)} sensory "
+                          f"predictions, the config {len(areas)} areas ({', '.join(areas)}) and {len(sensory)} sensory")
+    per_area = {
+        "d": traj.d, "h": traj.h,
+        "posterior_mu": [g.mu for g in traj.posterior], "posterior_sigma": [g.sigma for g in traj.posterior],
+        "prior_mu": [g.mu for g in traj.prior], "prior_sigma": [g.sigma for g in traj.prior],
+    }
+    out = {f"{field}.{name}": np.asarray(x) for field, xs in per_area.items() for name, x in zip(areas, xs)}
+    out.update({f"prediction.{name}": np.asarray(x) for name, x in zip(sensory, traj.predictions)})
+    out["executive_mu"] = np.asarray(traj.executive_posterior.mu)
+    out["executive_sigma"] = np.asarray(traj.executive_posterior.sigma)
+    return out
+
+
 # ---------------------------------------------------------------- initialisation
 
 
@@ -156,7 +198,7 @@ def init_biases(seed: int, config: ModelConfig, variance: float = 10.0,
     variance lies within ``variance ± tolerance`` (as in the published code). The
     biases are never trained.
     """
-    rng = np.random.default_rng([seed, 0xB1A5])
+    rng = np.random.default_rng([seed, _BIAS_STREAM])
     out = []
     for area in config.areas:
         while True:
@@ -304,7 +346,7 @@ def recurrence(weights: Weights, config: ModelConfig, drives: tuple[Array, ...],
     return tuple(d_out), tuple(h_out)
 
 
-def recurrence_from_latents(weights: Weights, biases: tuple[Array, ...], config: ModelConfig, z_exe: Array,
+def _recurrence_from_latents(weights: Weights, biases: tuple[Array, ...], config: ModelConfig, z_exe: Array,
                             zs: tuple[Array, ...], start: State, impl: str = "custom"
                             ) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
     """:func:`recurrence` of :func:`latent_drive`'s drives, with the drives formed
@@ -350,7 +392,7 @@ def recurrence_from_latents(weights: Weights, biases: tuple[Array, ...], config:
     return tuple(d_out), tuple(h_out)
 
 
-def shift_previous(d: Array, d_before: Array) -> Array:
+def _shift_previous(d: Array, d_before: Array) -> Array:
     """d_{t−1} for every t: (T, S, d) with ``d_before`` (S, d) at t = 0."""
     return jnp.concatenate([d_before[None], d[:-1]], axis=0)
 
@@ -372,19 +414,14 @@ def generate(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
     z_exe, zs, exe_q, qs = posterior_samples(posterior, noise)
     if native_selected(impl, zs[0].dtype):
         # the native kernel forms the drives in its loop: no (T, S, d) drive arrays
-        ds, hs = recurrence_from_latents(weights, biases, config, z_exe, zs, start, impl=impl)
+        ds, hs = _recurrence_from_latents(weights, biases, config, z_exe, zs, start, impl=impl)
     else:
         drives = latent_drive(weights, biases, z_exe, zs)
         ds, hs = recurrence(weights, config, drives, start, impl=impl)
-    priors = tuple(prior_gaussian(aw, shift_previous(d, d0))
+    priors = tuple(prior_gaussian(aw, _shift_previous(d, d0))
                    for aw, d, d0 in zip(weights.areas, ds, start.d))
     preds = predictions(weights, ds[1:])
     return Trajectory(ds, hs, qs, priors, exe_q, preds)
-
-
-def state_at(traj: Trajectory, t: int | Array) -> State:
-    """The state of every area after step ``t`` of a trajectory."""
-    return State(tuple(h[t] for h in traj.h), tuple(d[t] for d in traj.d))
 
 
 # ------------------------------------------------------------- prior generation

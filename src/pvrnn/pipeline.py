@@ -12,13 +12,18 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import time
 from pathlib import Path
 
-import click
-
 from .files import write_text
 from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_dict
+
+__all__ = ["default_config", "reproduce"]
+
+#: Where the stages report what they do, at INFO (the ``pvrnn`` command prints it to
+#: stderr unless --quiet; a notebook sees it only if it configures logging).
+_log = logging.getLogger(__name__)
 
 #: Rough costs on a 2-core CPU with the native kernel, for the estimates shown:
 #: learning per network, sequence and step of an epoch (4.4 ms per network-epoch of
@@ -56,13 +61,12 @@ def _digest(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _say(msg: str, progress: bool) -> None:
-    if progress:
-        click.echo(msg, err=True)
-
-
 def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = True, animation: bool = True) -> Path:
-    """Run (or finish) every stage into ``run_dir``; returns the report's path."""
+    """Run (or finish) every stage into ``run_dir``; returns the report's path.
+
+    Each stage reports what it does (and what it skips) through this module's logger
+    at INFO; ``progress`` switches the progress bars of learning and the test phase.
+    """
     from .experiment import executive_kl_variants, experiment_data, file_digest, test_phase, variant_results_path
     from .checkpoint import latest_checkpoint
     from .learning import train
@@ -81,7 +85,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     t0 = time.perf_counter()
     data, objects = experiment_data(config)
     S, T, _ = data.targets.shape
-    _say(f"[1/4] data: {S} sequences × {T} steps ({int(data.is_self.sum())} self-produced) from {data.source}", progress)
+    _log.info(f"[1/4] data: {S} sequences × {T} steps ({int(data.is_self.sum())} self-produced) from {data.source}")
     save_stage("data", seconds=time.perf_counter() - t0, source=data.source, sequences=S, steps=T)
 
     # 2. learning
@@ -90,7 +94,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     done = stages.get("learn", {})
     state = None
     if ckpt is not None and done.get("key") == learn_key and done.get("epoch") == config.train.epochs:
-        _say(f"[2/4] learning: done already ({ckpt.name}), skipped", progress)
+        _log.info(f"[2/4] learning: done already ({ckpt.name}), skipped")
     else:
         if ckpt is not None and done.get("key") not in (None, learn_key):
             raise FileExistsError(f"{run_dir}: holds a learning run of another config; use another --out")
@@ -98,8 +102,8 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         # the epoch from the name: a damaged newest checkpoint is left to train's fallback to an older one
         already = int(ckpt.stem.split("_")[-1]) if ckpt is not None else 0
         estimate = (E - already) * n * S * T * _SECONDS_PER_SEQUENCE_STEP
-        _say(f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {estimate / 60:.1f} min "
-             "on a 2-core CPU", progress)
+        _log.info(f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {estimate / 60:.1f} min "
+                  "on a 2-core CPU")
         t0 = time.perf_counter()
         state = train(config, data, run_dir, resume=ckpt is not None, progress=progress)
         ckpt = latest_checkpoint(run_dir)
@@ -112,15 +116,15 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     checkpoint_digest = file_digest(ckpt)
     test_key = _digest({"test": to_dict(config.test), "checkpoint": checkpoint_digest})
     if objects is None:
-        _say("[3/4] test phase: no test trajectories in the data; skipped", progress)
+        _log.info("[3/4] test phase: no test trajectories in the data; skipped")
     elif results.is_file() and stages.get("test", {}).get("key") == test_key:
-        _say("[3/4] test phase: done already, skipped", progress)
+        _log.info("[3/4] test phase: done already, skipped")
     else:
         k = objects.shape[0] if config.test.trials == -1 else config.test.trials
         n = config.train.networks
         estimate = max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80 * _SECONDS_PER_TEST_ITERATION
-        _say(f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
-             f"{estimate / 60:.1f} min plus compilation", progress)
+        _log.info(f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
+                  f"{estimate / 60:.1f} min plus compilation")
         t0 = time.perf_counter()
         test_phase(ckpt, config, objects, results, progress=progress)
         save_stage("test", seconds=time.perf_counter() - t0, key=test_key)
@@ -131,13 +135,13 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
             key = _digest({"test": to_dict(variant), "checkpoint": checkpoint_digest})
             if path.is_file() and stages.get(f"test_{weighting}", {}).get("key") == key:
                 continue
-            _say(f"[3/4] test phase with the executive KL weighted '{weighting}' (for comparison)", progress)
+            _log.info(f"[3/4] test phase with the executive KL weighted '{weighting}' (for comparison)")
             t0 = time.perf_counter()
             test_phase(ckpt, dataclasses.replace(config, test=variant), objects, path, progress=progress)
             save_stage(f"test_{weighting}", seconds=time.perf_counter() - t0, key=key)
 
     # 4. analysis and report
-    _say("[4/4] analysis and report", progress)
+    _log.info("[4/4] analysis and report")
     t0 = time.perf_counter()
     save_stage("report", seconds=float("nan"))
     html = write_report(run_dir, animation=animation)
