@@ -9,6 +9,11 @@ holder's PID.
 Locks are re-entrant within a process (``pvrnn reproduce`` locks the run and then
 calls learning and the test phase, which lock it again): flock locks belong to an
 open file, so a second ``open`` + ``flock`` in the same process would block itself.
+
+The lock file is the one file pvrnn writes in place rather than through
+:func:`pvrnn.files.atomic_write`: the lock belongs to its inode, so a renamed-over
+copy would be a second, unlocked file. Its PID line is only advice for messages;
+a half-written one reads as "another process".
 """
 
 from __future__ import annotations
@@ -23,6 +28,9 @@ from typing import Iterator
 
 from .errors import OutputError, RunLocked, os_error_line
 
+__all__ = ["LOCK_NAME", "acquire", "release", "locked", "holds"]
+
+#: The lock file in a run directory.
 LOCK_NAME = ".pvrnn.lock"
 
 _guard = threading.Lock()

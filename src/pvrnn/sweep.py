@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import itertools
 import json
 import math
@@ -71,9 +70,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .files import write_text
 from .config import ConfigError, ExperimentConfig, config_from_json, config_to_json, from_dict, load_config, \
     parse_override, to_dict
+from .files import json_digest, text_digest, write_text
+
+__all__ = ["STATE_FILE", "TASK_FILE", "TOKEN_FILE", "FIGURE_KINDS", "Setting", "FigureSpec", "SweepSpec",
+           "parse_sets", "load_sweep", "base_config", "setting_config", "config_digest", "plan", "run_setting",
+           "SweepOutcome", "run_sweep", "sweep_summary"]
 
 #: File of the sweep's state in ``OUT``.
 STATE_FILE = "sweep.json"
@@ -82,9 +85,9 @@ TASK_FILE = "sweep_task.json"
 #: Token file in ``OUT``; a task reads it to check that it sees the same directory.
 TOKEN_FILE = ".sweep-token"
 #: Names in ``OUT`` that are the sweep's own, not settings'.
-RESERVED = {"figures", "sweep_report"}
+_RESERVED = {"figures", "sweep_report"}
 FIGURE_KINDS = ("attenuation", "development", "learning")
-DEFAULT_TITLES = {"attenuation": "Attenuation level per setting (cf. Idei et al. 2022, Fig. S4, S9)",
+_DEFAULT_TITLES = {"attenuation": "Attenuation level per setting (cf. Idei et al. 2022, Fig. S4, S9)",
                   "development": "Sensory posterior response and prior sigma over learning (cf. Fig. S5–S7)",
                   "learning": "Prediction error and free energy on the training data (cf. Fig. S8)"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")
@@ -224,8 +227,8 @@ def _string(table: dict, key: str, where: str, default: str = "") -> str:
 
 
 def _check_name(name: Any, where: str) -> str:
-    if not isinstance(name, str) or not _NAME.match(name) or name in RESERVED:
-        _fail(where, f"expected a directory name of letters, digits and . _ + = - (not {sorted(RESERVED)}), "
+    if not isinstance(name, str) or not _NAME.match(name) or name in _RESERVED:
+        _fail(where, f"expected a directory name of letters, digits and . _ + = - (not {sorted(_RESERVED)}), "
                      f"got {name!r}")
     return name
 
@@ -239,7 +242,7 @@ def _short_value(value: Any) -> str:
         return str(value)
     if isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
         return "-".join(_short_value(v) for v in value)
-    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:6]
+    return json_digest(value, length=6)   # short: it becomes part of a directory name
 
 
 def _grid_names(keys: list[str]) -> list[str]:
@@ -401,7 +404,7 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
     by_name = {s.name: s for s in settings}
     figures = [_figure(p, i, t, by_name) for p, i, t in raw_figures]
     if not figures:  # one figure of each kind over all settings
-        figures = [FigureSpec(k, k, DEFAULT_TITLES[k], tuple(by_name), tuple(s.display for s in settings))
+        figures = [FigureSpec(k, k, _DEFAULT_TITLES[k], tuple(by_name), tuple(s.display for s in settings))
                    for k in FIGURE_KINDS]
     fig_names = [f.name for f in figures]
     for n in fig_names:
@@ -439,7 +442,7 @@ def _merge_into(target: dict, value: dict) -> None:
             target[k] = v
 
 
-def apply_override(data: dict, key: str, value: Any, where: str) -> None:
+def _apply_override(data: dict, key: str, value: Any, where: str) -> None:
     """Set ``key`` to ``value`` in a nested config dict (``config.to_dict`` form), in place.
 
     Plain dotted keys behave as ``pvrnn --set`` does (a table merges, anything else
@@ -508,7 +511,7 @@ def setting_config(spec: SweepSpec, setting: Setting, cli: tuple[tuple[str, Any]
     where = f"{spec.path}: setting {setting.name!r}"
     for group in (spec.base_overrides, setting.overrides, cli):
         for key, value in group:
-            apply_override(data, key, value, where)
+            _apply_override(data, key, value, where)
     # Relative data paths mean what they mean here, as for pvrnn reproduce; a Ray
     # worker runs in another working directory, so it gets them absolute.
     for key in ("source", "test_source"):
@@ -523,7 +526,8 @@ def setting_config(spec: SweepSpec, setting: Setting, cli: tuple[tuple[str, Any]
 
 
 def config_digest(config: ExperimentConfig) -> str:
-    return hashlib.sha256(config_to_json(config).encode()).hexdigest()[:16]
+    """The digest of a setting's config (its JSON text), stored in ``sweep.json`` to tell a finished setting."""
+    return text_digest(config_to_json(config))
 
 
 def plan(spec: SweepSpec, cli: tuple[tuple[str, Any], ...] = (), only: tuple[str, ...] = ()
@@ -581,7 +585,7 @@ def run_setting(name: str, config_json: str, run_dir: str, token: str | None = N
 
 
 @dataclass
-class SweepState:
+class _SweepState:
     """``OUT/sweep.json``: the sweep's settings and each one's status.
 
     ``settings[name]`` holds ``label``, ``overrides`` (text), ``digest`` (of its
@@ -593,7 +597,7 @@ class SweepState:
     doc: dict = field(default_factory=dict)
 
     @classmethod
-    def load(cls, out: Path) -> "SweepState":
+    def load(cls, out: Path) -> "_SweepState":
         path = out / STATE_FILE
         if path.is_file():
             try:
@@ -646,7 +650,7 @@ def _duration(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-class Progress:
+class _Progress:
     """Counts and a learning-based ETA across settings, printed as plain lines.
 
     Work is measured in network-epochs (``networks × epochs`` per setting; settings
@@ -782,7 +786,7 @@ def _start(spec: SweepSpec, out: Path, chosen, local: bool, address: str | None,
            gpus_per_setting: float | None, animation: bool, poll_seconds: float, line_every: float,
            echo: Callable[[str], None]) -> SweepOutcome:
     ray = None if local else _ray()
-    earlier = SweepState.load(out) if (out / STATE_FILE).is_file() else None
+    earlier = _SweepState.load(out) if (out / STATE_FILE).is_file() else None
     to_run = [s for s, c in chosen if earlier is None or not earlier.finished(s.name, config_digest(c), out / s.name)]
     # Ray is reached before anything is written (a cluster that cannot be reached leaves
     # no trace), and not at all when every setting is done already
@@ -845,7 +849,7 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
          gpus_per_setting: float | None, animation: bool, poll_seconds: float, line_every: float,
          echo: Callable[[str], None]) -> SweepOutcome:
     out.mkdir(parents=True, exist_ok=True)
-    state = SweepState.load(out)
+    state = _SweepState.load(out)
     state.doc.update(_spec_record(spec, chosen))
     todo, skipped = [], []
     for s, c in chosen:
@@ -860,7 +864,7 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
     state.save()
     for n in skipped:
         echo(f"[sweep] {n}: done already with this config, skipped")
-    progress = Progress(out, todo, len(skipped), echo)
+    progress = _Progress(out, todo, len(skipped), echo)
     results: dict[str, dict] = {}
     from .sweep_report import write_sweep_report
 
@@ -904,7 +908,7 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
                         skipped=tuple(skipped), report=report, errors={n: results[n]["error"] for n in failed})
 
 
-def _run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, record, cpus: float,
+def _run_on_ray(ray, out: Path, todo, state: _SweepState, progress: _Progress, record, cpus: float,
                 gpus: float | None, animation: bool, poll_seconds: float, line_every: float, echo) -> None:
     """Submit one task per setting and follow them until every one has ended."""
     refs: dict = {}

@@ -32,7 +32,10 @@ from .errors import CheckpointError
 from .files import write_text
 from .config import ConfigError, ExperimentConfig, config_from_json
 
-plt = figures.plt
+__all__ = ["SettingData", "load_state", "setting_data", "attenuation_figure", "development_sweep_figure",
+           "learning_sweep_figure", "draw_sweep_figures", "setting_rows", "write_sweep_report"]
+
+_plt = figures.plt
 
 
 @dataclass(frozen=True)
@@ -104,7 +107,7 @@ def _points_and_boxes(ax, values: list[np.ndarray], labels: list[str], ylabel: s
 
 def attenuation_figure(data: list[SettingData | None], labels: list[str], title: str, missing: list[str]):
     """S4a–b, S9a–b: attenuation level per setting (networks as points, a box each)."""
-    fig, ax = plt.subplots(figsize=(max(3.0, 0.9 * len(labels) + 1.5), 3.2))
+    fig, ax = _plt.subplots(figsize=(max(3.0, 0.9 * len(labels) + 1.5), 3.2))
     values = [d.attenuation if d is not None else np.zeros(0) for d in data]
     _points_and_boxes(ax, values, labels, "attenuation level\n(response external − self)", missing)
     ax.axhline(0, color="grey", lw=0.7, ls=":")
@@ -119,7 +122,7 @@ def development_sweep_figure(data: list[SettingData | None], labels: list[str], 
 
     One column per setting; curves are the mean over networks, the range shaded.
     """
-    fig, axes = plt.subplots(2, len(labels), figsize=(2.8 * len(labels) + 0.6, 5.0), squeeze=False,
+    fig, axes = _plt.subplots(2, len(labels), figsize=(2.8 * len(labels) + 0.6, 5.0), squeeze=False,
                              sharex="col", sharey="row")
     for j, (d, label, why) in enumerate(zip(data, labels, missing)):
         for i, (measure, key) in enumerate((("posterior response", "response"), ("prior sigma", "sigma"))):
@@ -150,7 +153,7 @@ def learning_sweep_figure(data: list[SettingData | None], labels: list[str], tit
     Top: per-network values at the last epoch (points and a box per setting).
     Bottom: their course over learning (mean over networks), one line per setting.
     """
-    fig, axes = plt.subplots(2, 2, figsize=(max(7.0, 1.4 * len(labels) + 3), 6.0))
+    fig, axes = _plt.subplots(2, 2, figsize=(max(7.0, 1.4 * len(labels) + 3), 6.0))
     for j, (name, key) in enumerate((("prediction error", "prediction_error"), ("free energy", "free_energy"))):
         values = [getattr(d, key)[-1] if d is not None else np.zeros(0) for d in data]
         _points_and_boxes(axes[0, j], values, labels, f"{name} per sequence\n(last epoch)", missing)
@@ -229,12 +232,12 @@ def _test_cells(summary: dict, measure: str) -> tuple[str, str]:
     return f"{t['mean_a']:.4f} / {t['mean_b']:.4f}", f"t({t['df']}) = {t['t']:.2f}, p = {t['p']:.3g}"
 
 
-HEADER = ("setting", "change", "status", "networks × epochs", "test response self / external", "t-test",
+_HEADER = ("setting", "change", "status", "networks × epochs", "test response self / external", "t-test",
           "test prior σ self / external", "t-test", "attenuation level (learning)", "PE / FE per sequence")
 
 
-def table_cells(rows: list[dict]) -> list[list[str]]:
-    """The table's text cells per setting, in :data:`HEADER` order (the report link apart)."""
+def _table_cells(rows: list[dict]) -> list[list[str]]:
+    """The table's text cells per setting, in :data:`_HEADER` order (the report link apart)."""
     out = []
     for r in rows:
         s = r["summary"]
@@ -252,17 +255,17 @@ def table_cells(rows: list[dict]) -> list[list[str]]:
     return out
 
 
-def table_markdown(rows: list[dict]) -> str:
-    lines = ["| " + " | ".join(HEADER + ("report",)) + " |", "|" + "---|" * (len(HEADER) + 1)]
-    for r, cells in zip(rows, table_cells(rows)):
+def _table_markdown(rows: list[dict]) -> str:
+    lines = ["| " + " | ".join(_HEADER + ("report",)) + " |", "|" + "---|" * (len(_HEADER) + 1)]
+    for r, cells in zip(rows, _table_cells(rows)):
         link = f"[report]({r['name']}/report.html)" if r["report"] else "–"
         lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells + [link]) + " |")
     return "\n".join(lines)
 
 
-def table_html(rows: list[dict]) -> str:
-    lines = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in HEADER + ("report",)) + "</tr>"]
-    for r, cells in zip(rows, table_cells(rows)):
+def _table_html(rows: list[dict]) -> str:
+    lines = ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in _HEADER + ("report",)) + "</tr>"]
+    for r, cells in zip(rows, _table_cells(rows)):
         link = f"<a href='{html.escape(r['name'])}/report.html'>report</a>" if r["report"] else "–"
         lines.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + f"<td>{link}</td></tr>")
     return "\n".join(lines + ["</table>"])
@@ -281,7 +284,7 @@ def _markdown(out: Path, state: dict, rows: list[dict], made: dict[str, Path]) -
               "networks, self-produced vs externally produced context (the paper's baseline: posterior response "
               "t(9) = −3.38, p = 0.0082; prior sigma t(9) = −3.32, p = 0.0089). Attenuation level: sensory "
               "posterior response external − self on the training data at the last recorded epoch, mean ± sd over "
-              "networks (Idei et al. 2022, Fig. S4, S9).", "", table_markdown(rows), "", "## Figures", ""]
+              "networks (Idei et al. 2022, Fig. S4, S9).", "", _table_markdown(rows), "", "## Figures", ""]
     parts += [f"![{n}](figures/{p.name})" for n, p in made.items()]
     return "\n".join(parts) + "\n"
 
@@ -300,7 +303,7 @@ def write_sweep_report(out: str | Path) -> Path:
     write_text(out / "sweep_report.md", md)
     intro = md.split("| setting |", 1)[0].split("\n", 2)[-1]
     parts = [f"<h1>Sweep: {html.escape(state.get('title', out.name))}</h1>",
-             "<p>" + html.escape(intro.strip()).replace("\n\n", "</p><p>") + "</p>", table_html(rows)]
+             "<p>" + html.escape(intro.strip()).replace("\n\n", "</p><p>") + "</p>", _table_html(rows)]
     for name, path in made.items():
         data = base64.b64encode(path.read_bytes()).decode()
         parts.append(f"<h2>{html.escape(name)}</h2><img alt='{html.escape(name)}' src='data:image/png;base64,{data}' "

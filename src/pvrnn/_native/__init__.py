@@ -17,7 +17,6 @@ reason) and :mod:`pvrnn.recurrence` runs its ``lax.scan`` loops instead.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
 import platform
 import shutil
@@ -26,6 +25,8 @@ import tempfile
 import threading
 import warnings
 from pathlib import Path
+
+from ..files import bytes_digest
 
 FORWARD = "pvrnn_leaky_forward"
 BACKWARD = "pvrnn_leaky_backward"
@@ -65,12 +66,11 @@ def _library_path(cxx: str, include: str) -> Path:
     import jaxlib
 
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=60).stdout
-    h = hashlib.sha256()
-    for part in (*(src.read_bytes() for src in _SOURCES), version.encode(), " ".join(_FLAGS).encode(), include.encode(),
-                 jaxlib.__version__.encode(), platform.machine().encode(), _cpu_signature().encode()):
-        h.update(part)
-        h.update(b"\0")
-    return cache_dir() / f"pvrnn_recurrence_{h.hexdigest()[:20]}.so"
+    parts = (*(src.read_bytes() for src in _SOURCES), version.encode(), " ".join(_FLAGS).encode(), include.encode(),
+             jaxlib.__version__.encode(), platform.machine().encode(), _cpu_signature().encode())
+    # each part ends in a NUL, so that no two lists of parts hash alike
+    digest = bytes_digest(b"".join(part + b"\0" for part in parts), length=20)
+    return cache_dir() / f"pvrnn_recurrence_{digest}.so"
 
 
 def _build(cxx: str, include: str, target: Path) -> None:
