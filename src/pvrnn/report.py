@@ -3,21 +3,26 @@
 A run directory may hold ``config.json``, ``history.npz`` (learning), ``test_results.npz``
 (test phase) and ``stages.json`` (timings written by :mod:`pvrnn.pipeline`).
 :func:`analyze_run` computes the statistics; :func:`write_report` draws every figure
-into ``figures/`` and writes ``report.html`` (figures embedded) and ``report.md``.
+into ``figures/`` and writes ``report.md`` and ``report.html``, a self-contained page
+(:func:`report_html`: tables, each figure embedded beside the table it illustrates,
+the config). Both write the same tables and sentences (``*_table``, ``*_sentence``),
+built once from the summary, so they state the same numbers in the same format;
+:mod:`pvrnn.report_page` renders them.
 """
 
 from __future__ import annotations
 
-import base64
-import html
 import json
 import platform
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
 from . import analysis, figures
+from . import report_page as page
+from .report_page import Table
 from .errors import CheckpointError
 from .files import write_text
 from .config import ExperimentConfig, config_from_json, to_dict
@@ -47,62 +52,109 @@ class RunSummary:
         return asdict(self)
 
     def to_markdown(self) -> str:
+        """The report's text as Markdown (``report.md``, before its figures)."""
         out = ["# pvrnn run summary", ""]
         if self.test:
             t = self.test
             out += [f"## Test phase ({t['networks']} networks × {t['trials']} trials, switch at step {t['switch_step']})", "",
-                    "Paired two-tailed t-tests over networks, self-produced vs externally produced context "
-                    "(mean over the sensory areas and trials):", "",
-                    "| measure | self (mean ± sd) | external (mean ± sd) | t | df | p | Cohen d_z | paper |",
-                    "|---|---|---|---|---|---|---|---|"]
-            if not t["tests"]:
-                out.append("| (a paired t-test needs at least 2 networks) | | | | | | | |")
-            for name, s in t["tests"].items():
-                pt = PAPER_TESTS.get(name)
-                paper = f"t({pt[1]}) = {pt[0]}, p = {pt[2]}" if pt else ""
-                out.append(f"| {name} | {s['mean_a']:.4f} ± {s['sd_a']:.4f} | {s['mean_b']:.4f} ± {s['sd_b']:.4f} | "
-                           f"{s['t']:.2f} | {s['df']} | {s['p']:.3g} | {s['cohen_dz']:.2f} | {paper} |")
-            out += ["", "Per area (mean over networks and trials):", "",
-                    "| area | response self | response external | prior σ self | prior σ external |", "|---|---|---|---|---|"]
-            for a, v in t["areas"].items():
-                out.append(f"| {a} | {v['response']['self']:.4f} | {v['response']['external']:.4f} | "
-                           f"{v['sigma']['self']:.4f} | {v['sigma']['external']:.4f} |")
-            out += ["", "Free energy per step, context means over all trials: "
-                    + ", ".join(f"{c} {m:.4f}" for c, m in t["free_energy_context_means"].items()),
-                    f"Executive posterior mean changes sign within 30 steps after the switch in "
-                    f"{t['executive_flips']} of {t['networks'] * t['trials']} trials.", ""]
+                    TEST_CAPTION + ":", "", *t_test_table(t).markdown(),
+                    "", "Per area (mean over networks and trials):", "", *test_area_table(t).markdown(),
+                    "", free_energy_sentence(t), executive_flips_sentence(t), ""]
         if len(self.weightings) > 1:
-            out += _weightings_markdown(self.weightings)
+            out += ["## " + WEIGHTINGS_HEADING, "", WEIGHTINGS_CAPTION, "",
+                    *weightings_table(self.weightings).markdown(), ""]
         if self.learning:
             lv = self.learning
             out += [f"## Learning (epoch {lv['epoch']}, {lv['networks']} networks; formula: {self.formula})", "",
-                    "| area | response self | response external | prior σ self | prior σ external | published network (epoch 200,000) |",
-                    "|---|---|---|---|---|---|"]
-            for a, v in lv["areas"].items():
-                ref = PUBLISHED_TRAINING["posterior response"].get(a)
-                refs = PUBLISHED_TRAINING["prior sigma"].get(a)
-                note = f"response {ref[0]}/{ref[1]}, σ {refs[0]}/{refs[1]}" if ref else ""
-                out.append(f"| {a} | {v['response']['self']:.4f} | {v['response']['external']:.4f} | "
-                           f"{v['sigma']['self']:.4f} | {v['sigma']['external']:.4f} | {note} |")
-            out += ["", f"Executive distance (mean over networks): {lv['executive_distance']:.3f}; "
-                    f"attenuation level (external − self sensory response) per network: "
-                    + ", ".join(f"{x:.3f}" for x in lv["attenuation_level"]),
-                    f"Prediction error per sequence: self {lv['prediction_error']['self']:.3f}, external "
-                    f"{lv['prediction_error']['external']:.3f}; free energy per sequence: self "
-                    f"{lv['free_energy']['self']:.3f}, external {lv['free_energy']['external']:.3f}", ""]
+                    *learning_table(lv).markdown(),
+                    "", *learning_sentences(lv), ""]
         if self.stages:
-            out += ["## Stages", "", "| stage | seconds |", "|---|---|"]
-            for k, v in self.stages.items():
-                sec = v.get("seconds", float("nan"))
-                out.append(f"| {k} | {sec:.1f} |" if np.isfinite(sec) else f"| {k} | (this stage) |")
-            out.append("")
+            out += ["## Stages", "", *stages_table(self.stages).markdown(), ""]
         out += ["## Versions", "", ", ".join(f"{k} {v}" for k, v in self.versions.items()), ""]
         return "\n".join(out)
+
+
+# The tables and sentences below are the report's content; report.md and report.html
+# both write them, so the two state the same numbers in the same format.
+
+#: What the paired t-tests of the test phase compare.
+TEST_CAPTION = ("Paired two-tailed t-tests over networks, self-produced vs externally produced context "
+                "(mean over the sensory areas and trials)")
+
+
+def t_test_table(test: dict) -> Table:
+    """The test phase's paired t-tests, one row per measure, beside the paper's."""
+    rows = []
+    for name, s in test["tests"].items():
+        pt = PAPER_TESTS.get(name)
+        paper = f"t({pt[1]}) = {pt[0]}, p = {pt[2]}" if pt else ""
+        effect = f"{s['cohen_dz']:.2f}" if "cohen_dz" in s else ""
+        rows.append((name, f"{s['mean_a']:.4f} ± {s['sd_a']:.4f}", f"{s['mean_b']:.4f} ± {s['sd_b']:.4f}",
+                     f"{s['t']:.2f}", f"{s['df']}", f"{s['p']:.3g}", effect, paper))
+    return Table(("measure", "self (mean ± sd)", "external (mean ± sd)", "t", "df", "p", "Cohen d_z", "paper"),
+                 tuple(rows), empty="(a paired t-test needs at least 2 networks)")
+
+
+def test_area_table(test: dict) -> Table:
+    """The test phase's posterior response and prior sigma per area and context."""
+    rows = tuple((a, f"{v['response']['self']:.4f}", f"{v['response']['external']:.4f}",
+                  f"{v['sigma']['self']:.4f}", f"{v['sigma']['external']:.4f}") for a, v in test["areas"].items())
+    return Table(("area", "response self", "response external", "prior σ self", "prior σ external"), rows)
+
+
+def free_energy_sentence(test: dict) -> str:
+    """The test phase's free energy per step, mean over all trials in each context."""
+    return ("Free energy per step, context means over all trials: "
+            + ", ".join(f"{c} {m:.4f}" for c, m in test["free_energy_context_means"].items()))
+
+
+def executive_flips_sentence(test: dict) -> str:
+    """In how many trials the executive posterior mean changes sign soon after the switch."""
+    return (f"Executive posterior mean changes sign within 30 steps after the switch in "
+            f"{test['executive_flips']} of {test['networks'] * test['trials']} trials.")
+
+
+def learning_table(learning: dict) -> Table:
+    """Posterior response and prior sigma per area on the training data at the last
+    epoch, beside the published network's (:data:`PUBLISHED_TRAINING`)."""
+    rows = []
+    for a, v in learning["areas"].items():
+        ref = PUBLISHED_TRAINING["posterior response"].get(a)
+        refs = PUBLISHED_TRAINING["prior sigma"].get(a)
+        note = f"response {ref[0]}/{ref[1]}, σ {refs[0]}/{refs[1]}" if ref else ""
+        rows.append((a, f"{v['response']['self']:.4f}", f"{v['response']['external']:.4f}",
+                     f"{v['sigma']['self']:.4f}", f"{v['sigma']['external']:.4f}", note))
+    return Table(("area", "response self", "response external", "prior σ self", "prior σ external",
+                  "published network (epoch 200,000)"), tuple(rows))
+
+
+def learning_sentences(learning: dict) -> list[str]:
+    """Executive distance, attenuation levels, prediction error and free energy at the last epoch."""
+    lv = learning
+    return [f"Executive distance (mean over networks): {lv['executive_distance']:.3f}; "
+            f"attenuation level (external − self sensory response) per network: "
+            + ", ".join(f"{x:.3f}" for x in lv["attenuation_level"]),
+            f"Prediction error per sequence: self {lv['prediction_error']['self']:.3f}, external "
+            f"{lv['prediction_error']['external']:.3f}; free energy per sequence: self "
+            f"{lv['free_energy']['self']:.3f}, external {lv['free_energy']['external']:.3f}"]
+
+
+def stages_table(stages: dict) -> Table:
+    """Seconds per stage of ``pvrnn reproduce``; the stage still running has none yet."""
+    rows = []
+    for k, v in stages.items():
+        sec = v.get("seconds", float("nan"))
+        rows.append((k, f"{sec:.1f}" if np.isfinite(sec) else "(this stage)"))
+    return Table(("stage", "seconds"), tuple(rows))
 
 
 #: How each executive-KL weighting of the test phase is described in reports.
 WEIGHTING_NAMES = {"once": "once per window", "every_step": "at every window step",
                    "published": "published code (steps 0, 2, 4, 6, 8 of the first window, every step later)"}
+WEIGHTINGS_HEADING = "Does the conclusion depend on the executive-KL weighting?"
+WEIGHTINGS_CAPTION = ("The same networks and test trajectories, with the executive's KL counted in the window's "
+                      "free energy in different ways (docs/semantics.md). Sensory means over networks; paired t-tests "
+                      "self vs external over networks.")
 
 
 def _weighting_row(test: dict) -> dict:
@@ -116,22 +168,18 @@ def _weighting_row(test: dict) -> dict:
     return row
 
 
-def _weightings_markdown(weightings: dict) -> list[str]:
-    out = ["## Does the conclusion depend on the executive-KL weighting?", "",
-           "The same networks and test trajectories, with the executive's KL counted in the window's "
-           "free energy in different ways (docs/semantics.md). Sensory means over networks; paired t-tests "
-           "self vs external over networks.", "",
-           "| executive KL counted | response self / external | t, p | prior σ self / external | t, p | "
-           "executive changes sign within 30 steps of the switch |", "|---|---|---|---|---|---|"]
+def weightings_table(weightings: dict) -> Table:
+    """One row per executive-KL weighting (:func:`_weighting_row` values)."""
+    rows = []
     for label, w in weightings.items():
-        cells = []
+        cells = [WEIGHTING_NAMES.get(label, label)]
         for key in ("response", "sigma"):
             v = w[key]
             cells.append(f"{v['self']:.4f} / {v['external']:.4f}")
             cells.append(f"t({v['df']}) = {v['t']:.2f}, p = {v['p']:.3g}" if "t" in v else "(one network)")
-        out.append(f"| {WEIGHTING_NAMES.get(label, label)} | " + " | ".join(cells)
-                   + f" | {w['executive_flips']} of {w['networks'] * w['trials']} trials |")
-    return out + [""]
+        rows.append((*cells, f"{w['executive_flips']} of {w['networks'] * w['trials']} trials"))
+    return Table(("executive KL counted", "response self / external", "t, p", "prior σ self / external", "t, p",
+                  "executive changes sign within 30 steps of the switch"), tuple(rows))
 
 
 def versions() -> dict[str, str]:
@@ -291,6 +339,88 @@ def draw_figures(run_dir: str | Path, formula: str = "paper", animation: bool = 
     return made
 
 
+#: Where the page shows each figure: beside the table it illustrates, in its section.
+#: A figure named in neither list (a new one) goes under "Other figures".
+TEST_FIGURES = ("fig4ab_boxplots", "fig3_free_energy", "fig2_trial", "video_s1")
+LEARNING_FIGURES = ("fig4cd_development", "figS3ab_association", "figS3c_executive", "figS8_learning")
+
+
+def _span_text(span) -> str:
+    """Steps ``[a, b)`` as text, e.g. "steps 0–99"."""
+    return f"steps {span[0]}–{span[1] - 1}"
+
+
+def _test_parts(test: dict, figure: Callable[[str], str]) -> list[str]:
+    """The test-phase section of the page; ``figure(name)`` gives a figure's HTML or ""."""
+    spans = "; ".join(f"{c}: {_span_text(s)}" for c, s in test["spans"].items())
+    explain = ("Each network acts on the test trajectories with the simulated arm by active inference while it "
+               f"infers its posteriors online over a sliding window ({spans}). Sensory attenuation shows as a lower "
+               "sensory posterior response and a lower sensory prior sigma in the self-produced context "
+               "(docs/model.md#analyses).")
+    paper = "The paper's column is Idei et al. (2022), Sci. Rep. 12:14542, over 10 networks."
+    return [page.paragraph(explain, "explain"),
+            page.side_by_side(page.table_html(t_test_table(test), f"{TEST_CAPTION}. {paper}"),
+                              figure("fig4ab_boxplots")),
+            page.subheading("Per area, and the free energy"),
+            page.side_by_side(page.table_html(test_area_table(test), "Posterior response and prior sigma of every "
+                                              "area, mean over networks and trials.")
+                              + page.paragraph(free_energy_sentence(test))
+                              + page.paragraph(executive_flips_sentence(test)),
+                              figure("fig3_free_energy")),
+            page.subheading("One trial"),
+            page.side_by_side("", figure("fig2_trial"), figure("video_s1"))]
+
+
+def _learning_parts(learning: dict, formula: str, figure: Callable[[str], str]) -> list[str]:
+    """The learning section of the page; ``figure(name)`` gives a figure's HTML or ""."""
+    explain = ("Posterior response and prior sigma on the training sequences at the last recorded epoch, per context "
+               f"(analysis formula: {formula}, docs/semantics.md#the-analysis-formulas). A network's attenuation "
+               "level is its sensory posterior response in the externally produced context minus that in the "
+               "self-produced one; positive values mean attenuation.")
+    return [page.paragraph(explain, "explain"),
+            page.side_by_side(page.table_html(learning_table(learning), "Per area at the last epoch: mean over "
+                                              "networks; the published network's values are self/external.")
+                              + "".join(page.paragraph(s) for s in learning_sentences(learning)),
+                              figure("fig4cd_development")),
+            page.side_by_side("", figure("figS3ab_association"), figure("figS3c_executive")),
+            page.side_by_side("", figure("figS8_learning"))]
+
+
+def report_html(summary: RunSummary, figure_files: dict[str, Path], run_dir: Path) -> str:
+    """The self-contained ``report.html`` of ``summary``, with ``figure_files``
+    ({name: PNG or GIF}, as :func:`draw_figures` returns) embedded beside their tables."""
+    def figure(name: str) -> str:
+        return page.figure_html(name, figure_files[name]) if name in figure_files else ""
+
+    sections = []
+    if summary.test:
+        t = summary.test
+        sections.append(("test-phase", f"Test phase: {t['networks']} networks × {t['trials']} trials, switch at step "
+                         f"{t['switch_step']}", _test_parts(t, figure)))
+    if len(summary.weightings) > 1:
+        sections.append(("executive-kl", "The executive-KL weighting", [
+            page.paragraph(f"{WEIGHTINGS_HEADING} {WEIGHTINGS_CAPTION}", "explain"),
+            page.table_html(weightings_table(summary.weightings), "Sensory posterior response and prior sigma under "
+                            "each weighting: means over networks, paired t-tests self vs external.")]))
+    if summary.learning:
+        lv = summary.learning
+        sections.append(("learning", f"Learning: epoch {lv['epoch']}, {lv['networks']} networks",
+                         _learning_parts(lv, summary.formula, figure)))
+    others = [name for name in figure_files if name not in TEST_FIGURES + LEARNING_FIGURES]
+    if others:
+        sections.append(("other-figures", "Other figures", [page.side_by_side("", *map(figure, others))]))
+    if summary.stages:
+        sections.append(("stages", "Stages", [page.table_html(stages_table(summary.stages),
+                                                              "Wall-clock seconds of each stage of pvrnn reproduce.")]))
+    sections.append(("configuration", "Configuration", [
+        page.collapsible("Every setting of the run (config.json)", page.definition_list(summary.config))]))
+    sections.append(("versions", "Versions", [page.definition_list(summary.versions)]))
+    header = (f"<p>Run directory <code>{page.escape(run_dir)}</code>. Idei et al., Emergence of sensory "
+              "attenuation based upon the free-energy principle, Sci. Rep. 12:14542 (2022); the model and the "
+              "analyses: docs/model.md.</p>")
+    return page.page(f"pvrnn report: {run_dir.name}", header, sections)
+
+
 def write_report(run_dir: str | Path, formula: str = "paper", animation: bool = True) -> Path:
     """Figures, ``report.md``, ``summary.json`` and a self-contained ``report.html``."""
     run_dir = Path(run_dir)
@@ -300,18 +430,7 @@ def write_report(run_dir: str | Path, formula: str = "paper", animation: bool = 
     md_figs = "\n".join(f"![{k}](figures/{p.name})" for k, p in made.items())
     write_text(run_dir / "report.md", md + "\n## Figures\n\n" + md_figs + "\n")
     write_text(run_dir / "summary.json", json.dumps(summary.to_dict(), indent=2, default=float))
-    parts = [f"<h1>pvrnn report</h1><p>Run directory: <code>{html.escape(str(run_dir))}</code></p>",
-             "<pre style='white-space:pre-wrap'>" + html.escape(md) + "</pre>"]
-    for name, path in made.items():
-        mime = "image/gif" if path.suffix == ".gif" else "image/png"
-        data = base64.b64encode(path.read_bytes()).decode()
-        parts.append(f"<h2>{html.escape(name)}</h2><img alt='{html.escape(name)}' src='data:{mime};base64,{data}' "
-                     f"style='max-width:100%'>")
-    parts.append("<h2>Configuration</h2><pre>" + html.escape(json.dumps(summary.config, indent=2)) + "</pre>")
-    page = ("<!doctype html><html><head><meta charset='utf-8'><title>pvrnn report</title>"
-            "<style>body{font-family:sans-serif;max-width:1000px;margin:auto}</style></head><body>"
-            + "\n".join(parts) + "</body></html>")
-    return write_text(run_dir / "report.html", page)
+    return write_text(run_dir / "report.html", report_html(summary, made, run_dir))
 
 
 def export_report(run_dir: str | Path, dest: str | Path, command: str = "") -> Path:
