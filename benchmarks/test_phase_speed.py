@@ -28,7 +28,8 @@ from pvrnn import _native, recurrence
 from pvrnn._native import normal
 from pvrnn.config import ExperimentConfig, TestConfig, TrainConfig
 from pvrnn.data import synthetic_sequences
-from pvrnn.inference import run_trials
+from pvrnn.arm import ArmEnvironment
+from pvrnn.closed_loop import run_trials
 from pvrnn.learning import init_learning
 
 
@@ -55,9 +56,11 @@ def main() -> None:
           f"recurrence {recurrence.CPU_LOOP}, noise {normal.NOISE}; {args.networks} networks × {args.trials} trials × "
           f"{config.test.length} steps, window {config.test.window}, {config.test.iterations} iterations")
 
+    environment = ArmEnvironment.from_test_config(config.test, objects)
+
     def once():
         rec = run_trials(state.weights, state.biases, state.posterior, train.is_self, config.model, config.test,
-                         objects, state.seeds)
+                         environment, state.seeds)
         jax.block_until_ready(rec)
         return rec
 

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from conftest import tiny_config
+from pvrnn import closed_loop as CL
 from pvrnn import inference as I
-from pvrnn.arm import forward_kinematics
+from pvrnn.arm import ArmEnvironment, forward_kinematics
+from pvrnn.environment import sensation_vector
 from pvrnn.config import ConfigError
 from pvrnn.data import synthetic_sequences
 from pvrnn.ensemble import init_learning
@@ -26,16 +28,25 @@ def tiny():
     return cfg, train, objects, state, net, areas, exe
 
 
+def _arm(test, objects, K):
+    return ArmEnvironment.from_test_config(dataclasses.replace(test, trials=K), objects)
+
+
+def _run(state, train, model, test, objects):
+    return CL.run_trials(state.weights, state.biases, state.posterior, train.is_self, model, test,
+                         ArmEnvironment.from_test_config(test, objects), state.seeds)
+
+
 def test_window_bookkeeping(tiny):
     cfg, train, objects, state, net, areas, exe = tiny
     model, test = cfg.model, dataclasses.replace(cfg.test, goal="mean")
     H, K = test.window, 2
-    objs = jnp.swapaxes(jnp.asarray(objects[:K, :test.length]), 0, 1)
-    loop = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0))
+    env = _arm(test, objects, K)
+    loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0)), env.reset(K)
     np.testing.assert_allclose(loop.window[0][0, 0], areas[0])       # window step 0 = the median
     for t in range(test.length):
         before = loop
-        loop = I.step(net, model, test, loop, objs)
+        loop, arm, _ = CL.step(net, model, test, env, loop, arm)
         pos = t - int(before.start)
         # the sensation of step t went in at its position; earlier targets are untouched
         if int(loop.start) == int(before.start):
@@ -44,12 +55,13 @@ def test_window_bookkeeping(tiny):
             np.testing.assert_array_equal(loop.targets[:H - 2], before.targets[1:H - 1])
     # the next step's posterior starts from its prior (from the final window pass),
     # and a full window slides, carrying the state of its first step
-    loop = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0))
+    loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0)), env.reset(K)
+    motor = model.sensory_index(test.motor_area)
     for t in range(H + 3):
-        loop_next = I.step(net, model, test, loop, objs)
-        goal = I.propose(net, model, test, loop)
-        joints, sensation, _ = I.arm_sensation(model, test, loop.joints, goal, loop.t, objs)
-        after = I.infer(net, model, test, _with_targets(loop, sensation))
+        loop_next, arm_next, _ = CL.step(net, model, test, env, loop, arm)
+        proposal, proposed = I.propose(net, model, test, loop)
+        _, sensed, _ = env.step(arm, proposal[motor], loop.t)
+        after = I.infer(net, model, test, _with_targets(proposed, sensation_vector(model, sensed)))
         final = I._window_pass(net, model, after, after.window, after.executive, I.zero_noise(model, H, K))
         pos = t - int(loop.start)
         full = pos == H - 1
@@ -63,7 +75,7 @@ def test_window_bookkeeping(tiny):
             assert int(loop_next.start) == int(loop.start) + 1
         else:
             assert int(loop_next.start) == int(loop.start)
-        loop = loop_next
+        loop, arm = loop_next, arm_next
 
 
 def _with_targets(loop, sensation):
@@ -80,23 +92,26 @@ def test_sampled_goal_comes_from_iteration_zeros_pass(tiny):
     model, test = cfg.model, cfg.test
     assert test.goal == "sampled"
     H, K = test.window, 2
-    objs = jnp.swapaxes(jnp.asarray(objects[:K, :test.length]), 0, 1)
-    loop = I.start(model, test, areas, exe, K, jax.random.PRNGKey(3))
+    env = _arm(test, objects, K)
+    loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(3)), env.reset(K)
     motor = model.sensory_index(test.motor_area)
     for t in range(H + 2):
         pos = t - int(loop.start)
         noise = I.iteration_noise(model, test, loop, 0)
         window = I.with_new_step_prior(net, model, loop, noise)
         traj = I._window_pass(net, model, loop, window, loop.executive, noise)
-        goal = I.propose(net, model, test, loop)
+        proposal, proposed = I.propose(net, model, test, loop)
+        goal = proposal[motor]
         np.testing.assert_allclose(goal, traj.predictions[motor][pos], rtol=1e-5, atol=1e-6)
-        mean_goal = I.propose(net, model, dataclasses.replace(test, goal="mean"), loop)
+        for w_proposed, w_goal in zip(proposed.window, window):   # inference starts from that pass's window
+            np.testing.assert_allclose(w_proposed, w_goal, rtol=1e-5, atol=1e-6)
+        mean_goal = I.propose(net, model, dataclasses.replace(test, goal="mean"), loop)[0][motor]
         assert np.abs(np.asarray(goal) - np.asarray(mean_goal)).max() > 1e-4   # the noise moves the arm
         if t > 0:  # posterior = prior at the new step, along that very pass
             for q, p in zip(traj.posterior, traj.prior):
                 np.testing.assert_allclose(q.mu[pos], p.mu[pos], rtol=1e-5, atol=1e-6)
                 np.testing.assert_allclose(q.sigma[pos], p.sigma[pos], rtol=1e-5, atol=1e-6)
-        loop = I.step(net, model, test, loop, objs)
+        loop, arm, _ = CL.step(net, model, test, env, loop, arm)
         if t < H - 1:  # no inference yet: the window keeps what the goal's pass set
             for w_new, w_goal in zip(loop.window, window):
                 np.testing.assert_allclose(w_new[pos], w_goal[pos], rtol=1e-5, atol=1e-6)
@@ -110,16 +125,16 @@ def test_published_first_window_is_one_pass(tiny):
     model = cfg.model
     test = dataclasses.replace(cfg.test, published_quirks=True)
     H, K = test.window, 2
-    objs = jnp.swapaxes(jnp.asarray(objects[:K, :test.length]), 0, 1)
-    loop = I.start(model, test, areas, exe, K, jax.random.PRNGKey(5))
+    env = _arm(test, objects, K)
+    loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(5)), env.reset(K)
+    motor = model.sensory_index(test.motor_area)
     goals = []
     for t in range(H):
-        goals.append(np.asarray(I.propose(net, model, test, loop)))
+        goals.append(np.asarray(I.propose(net, model, test, loop)[0][motor]))
         if t < H - 1:
-            loop = I.step(net, model, test, loop, objs)
+            loop, arm, _ = CL.step(net, model, test, env, loop, arm)
     noise = I.iteration_noise(model, test, loop, 0)
     traj = I._window_pass(net, model, loop, I.with_new_step_prior(net, model, loop, noise), loop.executive, noise)
-    motor = model.sensory_index(test.motor_area)
     np.testing.assert_allclose(np.stack(goals), traj.predictions[motor], rtol=1e-4, atol=1e-5)
     for q, p in zip(traj.posterior, traj.prior):
         np.testing.assert_allclose(q.mu[1:], p.mu[1:], rtol=1e-5, atol=1e-6)
@@ -132,17 +147,18 @@ def test_published_first_window_is_one_pass(tiny):
 def test_self_context_object_is_the_hand_and_arm_follows_goal(tiny):
     cfg, train, objects, state, net, *_ = tiny
     test = cfg.test
-    rec = I.run_trials(state.weights, state.biases, state.posterior, train.is_self, cfg.model, test,
-                       objects, state.seeds)
+    results = _run(state, train, cfg.model, test, objects)
+    rec, arm = results.records, results.environment
     s = test.switch_step
-    joints = np.asarray(rec.joints)[0]
-    obj = np.asarray(rec.object)[0]
+    joints = np.asarray(arm.joints)[0]
+    obj = np.asarray(arm.object)[0]
+    np.testing.assert_allclose(np.asarray(arm.hand)[0], np.asarray(forward_kinematics(arm.joints[0])), atol=1e-6)
     sensation = np.asarray(rec.sensation)[0]
     np.testing.assert_allclose(obj[:s], np.asarray(forward_kinematics(joints[:s].astype(np.float64))), atol=1e-5)
     np.testing.assert_allclose(obj[s:], np.swapaxes(objects[:, s:test.length], 0, 1), atol=1e-6)
     np.testing.assert_array_equal(sensation[..., :3], joints)
     np.testing.assert_array_equal(sensation[..., 3:], obj)
-    goal = np.clip(np.asarray(rec.goal)[0], -0.8, 0.8)
+    goal = np.clip(np.asarray(rec.proposal[cfg.model.sensory_index(test.motor_area)])[0], -0.8, 0.8)
     assert np.abs(joints - goal).max() < 1e-4      # the PID reaches its goal (≈ 4e-6 of the distance)
     for k in rec.free_energy, *rec.kl, *rec.prediction_error:
         assert np.isfinite(np.asarray(k)).all()
@@ -151,10 +167,9 @@ def test_self_context_object_is_the_hand_and_arm_follows_goal(tiny):
 def test_external_to_self_direction(tiny):
     cfg, train, objects, state, *_ = tiny
     test = dataclasses.replace(cfg.test, direction="external_to_self")
-    rec = I.run_trials(state.weights, state.biases, state.posterior, train.is_self, cfg.model, test,
-                       objects, state.seeds)
+    arm = _run(state, train, cfg.model, test, objects).environment
     s = test.switch_step
-    obj, joints = np.asarray(rec.object)[0], np.asarray(rec.joints)[0]
+    obj, joints = np.asarray(arm.object)[0], np.asarray(arm.joints)[0]
     np.testing.assert_allclose(obj[:s], np.swapaxes(objects[:, :s], 0, 1), atol=1e-6)
     np.testing.assert_allclose(obj[s:], np.asarray(forward_kinematics(joints[s:].astype(np.float64))), atol=1e-5)
 
@@ -162,24 +177,20 @@ def test_external_to_self_direction(tiny):
 def test_frozen_areas_keep_their_start(tiny):
     cfg, train, objects, state, *_ = tiny
     test = dataclasses.replace(cfg.test, infer_areas=("proprioception", "exteroception"))
-    rec = I.run_trials(state.weights, state.biases, state.posterior, train.is_self, cfg.model, test,
-                       objects, state.seeds)
+    rec = _run(state, train, cfg.model, test, objects).records
     exe = np.asarray(rec.executive_mu)[0]
     np.testing.assert_allclose(exe, exe[:1].repeat(exe.shape[0], 0), atol=1e-6)
 
 
 def test_bad_test_input(tiny):
     cfg, train, objects, state, *_ = tiny
-    run = lambda test, obj: I.run_trials(state.weights, state.biases, state.posterior, train.is_self,
-                                         cfg.model, test, obj, state.seeds)
+    run = lambda test, obj: _run(state, train, cfg.model, test, obj)
     with pytest.raises(ConfigError, match="have 10 steps, but test.length is 20"):
         run(cfg.test, objects[:, :10])
     with pytest.raises(ConfigError, match=r"expected shape \(trials, steps, 2\)"):
         run(cfg.test, objects[..., :1])
     with pytest.raises(ConfigError, match="test.trials = 5"):
         run(dataclasses.replace(cfg.test, trials=5), objects)
-    with pytest.raises(ConfigError, match="switch_step"):
-        dataclasses.replace(cfg.test, switch_step=30)
 
 
 def test_published_network_reproduces_the_published_test_phase(published):
@@ -202,8 +213,8 @@ def test_published_network_reproduces_the_published_test_phase(published):
     objects = load_test_objects(published / "test_targets", 5, slice(3, 5))
     test = dataclasses.replace(config.test, published_quirks=True)
     assert test.goal == "sampled"
-    rec = I.run_trials(state.weights, state.biases, state.posterior, np.arange(48) < 24, config.model, test,
-                       objects, state.seeds)
+    rec = CL.run_trials(state.weights, state.biases, state.posterior, np.arange(48) < 24, config.model, test,
+                        ArmEnvironment.from_test_config(test, objects), state.seeds).records
     # published trial 0: (response self, response external, prior sigma self, prior sigma external)
     reference = {1: (0.054, 0.263, 0.066, 0.272), 2: (0.036, 0.293, 0.051, 0.264)}
     for k, ref in reference.items():

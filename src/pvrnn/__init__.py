@@ -2,14 +2,16 @@
 
 The modules follow the paper: :mod:`~pvrnn.model` (generative model),
 :mod:`~pvrnn.free_energy`, :mod:`~pvrnn.learning`, :mod:`~pvrnn.arm`,
-:mod:`~pvrnn.inference` (test phase), :mod:`~pvrnn.data`, :mod:`~pvrnn.analysis`,
+:mod:`~pvrnn.environment`, :mod:`~pvrnn.inference` (the network's side of the test
+phase), :mod:`~pvrnn.closed_loop` (network and environment), :mod:`~pvrnn.results`,
+:mod:`~pvrnn.data`, :mod:`~pvrnn.analysis`,
 :mod:`~pvrnn.figures`, :mod:`~pvrnn.report`, :mod:`~pvrnn.experiment`,
 :mod:`~pvrnn.pipeline`, :mod:`~pvrnn.importer` (optional torch).
 """
 
 from importlib.metadata import PackageNotFoundError, version
 
-from . import analysis, arm, data, experiment, free_energy, inference, learning, model
+from . import analysis, arm, closed_loop, data, environment, experiment, free_energy, inference, learning, model, results
 from .config import (AreaConfig, ConfigError, DataConfig, ExperimentConfig, ModelConfig, TestConfig,
                      TrainConfig, load_config)
 
@@ -19,5 +21,5 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0+unknown"
 
 __all__ = ["AreaConfig", "ConfigError", "DataConfig", "ExperimentConfig", "ModelConfig", "TestConfig",
-           "TrainConfig", "load_config", "analysis", "arm", "data", "experiment", "free_energy", "inference",
-           "learning", "model", "__version__"]
+           "TrainConfig", "load_config", "analysis", "arm", "closed_loop", "data", "environment", "experiment",
+           "free_energy", "inference", "learning", "model", "results", "__version__"]

@@ -189,8 +189,7 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataCon
 @_friendly
 def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, quiet) -> None:
     """Learn an ensemble of networks (docs/model.md#learning), checkpointing into --out."""
-    from .experiment import experiment_data
-    from .learning import train as learn
+    from .experiment import experiment_data, learn
     extra = {"data.self_count": self_count}
     if data_dir is not None:
         # stored absolute: the run's files must find the data from any working directory
@@ -204,10 +203,10 @@ def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, 
         if Path(run_dir).resolve() in data_dirs:
             raise click.ClickException(f"--out {run_dir}: is the data directory; the run's files would mix with "
                                        "the data, choose another directory")
-    # read once: the summary and learning share the sequences (experiment.learn would read them again)
+    # read once: the summary and learning share the sequences
     data_set, _ = experiment_data(config)
     click.echo(_data_summary(config, data_set), err=True)
-    state = learn(config, data_set, run_dir, resume=resume, progress=not quiet)
+    state = learn(config, run_dir, resume=resume, progress=not quiet, data=data_set)
     click.echo(f"learned {state.networks} network(s) to epoch {state.epoch}; checkpoints in {Path(run_dir) / 'checkpoints'}")
 
 
@@ -290,9 +289,10 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
     from .experiment import test_phase
     from .checkpoint import load_checkpoint
     refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
-    # the checkpoint's config is the base of the overrides, its size that of the results;
-    # test_phase reads the checkpoint once more (it cannot take a loaded one yet)
-    state, saved, _ = load_checkpoint(checkpoint)
+    # read once: the checkpoint's config is the base of the overrides, its size that
+    # of the results, and test_phase runs the networks it holds
+    loaded = load_checkpoint(checkpoint)
+    state, saved, _ = loaded
     extra = ("test.published_quirks=true",) if published_quirks else ()
     config = _config(config_path, overrides + extra, base=saved) if (config_path or overrides or extra) else saved
     obj = None
@@ -301,7 +301,7 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
         obj = load_test_objects(objects, m.sensory_dim, m.sensory_slices()[m.sensory_index(config.test.object_area)])
     ensure_writable(Path(out).parent, _results_bytes(config, state.networks, obj), str(out))
     with _writing_into_run(Path(out), "pvrnn test"):
-        results, config, meta = test_phase(checkpoint, config, obj, out, progress=not quiet)
+        results, config, meta = test_phase(checkpoint, config, obj, out, progress=not quiet, loaded=loaded)
     n, _, k = results.records.free_energy.shape[:3]
     click.echo(f"ran {n}×{k} trials of {config.test.length} steps; results in {out}")
 

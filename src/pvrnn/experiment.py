@@ -5,7 +5,7 @@ These are what the ``pvrnn`` command runs, usable as they are from a notebook::
     from pvrnn import experiment, load_config
     config = load_config(overrides=["train.epochs=1000", "train.networks=3"])
     state = experiment.learn(config, "runs/demo")
-    records, config, meta = experiment.test_phase("runs/demo", out="runs/demo/test_results.npz")
+    results, config, meta = experiment.test_phase("runs/demo", out="runs/demo/test_results.npz")
 """
 
 from __future__ import annotations
@@ -17,9 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from .checkpoint import latest_checkpoint, load_checkpoint
-from .config import ExperimentConfig, TestConfig
+from .config import ExperimentConfig, TestConfig, choices, to_dict
 from .data import SequenceSet, load_data
-from .inference import Records, run_trials, save_results
+from .arm import ArmEnvironment
+from .closed_loop import TestResults, run_trials
+from .results import save_results
 from .ensemble import LearningState
 from .errors import CheckpointError
 from .learning import train
@@ -33,9 +35,14 @@ def experiment_data(config: ExperimentConfig) -> tuple[SequenceSet, np.ndarray |
 
 
 def learn(config: ExperimentConfig, run_dir: str | Path, resume: bool = False, progress: bool = True,
-          keep_checkpoints: int = 2) -> LearningState:
-    """Learn the networks of ``config`` on its data into ``run_dir`` (see :func:`pvrnn.learning.train`)."""
-    data, _ = experiment_data(config)
+          keep_checkpoints: int = 2, data: SequenceSet | None = None) -> LearningState:
+    """Learn the networks of ``config`` on its data into ``run_dir`` (see :func:`pvrnn.learning.train`).
+
+    ``data``: the training sequences of ``config`` when already read
+    (``experiment_data(config)[0]``); read here when None.
+    """
+    if data is None:
+        data, _ = experiment_data(config)
     return train(config, data, run_dir, resume=resume, progress=progress, keep_checkpoints=keep_checkpoints)
 
 
@@ -48,7 +55,7 @@ def file_digest(path: str | Path) -> str:
 
 
 #: The executive-KL weightings of the test phase, as labels of results files.
-EXECUTIVE_KL_WEIGHTINGS = ("once", "every_step", "published")
+EXECUTIVE_KL_WEIGHTINGS = (*choices(TestConfig, "executive_kl"), "published")
 
 
 def executive_kl_label(test: TestConfig) -> str:
@@ -62,7 +69,7 @@ def executive_kl_variants(test: TestConfig) -> dict[str, TestConfig]:
     ``every_step`` (without the published quirks, all else equal), less ``test``'s own."""
     own = executive_kl_label(test)
     return {w: dataclasses.replace(test, executive_kl=w, published_quirks=False)
-            for w in ("once", "every_step") if w != own}
+            for w in choices(TestConfig, "executive_kl") if w != own}
 
 
 def variant_results_path(run_dir: str | Path, weighting: str) -> Path:
@@ -71,8 +78,12 @@ def variant_results_path(run_dir: str | Path, weighting: str) -> Path:
 
 
 def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, objects: np.ndarray | None = None,
-               out: str | Path | None = None, progress: bool = True) -> tuple[Records, ExperimentConfig, dict]:
-    """Run the closed-loop test phase of every network of a checkpoint.
+               out: str | Path | None = None, progress: bool = True,
+               loaded: tuple[LearningState, ExperimentConfig, dict] | None = None
+               ) -> tuple[TestResults, ExperimentConfig, dict]:
+    """Run the closed-loop test phase of every network of a checkpoint with the arm
+    (:class:`pvrnn.arm.ArmEnvironment`; for another environment, call
+    :func:`pvrnn.closed_loop.run_trials`).
 
     Args:
       checkpoint: a checkpoint file or a run directory (its newest checkpoint).
@@ -80,7 +91,9 @@ def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, o
         checkpoint (default: the checkpoint's own config).
       objects: (K, T, 2) test object trajectories; default: those of the config's data.
       out: where to write the results file (atomically); None writes nothing.
-    Returns (records with arrays (N, T, K, ...), the config used, the provenance metadata).
+      loaded: what :func:`pvrnn.checkpoint.load_checkpoint` returned for this
+        checkpoint file, when the caller has read it already (it is not read again).
+    Returns (results with arrays (N, T, K, ...), the config used, the provenance metadata).
     """
     path = Path(checkpoint)
     if path.is_dir():
@@ -88,8 +101,11 @@ def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, o
         if found is None:
             raise CheckpointError(f"{path}: no checkpoints in this run directory")
         path = found
-    # with a config given, its model must match the checkpoint's (else a clear error)
-    state, config, ck_meta = load_checkpoint(path, config)
+    if loaded is not None and (config is None or to_dict(config.model) == to_dict(loaded[1].model)):
+        state, saved, ck_meta = loaded
+        config = saved if config is None else config
+    else:  # with a config given, its model must match the checkpoint's (else a clear error)
+        state, config, ck_meta = load_checkpoint(path, config)
     if objects is None:
         data_cfg = config.data
         if "imported_from" in ck_meta and data_cfg.source == "synthetic":
@@ -101,11 +117,12 @@ def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, o
     is_self = np.asarray(ck_meta.get("is_self", []), bool)
     if is_self.size != state.posterior.executive.shape[1]:
         raise CheckpointError(f"{path}: the checkpoint does not say which training sequences were self-produced")
-    records = run_trials(state.weights, state.biases, state.posterior, is_self, config.model, config.test,
-                         objects, state.seeds, progress=progress)
+    environment = ArmEnvironment.from_test_config(config.test, objects)
+    results = run_trials(state.weights, state.biases, state.posterior, is_self, config.model, config.test,
+                         environment, state.seeds, progress=progress)
     meta = {"checkpoint": str(path), "checkpoint_sha256": file_digest(path), "checkpoint_epoch": state.epoch,
             "seeds": list(state.seeds), "is_self": is_self.astype(int).tolist(),
             "objects_sha256": hashlib.sha256(np.ascontiguousarray(objects, np.float32).tobytes()).hexdigest()[:16]}
     if out is not None:
-        save_results(out, records, config, meta)
-    return records, config, meta
+        save_results(out, results, config, meta)
+    return results, config, meta

@@ -1,7 +1,13 @@
 """Variational free energy (docs/model.md#free-energy): prediction error (accuracy) and the KL
 (complexity) of every area, weighted by the meta-priors.
 
-F = Σ_s Σ_t [ pe_factor · Σ_k ‖x_k − x̂_k‖²/dim_k + Σ_areas W · KL_t/z + W_C · KL_C/z_C·[t = 0] ]
+F = Σ_s Σ_t [ pe_factor · Σ_k ‖x_k − x̂_k‖²/dim_k + Σ_areas W · KL_t/z + W_C · KL_C/z_C · e_t ]
+
+The one home of F for both phases: learning sums it over whole sequences, the test
+phase over its sliding window (docs/model.md#test-phase). The phases differ only in
+e_t, where the executive KL counts: :func:`executive_weight_once` in learning (at
+t = 0, once per sequence), :func:`window_executive_weight` in the test phase (per
+``test.executive_kl`` and the published code's variant, docs/semantics.md).
 """
 
 from __future__ import annotations
@@ -9,8 +15,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .config import ModelConfig
+from .config import ModelConfig, TestConfig
 from .model import Gaussian, Trajectory, _pytree
+
+__all__ = ["kl_divergence", "standard_normal_like", "FreeEnergyTerms", "split_sensations", "free_energy_terms",
+           "weighted_kl", "executive_weight_once", "window_executive_weight", "free_energy_per_step", "free_energy"]
 
 Array = jax.Array
 
@@ -68,24 +77,49 @@ def weighted_kl(terms: FreeEnergyTerms, config: ModelConfig) -> Array:
     return sum(area.meta_prior * k for area, k in zip(config.areas, terms.kl))
 
 
+def executive_weight_once(steps: int) -> Array:
+    """e_t of learning (steps,): the executive KL counts once per sequence, at t = 0."""
+    return jnp.zeros(steps).at[0].set(1.0)
+
+
+def window_executive_weight(test: TestConfig, window_start: Array, window: int) -> Array:
+    """e_t of the test phase over the window's positions (H,).
+
+    ``test.executive_kl = "once"``: position 0 only, as once per sequence in
+    learning; ``"every_step"``: every position. Under ``test.published_quirks`` the
+    published code's weighting: positions 0, 2, 4, … of the first window
+    (``window_start == 0``), every position later (docs/semantics.md).
+    """
+    if not test.published_quirks:
+        if test.executive_kl == "every_step":
+            return jnp.ones(window)
+        return executive_weight_once(window)
+    first = (jnp.arange(window) % 2 == 0).astype(jnp.float32)
+    return jnp.where(window_start == 0, first, jnp.ones(window))
+
+
 def free_energy_per_step(terms: FreeEnergyTerms, config: ModelConfig,
                          executive_weight: Array | None = None) -> Array:
     """Free energy of each step and sequence (T, S).
 
-    ``executive_weight`` (T,) says at which steps the executive KL counts (default: at
-    t = 0 only, once per sequence).
+    ``executive_weight`` (T,) is e_t, where the executive KL counts (default
+    :func:`executive_weight_once`); zeros leave the executive out.
     """
     pe = sum(terms.prediction_error)
     T = pe.shape[0]
     if executive_weight is None:
-        executive_weight = jnp.zeros(T).at[0].set(1.0)
+        executive_weight = executive_weight_once(T)
     exe = config.executive_meta_prior * executive_weight[:, None] * terms.kl_executive[None, :]
     return pe + weighted_kl(terms, config) + exe
 
 
 def free_energy(terms: FreeEnergyTerms, config: ModelConfig, mask: Array | None = None,
                 executive_weight: Array | None = None) -> Array:
-    """Total free energy, summed over sequences and (masked) steps: a scalar."""
+    """Total free energy, summed over sequences and (masked) steps: a scalar.
+
+    ``mask`` (T, S) or (T, 1): which steps count (the test phase: the window's steps
+    up to the current one).
+    """
     per_step = free_energy_per_step(terms, config, executive_weight)
     if mask is not None:
         per_step = per_step * mask

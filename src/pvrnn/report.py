@@ -198,7 +198,7 @@ def _run_config(run_dir: Path) -> ExperimentConfig:
     if path.is_file():
         return config_from_json(path.read_text(encoding="utf-8", errors="replace"), source=path)
     if (run_dir / "test_results.npz").is_file():
-        from .inference import load_results
+        from .results import load_results
         return load_results(run_dir / "test_results.npz")[1]
     raise CheckpointError(f"{run_dir}: neither config.json nor test_results.npz; not a pvrnn run directory")
 
@@ -259,22 +259,22 @@ def learning_summary(history, config: ExperimentConfig) -> dict:
 def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
     """The statistics of a run directory (whatever of learning and test it holds)."""
     from .experiment import EXECUTIVE_KL_WEIGHTINGS, executive_kl_label, variant_results_path
-    from .inference import load_results
+    from .results import load_results
     from .history import load_history
     run_dir = Path(run_dir)
     config = _run_config(run_dir)
     summary = RunSummary(config=to_dict(config), formula=formula, versions=versions())
     if (run_dir / "test_results.npz").is_file():
-        records, tconfig, _ = load_results(run_dir / "test_results.npz")
+        results, tconfig, _ = load_results(run_dir / "test_results.npz")
         if to_dict(tconfig.model) != to_dict(config.model):
             raise CheckpointError(f"{run_dir / 'test_results.npz'}: results of another architecture than {run_dir / 'config.json'}")
-        summary.test, _ = test_summary(records, tconfig, formula)
+        summary.test, _ = test_summary(results.records, tconfig, formula)
         summary.weightings[executive_kl_label(tconfig.test)] = _weighting_row(summary.test)
         for weighting in EXECUTIVE_KL_WEIGHTINGS:
             path = variant_results_path(run_dir, weighting)
             if weighting not in summary.weightings and path.is_file():
-                v_records, v_config, _ = load_results(path)
-                summary.weightings[weighting] = _weighting_row(test_summary(v_records, v_config, formula)[0])
+                v_results, v_config, _ = load_results(path)
+                summary.weightings[weighting] = _weighting_row(test_summary(v_results.records, v_config, formula)[0])
     if (run_dir / "history.npz").is_file():
         history, _ = load_history(run_dir / "history.npz")
         summary.learning = learning_summary(history, config)
@@ -287,7 +287,7 @@ def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
 
 def draw_figures(run_dir: str | Path, formula: str = "paper", animation: bool = True) -> dict[str, Path]:
     """Every figure the run's files allow, into ``run_dir/figures``; returns {name: png}."""
-    from .inference import load_results
+    from .results import load_results
     from .history import load_history
     run_dir = Path(run_dir)
     config = _run_config(run_dir)
@@ -295,10 +295,11 @@ def draw_figures(run_dir: str | Path, formula: str = "paper", animation: bool = 
     made: dict[str, Path] = {}
     model = config.model
     if (run_dir / "test_results.npz").is_file():
-        records, tconfig, _ = load_results(run_dir / "test_results.npz")
+        results, tconfig, _ = load_results(run_dir / "test_results.npz")
+        records, arm = results.records, results.environment
         summary, extra = test_summary(records, tconfig, formula)
-        trial = {"executive_mu": np.asarray(records.executive_mu)[0, :, 0], "hand": np.asarray(records.hand)[0, :, 0],
-                 "object": np.asarray(records.object)[0, :, 0]}
+        trial = {"executive_mu": np.asarray(records.executive_mu)[0, :, 0], "hand": np.asarray(arm.hand)[0, :, 0],
+                 "object": np.asarray(arm.object)[0, :, 0]}
         for a, q, qs, p, ps in zip(model.areas, records.posterior_mu, records.posterior_sigma, records.prior_mu, records.prior_sigma):
             trial.update({f"posterior_mu.{a.name}": np.asarray(q)[0, :, 0], f"posterior_sigma.{a.name}": np.asarray(qs)[0, :, 0],
                           f"prior_mu.{a.name}": np.asarray(p)[0, :, 0], f"prior_sigma.{a.name}": np.asarray(ps)[0, :, 0]})
@@ -317,7 +318,7 @@ def draw_figures(run_dir: str | Path, formula: str = "paper", animation: bool = 
             mi, oi = model.sensory_index(tconfig.test.motor_area), model.sensory_index(tconfig.test.object_area)
             from .arm import forward_kinematics
             made["video_s1"] = figures.trial_animation(
-                out / "video_s1.gif", np.asarray(records.joints)[0, :, 0], np.asarray(records.object)[0, :, 0],
+                out / "video_s1.gif", np.asarray(arm.joints)[0, :, 0], np.asarray(arm.object)[0, :, 0],
                 forward_kinematics(np.clip(np.asarray(records.prediction[mi])[0, :, 0], -0.8, 0.8).astype(np.float64)),
                 np.asarray(records.prediction[oi])[0, :, 0], tconfig.test.switch_step)
     if (run_dir / "history.npz").is_file():

@@ -1,0 +1,145 @@
+"""The closed loop of the test phase: a network and an environment, every network
+and trial in one compiled program (docs/model.md#test-phase).
+
+:func:`closed_loop_step` is one step — the network proposes, the environment acts on
+its action area's prediction and senses, the network observes
+(:mod:`pvrnn.inference`, :mod:`pvrnn.environment`). :func:`run_trials` scans it over
+the steps and ``vmap``s it over the networks.
+
+Shapes: N networks, K trials per network, T steps.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import ConfigError, ModelConfig, TestConfig
+from .environment import check_environment, sensation_vector
+from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
+from .model import Posterior, Weights, _pytree
+
+__all__ = ["TestResults", "closed_loop_step", "step", "run_trials", "trial_keys"]
+
+Array = jax.Array
+
+
+@_pytree
+class TestResults:
+    """The test phase of every network and trial.
+
+    Attributes:
+      records: the network's :class:`~pvrnn.inference.Records`, arrays (N, T, K, ...).
+      environment: the environment's per-step record (e.g. :class:`pvrnn.arm.ArmRecord`),
+        arrays (N, T, K, ...).
+    """
+
+    records: Records
+    environment: Any
+
+
+def closed_loop_step(net: Network, model: ModelConfig, test: TestConfig, env, loop: LoopState,
+                     env_state) -> tuple[LoopState, Any, Any]:
+    """One step: propose → the environment acts and senses → observe.
+
+    Returns (the network's loop state, the environment's state, the environment's
+    record of this step).
+    """
+    proposal, loop = propose(net, model, test, loop)
+    action = proposal[model.sensory_index(env.action_area)]
+    env_state, sensed, env_record = env.step(env_state, action, loop.t)
+    sensation = sensation_vector(model, sensed, type(env).__name__)
+    return observe(net, model, test, loop, sensation, proposal), env_state, env_record
+
+
+@partial(jax.jit, static_argnums=(4, 5, 6))
+def _advance(nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig,
+             steps: int):
+    """``steps`` closed-loop steps of every network (leading axis N); the
+    environment's records of these steps (N, steps, K, ...)."""
+    def one(net, loop, env_state):
+        def body(carry, _):
+            loop, env_state = carry
+            loop, env_state, record = closed_loop_step(net, model, test, env, loop, env_state)
+            return (loop, env_state), record
+        (loop, env_state), records = jax.lax.scan(body, (loop, env_state), None, length=steps)
+        return loop, env_state, records
+
+    return jax.vmap(one, in_axes=(0, 0, 0))(nets, loops, env_states)
+
+
+@partial(jax.jit, static_argnums=(3, 4, 5))
+def _start_all(starts, keys, env, model, test, trials):
+    loops = jax.vmap(lambda s, k: start(model, test, s[0], s[1], trials, k))(starts, keys)
+    env_state = env.reset(trials)
+    env_states = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (keys.shape[0],) + x.shape), env_state)
+    return loops, env_states
+
+
+def trial_keys(test: TestConfig, seeds: tuple[int, ...]) -> Array:
+    """The latent-noise key of each network's trials (N, 2), from its seed and ``test.seed``."""
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), TRIAL_STREAM + test.seed) for s in seeds])
+
+
+def _starts(posterior: Posterior, is_self: np.ndarray, lower: bool):
+    """Start posteriors of every network: per area (N, 2, z) and the executive (N, 2, z_C)."""
+    N = posterior.executive.shape[0]
+    per = [start_posterior(tuple(a[n, 0] for a in posterior.areas), posterior.executive[n], is_self, lower)
+           for n in range(N)]
+    return (tuple(jnp.stack([p[0][k] for p in per]) for k in range(len(per[0][0]))),
+            jnp.stack([p[1] for p in per]))
+
+
+def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior, is_self: np.ndarray,
+               model: ModelConfig, test: TestConfig, environment, seeds: tuple[int, ...],
+               trials: int | None = None, progress: bool = False, chunk: int = 20) -> TestResults:
+    """The test phase of every network (leading axis N of the parameters) in
+    ``environment``, all in one compiled program (advanced ``chunk`` steps per call
+    so that a progress bar can follow).
+
+    Args:
+      posterior: learned adaptive variables (N, ...) — their t = 0 values over the
+        self-produced sequences (``is_self``) give the start posterior.
+      environment: see :mod:`pvrnn.environment`; the paper's is
+        :meth:`pvrnn.arm.ArmEnvironment.from_test_config`.
+      seeds: per network, seeds of the latent noise (with ``test.seed``).
+      trials: K; default ``environment.trials``.
+    Returns :class:`TestResults` with arrays (N, T, K, ...).
+    """
+    from tqdm.auto import tqdm
+
+    check_environment(environment, model)
+    if trials is None:
+        if not hasattr(environment, "trials"):
+            raise ConfigError(f"environment {type(environment).__name__}: has no 'trials'; pass trials=K")
+        trials = int(environment.trials)
+    if test.window > test.length:
+        raise ConfigError(f"test.window ({test.window}) is longer than the trial (test.length = {test.length})")
+    if len(seeds) != posterior.executive.shape[0]:
+        raise ConfigError(f"{len(seeds)} seeds for {posterior.executive.shape[0]} networks")
+    starts = _starts(posterior, is_self, test.published_quirks)
+    nets = Network(weights, biases)
+    loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
+    env_records = []
+    bar = tqdm(total=test.length, unit="step", disable=not progress,
+               desc=f"test phase ({len(seeds)}×{trials} trials)")
+    done = 0
+    while done < test.length:
+        n = min(chunk, test.length - done)
+        loops, env_states, recs = _advance(nets, loops, env_states, environment, model, test, n)
+        jax.block_until_ready(loops.t)
+        env_records.append(recs)
+        done += n
+        bar.update(n)
+    bar.close()
+    environment_record = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *env_records)
+    return TestResults(loops.records, environment_record)
+
+
+#: :func:`closed_loop_step` compiled, for driving one network step by step
+#: (``step(net, model, test, env, loop, env_state)``).
+step = jax.jit(closed_loop_step, static_argnums=(1, 2))
