@@ -34,7 +34,8 @@ from pvrnn import _native, recurrence
 from pvrnn._native import normal
 from pvrnn.config import ExperimentConfig, TrainConfig
 from pvrnn.data import synthetic_sequences
-from pvrnn.learning import init_learning, make_train_chunk, train_epochs
+from pvrnn.ensemble import init_learning
+from pvrnn.learning import make_train_chunk, train_epochs
 
 
 def matmul_rate(n: int = 2048, repeats: int = 5) -> tuple[float, float]:

@@ -30,7 +30,7 @@ from pvrnn.config import ExperimentConfig, TestConfig, TrainConfig
 from pvrnn.data import synthetic_sequences
 from pvrnn.arm import ArmEnvironment
 from pvrnn.closed_loop import run_trials
-from pvrnn.learning import init_learning
+from pvrnn.ensemble import init_learning
 
 
 def main() -> None:

@@ -5,7 +5,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from pvrnn import learning
+from pvrnn import checkpoint, learning
 from pvrnn.importer import import_published, import_to_checkpoint, read_published
 from reference import run as reference_run
 
@@ -64,6 +64,6 @@ def test_imported_posterior_matches_the_published_record(imported):
 def test_import_writes_a_loadable_checkpoint(published, tmp_path):
     d = published / "trained_model"
     path = import_to_checkpoint(d / "model_00200000.pth", d / "generate_00200000.npy", tmp_path / "imported.npz")
-    state, config, meta = learning.load_checkpoint(path)
+    state, config, meta = checkpoint.load_checkpoint(path)
     assert state.epoch == 200_000 and state.networks == 1
     assert sum(meta["is_self"]) == 24

@@ -21,14 +21,14 @@ import numpy as np
 from .config import ConfigError, ModelConfig, TestConfig
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
-from .model import Posterior, Weights, _pytree
+from .model import Posterior, Weights, pytree_dataclass
 
 __all__ = ["TestResults", "closed_loop_step", "step", "run_trials", "trial_keys"]
 
 Array = jax.Array
 
 
-@_pytree
+@pytree_dataclass
 class TestResults:
     """The test phase of every network and trial.
 

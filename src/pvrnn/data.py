@@ -16,6 +16,7 @@ import numpy as np
 from .arm import JOINT_LIMIT, SET_POSTURE, forward_kinematics
 from .config import DataConfig
 from .errors import ConfigError, DataError
+from .files import atomic_write
 
 #: Within each block of 8 sequences, externally produced sequence k sees the object
 #: trajectory of self-produced sequence BLOCK_SHUFFLE[k mod 8] of the same block.
@@ -266,9 +267,7 @@ def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) 
     paths = []
     for i, seq in enumerate(targets):
         path = directory / f"target_{start + i:04d}.txt"
-        tmp = path.with_suffix(".txt.tmp")
-        np.savetxt(tmp, np.asarray(seq, np.float64), delimiter="\t", fmt="%.18e")
-        tmp.replace(path)
+        atomic_write(path, lambda f, seq=seq: np.savetxt(f, np.asarray(seq, np.float64), delimiter="\t", fmt="%.18e"))
         paths.append(path)
     return paths
 

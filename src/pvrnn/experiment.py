@@ -11,7 +11,6 @@ These are what the ``pvrnn`` command runs, usable as they are from a notebook::
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +23,7 @@ from .closed_loop import TestResults, run_trials
 from .results import save_results
 from .ensemble import LearningState
 from .errors import CheckpointError
+from .files import array_digest, file_digest
 from .learning import train
 
 
@@ -44,14 +44,6 @@ def learn(config: ExperimentConfig, run_dir: str | Path, resume: bool = False, p
     if data is None:
         data, _ = experiment_data(config)
     return train(config, data, run_dir, resume=resume, progress=progress, keep_checkpoints=keep_checkpoints)
-
-
-def file_digest(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
 
 
 #: The executive-KL weightings of the test phase, as labels of results files.
@@ -122,7 +114,7 @@ def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, o
                          environment, state.seeds, progress=progress)
     meta = {"checkpoint": str(path), "checkpoint_sha256": file_digest(path), "checkpoint_epoch": state.epoch,
             "seeds": list(state.seeds), "is_self": is_self.astype(int).tolist(),
-            "objects_sha256": hashlib.sha256(np.ascontiguousarray(objects, np.float32).tobytes()).hexdigest()[:16]}
+            "objects_sha256": array_digest(np.asarray(objects, np.float32))}
     if out is not None:
         save_results(out, results, config, meta)
     return results, config, meta

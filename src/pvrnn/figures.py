@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import analysis  # noqa: E402
+from .files import atomic_path, atomic_write  # noqa: E402
 
 SELF, EXTERNAL = "#1f77b4", "#ff7f0e"
 CONTEXT_COLOURS = {"self": SELF, "external": EXTERNAL}
@@ -28,9 +29,7 @@ def save_figure(fig, stem: str | Path) -> list[Path]:
     paths = []
     for ext, kw in (("png", {"dpi": 150}), ("svg", {})):
         path = stem.with_suffix(f".{ext}")
-        tmp = path.with_name(f".{path.name}.tmp")
-        fig.savefig(tmp, format=ext, bbox_inches="tight", **kw)
-        tmp.replace(path)
+        atomic_write(path, lambda f, ext=ext, kw=kw: fig.savefig(f, format=ext, bbox_inches="tight", **kw))
         paths.append(path)
     plt.close(fig)
     return paths
@@ -222,8 +221,7 @@ def trial_animation(path: str | Path, joints: np.ndarray, obj: np.ndarray, predi
         return arm_line, obj_pt, ph, po, text
 
     anim = FuncAnimation(fig, frame, frames=range(0, joints.shape[0], every), blit=True)
-    tmp = path.with_name(f".{path.name}.tmp.gif")
-    anim.save(tmp, writer=PillowWriter(fps=fps))
-    tmp.replace(path)
+    with atomic_path(path, suffix=".gif") as tmp:      # Pillow names the format by the suffix
+        anim.save(tmp, writer=PillowWriter(fps=fps))
     plt.close(fig)
     return path

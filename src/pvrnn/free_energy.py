@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from .config import ModelConfig, TestConfig
-from .model import Gaussian, Trajectory, _pytree
+from .model import Gaussian, Trajectory, pytree_dataclass
 
 __all__ = ["kl_divergence", "standard_normal_like", "FreeEnergyTerms", "split_sensations", "free_energy_terms",
            "weighted_kl", "executive_weight_once", "window_executive_weight", "free_energy_per_step", "free_energy"]
@@ -37,7 +37,7 @@ def standard_normal_like(g: Gaussian) -> Gaussian:
     return Gaussian(jnp.zeros_like(g.mu), jnp.ones_like(g.sigma))
 
 
-@_pytree
+@pytree_dataclass
 class FreeEnergyTerms:
     """Unweighted terms per sequence and step.
 

@@ -35,12 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.flatten_util import ravel_pytree
 
 from .config import ConfigError, ModelConfig, TestConfig
 from .free_energy import (free_energy, free_energy_per_step, free_energy_terms, kl_divergence, standard_normal_like,
                           window_executive_weight)
-from .model import Noise, Posterior, State, Weights, _pytree, draw_noise, generate, initial_state, prior_preactivation, zero_noise
+from .model import Noise, Posterior, State, Weights, pytree_dataclass, draw_noise, generate, initial_state, prior_preactivation, zero_noise
 
 __all__ = ["Network", "Records", "LoopState", "start_posterior", "start", "iteration_noise", "with_new_step_prior",
            "propose", "window_free_energy", "infer", "observe", "TRIAL_STREAM", "RECORD_STREAM"]
@@ -54,7 +53,7 @@ TRIAL_STREAM = 0x7E57
 RECORD_STREAM = 0x5EC0
 
 
-@_pytree
+@pytree_dataclass
 class Network:
     """One network's fixed parameters."""
 
@@ -62,7 +61,7 @@ class Network:
     biases: tuple[Array, ...]
 
 
-@_pytree
+@pytree_dataclass
 class Records:
     """What the network does at every step and trial, (T, K, ...).
 
@@ -98,7 +97,7 @@ class Records:
     free_energy: Array
 
 
-@_pytree
+@pytree_dataclass
 class LoopState:
     """The network between steps of the closed loop.
 
@@ -273,39 +272,24 @@ def window_free_energy(net: Network, model: ModelConfig, test: TestConfig, state
 
 def infer(net: Network, model: ModelConfig, test: TestConfig, state: LoopState) -> LoopState:
     """``test.iterations`` Adam steps on the window's and the executive's adaptive
-    variables (a fresh optimiser every call).
-
-    The variables are optimised as one flat vector: Adam is element-wise, so this is
-    the same update, in a handful of operations instead of a dozen per area.
-    """
+    variables (a fresh optimiser every call)."""
     opt = optax.adam(test.learning_rate)
-    flat, unravel = ravel_pytree((state.window, state.executive))
     area_mask, exe_mask = _inferred_mask(model, test)
-    if all(area_mask) and exe_mask:
-        mask = None
-    else:  # areas left out keep their posterior = prior: no gradient reaches them
-        mask = ravel_pytree((tuple(m * jnp.ones_like(w) for m, w in zip(area_mask, state.window)),
-                             exe_mask * jnp.ones_like(state.executive)))[0]
-
-    def F(x, noise):
-        window, executive = unravel(x)
-        return window_free_energy(net, model, test, state, window, executive, noise)
-
-    grad = jax.grad(F)
+    grad = jax.grad(lambda params, noise: window_free_energy(net, model, test, state, params[0], params[1], noise))
 
     def body(i, carry):
-        x, opt_state = carry
-        g = grad(x, iteration_noise(model, test, state, i))
-        if mask is not None:
-            g = g * mask
-        updates, opt_state = opt.update(g, opt_state, x)
-        return optax.apply_updates(x, updates), opt_state
+        params, opt_state = carry
+        g_window, g_exe = grad(params, iteration_noise(model, test, state, i))
+        # areas left out of the inference keep their posterior = prior: no gradient reaches them
+        g = (tuple(m * x for m, x in zip(area_mask, g_window)), exe_mask * g_exe)
+        updates, opt_state = opt.update(g, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
 
+    params = (state.window, state.executive)
     # The first window is generated open loop: no inference until it is full.
     n = jnp.where(state.t >= test.window - 1, test.iterations, 0)
-    flat, _ = jax.lax.fori_loop(0, n, body, (flat, opt.init(flat)))
-    window, executive = unravel(flat)
-    return dataclasses.replace(state, window=window, executive=executive)
+    params, _ = jax.lax.fori_loop(0, n, body, (params, opt.init(params)))
+    return dataclasses.replace(state, window=params[0], executive=params[1])
 
 
 def _write(full: Array, window_values: Array, start_: Array, valid: Array) -> Array:

@@ -33,7 +33,7 @@ __all__ = [
     "init_weights", "init_biases", "network_key", "draw_noise", "zero_noise", "initial_state",
     "gaussian_from_adaptive", "prior_preactivation", "prior_gaussian", "sample", "posterior_samples",
     "latent_drive", "recurrence", "predictions", "generate", "generate_from_prior", "initial_posterior",
-    "trajectory_arrays",
+    "trajectory_arrays", "pytree_dataclass",
 ]
 
 Array = jax.Array
@@ -44,11 +44,13 @@ Array = jax.Array
 _BIAS_STREAM = 0xB1A5
 
 
-def _pytree(cls):
+def pytree_dataclass(cls):
+    """A frozen dataclass registered as a JAX pytree: every field is a child (array
+    leaves or pytrees); fields marked ``metadata={"static": True}`` are static."""
     return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
 
 
-@_pytree
+@pytree_dataclass
 class AreaWeights:
     """Trainable weights of one area (PyTorch Linear layout: ``(out, in)``).
 
@@ -66,7 +68,7 @@ class AreaWeights:
     prior: Array
 
 
-@_pytree
+@pytree_dataclass
 class Weights:
     """All trainable weights. ``areas`` is ordered association first, then sensory;
     ``readouts[k]`` (dim_k, d_k) maps sensory area k's state to its prediction."""
@@ -75,7 +77,7 @@ class Weights:
     readouts: tuple[Array, ...]
 
 
-@_pytree
+@pytree_dataclass
 class Posterior:
     """Adaptive variables a of the approximate posterior (docs/model.md#posterior-and-prior).
 
@@ -88,7 +90,7 @@ class Posterior:
     areas: tuple[Array, ...]
 
 
-@_pytree
+@pytree_dataclass
 class State:
     """Internal (h) and output (d = tanh h) states of every area, each (S, d)."""
 
@@ -96,7 +98,7 @@ class State:
     d: tuple[Array, ...]
 
 
-@_pytree
+@pytree_dataclass
 class Noise:
     """Standard-normal draws ε for the latents: executive (T, S, z_C), areas (T, S, z)."""
 
@@ -104,7 +106,7 @@ class Noise:
     areas: tuple[Array, ...]
 
 
-@_pytree
+@pytree_dataclass
 class Gaussian:
     """A diagonal Gaussian over latents, μ and σ of equal shape."""
 
@@ -112,7 +114,7 @@ class Gaussian:
     sigma: Array
 
 
-@_pytree
+@pytree_dataclass
 class Trajectory:
     """What one pass through a sequence produces (all time-major).
 

@@ -10,13 +10,12 @@ is the paper's scale.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import time
 from pathlib import Path
 
-from .files import write_text
+from .files import json_digest, write_text
 from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_dict
 
 __all__ = ["default_config", "reproduce"]
@@ -57,17 +56,14 @@ def default_config(full: bool = False, data_dir: str | None = None) -> Experimen
     return config
 
 
-def _digest(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
-
-
 def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = True, animation: bool = True) -> Path:
     """Run (or finish) every stage into ``run_dir``; returns the report's path.
 
     Each stage reports what it does (and what it skips) through this module's logger
     at INFO; ``progress`` switches the progress bars of learning and the test phase.
     """
-    from .experiment import executive_kl_variants, experiment_data, file_digest, test_phase, variant_results_path
+    from .experiment import executive_kl_variants, experiment_data, test_phase, variant_results_path
+    from .files import file_digest
     from .checkpoint import latest_checkpoint
     from .learning import train
     from .report import write_report
@@ -89,7 +85,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     save_stage("data", seconds=time.perf_counter() - t0, source=data.source, sequences=S, steps=T)
 
     # 2. learning
-    learn_key = _digest({k: v for k, v in to_dict(config).items() if k != "test"})
+    learn_key = json_digest({k: v for k, v in to_dict(config).items() if k != "test"})
     ckpt = latest_checkpoint(run_dir)
     done = stages.get("learn", {})
     state = None
@@ -114,7 +110,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     # 3. test phase
     results = run_dir / "test_results.npz"
     checkpoint_digest = file_digest(ckpt)
-    test_key = _digest({"test": to_dict(config.test), "checkpoint": checkpoint_digest})
+    test_key = json_digest({"test": to_dict(config.test), "checkpoint": checkpoint_digest})
     if objects is None:
         _log.info("[3/4] test phase: no test trajectories in the data; skipped")
     elif results.is_file() and stages.get("test", {}).get("key") == test_key:
@@ -132,7 +128,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         # the same test phase under the other executive-KL weightings, for the report's comparison
         for weighting, variant in executive_kl_variants(config.test).items():
             path = variant_results_path(run_dir, weighting)
-            key = _digest({"test": to_dict(variant), "checkpoint": checkpoint_digest})
+            key = json_digest({"test": to_dict(variant), "checkpoint": checkpoint_digest})
             if path.is_file() and stages.get(f"test_{weighting}", {}).get("key") == key:
                 continue
             _log.info(f"[3/4] test phase with the executive KL weighted '{weighting}' (for comparison)")

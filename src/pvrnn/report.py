@@ -24,7 +24,7 @@ from . import analysis, figures
 from . import report_page as page
 from .report_page import Table
 from .errors import CheckpointError
-from .files import write_text
+from .files import atomic_write, write_text
 from .config import ExperimentConfig, config_from_json, to_dict
 
 #: The paper's statistics over 10 networks (docs/model.md#statistics).
@@ -446,7 +446,7 @@ def export_report(run_dir: str | Path, dest: str | Path, command: str = "") -> P
     (dest / "figures").mkdir(parents=True, exist_ok=True)
     md = (run_dir / "report.md").read_text()
     for png in sorted((run_dir / "figures").glob("*.png")):
-        (dest / "figures" / png.name).write_bytes(png.read_bytes())
+        atomic_write(dest / "figures" / png.name, lambda f, png=png: f.write(png.read_bytes()))
     # the animation stays out of the repository; its link would dangle
     md = "\n".join(line for line in md.splitlines() if not line.endswith(".gif)"))
     write_text(dest / "summary.json", (run_dir / "summary.json").read_text())
