@@ -7,13 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import tiny_config, tiny_model
+from helpers import tiny_config, tiny_model
 from pvrnn import closed_loop as CL
-from pvrnn.arm import ArmEnvironment, ArmRecord, PID, forward_kinematics, pid_track
+from pvrnn.arm import PID, ArmEnvironment, ArmRecord, forward_kinematics, pid_track
 from pvrnn.config import AreaConfig, ConfigError
 from pvrnn.data import synthetic_sequences
-from pvrnn.environment import Environment, check_environment, sensation_vector
 from pvrnn.ensemble import init_learning
+from pvrnn.environment import Environment, check_environment, sensation_vector
 from pvrnn.results import load_results, save_results
 
 
@@ -30,11 +30,11 @@ def test_arm_is_an_environment_and_steps_like_the_pid(tiny):
     assert isinstance(env, Environment) and env.action_area == "proprioception" and env.trials == 2
     state = env.reset(2)
     goal = jnp.array([[0.1, -0.2, 0.3], [0.5, 0.5, -0.5]])
-    after, sensed, rec = env.step(state, goal, jnp.int32(cfg.test.switch_step))     # external context
+    after, sensed, rec = env.step(state, goal, jnp.int32(cfg.test.switch_step))  # external context
     np.testing.assert_allclose(after.joints, pid_track(state.joints, goal, PID()), atol=1e-7)
     np.testing.assert_allclose(rec.hand, forward_kinematics(after.joints), atol=1e-6)
     np.testing.assert_array_equal(sensed["exteroception"], objects[:, cfg.test.switch_step])
-    _, sensed_self, _ = env.step(state, goal, jnp.int32(0))                         # self-produced: the hand
+    _, sensed_self, _ = env.step(state, goal, jnp.int32(0))  # self-produced: the hand
     np.testing.assert_allclose(sensed_self["exteroception"], rec.hand, atol=1e-6)
 
 
@@ -57,8 +57,7 @@ def test_the_arm_alone_cannot_drive_a_model_with_another_sense(tiny):
     state = init_learning(config, train.targets.shape[1], train.targets.shape[0])
     env = ArmEnvironment.from_test_config(config.test, objects)
     with pytest.raises(ConfigError, match="ArmEnvironment: senses .*missing \\['interoception'\\]"):
-        CL.run_trials(state.weights, state.biases, state.posterior, train.is_self, model, config.test, env,
-                      state.seeds)
+        CL.run_trials(state.weights, state.biases, state.posterior, train.is_self, model, config.test, env, state.seeds)
     with pytest.raises(ConfigError, match="action_area 'joints' is not a sensory area"):
         check_environment(dataclasses.replace(env, motor_area="joints"), model)
     with pytest.raises(ConfigError, match="lacks reset, step"):
@@ -68,8 +67,9 @@ def test_the_arm_alone_cannot_drive_a_model_with_another_sense(tiny):
 def test_results_keep_the_environment_record_apart(tiny, tmp_path):
     cfg, train, objects, state = tiny
     env = ArmEnvironment.from_test_config(cfg.test, objects)
-    results = CL.run_trials(state.weights, state.biases, state.posterior, train.is_self, cfg.model, cfg.test, env,
-                            state.seeds)
+    results = CL.run_trials(
+        state.weights, state.biases, state.posterior, train.is_self, cfg.model, cfg.test, env, state.seeds
+    )
     N, T, K = 2, cfg.test.length, 2
     assert isinstance(results.environment, ArmRecord)
     assert results.environment.joints.shape == (N, T, K, 3) and results.records.free_energy.shape == (N, T, K)
@@ -82,3 +82,48 @@ def test_results_keep_the_environment_record_apart(tiny, tmp_path):
         np.testing.assert_array_equal(np.asarray(a), b)
     arrays = np.load(tmp_path / "r.npz")
     assert {"environment.joints", "proposal.proprioception", "posterior_mu.association"} <= set(arrays.files)
+
+
+def test_networks_spread_over_devices_give_the_same_numbers(tiny):
+    """Each CPU device runs a share of the networks (4 networks on 2 devices: 0–1 and
+    2–3); 3 networks are padded to 4 with a copy that is dropped, and their numbers are
+    exactly those of the first 3 of the 4.
+
+    Against the same networks on one device the numbers agree to float32 rounding
+    (XLA compiles the sharded program's operations a little differently: 1 ulp at
+    step 0). Held here over the first window's steps; over the trial the closed loop
+    amplifies rounding like any other (0.3 % by step 18 at this tiny size).
+    """
+    if jax.local_device_count() < 2:
+        pytest.skip("needs 2 CPU devices (PVRNN_CPU_DEVICES)")
+    cfg, train, objects, _ = tiny
+    config = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, networks=4))
+    state = init_learning(config, train.targets.shape[1], train.targets.shape[0])
+    env = ArmEnvironment.from_test_config(config.test, objects)
+
+    def run(networks, devices):
+        take = lambda tree: jax.tree_util.tree_map(lambda x: x[np.asarray(networks)], tree)
+        return CL.run_trials(
+            take(state.weights),
+            take(state.biases),
+            take(state.posterior),
+            train.is_self,
+            config.model,
+            config.test,
+            env,
+            tuple(state.seeds[n] for n in networks),
+            devices=devices,
+        )
+
+    H = config.test.window
+    both = run([0, 1, 2, 3], 2)
+    halves = [run([0, 1], 1), run([2, 3], 1)]
+    padded = run([0, 1, 2], 2)
+    assert both.records.free_energy.shape[0] == 4 and padded.environment.joints.shape[0] == 3
+    for got, first, second, three in zip(*(jax.tree_util.tree_leaves(r) for r in [both, *halves, padded])):
+        got, alone = np.asarray(got), np.concatenate([first, second])
+        np.testing.assert_array_equal(np.asarray(three), got[:3])
+        # the first window's steps: rounding only (later steps drift, see above)
+        np.testing.assert_allclose(got[:, :H], alone[:, :H], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ConfigError, match="devices = 9"):
+        run([0, 1], 9)

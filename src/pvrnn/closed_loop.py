@@ -4,7 +4,10 @@ and trial in one compiled program (docs/model.md#test-phase).
 :func:`closed_loop_step` is one step — the network proposes, the environment acts on
 its action area's prediction and senses, the network observes
 (:mod:`pvrnn.inference`, :mod:`pvrnn.environment`). :func:`run_trials` scans it over
-the steps and ``vmap``s it over the networks.
+the steps and ``vmap``s it over the networks; on a CPU the networks are spread over
+the CPU devices (one per core, :func:`pvrnn._native.cpu_devices`), which run their
+shares in parallel: XLA runs a program of operations as small as these on about one
+core.
 
 Shapes: N networks, K trials per network, T steps.
 """
@@ -23,7 +26,7 @@ from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, pytree_dataclass
 
-__all__ = ["TestResults", "closed_loop_step", "step", "run_trials", "trial_keys"]
+__all__ = ["TestResults", "closed_loop_step", "step", "run_trials", "parallel_devices", "trial_keys"]
 
 Array = jax.Array
 
@@ -56,10 +59,9 @@ def closed_loop_step(net: Network, model: ModelConfig, test: TestConfig, env, lo
     return observe(net, model, test, loop, sensation, proposal), env_state, env_record
 
 
-@partial(jax.jit, static_argnums=(4, 5, 6))
-def _advance(nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig,
-             steps: int):
-    """``steps`` closed-loop steps of every network (leading axis N); the
+def _advance_local(nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig,
+                   steps: int):
+    """``steps`` closed-loop steps of every network (leading axis N), ``vmap``ped; the
     environment's records of these steps (N, steps, K, ...)."""
     def one(net, loop, env_state):
         def body(carry, _):
@@ -69,7 +71,39 @@ def _advance(nets: Network, loops: LoopState, env_states, env, model: ModelConfi
         (loop, env_state), records = jax.lax.scan(body, (loop, env_state), None, length=steps)
         return loop, env_state, records
 
-    return jax.vmap(one, in_axes=(0, 0, 0))(nets, loops, env_states)
+    return jax.vmap(one)(nets, loops, env_states)
+
+
+@partial(jax.jit, static_argnums=(4, 5, 6, 7))
+def _advance(nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig,
+             steps: int, devices: int):
+    """:func:`_advance_local` with the networks split evenly over ``devices`` devices
+    (N a multiple of ``devices``), each device running its share in parallel."""
+    if devices == 1:
+        return _advance_local(nets, loops, env_states, env, model, test, steps)
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("networks",))
+    split, whole = jax.sharding.PartitionSpec("networks"), jax.sharding.PartitionSpec()
+    local = partial(_advance_local, model=model, test=test, steps=steps)
+    # check_vma off: the native kernels' custom calls carry no replication types
+    sharded = jax.shard_map(lambda n, l, e, env_: local(n, l, e, env_), mesh=mesh,
+                            in_specs=(split, split, split, whole), out_specs=split, check_vma=False)
+    return sharded(nets, loops, env_states, env)
+
+
+def parallel_devices(networks: int) -> int:
+    """Over how many devices :func:`run_trials` spreads ``networks`` networks: every
+    CPU device (``PVRNN_CPU_DEVICES``, one per core by default), at most one per
+    network; one accelerator."""
+    if jax.default_backend() != "cpu":
+        return 1
+    return max(1, min(jax.local_device_count(), networks))
+
+
+def _pad_networks(tree, pad: int):
+    """Repeat the last network ``pad`` times (leading axis), so that N divides evenly."""
+    if pad == 0:
+        return tree
+    return jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree)
 
 
 @partial(jax.jit, static_argnums=(3, 4, 5))
@@ -96,7 +130,8 @@ def _starts(posterior: Posterior, is_self: np.ndarray, lower: bool):
 
 def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior, is_self: np.ndarray,
                model: ModelConfig, test: TestConfig, environment, seeds: tuple[int, ...],
-               trials: int | None = None, progress: bool = False, chunk: int = 20) -> TestResults:
+               trials: int | None = None, progress: bool = False, chunk: int = 20,
+               devices: int | None = None) -> TestResults:
     """The test phase of every network (leading axis N of the parameters) in
     ``environment``, all in one compiled program (advanced ``chunk`` steps per call
     so that a progress bar can follow).
@@ -108,6 +143,8 @@ def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior
         :meth:`pvrnn.arm.ArmEnvironment.from_test_config`.
       seeds: per network, seeds of the latent noise (with ``test.seed``).
       trials: K; default ``environment.trials``.
+      devices: over how many devices to spread the networks (default
+        :func:`parallel_devices`); the numbers do not depend on it.
     Returns :class:`TestResults` with arrays (N, T, K, ...).
     """
     from tqdm.auto import tqdm
@@ -121,23 +158,28 @@ def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior
         raise ConfigError(f"test.window ({test.window}) is longer than the trial (test.length = {test.length})")
     if len(seeds) != posterior.executive.shape[0]:
         raise ConfigError(f"{len(seeds)} seeds for {posterior.executive.shape[0]} networks")
+    N = len(seeds)
+    devices = parallel_devices(N) if devices is None else devices
+    if not 1 <= devices <= jax.local_device_count():
+        raise ConfigError(f"devices = {devices}: expected 1 ... {jax.local_device_count()} (the devices JAX has)")
+    pad = -N % devices
     starts = _starts(posterior, is_self, test.published_quirks)
-    nets = Network(weights, biases)
-    loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
+    nets = _pad_networks(Network(weights, biases), pad)
+    loops, env_states = _pad_networks(_start_all(starts, trial_keys(test, seeds), environment, model, test, trials), pad)
     env_records = []
     bar = tqdm(total=test.length, unit="step", disable=not progress,
                desc=f"test phase ({len(seeds)}×{trials} trials)")
     done = 0
     while done < test.length:
         n = min(chunk, test.length - done)
-        loops, env_states, recs = _advance(nets, loops, env_states, environment, model, test, n)
+        loops, env_states, recs = _advance(nets, loops, env_states, environment, model, test, n, devices)
         jax.block_until_ready(loops.t)
         env_records.append(recs)
         done += n
         bar.update(n)
     bar.close()
-    environment_record = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *env_records)
-    return TestResults(loops.records, environment_record)
+    environment_record = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1)[:N], *env_records)
+    return TestResults(jax.tree_util.tree_map(lambda x: x[:N], loops.records), environment_record)
 
 
 #: :func:`closed_loop_step` compiled, for driving one network step by step

@@ -138,10 +138,26 @@ def status() -> str:
 _XLA_FLAGS = {"0.10": ("--xla_cpu_experimental_ynn_fusion_type=",)}
 
 
+def cpu_devices() -> int:
+    """How many CPU devices JAX's CPU backend is asked for: ``PVRNN_CPU_DEVICES``, by
+    default one per core (at least 2, at most 8).
+
+    XLA runs one program on few threads when its operations are as small as the
+    test phase's; with several devices the closed loop runs a share of the networks
+    on each (:mod:`pvrnn.closed_loop`), in parallel.
+    """
+    text = os.environ.get("PVRNN_CPU_DEVICES", "").strip()
+    if text:
+        if not text.isdigit() or int(text) < 1:
+            raise ValueError(f"PVRNN_CPU_DEVICES: expected a whole number >= 1, got {text!r}")
+        return int(text)
+    return max(2, min(os.cpu_count() or 1, 8))
+
+
 def tune_xla() -> list[str]:
-    """Add :data:`_XLA_FLAGS` to ``XLA_FLAGS`` if the CPU backend has not started
-    yet, the user has not set these flags and ``PVRNN_XLA_FLAGS`` is not ``0``.
-    Returns the flags added."""
+    """Add :data:`_XLA_FLAGS` and the CPU device count (:func:`cpu_devices`) to
+    ``XLA_FLAGS`` if the CPU backend has not started yet, the user has not set these
+    flags and ``PVRNN_XLA_FLAGS`` is not ``0``. Returns the flags added."""
     import jaxlib
 
     if os.environ.get("PVRNN_XLA_FLAGS", "1") == "0":
@@ -154,6 +170,7 @@ def tune_xla() -> list[str]:
     except ImportError:
         return []
     flags = _XLA_FLAGS.get(".".join(jaxlib.__version__.split(".")[:2]), ())
+    flags = (*flags, f"--xla_force_host_platform_device_count={cpu_devices()}")
     current = os.environ.get("XLA_FLAGS", "")
     added = [f for f in flags if f.split("=")[0] not in current]
     if added:
