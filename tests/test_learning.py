@@ -4,13 +4,13 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import tiny_config
+from helpers import tiny_config
 from pvrnn import learning
 from pvrnn.checkpoint import load_checkpoint
-from pvrnn.ensemble import init_learning
-from pvrnn.history import load_history
-from pvrnn.errors import CheckpointError, TrainingDiverged
 from pvrnn.data import load_sequences, synthetic_sequences
+from pvrnn.ensemble import init_learning
+from pvrnn.errors import CheckpointError, ConfigError, TrainingDiverged
+from pvrnn.history import load_history
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +31,9 @@ def test_network_in_ensemble_equals_network_alone(tiny_data):
     alone = init_learning(cfg, T, S, seeds=(4,))
     # the initial weights are bit for bit the same, the initial posterior (from a
     # compiled prior pass) to float32 rounding
-    for a, b in zip(jax.tree_util.tree_leaves((ens.weights, ens.biases)),
-                    jax.tree_util.tree_leaves((alone.weights, alone.biases))):
+    for a, b in zip(
+        jax.tree_util.tree_leaves((ens.weights, ens.biases)), jax.tree_util.tree_leaves((alone.weights, alone.biases))
+    ):
         np.testing.assert_array_equal(np.asarray(a)[1], np.asarray(b)[0])
     for a, b in zip(jax.tree_util.tree_leaves(ens.posterior), jax.tree_util.tree_leaves(alone.posterior)):
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=1e-6, atol=1e-7)
@@ -60,8 +61,12 @@ def test_short_learning_lowers_free_energy_on_synthetic_data(tiny_data):
 
 def test_short_learning_lowers_free_energy_on_published_data(published):
     base = tiny_config()
-    cfg = dataclasses.replace(base, model=dataclasses.replace(
-        base.model, association=dataclasses.replace(base.model.association, d_units=15, z_units=3)))
+    cfg = dataclasses.replace(
+        base,
+        model=dataclasses.replace(
+            base.model, association=dataclasses.replace(base.model.association, d_units=15, z_units=3)
+        ),
+    )
     train = load_sequences(published / "training_targets", 5)
     assert train.targets.shape == (48, 200, 5) and train.is_self.sum() == 24
     state = init_learning(cfg, 200, 48, seeds=(0,))
@@ -77,8 +82,10 @@ def test_resume_equals_uninterrupted(tmp_path, tiny_data):
     learning.train(half, train, tmp_path / "split", progress=False)
     resumed = learning.train(cfg, train, tmp_path / "split", resume=True, progress=False)
     assert resumed.epoch == full.epoch == 20
-    for a, b in zip(jax.tree_util.tree_leaves((full.weights, full.posterior, full.opt_state)),
-                    jax.tree_util.tree_leaves((resumed.weights, resumed.posterior, resumed.opt_state))):
+    for a, b in zip(
+        jax.tree_util.tree_leaves((full.weights, full.posterior, full.opt_state)),
+        jax.tree_util.tree_leaves((resumed.weights, resumed.posterior, resumed.opt_state)),
+    ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     h_full, _ = load_history(tmp_path / "full" / "history.npz")
     h_split, _ = load_history(tmp_path / "split" / "history.npz")
@@ -110,8 +117,9 @@ def test_refuses_to_overwrite_and_to_resume_other_architecture(tmp_path, tiny_da
     learning.train(cfg, train, tmp_path / "run", progress=False)
     with pytest.raises(CheckpointError, match="resume"):
         learning.train(cfg, train, tmp_path / "run", progress=False)
-    other = dataclasses.replace(cfg, model=dataclasses.replace(
-        cfg.model, association=dataclasses.replace(cfg.model.association, d_units=6)))
+    other = dataclasses.replace(
+        cfg, model=dataclasses.replace(cfg.model, association=dataclasses.replace(cfg.model.association, d_units=6))
+    )
     with pytest.raises(CheckpointError, match="model.association.d_units"):
         learning.train(other, train, tmp_path / "run", resume=True, progress=False)
     with pytest.raises(CheckpointError, match="architecture does not match"):
@@ -156,3 +164,23 @@ def test_forward_passes(tiny_data):
     assert np.isfinite(np.asarray(prior_mean.predictions[1])).all()
     with pytest.raises(ValueError, match="mode"):
         learning.ensemble_pass(state, cfg.model, "bogus")
+
+
+def test_networks_spread_over_devices_learn_the_same():
+    """Learning with the networks split over 2 CPU devices matches one device to
+    float32 rounding (the sharded program is compiled a little differently)."""
+    import jax as _jax
+
+    if _jax.local_device_count() < 2:
+        pytest.skip("needs 2 CPU devices (PVRNN_CPU_DEVICES)")
+    cfg = tiny_config(networks=2)
+    train, _ = synthetic_sequences(cfg.data)
+    state = init_learning(cfg, cfg.data.length, train.targets.shape[0])
+    runs = [learning.train_epochs(state, learning.make_train_chunk(cfg, _targets(train), devices=d), 5)
+            for d in (1, 2)]
+    (one, f_one), (two, f_two) = runs
+    np.testing.assert_allclose(f_one[0], f_two[0], rtol=1e-5)
+    for a, b in zip(_jax.tree_util.tree_leaves(one.weights), _jax.tree_util.tree_leaves(two.weights)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    with pytest.raises(ConfigError, match="devices = 3: expected a divisor of the 2 networks"):
+        learning.train_epochs(state, learning.make_train_chunk(cfg, _targets(train), devices=3), 1)

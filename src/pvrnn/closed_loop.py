@@ -5,9 +5,7 @@ and trial in one compiled program (docs/model.md#test-phase).
 its action area's prediction and senses, the network observes
 (:mod:`pvrnn.inference`, :mod:`pvrnn.environment`). :func:`run_trials` scans it over
 the steps and ``vmap``s it over the networks; on a CPU the networks are spread over
-the CPU devices (one per core, :func:`pvrnn._native.cpu_devices`), which run their
-shares in parallel: XLA runs a program of operations as small as these on about one
-core.
+the CPU devices, which run their shares in parallel (:mod:`pvrnn.devices`).
 
 Shapes: N networks, K trials per network, T steps.
 """
@@ -22,11 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, ModelConfig, TestConfig
+from .devices import AXIS, over_networks, parallel_devices
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, pytree_dataclass
 
-__all__ = ["TestResults", "closed_loop_step", "step", "run_trials", "parallel_devices", "trial_keys"]
+__all__ = ["TestResults", "closed_loop_step", "step", "run_trials", "trial_keys"]
 
 Array = jax.Array
 
@@ -79,24 +78,11 @@ def _advance(nets: Network, loops: LoopState, env_states, env, model: ModelConfi
              steps: int, devices: int):
     """:func:`_advance_local` with the networks split evenly over ``devices`` devices
     (N a multiple of ``devices``), each device running its share in parallel."""
-    if devices == 1:
-        return _advance_local(nets, loops, env_states, env, model, test, steps)
-    mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), ("networks",))
-    split, whole = jax.sharding.PartitionSpec("networks"), jax.sharding.PartitionSpec()
+    split, whole = jax.sharding.PartitionSpec(AXIS), jax.sharding.PartitionSpec()
     local = partial(_advance_local, model=model, test=test, steps=steps)
-    # check_vma off: the native kernels' custom calls carry no replication types
-    sharded = jax.shard_map(lambda n, l, e, env_: local(n, l, e, env_), mesh=mesh,
-                            in_specs=(split, split, split, whole), out_specs=split, check_vma=False)
+    sharded = over_networks(lambda n, l, e, env_: local(n, l, e, env_), devices,
+                            in_specs=(split, split, split, whole), out_specs=split)
     return sharded(nets, loops, env_states, env)
-
-
-def parallel_devices(networks: int) -> int:
-    """Over how many devices :func:`run_trials` spreads ``networks`` networks: every
-    CPU device (``PVRNN_CPU_DEVICES``, one per core by default), at most one per
-    network; one accelerator."""
-    if jax.default_backend() != "cpu":
-        return 1
-    return max(1, min(jax.local_device_count(), networks))
 
 
 def _pad_networks(tree, pad: int):
@@ -144,7 +130,8 @@ def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior
       seeds: per network, seeds of the latent noise (with ``test.seed``).
       trials: K; default ``environment.trials``.
       devices: over how many devices to spread the networks (default
-        :func:`parallel_devices`); the numbers do not depend on it.
+        :func:`pvrnn.devices.parallel_devices`); the numbers depend on it only at
+        float32 rounding.
     Returns :class:`TestResults` with arrays (N, T, K, ...).
     """
     from tqdm.auto import tqdm

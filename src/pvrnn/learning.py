@@ -14,35 +14,66 @@ by :mod:`pvrnn.history`.
 
 from __future__ import annotations
 
+import functools
 import json
+import operator
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import PartitionSpec
 
 from . import runlock
-from .checkpoint import (checkpoint_dir, checkpoint_path, config_differences, data_fingerprint, latest_checkpoint,
-                         list_checkpoints, newest_usable_checkpoint, prune_checkpoints, save_checkpoint)
+from .checkpoint import (
+    checkpoint_dir,
+    checkpoint_path,
+    config_differences,
+    data_fingerprint,
+    latest_checkpoint,
+    list_checkpoints,
+    newest_usable_checkpoint,
+    prune_checkpoints,
+    save_checkpoint,
+)
 from .config import ExperimentConfig, ModelConfig, config_from_json, to_dict
 from .data import SequenceSet
+from .devices import AXIS, over_networks, parallel_devices
 from .ensemble import NOISE_TAG, LearningState, init_learning, optimizer
 from .errors import CheckpointError, ConfigError, Interrupted, OutputError, TrainingDiverged
 from .files import ensure_writable, remove_temporaries, write_text
 from .free_energy import free_energy, free_energy_terms
 from .history import History, development, load_history, save_history
-from .model import (Noise, Posterior, Trajectory, Weights, draw_noise, gaussian_from_adaptive, generate,
-                    generate_from_prior, zero_noise)
+from .model import (
+    Noise,
+    Posterior,
+    Trajectory,
+    Weights,
+    draw_noise,
+    gaussian_from_adaptive,
+    generate,
+    generate_from_prior,
+    zero_noise,
+)
 
-__all__ = ["network_free_energy", "epoch_noise", "make_train_chunk", "train_epochs", "PASS_MODES", "ensemble_pass",
-           "RESUMABLE_KEYS", "DIVERGENCE_FACTOR", "train"]
+__all__ = [
+    "network_free_energy",
+    "epoch_noise",
+    "make_train_chunk",
+    "train_epochs",
+    "PASS_MODES",
+    "ensemble_pass",
+    "RESUMABLE_KEYS",
+    "DIVERGENCE_FACTOR",
+    "train",
+]
 
 Array = jax.Array
 
@@ -50,15 +81,16 @@ Array = jax.Array
 # ------------------------------------------------------------------ one epoch
 
 
-def network_free_energy(trainable: tuple[Weights, Posterior], biases: tuple[Array, ...],
-                        targets: Array, noise: Noise, model: ModelConfig) -> tuple[Array, tuple[Array, Array]]:
+def network_free_energy(
+    trainable: tuple[Weights, Posterior], biases: tuple[Array, ...], targets: Array, noise: Noise, model: ModelConfig
+) -> tuple[Array, tuple[Array, Array]]:
     """F of one network on all sequences (targets (T, S, D)), with (prediction error,
     weighted KL) as aux."""
     weights, posterior = trainable
     traj = generate(weights, biases, model, posterior, noise)
     terms = free_energy_terms(traj, targets, model)
     F = free_energy(terms, model)
-    pe = sum(jnp.sum(p) for p in terms.prediction_error)
+    pe = functools.reduce(operator.add, (jnp.sum(p) for p in terms.prediction_error))
     return F, (pe, F - pe)
 
 
@@ -67,11 +99,14 @@ def epoch_noise(key: Array, epoch: Array, model: ModelConfig, steps: int, sequen
     return draw_noise(jax.random.fold_in(jax.random.fold_in(key, NOISE_TAG), epoch), model, steps, sequences)
 
 
-def make_train_chunk(config: ExperimentConfig, targets: np.ndarray) -> Callable:
-    """A jitted ``(trainable, opt_state, keys, biases, epochs) → (trainable, opt_state, F, PE, KL)``
+def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devices: int | None = None) -> Callable:
+    """A compiled ``(trainable, opt_state, keys, biases, epochs) → (trainable, opt_state, F, PE, KL)``
     that runs the epochs listed in ``epochs`` (n,) for every network.
 
     ``targets``: (T, S, D), shared by all networks. F, PE, KL come back as (n, N).
+    ``devices``: over how many devices the networks are spread, each running its
+    share (default ``pvrnn.devices.parallel_devices(N, divides=True)``); the numbers
+    depend on it only at float32 rounding.
     """
     model = config.model
     opt = optimizer(config.train)
@@ -96,18 +131,34 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray) -> Callable:
         (trainable, opt_state), (F, pe, kl) = jax.lax.scan(body, (trainable, opt_state), epochs)
         return trainable, opt_state, F, pe, kl
 
-    return jax.jit(chunk)
+    split, whole, per_epoch = PartitionSpec(AXIS), PartitionSpec(), PartitionSpec(None, AXIS)
+    compiled: dict[int, Callable] = {}
+
+    def run(trainable, opt_state, keys, biases, epochs):
+        N = keys.shape[0]
+        d = parallel_devices(N, divides=True) if devices is None else devices
+        if d < 1 or N % d or d > jax.local_device_count():
+            raise ConfigError(f"devices = {d}: expected a divisor of the {N} networks that is at most "
+                              f"{jax.local_device_count()} (the devices JAX has)")
+        if d not in compiled:
+            compiled[d] = jax.jit(over_networks(chunk, d, in_specs=(split, split, split, split, whole),
+                                                out_specs=(split, split, per_epoch, per_epoch, per_epoch)))
+        return compiled[d](trainable, opt_state, keys, biases, epochs)
+
+    return run
 
 
-def train_epochs(state: LearningState, chunk_fn: Callable, epochs: int
-                 ) -> tuple[LearningState, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def train_epochs(
+    state: LearningState, chunk_fn: Callable, epochs: int
+) -> tuple[LearningState, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Advance every network by ``epochs`` epochs with a function of :func:`make_train_chunk`.
 
     Returns the new state and (F, PE, KL) per epoch and network, each (epochs, N).
     """
     ep = jnp.arange(state.epoch, state.epoch + epochs)
-    (weights, posterior), opt_state, F, pe, kl = chunk_fn((state.weights, state.posterior), state.opt_state,
-                                                          state.keys, state.biases, ep)
+    (weights, posterior), opt_state, F, pe, kl = chunk_fn(
+        (state.weights, state.posterior), state.opt_state, state.keys, state.biases, ep
+    )
     new = replace(state, weights=weights, posterior=posterior, opt_state=opt_state, epoch=state.epoch + epochs)
     return new, (np.asarray(F), np.asarray(pe), np.asarray(kl))
 
@@ -210,8 +261,12 @@ def _first_non_finite_leaf(state: LearningState) -> tuple[str, list[int]] | None
     """The first array of the learning state holding NaN/inf, and the seeds of the
     networks concerned (checked on the device; only the flags travel)."""
     named = {}
-    for prefix, tree in (("weights", state.weights), ("biases", state.biases), ("posterior", state.posterior),
-                         ("opt_state", state.opt_state)):
+    for prefix, tree in (
+        ("weights", state.weights),
+        ("biases", state.biases),
+        ("posterior", state.posterior),
+        ("opt_state", state.opt_state),
+    ):
         for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
             if jnp.issubdtype(leaf.dtype, jnp.floating) and leaf.ndim >= 1:
                 named[prefix + jax.tree_util.keystr(path)] = leaf
@@ -243,7 +298,7 @@ class _StopRequest:
         self.signum: int | None = None
         self._previous: dict = {}
 
-    def __enter__(self) -> "_StopRequest":
+    def __enter__(self) -> _StopRequest:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._previous[sig] = signal.signal(sig, self._handle)
@@ -253,16 +308,21 @@ class _StopRequest:
         if self.signum is not None:
             raise KeyboardInterrupt
         self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: finishing the current chunk and writing a checkpoint "
-              "(send it again to stop at once)", file=sys.stderr, flush=True)
+        print(
+            f"\n{signal.Signals(signum).name}: finishing the current chunk and writing a checkpoint "
+            "(send it again to stop at once)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def __exit__(self, *exc) -> None:
         for sig, previous in self._previous.items():
             signal.signal(sig, previous)
 
 
-def _reconcile_history(history_path: Path, state: LearningState, record: dict, config: ExperimentConfig,
-                       targets: np.ndarray) -> History:
+def _reconcile_history(
+    history_path: Path, state: LearningState, record: dict, config: ExperimentConfig, targets: np.ndarray
+) -> History:
     """The history up to the checkpoint being resumed, its own record included.
 
     A kill between writing a checkpoint and writing ``history.npz`` leaves the
@@ -270,21 +330,31 @@ def _reconcile_history(history_path: Path, state: LearningState, record: dict, c
     earlier versions do not: then it is recomputed, deterministically, from the state).
     """
     if not history_path.is_file():
-        raise CheckpointError(f"{history_path}: missing, so the learning history before epoch {state.epoch} is "
-                              "lost; put the run's history.npz back, or start a new run")
+        raise CheckpointError(
+            f"{history_path}: missing, so the learning history before epoch {state.epoch} is "
+            "lost; put the run's history.npz back, or start a new run"
+        )
     history, _ = load_history(history_path)
     history = history.upto(state.epoch)
     if history.epochs.size == 0 or history.epochs[-1] != state.epoch:
         if not record or (history.values and set(history.values) - set(record)):
             record = development(state, config, targets)
         history = history.append(state.epoch, record)
-        _note(f"{history_path}: the record of epoch {state.epoch} was missing (the run stopped between its "
-              "checkpoint and its history); restored from the checkpoint")
+        _note(
+            f"{history_path}: the record of epoch {state.epoch} was missing (the run stopped between its "
+            "checkpoint and its history); restored from the checkpoint"
+        )
     return history
 
 
-def train(config: ExperimentConfig, data: SequenceSet, run_dir: str | Path, resume: bool = False,
-          progress: bool = True, keep_checkpoints: int = 2) -> LearningState:
+def train(
+    config: ExperimentConfig,
+    data: SequenceSet,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    keep_checkpoints: int = 2,
+) -> LearningState:
     """Learn ``config.train.networks`` networks on ``data``, checkpointing into ``run_dir``.
 
     ``run_dir`` receives ``config.json``, ``checkpoints/epoch_XXXXXXXX.npz`` every
@@ -303,29 +373,40 @@ def train(config: ExperimentConfig, data: SequenceSet, run_dir: str | Path, resu
     checkpoint written is finite.
     """
     run_dir = Path(run_dir)
-    targets = np.swapaxes(data.targets, 0, 1)                       # (T, S, D)
+    targets = np.swapaxes(data.targets, 0, 1)  # (T, S, D)
     D = targets.shape[2]
     if D != config.model.sensory_dim:
-        raise ConfigError(f"model.sensory: the areas predict {config.model.sensory_dim} values per step, "
-                          f"but the data ({data.source}) has {D} columns")
+        raise ConfigError(
+            f"model.sensory: the areas predict {config.model.sensory_dim} values per step, "
+            f"but the data ({data.source}) has {D} columns"
+        )
     config = _absolute_sources(config)
     if resume and not (run_dir / "config.json").is_file() and latest_checkpoint(run_dir) is None:
         # before the lock, which would create the directory
-        raise CheckpointError(f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
-                              "directory? Leave out --resume to start a new run there")
+        raise CheckpointError(
+            f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
+            "directory? Leave out --resume to start a new run there"
+        )
     with runlock.locked(run_dir, "pvrnn train"):
         return _train(config, data, targets, run_dir, resume, progress, keep_checkpoints)
 
 
-def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run_dir: Path, resume: bool,
-           progress: bool, keep_checkpoints: int) -> LearningState:
+def _train(
+    config: ExperimentConfig,
+    data: SequenceSet,
+    targets: np.ndarray,
+    run_dir: Path,
+    resume: bool,
+    progress: bool,
+    keep_checkpoints: int,
+) -> LearningState:
     from tqdm.auto import tqdm
 
     T, S, _ = targets.shape
     ck_dir = checkpoint_dir(run_dir)
     history_path = run_dir / "history.npz"
     config_path = run_dir / "config.json"
-    removed = remove_temporaries([run_dir, ck_dir])   # we hold the lock: nobody else writes them
+    removed = remove_temporaries([run_dir, ck_dir])  # we hold the lock: nobody else writes them
     if removed:
         _note(f"removed {len(removed)} temporary file(s) an interrupted write left in {run_dir}")
     fingerprint = data_fingerprint(data.targets, data.is_self)
@@ -333,32 +414,42 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
     if files and not resume:
         raise CheckpointError(f"{run_dir}: holds checkpoints already; resume with --resume or choose another directory")
     if resume and not files and not config_path.is_file():
-        raise CheckpointError(f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
-                              "directory? Leave out --resume to start a new run there")
+        raise CheckpointError(
+            f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
+            "directory? Leave out --resume to start a new run there"
+        )
     changes: list[dict] = []
-    last_good: Path | None = None     # the newest checkpoint known to load: for the divergence message
+    last_good: Path | None = None  # the newest checkpoint known to load: for the divergence message
     if files:
         state, saved, ck_meta, record, used, skipped = newest_usable_checkpoint(files)
         for problem in skipped:
             _note(f"{problem}; resuming from the older {used} (epoch {state.epoch}) instead")
         last_good = used
-        diffs, new = _resume_changes(saved, config, state.epoch)
+        diffs, new_changes = _resume_changes(saved, config, state.epoch)
         if diffs:
-            raise CheckpointError(f"{used}: cannot resume with a different config: {'; '.join(diffs)} (on resume "
-                                  f"only {', '.join(RESUMABLE_KEYS)} and test.* may change)")
+            raise CheckpointError(
+                f"{used}: cannot resume with a different config: {'; '.join(diffs)} (on resume "
+                f"only {', '.join(RESUMABLE_KEYS)} and test.* may change)"
+            )
         if ck_meta.get("data") != fingerprint:
-            what = [f"{c['key']} {c['old']!r} -> {c['new']!r}" for c in new if c["key"].startswith("data.")]
-            raise CheckpointError(f"{used}: was learned on other data (fingerprint {ck_meta.get('data')}, now "
-                                  f"{fingerprint}{'; ' + ', '.join(what) if what else ''})")
+            what = [f"{c['key']} {c['old']!r} -> {c['new']!r}" for c in new_changes if c["key"].startswith("data.")]
+            raise CheckpointError(
+                f"{used}: was learned on other data (fingerprint {ck_meta.get('data')}, now "
+                f"{fingerprint}{'; ' + ', '.join(what) if what else ''})"
+            )
         if config.train.epochs < state.epoch:
-            raise CheckpointError(f"{used}: the run is at epoch {state.epoch} already, but train.epochs = "
-                                  f"{config.train.epochs} (the run's own: {saved.train.epochs}); give --epochs "
-                                  f"{state.epoch} or more to continue it; nothing was changed")
+            raise CheckpointError(
+                f"{used}: the run is at epoch {state.epoch} already, but train.epochs = "
+                f"{config.train.epochs} (the run's own: {saved.train.epochs}); give --epochs "
+                f"{state.epoch} or more to continue it; nothing was changed"
+            )
         earlier = ck_meta.get("changes", [])
-        changes = (earlier if isinstance(earlier, list) else []) + new
-        for c in new:
-            _note(f"resuming at epoch {c['epoch']} with {c['key']} {c['old']!r} -> {c['new']!r} "
-                  "(recorded in the run's metadata)")
+        changes = (earlier if isinstance(earlier, list) else []) + new_changes
+        for c in new_changes:
+            _note(
+                f"resuming at epoch {c['epoch']} with {c['key']} {c['old']!r} -> {c['new']!r} "
+                "(recorded in the run's metadata)"
+            )
         history = _reconcile_history(history_path, state, record, config, targets)
     else:
         if resume:  # config.json, but the run stopped before its first checkpoint
@@ -374,35 +465,41 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
         history = History(np.zeros(0, int), {}, data.is_self)
         history = history.append(0, development(state, config, targets))
     source = Path(data.source).resolve() if Path(data.source).exists() else data.source
-    meta = {"data": fingerprint, "data_source": str(source), "sequence_names": list(data.names),
-            "is_self": data.is_self.astype(int).tolist()}
+    meta = {
+        "data": fingerprint,
+        "data_source": str(source),
+        "sequence_names": list(data.names),
+        "is_self": data.is_self.astype(int).tolist(),
+    }
     if changes:
         meta["changes"] = changes
     leaves = jax.tree_util.tree_leaves((state.weights, state.biases, state.posterior, state.opt_state))
     ensure_writable(ck_dir, int(1.1 * sum(x.size * x.dtype.itemsize for x in leaves)) + (1 << 16), "checkpoints")
     write_text(config_path, json.dumps(to_dict(config), indent=2, sort_keys=True))
-    save_history(history_path, history, meta)   # epoch 0 (or the reconciled history) before any new checkpoint
-    prune_checkpoints(run_dir, keep_checkpoints)   # a kill may have come between a checkpoint and its pruning
+    save_history(history_path, history, meta)  # epoch 0 (or the reconciled history) before any new checkpoint
+    prune_checkpoints(run_dir, keep_checkpoints)  # a kill may have come between a checkpoint and its pruning
 
     def checkpoint(state: LearningState) -> Path:
         nonlocal history, last_good
         record = development(state, config, targets)
         path = checkpoint_path(run_dir, state.epoch)
         try:
-            save_checkpoint(path, state, config, meta, record)   # carries its history record: one unit
+            save_checkpoint(path, state, config, meta, record)  # carries its history record: one unit
             last_good = path
             history = history.append(state.epoch, record)
             save_history(history_path, history, meta)
         except OutputError as err:
             newest = latest_checkpoint(run_dir)
-            raise OutputError(f"{err}; learning stopped at epoch {state.epoch}, newest checkpoint "
-                              f"{newest or 'none'}; make room and continue with --resume") from None
+            raise OutputError(
+                f"{err}; learning stopped at epoch {state.epoch}, newest checkpoint "
+                f"{newest or 'none'}; make room and continue with --resume"
+            ) from None
         prune_checkpoints(run_dir, keep_checkpoints)
         return path
 
     tc = config.train
     chunk_fn = make_train_chunk(config, targets)
-    F0 = np.asarray(history.values["free_energy"][0], np.float64).sum(-1)   # (N,) at epoch 0
+    F0 = np.asarray(history.values["free_energy"][0], np.float64).sum(-1)  # (N,) at epoch 0
     with _StopRequest() as stop:
         bar = tqdm(total=tc.epochs, initial=state.epoch, unit="epoch", disable=not progress, dynamic_ncols=True)
         try:
@@ -410,40 +507,59 @@ def _train(config: ExperimentConfig, data: SequenceSet, targets: np.ndarray, run
                 next_ckpt = (state.epoch // tc.checkpoint_every + 1) * tc.checkpoint_every
                 n = min(tc.chunk, next_ckpt - state.epoch, tc.epochs - state.epoch)
                 new, (F, pe, kl) = train_epochs(state, chunk_fn, n)
-                advice = (f"last good checkpoint: {last_good}; resume from it with a lower learning rate "
-                          "(--resume --set train.learning_rate=...) or check the data" if last_good else
-                          "no checkpoint written yet; start again with a lower train.learning_rate or check the data")
+                advice = (
+                    f"last good checkpoint: {last_good}; resume from it with a lower learning rate "
+                    "(--resume --set train.learning_rate=...) or check the data"
+                    if last_good
+                    else "no checkpoint written yet; start again with a lower train.learning_rate or check the data"
+                )
                 if not np.all(np.isfinite(F)):
                     bad = [state.seeds[i] for i in np.nonzero(~np.isfinite(F).all(0))[0]]
-                    raise TrainingDiverged(f"free energy is not finite between epochs {state.epoch} and {new.epoch} "
-                                           f"for network seed(s) {bad}; {advice}")
+                    raise TrainingDiverged(
+                        f"free energy is not finite between epochs {state.epoch} and {new.epoch} "
+                        f"for network seed(s) {bad}; {advice}"
+                    )
                 blown = np.nonzero((F > DIVERGENCE_FACTOR * F0).any(0))[0]
                 if blown.size:
                     i = int(blown[0])
                     raise TrainingDiverged(
                         f"free energy rose above {DIVERGENCE_FACTOR:g} times its value at epoch 0 between epochs "
                         f"{state.epoch} and {new.epoch} for network seed(s) {[state.seeds[j] for j in blown]} "
-                        f"({F0[i]:.4g} -> {F[:, i].max():.4g}): learning diverged; {advice}")
+                        f"({F0[i]:.4g} -> {F[:, i].max():.4g}): learning diverged; {advice}"
+                    )
                 leaf = _first_non_finite_leaf(new)
                 if leaf is not None:
-                    raise TrainingDiverged(f"{_describe(leaf[0])} is not finite between epochs {state.epoch} and {new.epoch} "
-                                           f"for network seed(s) {leaf[1]} (the free energy still is); {advice}")
+                    raise TrainingDiverged(
+                        f"{_describe(leaf[0])} is not finite between epochs {state.epoch} and {new.epoch} "
+                        f"for network seed(s) {leaf[1]} (the free energy still is); {advice}"
+                    )
                 state = new
                 bar.update(n)
-                bar.set_postfix_str(f"F {F[-1].mean():.2f} (PE {pe[-1].mean():.2f} KL {kl[-1].mean():.2f}) | F per net "
-                                    + " ".join(f"{x:.1f}" for x in F[-1]), refresh=False)
+                bar.set_postfix_str(
+                    f"F {F[-1].mean():.2f} (PE {pe[-1].mean():.2f} KL {kl[-1].mean():.2f}) | F per net "
+                    + " ".join(f"{x:.1f}" for x in F[-1]),
+                    refresh=False,
+                )
                 if state.epoch % tc.checkpoint_every == 0 or state.epoch == tc.epochs or stop.signum is not None:
                     checkpoint(state)
                     if progress:
-                        bar.write(f"epoch {state.epoch}: F per network " + " ".join(f"{x:.2f}" for x in F[-1])
-                                  + " | PE " + " ".join(f"{x:.2f}" for x in pe[-1]))
+                        bar.write(
+                            f"epoch {state.epoch}: F per network "
+                            + " ".join(f"{x:.2f}" for x in F[-1])
+                            + " | PE "
+                            + " ".join(f"{x:.2f}" for x in pe[-1])
+                        )
         finally:
             bar.close()
-        if latest_checkpoint(run_dir) is None or (stop.signum is not None
-                                                  and not checkpoint_path(run_dir, state.epoch).is_file()):
-            checkpoint(state)   # epochs = 0 still leaves a usable run; a stop before any chunk keeps its epoch
+        if latest_checkpoint(run_dir) is None or (
+            stop.signum is not None and not checkpoint_path(run_dir, state.epoch).is_file()
+        ):
+            checkpoint(state)  # epochs = 0 still leaves a usable run; a stop before any chunk keeps its epoch
     if stop.signum is not None:
-        raise Interrupted(f"stopped by {signal.Signals(stop.signum).name} at epoch {state.epoch} of {tc.epochs}: "
-                          f"checkpoint {checkpoint_path(run_dir, state.epoch)} written; continue with the same "
-                          "pvrnn train command plus --resume (pvrnn reproduce: the same command again)", stop.signum)
+        raise Interrupted(
+            f"stopped by {signal.Signals(stop.signum).name} at epoch {state.epoch} of {tc.epochs}: "
+            f"checkpoint {checkpoint_path(run_dir, state.epoch)} written; continue with the same "
+            "pvrnn train command plus --resume (pvrnn reproduce: the same command again)",
+            stop.signum,
+        )
     return state

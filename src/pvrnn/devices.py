@@ -1,0 +1,48 @@
+"""Spreading an ensemble's networks over devices.
+
+The networks of an ensemble are independent, and on a CPU their programs consist of
+many small operations that XLA runs on about one core. JAX's CPU backend is asked
+for one device per core (:func:`pvrnn._native.cpu_devices`, ``PVRNN_CPU_DEVICES``);
+learning (:mod:`pvrnn.learning`) and the test phase (:mod:`pvrnn.closed_loop`) give
+each device an equal share of the networks, which the devices run in parallel. On an
+accelerator everything stays on the one device.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+
+__all__ = ["AXIS", "parallel_devices", "over_networks"]
+
+#: The mesh axis the networks are split along.
+AXIS = "networks"
+
+
+def parallel_devices(networks: int, divides: bool = False) -> int:
+    """Over how many devices to spread ``networks`` networks: every CPU device, at
+    most one per network (one accelerator). With ``divides``, the largest such count
+    that divides ``networks`` (learning keeps the ensemble's size)."""
+    if jax.default_backend() != "cpu":
+        return 1
+    devices = max(1, min(jax.local_device_count(), networks))
+    while divides and networks % devices:
+        devices -= 1
+    return devices
+
+
+def over_networks(fn: Callable, devices: int, in_specs: tuple, out_specs: Any) -> Callable:
+    """``fn`` run on ``devices`` devices, each on its share of the networks.
+
+    ``in_specs`` / ``out_specs`` say per argument / output which are split along the
+    networks (``jax.sharding.PartitionSpec(AXIS)`` for a leading network axis) and
+    which are whole (``PartitionSpec()``). ``devices == 1`` returns ``fn`` itself.
+    """
+    if devices == 1:
+        return fn
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), (AXIS,))
+    # check_vma off: the native kernels' custom calls carry no replication types
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
