@@ -46,7 +46,7 @@ def matmul_rate(n: int = 2048, repeats: int = 5) -> tuple[float, float]:
     f = jax.jit(lambda m: m @ m)
     f(x).block_until_ready()
     best_xla = min(_timed(lambda: f(x).block_until_ready()) for _ in range(repeats))
-    flops = 2 * n ** 3
+    flops = 2 * n**3
     return flops / best_np / 1e9, flops / best_xla / 1e9
 
 
@@ -56,7 +56,7 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-_DEFAULT = (recurrence.CPU_LOOP, normal.NOISE)   # as set by the environment
+_DEFAULT = (recurrence.CPU_LOOP, normal.NOISE)  # as set by the environment
 
 
 def _paths(compare: bool):
@@ -75,9 +75,11 @@ def main() -> None:
     parser.add_argument("--compare", action="store_true", help="also time the portable path, interleaved")
     args = parser.parse_args()
 
-    print(f"jax {jax.__version__} on {jax.default_backend()} ({jax.devices()[0].device_kind}), "
-          f"{jax.local_device_count()} device(s); {_native.status()}; "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+    print(
+        f"jax {jax.__version__} on {jax.default_backend()} ({jax.devices()[0].device_kind}), "
+        f"{jax.local_device_count()} device(s); {_native.status()}; "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+    )
     rate_np, rate_xla = matmul_rate()
     print(f"large float32 matmul (2048²): NumPy/BLAS {rate_np:.1f} GFLOP/s, XLA {rate_xla:.1f} GFLOP/s")
     for n in args.networks:
@@ -92,8 +94,9 @@ def main() -> None:
             state = init_learning(config, *targets.shape[:2])
             chunk = make_train_chunk(config, targets)
             state, _ = train_epochs(state, chunk, args.epochs)
-            runs.append({"name": name, "state": state, "chunk": chunk, "first": time.perf_counter() - t0,
-                         "wall": [], "cpu": []})
+            runs.append(
+                {"name": name, "state": state, "chunk": chunk, "first": time.perf_counter() - t0, "wall": [], "cpu": []}
+            )
         for _ in range(args.repeats):
             for run in runs:
                 t, c = time.perf_counter(), time.process_time()
@@ -104,10 +107,12 @@ def main() -> None:
         for run in runs:
             best, med = min(run["wall"]), statistics.median(run["wall"])
             cpu = min(run["cpu"])
-            print(f"networks={n:3d} {run['name']}: first chunk of {args.epochs} epochs (init + compile + run) "
-                  f"{run['first']:.1f} s; per epoch min {best * 1e3:.1f} ms, median {med * 1e3:.1f} ms; "
-                  f"per network-epoch min {best / n * 1e3:.2f} ms, median {med / n * 1e3:.2f} ms, "
-                  f"CPU time {cpu / n * 1e3:.2f} ms (F of network 0 now {run['F']:.1f})")
+            print(
+                f"networks={n:3d} {run['name']}: first chunk of {args.epochs} epochs (init + compile + run) "
+                f"{run['first']:.1f} s; per epoch min {best * 1e3:.1f} ms, median {med * 1e3:.1f} ms; "
+                f"per network-epoch min {best / n * 1e3:.2f} ms, median {med / n * 1e3:.2f} ms, "
+                f"CPU time {cpu / n * 1e3:.2f} ms (F of network 0 now {run['F']:.1f})"
+            )
     recurrence.CPU_LOOP, normal.NOISE = _DEFAULT
     rate_np, rate_xla = matmul_rate()
     print(f"large float32 matmul (2048²) after: NumPy/BLAS {rate_np:.1f} GFLOP/s, XLA {rate_xla:.1f} GFLOP/s")

@@ -26,10 +26,10 @@ import jax
 
 from pvrnn import _native, recurrence
 from pvrnn._native import normal
-from pvrnn.config import ExperimentConfig, TestConfig, TrainConfig
-from pvrnn.data import synthetic_sequences
 from pvrnn.arm import ArmEnvironment
 from pvrnn.closed_loop import run_trials
+from pvrnn.config import ExperimentConfig, TestConfig, TrainConfig
+from pvrnn.data import synthetic_sequences
 from pvrnn.ensemble import init_learning
 
 
@@ -41,8 +41,16 @@ def main() -> None:
     parser.add_argument("--compare", action="store_true", help="default vs portable path, in fresh processes")
     args = parser.parse_args()
     if args.compare:
-        base = [sys.executable, __file__, "--networks", str(args.networks), "--trials", str(args.trials),
-                "--repeats", str(args.repeats)]
+        base = [
+            sys.executable,
+            __file__,
+            "--networks",
+            str(args.networks),
+            "--trials",
+            str(args.trials),
+            "--repeats",
+            str(args.repeats),
+        ]
         portable = dict(os.environ, PVRNN_RECURRENCE="scan", PVRNN_NOISE="jax")
         for _ in range(2):
             for name, env in (("default", dict(os.environ)), ("portable (lax.scan, jax.random)", portable)):
@@ -52,15 +60,25 @@ def main() -> None:
     config = ExperimentConfig(train=TrainConfig(networks=args.networks), test=TestConfig(trials=args.trials))
     train, objects = synthetic_sequences(config.data)
     state = init_learning(config, train.targets.shape[1], train.targets.shape[0])
-    print(f"jax {jax.__version__} on {jax.default_backend()}; {_native.status()}; "
-          f"recurrence {recurrence.CPU_LOOP}, noise {normal.NOISE}; {args.networks} networks × {args.trials} trials × "
-          f"{config.test.length} steps, window {config.test.window}, {config.test.iterations} iterations")
+    print(
+        f"jax {jax.__version__} on {jax.default_backend()}; {_native.status()}; "
+        f"recurrence {recurrence.CPU_LOOP}, noise {normal.NOISE}; {args.networks} networks × {args.trials} trials × "
+        f"{config.test.length} steps, window {config.test.window}, {config.test.iterations} iterations"
+    )
 
     environment = ArmEnvironment.from_test_config(config.test, objects)
 
     def once():
-        rec = run_trials(state.weights, state.biases, state.posterior, train.is_self, config.model, config.test,
-                         environment, state.seeds)
+        rec = run_trials(
+            state.weights,
+            state.biases,
+            state.posterior,
+            train.is_self,
+            config.model,
+            config.test,
+            environment,
+            state.seeds,
+        )
         jax.block_until_ready(rec)
         return rec
 
@@ -74,8 +92,10 @@ def main() -> None:
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
     n = args.networks * args.trials
-    print(f"first run (compile + run) {first:.1f} s; then min {min(times):.2f} s for {n} trials "
-          f"({min(times) / n * 1e3:.0f} ms per trial), CPU time {min(cpu):.2f} s")
+    print(
+        f"first run (compile + run) {first:.1f} s; then min {min(times):.2f} s for {n} trials "
+        f"({min(times) / n * 1e3:.0f} ms per trial), CPU time {min(cpu):.2f} s"
+    )
     print(f"peak resident memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 

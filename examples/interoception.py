@@ -95,8 +95,9 @@ class EffortfulArm:
         return new_state, {**sensation, self.area: felt}, EffortRecord(rec.joints, rec.hand, rec.object, felt)
 
 
-def learn_and_test(run_dir: str | Path, overrides: tuple[str, ...] = (), progress: bool = True
-                   ) -> tuple[TestResults, ExperimentConfig]:
+def learn_and_test(
+    run_dir: str | Path, overrides: tuple[str, ...] = (), progress: bool = True
+) -> tuple[TestResults, ExperimentConfig]:
     """Learn the three-sense networks of ``examples/interoception.toml`` (with
     ``overrides``, e.g. ``("train.epochs=50",)``) into ``run_dir`` and run their test
     phase with :class:`EffortfulArm`; the results go to ``run_dir/test_results.npz``."""
@@ -104,10 +105,20 @@ def learn_and_test(run_dir: str | Path, overrides: tuple[str, ...] = (), progres
     arm_data, objects = synthetic_sequences(config.data)
     state = train(config, with_effort(arm_data), run_dir, progress=progress)
     env = EffortfulArm(ArmEnvironment.from_test_config(config.test, objects))
-    results = run_trials(state.weights, state.biases, state.posterior, arm_data.is_self, config.model, config.test,
-                         env, state.seeds, progress=progress)
-    save_results(Path(run_dir) / "test_results.npz", results, config,
-                 {"environment": "EffortfulArm", "seeds": list(state.seeds)})
+    results = run_trials(
+        state.weights,
+        state.biases,
+        state.posterior,
+        arm_data.is_self,
+        config.model,
+        config.test,
+        env,
+        state.seeds,
+        progress=progress,
+    )
+    save_results(
+        Path(run_dir) / "test_results.npz", results, config, {"environment": "EffortfulArm", "seeds": list(state.seeds)}
+    )
     return results, config
 
 
@@ -116,18 +127,26 @@ def context_responses(results: TestResults, config: ExperimentConfig) -> dict[st
     and trials: (self-produced, externally produced)."""
     s, T = config.test.switch_step, config.test.length
     out = {}
-    for area, mu in zip(config.model.areas, results.records.posterior_mu):
-        mu = np.swapaxes(np.asarray(mu), 1, 2).reshape((-1, T, area.z_units))     # (N·K, T, z)
-        out[area.name] = (float(analysis.posterior_response(mu, 0, s).mean()),
-                          float(analysis.posterior_response(mu, s, T).mean()))
+    for area, recorded in zip(config.model.areas, results.records.posterior_mu):
+        mu = np.swapaxes(np.asarray(recorded), 1, 2).reshape((-1, T, area.z_units))  # (N·K, T, z)
+        out[area.name] = (
+            float(analysis.posterior_response(mu, 0, s).mean()),
+            float(analysis.posterior_response(mu, s, T).mean()),
+        )
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="runs/interoception", help="run directory")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set train.epochs=500 (repeatable)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value, e.g. --set train.epochs=500 (repeatable)",
+    )
     args = parser.parse_args()
     results, config = learn_and_test(args.out, tuple(args.overrides))
     print(f"{'area':>16}  response self  response external")

@@ -16,7 +16,8 @@ Plan (JSON): ``{"mode": "faults" | "sigterm", "config": {...}, "cache": DIR, ...
   ``phase`` ``mid`` (half the bytes of the temporary written), ``before_rename``
   (temporary complete, not renamed) or ``after_rename`` (file in place, the next
   step not done), at the child's ``occurrence``-th write of that file (history: 1 is
-  the write when learning starts, 2 the one right after the child's first checkpoint). Every attempt resumes the run; a last one finishes it.
+  the write when learning starts, 2 the one right after the child's first checkpoint).
+  Every attempt resumes the run; a last one finishes it.
 * sigterm: learn through the command line and send SIGTERM after a few chunks.
 
 The report (JSON) lists what happened to every attempt.
@@ -33,6 +34,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 plan = json.loads(Path(sys.argv[1]).read_text())
 os.environ["JAX_COMPILATION_CACHE_DIR"] = plan["cache"]
@@ -42,7 +44,7 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from pvrnn import cli, files, learning  # noqa: E402
-from pvrnn.config import from_dict, ExperimentConfig  # noqa: E402
+from pvrnn.config import ExperimentConfig, from_dict  # noqa: E402
 from pvrnn.data import synthetic_sequences  # noqa: E402
 
 CONFIG = from_dict(ExperimentConfig, plan["config"])
@@ -127,8 +129,7 @@ def attempt(run_dir: str, kill: dict | None) -> dict:
             if not data:
                 break  # the child has ended
             chunks += len(data)
-            if (kill is not None and kill["kind"] == "external" and fire_at is None
-                    and chunks >= kill["after_chunks"]):
+            if kill is not None and kill["kind"] == "external" and fire_at is None and chunks >= kill["after_chunks"]:
                 fire_at = time.perf_counter() + kill["delay"]  # a random moment once training runs
         elif fire_at is not None and not fired:
             os.kill(pid, signal.SIGKILL)
@@ -136,14 +137,24 @@ def attempt(run_dir: str, kill: dict | None) -> dict:
     os.close(read_fd)
     _, status = os.waitpid(pid, 0)
     killed = os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL
-    return {"kill": kill, "killed": killed, "exit": os.WEXITSTATUS(status) if os.WIFEXITED(status) else None,
-            "chunks": chunks, "seconds": round(time.perf_counter() - started, 2),
-            "leftovers": sorted(p.name for d in (Path(run_dir), Path(run_dir) / "checkpoints") if d.is_dir()
-                                for p in d.iterdir() if p.name.endswith(".tmp"))}
+    return {
+        "kill": kill,
+        "killed": killed,
+        "exit": os.WEXITSTATUS(status) if os.WIFEXITED(status) else None,
+        "chunks": chunks,
+        "seconds": round(time.perf_counter() - started, 2),
+        "leftovers": sorted(
+            p.name
+            for d in (Path(run_dir), Path(run_dir) / "checkpoints")
+            if d.is_dir()
+            for p in d.iterdir()
+            if p.name.endswith(".tmp")
+        ),
+    }
 
 
 def faults() -> dict:
-    report = {"reference": attempt(plan["reference"], None), "attempts": []}
+    report: dict[str, Any] = {"reference": attempt(plan["reference"], None), "attempts": []}
     for kill in plan["kills"]:
         report["attempts"].append(attempt(plan["run"], kill))
     report["final"] = attempt(plan["run"], None)
@@ -177,8 +188,11 @@ def sigterm() -> dict:
         if before < plan["after_chunks"] <= chunks:
             os.kill(pid, signal.SIGTERM)
     _, status = os.waitpid(pid, 0)
-    return {"exit": os.WEXITSTATUS(status) if os.WIFEXITED(status) else -os.WTERMSIG(status),
-            "chunks": chunks, "stderr": err_path.read_text()}
+    return {
+        "exit": os.WEXITSTATUS(status) if os.WIFEXITED(status) else -os.WTERMSIG(status),
+        "chunks": chunks,
+        "stderr": err_path.read_text(),
+    }
 
 
 if __name__ == "__main__":

@@ -29,15 +29,17 @@ def run(params: dict, a_exe: np.ndarray, a: dict, eps: dict | None = None, tau_g
     h = [np.zeros((S, p["dd"].shape[0])) for p in areas]
     d = [np.zeros_like(x) for x in h]
     tau = [taus(p["dd"].shape[0], tau_groups) for p in areas]
-    out = {"pred": [np.zeros((S, T, p["out"].shape[0])) for p in areas[1:]],
-           "d": [np.zeros((S, T, p["dd"].shape[0])) for p in areas],
-           "mu_p": [np.zeros((S, T, p["dz"].shape[1])) for p in areas],
-           "sigma_p": [np.zeros((S, T, p["dz"].shape[1])) for p in areas]}
+    out = {
+        "pred": [np.zeros((S, T, p["out"].shape[0])) for p in areas[1:]],
+        "d": [np.zeros((S, T, p["dd"].shape[0])) for p in areas],
+        "mu_p": [np.zeros((S, T, p["dz"].shape[1])) for p in areas],
+        "sigma_p": [np.zeros((S, T, p["dz"].shape[1])) for p in areas],
+    }
     mu_c = np.tanh(a_exe[:, 0])
     sigma_c = np.exp(a_exe[:, 1])
     for t in range(T):
         zc = mu_c + (0 if eps is None else sigma_c * eps["exe"][:, t])
-        new_d = []
+        new_d: list[np.ndarray] = []
         for k in range(n):
             p = areas[k]
             z_dim = p["dz"].shape[1]

@@ -20,17 +20,17 @@ def test_posterior_response_on_known_series():
 
 def test_prior_sigma_on_known_series():
     sigma = np.array([1.0, 0.2, 0.4, 0.6])[:, None]
-    assert analysis.prior_sigma(sigma) == pytest.approx(0.4)                 # steps 1–3
+    assert analysis.prior_sigma(sigma) == pytest.approx(0.4)  # steps 1–3
     assert analysis.prior_sigma(sigma, formula="published") == pytest.approx(0.55)  # includes σ ≡ 1 at t = 0
     assert analysis.prior_sigma(sigma, 2, 4) == pytest.approx(0.5)
     assert analysis.prior_sigma(np.stack([sigma[:, 0], 2 * sigma[:, 0]], -1), 1, 4) == pytest.approx(0.6)
 
 
 def test_moving_average_first_steps():
-    x = np.arange(1.0, 7.0)          # 1..6
+    x = np.arange(1.0, 7.0)  # 1..6
     ma = analysis.trailing_moving_average(x, window=3)
     np.testing.assert_allclose(ma, [1, 1.5, 2, 3, 4, 5])
-    pub = analysis.trailing_moving_average(x, window=3, formula="published")   # 2 steps before, excluding t
+    pub = analysis.trailing_moving_average(x, window=3, formula="published")  # 2 steps before, excluding t
     assert np.isnan(pub[0])
     np.testing.assert_allclose(pub[1:], [1, 1.5, 2.5, 3.5, 4.5])
 
@@ -40,12 +40,12 @@ def test_context_spans_and_measures():
     assert analysis.context_spans(100, 200, "external_to_self") == {"external": (0, 100), "self": (100, 200)}
     T = 10
     mu = np.zeros((1, T, 1, 1))
-    mu[0, 5:, 0, 0] = np.arange(5) % 2          # flips after the switch at 5
+    mu[0, 5:, 0, 0] = np.arange(5) % 2  # flips after the switch at 5
     sig = np.ones((1, T, 1, 1)) * 0.5
     sig[0, 5:] = 2.0
     cm = analysis.test_context_measures({"a": mu}, {"a": sig}, analysis.context_spans(5, T))
     assert cm.response["a"]["self"][0, 0] == pytest.approx(0.0)
-    assert cm.response["a"]["external"][0, 0] == pytest.approx(0.8)   # changes 0,1,1,1,1 over steps 5..9
+    assert cm.response["a"]["external"][0, 0] == pytest.approx(0.8)  # changes 0,1,1,1,1 over steps 5..9
     assert cm.sigma["a"]["self"][0, 0] == pytest.approx(0.5)
     assert cm.sigma["a"]["external"][0, 0] == pytest.approx(2.0)
 
@@ -76,15 +76,17 @@ def test_paired_t_test_against_scipy_and_by_hand(rng):
 
 def test_published_training_reference_numbers(published):
     """The development measures, with the published formulas, on the authors' own
-    learning-phase record equal docs/semantics.md#reference-numbers-of-the-published-network (to the 3 decimals given there)."""
+    learning-phase record equal docs/semantics.md#reference-numbers-of-the-published-network
+    (to the 3 decimals given there)."""
     pytest.importorskip("torch")
     from pvrnn.importer import read_published
+
     d = published / "trained_model"
     _, res = read_published(d / "model_00200000.pth", d / "generate_00200000.npy")
     is_self = np.arange(48) < 24
     expect = {"prop": ((0.038, 0.270), (0.065, 0.290)), "vision": ((0.018, 0.265), (0.045, 0.255))}
     for key, (resp, sig) in expect.items():
-        mu, sigma = res[f"{key}_mu_q"][0], res[f"{key}_sigma_p"][0]        # (48, 200, 1)
+        mu, sigma = res[f"{key}_mu_q"][0], res[f"{key}_sigma_p"][0]  # (48, 200, 1)
         r = analysis.posterior_response(mu, formula="published")
         s = analysis.prior_sigma(sigma, formula="published")
         assert r[is_self].mean() == pytest.approx(resp[0], abs=5e-4)

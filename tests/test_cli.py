@@ -9,13 +9,38 @@ from click.testing import CliRunner
 
 from pvrnn.cli import main
 
-TINY = ["--set", "model.association.d_units=6", "--set", "model.association.z_units=2",
-        "--set", "model.sensory=[{name='proprioception', dim=3, d_units=5}, {name='exteroception', dim=2, d_units=4}]",
-        "--set", "data.self_count=4", "--set", "data.length=40", "--set", "data.test_count=2",
-        "--set", "train.networks=2", "--set", "train.epochs=30", "--set", "train.checkpoint_every=10",
-        "--set", "train.chunk=10",
-        "--set", "test.length=40", "--set", "test.switch_step=20", "--set", "test.window=5",
-        "--set", "test.iterations=5", "--set", "test.trials=2"]
+TINY = [
+    "--set",
+    "model.association.d_units=6",
+    "--set",
+    "model.association.z_units=2",
+    "--set",
+    "model.sensory=[{name='proprioception', dim=3, d_units=5}, {name='exteroception', dim=2, d_units=4}]",
+    "--set",
+    "data.self_count=4",
+    "--set",
+    "data.length=40",
+    "--set",
+    "data.test_count=2",
+    "--set",
+    "train.networks=2",
+    "--set",
+    "train.epochs=30",
+    "--set",
+    "train.checkpoint_every=10",
+    "--set",
+    "train.chunk=10",
+    "--set",
+    "test.length=40",
+    "--set",
+    "test.switch_step=20",
+    "--set",
+    "test.window=5",
+    "--set",
+    "test.iterations=5",
+    "--set",
+    "test.trials=2",
+]
 
 
 def run(args, ok=True):
@@ -31,8 +56,15 @@ def test_reproduce_end_to_end(tmp_path):
     res = run(["reproduce", "--out", str(out), "--quiet", *TINY])
     assert "report" in res.output
     figs = out / "figures"
-    names = ["fig2_trial", "fig3_free_energy", "fig4ab_boxplots", "fig4cd_development", "figS3ab_association",
-             "figS3c_executive", "figS8_learning"]
+    names = [
+        "fig2_trial",
+        "fig3_free_energy",
+        "fig4ab_boxplots",
+        "fig4cd_development",
+        "figS3ab_association",
+        "figS3c_executive",
+        "figS8_learning",
+    ]
     html = (out / "report.html").read_text()
     md = (out / "report.md").read_text()
     for name in names:
@@ -53,7 +85,12 @@ def test_reproduce_end_to_end(tmp_path):
     assert (out / "test_results_every_step.npz").is_file()
     assert set(summary["weightings"]) == {"once", "every_step"}
     for w in summary["weightings"].values():
-        assert set(w["response"]) >= {"self", "external", "t", "p"} and set(w["sigma"]) >= {"self", "external", "t", "p"}
+        assert set(w["response"]) >= {"self", "external", "t", "p"} and set(w["sigma"]) >= {
+            "self",
+            "external",
+            "t",
+            "p",
+        }
     assert summary["weightings"]["once"]["response"]["t"] == summary["test"]["tests"]["posterior response"]["t"]
     assert summary["weightings"]["once"]["response"] != summary["weightings"]["every_step"]["response"]
     assert "once per window" in md and "at every window step" in md
@@ -74,6 +111,7 @@ def test_reproduce_end_to_end(tmp_path):
     assert not list(pub.rglob("*.npz"))
     # bad input: a truncated results file, results of another architecture
     import shutil
+
     bad = tmp_path / "bad"
     shutil.copytree(out, bad)
     data = (bad / "test_results.npz").read_bytes()
@@ -96,15 +134,20 @@ def test_data_synth_train_resume_test_forward(tmp_path):
     values = [v for v in TINY[1::2] if not v.startswith("data.")]
     tiny = [x for v in values for x in ("--set", v)]
     run(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "10", "--quiet", *tiny])
-    res = run(["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "20", "--resume", "--quiet", *tiny])
+    res = run(
+        ["train", "--data", str(data), "--out", str(tmp_path / "run"), "--epochs", "20", "--resume", "--quiet", *tiny]
+    )
     assert "epoch 20" in res.output
     res = run(["test", str(tmp_path / "run"), "--out", str(tmp_path / "results.npz"), "--quiet"])
     assert "2×2 trials" in res.output
     res = run(["forward", str(tmp_path / "run"), "--mode", "prior", "--out", str(tmp_path / "prior.npz")])
     # named by area, as the test results are: (N, T, S, ...) per area, (N, S, z_C) for the executive
     areas, sensory = ["association", "proprioception", "exteroception"], ["proprioception", "exteroception"]
-    expected = ({f"{f}.{a}" for f in ("d", "h", "posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma")
-                 for a in areas} | {f"prediction.{a}" for a in sensory} | {"executive_mu", "executive_sigma"})
+    expected = (
+        {f"{f}.{a}" for f in ("d", "h", "posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma") for a in areas}
+        | {f"prediction.{a}" for a in sensory}
+        | {"executive_mu", "executive_sigma"}
+    )
     with np.load(tmp_path / "prior.npz") as z:
         assert set(z.files) - {"__meta__"} == expected
         assert z["prediction.exteroception"].shape == (2, 40, 8, 2)
@@ -118,6 +161,7 @@ def test_data_synth_train_resume_test_forward(tmp_path):
 def test_data_synth_defaults_come_from_the_data_config(tmp_path):
     from pvrnn.config import DataConfig
     from pvrnn.data import read_directory
+
     default = DataConfig()
     out = tmp_path / "default"
     res = run(["data", "synth", str(out)])
@@ -138,6 +182,7 @@ def test_data_synth_defaults_come_from_the_data_config(tmp_path):
     assert len(list((tmp_path / "a" / "test_targets").glob("target_*.txt"))) == 3
     # the same config writes the same numbers as the library's synthetic default
     from pvrnn.data import synthetic_sequences
+
     expected, _ = synthetic_sequences(DataConfig(self_count=2, test_count=3, seed=5))
     np.testing.assert_allclose(a, expected.targets, atol=1e-6)
     res = run(["data", "synth", str(tmp_path / "a")], ok=False)
@@ -152,8 +197,9 @@ def test_reproduce_reports_its_stages_through_logging(tmp_path, caplog, capsys):
     """pvrnn.pipeline prints nothing itself: its stage lines go to the ``pvrnn.pipeline`` logger."""
     import logging
 
-    from conftest import tiny_config
+    from helpers import tiny_config
     from pvrnn import pipeline
+
     run_dir = tmp_path / "run"
     (run_dir / "checkpoints").mkdir(parents=True)
     (run_dir / "checkpoints" / "epoch_00000010.npz").write_bytes(b"")
@@ -162,8 +208,9 @@ def test_reproduce_reports_its_stages_through_logging(tmp_path, caplog, capsys):
     with pytest.raises(FileExistsError, match="another config"):
         pipeline.reproduce(tiny_config(networks=1), run_dir, progress=False)
     lines = [(r.name, r.levelno, r.getMessage()) for r in caplog.records]
-    assert lines == [("pvrnn.pipeline", logging.INFO, "[1/4] data: 8 sequences × 20 steps (4 self-produced) "
-                                                      "from synthetic(seed=0)")]
+    assert lines == [
+        ("pvrnn.pipeline", logging.INFO, "[1/4] data: 8 sequences × 20 steps (4 self-produced) from synthetic(seed=0)")
+    ]
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err == ""
 
@@ -187,11 +234,15 @@ def test_bad_input_gives_one_clear_line(tmp_path):
 
 def test_test_command_rejects_other_architecture(tmp_path):
     run(["train", "--out", str(tmp_path / "run"), "--quiet", *TINY])
-    res = run(["test", str(tmp_path / "run"), "--out", str(tmp_path / "o.npz"),
-               "--set", "model.association.d_units=9"], ok=False)
+    res = run(
+        ["test", str(tmp_path / "run"), "--out", str(tmp_path / "o.npz"), "--set", "model.association.d_units=9"],
+        ok=False,
+    )
     assert res.exit_code == 1 and "model.association.d_units" in res.output
     assert not (tmp_path / "o.npz").exists()
-    res = run(["test", str(tmp_path / "run"), "--out", str(tmp_path / "o.npz"), "--set", "test.switch_step=99"], ok=False)
+    res = run(
+        ["test", str(tmp_path / "run"), "--out", str(tmp_path / "o.npz"), "--set", "test.switch_step=99"], ok=False
+    )
     assert res.exit_code == 1 and "test.switch_step" in res.output
 
 
@@ -200,9 +251,22 @@ def test_import_and_test_the_published_network(tmp_path, published):
     d = published / "trained_model"
     ck = tmp_path / "imported.npz"
     run(["import", str(d / "model_00200000.pth"), str(d / "generate_00200000.npy"), "--out", str(ck)])
-    res = run(["test", str(ck), "--objects", str(published / "test_targets"), "--out", str(tmp_path / "r.npz"),
-               "--published-quirks", "--quiet",
-               "--set", "test.trials=2", "--set", "test.length=120"])
+    res = run(
+        [
+            "test",
+            str(ck),
+            "--objects",
+            str(published / "test_targets"),
+            "--out",
+            str(tmp_path / "r.npz"),
+            "--published-quirks",
+            "--quiet",
+            "--set",
+            "test.trials=2",
+            "--set",
+            "test.length=120",
+        ]
+    )
     assert "1×2 trials of 120 steps" in res.output
     # an imported network has no data of its own: the test trajectories must be named
     res = run(["test", str(ck), "--out", str(tmp_path / "r2.npz"), "--quiet"], ok=False)

@@ -10,10 +10,23 @@ import typing
 import numpy as np
 import pytest
 
-from pvrnn import config as C   # TestConfig through the module: pytest would try to collect the class
-from pvrnn.config import (AreaConfig, ConfigError, DataConfig, ExperimentConfig, ModelConfig, TrainConfig, choices,
-                          config_from_json, config_to_json, from_dict, load_config, parse_override, to_dict,
-                          with_overrides)
+from pvrnn import config as C  # TestConfig through the module: pytest would try to collect the class
+from pvrnn.config import (
+    AreaConfig,
+    ConfigError,
+    DataConfig,
+    ExperimentConfig,
+    ModelConfig,
+    TrainConfig,
+    choices,
+    config_from_json,
+    config_to_json,
+    from_dict,
+    load_config,
+    parse_override,
+    to_dict,
+    with_overrides,
+)
 
 
 def test_defaults_are_the_papers():
@@ -57,21 +70,26 @@ epochs = 10
     assert c.test.direction == "external_to_self"
 
 
-@pytest.mark.parametrize("text,field", [
-    ("[train]\nepochz = 3\n", "train.epochz: unknown key"),
-    ("[model.association]\nname='association'\nd_units = -4\n", "model.association.d_units: expected >= 1, got -4"),
-    ("[train]\nnetworks = 'ten'\n", "train.networks: expected an integer"),
-    ("[test]\nswitch_step = 500\n", "test.switch_step: expected within the trial"),
-    ("[[model.sensory]]\nname='a'\ndim=0\n", r"model.sensory\[0\].dim: a sensory area needs dim >= 1, got 0"),
-    ("[[model.sensory]]\nname='a'\ndim=2\n[[model.sensory]]\nd_units=-1\n", r"model.sensory\[1\].name: required"),
-    ("[[model.sensory]]\nname='a'\ndim=2\n[[model.sensory]]\nname='b'\ndim=1\nz_units=0\n",
-     r"model.sensory\[1\].z_units: expected >= 1, got 0"),
-    ("[model.association]\ntau = [4.0, 'x']\n", r"model.association.tau\[1\]: expected a number, got 'x'"),
-    ("[train]\nlearning_rate = nan\n", "train.learning_rate: expected a finite number, got nan"),
-    ("[test]\ngoal = 'median'\n", "test.goal: expected one of 'sampled', 'mean', got 'median'"),
-    ("[test]\nwindow = 0\n", "test.window: expected >= 1, got 0"),
-    ("[model\n", "not a valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text,field",
+    [
+        ("[train]\nepochz = 3\n", "train.epochz: unknown key"),
+        ("[model.association]\nname='association'\nd_units = -4\n", "model.association.d_units: expected >= 1, got -4"),
+        ("[train]\nnetworks = 'ten'\n", "train.networks: expected an integer"),
+        ("[test]\nswitch_step = 500\n", "test.switch_step: expected within the trial"),
+        ("[[model.sensory]]\nname='a'\ndim=0\n", r"model.sensory\[0\].dim: a sensory area needs dim >= 1, got 0"),
+        ("[[model.sensory]]\nname='a'\ndim=2\n[[model.sensory]]\nd_units=-1\n", r"model.sensory\[1\].name: required"),
+        (
+            "[[model.sensory]]\nname='a'\ndim=2\n[[model.sensory]]\nname='b'\ndim=1\nz_units=0\n",
+            r"model.sensory\[1\].z_units: expected >= 1, got 0",
+        ),
+        ("[model.association]\ntau = [4.0, 'x']\n", r"model.association.tau\[1\]: expected a number, got 'x'"),
+        ("[train]\nlearning_rate = nan\n", "train.learning_rate: expected a finite number, got nan"),
+        ("[test]\ngoal = 'median'\n", "test.goal: expected one of 'sampled', 'mean', got 'median'"),
+        ("[test]\nwindow = 0\n", "test.window: expected >= 1, got 0"),
+        ("[model\n", "not a valid TOML"),
+    ],
+)
 def test_bad_configs_name_the_field(tmp_path, text, field):
     path = tmp_path / "bad.toml"
     path.write_text(text)
@@ -85,8 +103,11 @@ def test_bad_json_config_names_the_file_and_key(tmp_path):
     data["test"]["executive_kl"] = "twice"
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(data))
-    with pytest.raises(ConfigError, match=r"bad.json: test.executive_kl: expected one of 'once', 'every_step', "
-                                          r"got 'twice'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"bad.json: test.executive_kl: expected one of 'once', 'every_step', "
+        r"got 'twice'",
+    ):
         load_config(path)
     with pytest.raises(ConfigError, match=r"^run/config.json: test.executive_kl: expected one of"):
         config_from_json(json.dumps(data), "run/config.json")
@@ -134,32 +155,49 @@ def test_replace_with_a_bad_value_raises_naming_the_field():
     with pytest.raises(ConfigError, match=r"^model.association.dim: the association area predicts no sensation"):
         ModelConfig(association=AreaConfig("association", dim=2))
     with pytest.raises(ConfigError, match=r"^test.kd: expected a number, got '0.1'$"):
-        C.TestConfig(kd="0.1")
+        C.TestConfig(kd="0.1")  # type: ignore[arg-type]  # wrong on purpose
     with pytest.raises(ConfigError, match=r"^model: expected a ModelConfig .* got dict$"):
-        ExperimentConfig(model={})
+        ExperimentConfig(model={})  # type: ignore[arg-type]  # wrong on purpose
 
 
 def test_a_bad_choice_lists_the_choices():
-    with pytest.raises(ConfigError, match=r"^test.direction: expected one of 'self_to_external', "
-                                          r"'external_to_self', got 'sideways'$"):
-        C.TestConfig(direction="sideways")
+    with pytest.raises(
+        ConfigError,
+        match=r"^test.direction: expected one of 'self_to_external', "
+        r"'external_to_self', got 'sideways'$",
+    ):
+        C.TestConfig(direction="sideways")  # type: ignore[arg-type]  # wrong on purpose
     with pytest.raises(ConfigError, match=r"^test.goal: expected one of 'sampled', 'mean', got 3$"):
-        dataclasses.replace(C.TestConfig(), goal=3)
+        dataclasses.replace(C.TestConfig(), goal=3)  # type: ignore[arg-type]  # wrong on purpose
 
 
-@pytest.mark.parametrize("change, message", [
-    (lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, window=30, length=20, switch_step=10)),
-     r"^test.window: the window \(30\) is longer than the trial \(test.length = 20\)$"),
-    (lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, motor_area="association")),
-     r"^test.motor_area: 'association' is not a sensory area; have \['proprioception', 'exteroception'\]$"),
-    (lambda c: dataclasses.replace(c, data=dataclasses.replace(c.data, test_count=2),
-                                   test=dataclasses.replace(c.test, trials=3)),
-     r"^test.trials: 3 trials per network, but data.test_count = 2$"),
-    (lambda c: dataclasses.replace(c, data=dataclasses.replace(c.data, length=100)),
-     r"^test.length: 200 steps, but the synthetic test trajectories have data.length = 100$"),
-    (lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, infer_areas=("executive", "elsewhere"))),
-     r"^test.infer_areas\[1\]: unknown area 'elsewhere'"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (
+            lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, window=30, length=20, switch_step=10)),
+            r"^test.window: the window \(30\) is longer than the trial \(test.length = 20\)$",
+        ),
+        (
+            lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, motor_area="association")),
+            r"^test.motor_area: 'association' is not a sensory area; have \['proprioception', 'exteroception'\]$",
+        ),
+        (
+            lambda c: dataclasses.replace(
+                c, data=dataclasses.replace(c.data, test_count=2), test=dataclasses.replace(c.test, trials=3)
+            ),
+            r"^test.trials: 3 trials per network, but data.test_count = 2$",
+        ),
+        (
+            lambda c: dataclasses.replace(c, data=dataclasses.replace(c.data, length=100)),
+            r"^test.length: 200 steps, but the synthetic test trajectories have data.length = 100$",
+        ),
+        (
+            lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, infer_areas=("executive", "elsewhere"))),
+            r"^test.infer_areas\[1\]: unknown area 'elsewhere'",
+        ),
+    ],
+)
 def test_cross_section_checks(change, message):
     with pytest.raises(ConfigError, match=message):
         change(ExperimentConfig())
@@ -167,8 +205,7 @@ def test_cross_section_checks(change, message):
 
 def test_cross_section_checks_depend_on_the_data_source():
     """A directory's files define the length and count, so the synthetic limits do not apply."""
-    c = ExperimentConfig(data=DataConfig(source="recordings", self_count=-1, length=100),
-                         test=C.TestConfig(trials=12))
+    c = ExperimentConfig(data=DataConfig(source="recordings", self_count=-1, length=100), test=C.TestConfig(trials=12))
     assert c.test.trials == 12 and c.data.length == 100
 
 
@@ -183,21 +220,29 @@ def test_area_names_are_unique_and_not_the_executive():
 def test_values_are_stored_canonically():
     """numpy numbers, ints in float fields and lists in tuple fields are stored as the
     plain Python values a config file would give (hashable, JSON-ready)."""
-    t = C.TestConfig(window=np.int64(5), kp=1, infer_areas=["executive"], sample=np.bool_(False))
+    t = C.TestConfig(window=np.int64(5), kp=1, infer_areas=["executive"], sample=np.bool_(False))  # type: ignore[arg-type]  # wrong on purpose
     assert type(t.window) is int and type(t.kp) is float and t.infer_areas == ("executive",)
     assert type(t.sample) is bool
     hash(t)
     assert json.loads(json.dumps(to_dict(t)))["window"] == 5
     with pytest.raises(ConfigError, match=r"^train.epochs: expected an integer, got 10.0$"):
-        TrainConfig(epochs=10.0)
+        TrainConfig(epochs=10.0)  # type: ignore[arg-type]  # wrong on purpose
     with pytest.raises(ConfigError, match=r"^train.networks: expected an integer, got True$"):
         TrainConfig(networks=True)
 
 
 def test_round_trip_is_unchanged():
-    c = load_config(overrides=["test.length=20", "test.switch_step=10", "test.window=4", "test.goal=mean",
-                               "test.infer_areas=['executive', 'association']", "train.eps=1e-6",
-                               "model.association.tau=[3, 1.5]"])
+    c = load_config(
+        overrides=[
+            "test.length=20",
+            "test.switch_step=10",
+            "test.window=4",
+            "test.goal=mean",
+            "test.infer_areas=['executive', 'association']",
+            "train.eps=1e-6",
+            "model.association.tau=[3, 1.5]",
+        ]
+    )
     d = to_dict(c)
     assert from_dict(ExperimentConfig, d) == c
     assert config_from_json(config_to_json(c)) == c
@@ -208,24 +253,83 @@ def test_round_trip_is_unchanged():
 
 def test_old_config_json_still_loads():
     """The JSON format of saved checkpoints and run directories is unchanged."""
-    old = json.dumps({
-        "model": {"executive_z_units": 1, "executive_meta_prior": 0.005, "pe_factor": 1.0,
-                  "association": {"name": "association", "d_units": 15, "z_units": 3, "tau": [4.0, 2.0],
-                                  "meta_prior": 0.005, "dim": 0},
-                  "sensory": [{"name": "proprioception", "d_units": 15, "z_units": 1, "tau": [4.0, 2.0],
-                               "meta_prior": 0.005, "dim": 3},
-                              {"name": "exteroception", "d_units": 15, "z_units": 1, "tau": [4.0, 2.0],
-                               "meta_prior": 0.005, "dim": 2}]},
-        "data": {"source": "synthetic", "test_source": "", "self_count": 24, "length": 200, "test_count": 8,
-                 "seed": 0},
-        "train": {"networks": 10, "seed": 0, "epochs": 200000, "learning_rate": 0.001, "beta1": 0.9,
-                  "beta2": 0.999, "eps": 1e-08, "checkpoint_every": 5000, "chunk": 100},
-        "test": {"window": 10, "iterations": 50, "learning_rate": 0.09, "switch_step": 100, "length": 200,
-                 "direction": "self_to_external", "infer_areas": [], "motor_area": "proprioception",
-                 "object_area": "exteroception", "kp": 0.3, "ki": 0.3, "kd": 0.02, "pid_updates": 49,
-                 "executive_kl": "once", "published_quirks": False, "sample": True, "goal": "sampled",
-                 "compare_executive_kl": True, "trials": -1, "seed": 0},
-    }, sort_keys=True)
+    old = json.dumps(
+        {
+            "model": {
+                "executive_z_units": 1,
+                "executive_meta_prior": 0.005,
+                "pe_factor": 1.0,
+                "association": {
+                    "name": "association",
+                    "d_units": 15,
+                    "z_units": 3,
+                    "tau": [4.0, 2.0],
+                    "meta_prior": 0.005,
+                    "dim": 0,
+                },
+                "sensory": [
+                    {
+                        "name": "proprioception",
+                        "d_units": 15,
+                        "z_units": 1,
+                        "tau": [4.0, 2.0],
+                        "meta_prior": 0.005,
+                        "dim": 3,
+                    },
+                    {
+                        "name": "exteroception",
+                        "d_units": 15,
+                        "z_units": 1,
+                        "tau": [4.0, 2.0],
+                        "meta_prior": 0.005,
+                        "dim": 2,
+                    },
+                ],
+            },
+            "data": {
+                "source": "synthetic",
+                "test_source": "",
+                "self_count": 24,
+                "length": 200,
+                "test_count": 8,
+                "seed": 0,
+            },
+            "train": {
+                "networks": 10,
+                "seed": 0,
+                "epochs": 200000,
+                "learning_rate": 0.001,
+                "beta1": 0.9,
+                "beta2": 0.999,
+                "eps": 1e-08,
+                "checkpoint_every": 5000,
+                "chunk": 100,
+            },
+            "test": {
+                "window": 10,
+                "iterations": 50,
+                "learning_rate": 0.09,
+                "switch_step": 100,
+                "length": 200,
+                "direction": "self_to_external",
+                "infer_areas": [],
+                "motor_area": "proprioception",
+                "object_area": "exteroception",
+                "kp": 0.3,
+                "ki": 0.3,
+                "kd": 0.02,
+                "pid_updates": 49,
+                "executive_kl": "once",
+                "published_quirks": False,
+                "sample": True,
+                "goal": "sampled",
+                "compare_executive_kl": True,
+                "trials": -1,
+                "seed": 0,
+            },
+        },
+        sort_keys=True,
+    )
     assert config_from_json(old) == ExperimentConfig()
     assert json.loads(config_to_json(ExperimentConfig())) == json.loads(old)
 

@@ -3,8 +3,17 @@ import pytest
 
 from pvrnn.arm import SET_POSTURE, forward_kinematics
 from pvrnn.config import ConfigError, DataConfig
-from pvrnn.data import (DataError, context_shuffle, cycle_statistics, load_sequences, load_test_objects,
-                        read_directory, read_target_file, synthetic_sequences, write_sequences)
+from pvrnn.data import (
+    DataError,
+    context_shuffle,
+    cycle_statistics,
+    load_sequences,
+    load_test_objects,
+    read_directory,
+    read_target_file,
+    synthetic_sequences,
+    write_sequences,
+)
 
 
 def test_synthetic_statistics_resemble_the_recordings(published):
@@ -79,13 +88,16 @@ def _write(path, text):
     return path
 
 
-@pytest.mark.parametrize("content,message", [
-    ("0.1\t0.2\t0.3\n", "expected 5 columns, found 3"),
-    ("0.1 0.2 0.3 abc 0.5\n", "'abc' is not a number"),
-    ("0.1 0.2 nan 0.4 0.5\n", "column 2 is nan"),
-    ("0.1 0.2 0.3 0.4 1.5\n", "column 4 is 1.5, expected a value in \\[-1, 1\\]"),
-    ("\n\n", "holds no rows"),
-])
+@pytest.mark.parametrize(
+    "content,message",
+    [
+        ("0.1\t0.2\t0.3\n", "expected 5 columns, found 3"),
+        ("0.1 0.2 0.3 abc 0.5\n", "'abc' is not a number"),
+        ("0.1 0.2 nan 0.4 0.5\n", "column 2 is nan"),
+        ("0.1 0.2 0.3 0.4 1.5\n", "column 4 is 1.5, expected a value in \\[-1, 1\\]"),
+        ("\n\n", "holds no rows"),
+    ],
+)
 def test_bad_data_files_name_file_and_line(tmp_path, content, message):
     good = "" if "no rows" in message else "0.1 0.2 0.3 0.4 0.5\n"
     path = _write(tmp_path / "target_0000.txt", good + content)

@@ -32,11 +32,14 @@ DOCS = ROOT / "docs"
 PAGES = sorted(DOCS.glob("*.md"))
 
 #: Where ``docs/…md`` references are looked for (this file's own examples excluded).
-CITING = ([ROOT / "README.md", ROOT / "mkdocs.yml"]
-          + sorted((ROOT / "src").rglob("*.py")) + sorted((ROOT / "configs").glob("*.toml"))
-          + sorted((ROOT / "benchmarks").glob("*.py"))
-          + [p for p in sorted((ROOT / "tests").glob("*.py")) if p.name != Path(__file__).name]
-          + PAGES)
+CITING = (
+    [ROOT / "README.md", ROOT / "mkdocs.yml"]
+    + sorted((ROOT / "src").rglob("*.py"))
+    + sorted((ROOT / "configs").glob("*.toml"))
+    + sorted((ROOT / "benchmarks").glob("*.py"))
+    + [p for p in sorted((ROOT / "tests").glob("*.py")) if p.name != Path(__file__).name]
+    + PAGES
+)
 
 DOC_REF = re.compile(r"docs/([\w./-]+?\.md)(?:#([\w-]+))?")
 PAGE_LINK = re.compile(r"\]\(([\w./-]+?\.md)(?:#([\w-]+))?\)")
@@ -106,8 +109,7 @@ def test_doc_references_resolve():
             if not target.is_file():
                 problems.append(f"{where}: docs/{page} does not exist")
             elif anchor and anchor not in anchors(target):
-                problems.append(f"{where}: docs/{page}#{anchor}: no such heading "
-                                f"(have {sorted(anchors(target))})")
+                problems.append(f"{where}: docs/{page}#{anchor}: no such heading (have {sorted(anchors(target))})")
     assert not problems, "\n".join(problems)
 
 
@@ -125,7 +127,7 @@ def _resolve(name: str) -> object:
         if hasattr(obj, attr):
             obj = getattr(obj, attr)
         elif dataclasses.is_dataclass(obj) and attr in {f.name for f in dataclasses.fields(obj)}:
-            obj = typing.get_type_hints(obj).get(attr, object)   # a field without a default
+            obj = typing.get_type_hints(obj).get(attr, object)  # a field without a default
         else:
             raise AttributeError(f"{name}: {'.'.join(parts[:j])} has no attribute {attr!r}")
     return obj
@@ -151,6 +153,7 @@ def _field_type(cls: type, key: str) -> type:
     tp: typing.Any = cls
     for part in key.split("."):
         m = re.fullmatch(r"(\w+)(?:\[\w+\])?", part)
+        assert m is not None, f"{key}: bad key part {part!r}"
         name, indexed = m.group(1), part.endswith("]")
         if not dataclasses.is_dataclass(tp) or name not in {f.name for f in dataclasses.fields(tp)}:
             raise KeyError(part)
@@ -203,13 +206,20 @@ def test_docs_are_self_contained():
 
 
 def test_mkdocs_build_strict(tmp_path):
-    missing = [m for m in ("mkdocs", "mkdocstrings", "mkdocstrings_handlers.python", "pymdownx")
-               if importlib.util.find_spec(m.split(".")[0]) is None
-               or (m == "mkdocstrings_handlers.python" and importlib.util.find_spec(m) is None)]
+    missing = [
+        m
+        for m in ("mkdocs", "mkdocstrings", "mkdocstrings_handlers.python", "pymdownx")
+        if importlib.util.find_spec(m.split(".")[0]) is None
+        or (m == "mkdocstrings_handlers.python" and importlib.util.find_spec(m) is None)
+    ]
     if missing:
-        pytest.skip(f"documentation build not checked: {', '.join(missing)} not installed "
-                    "(pip install -e '.[docs]')")
-    run = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+        pytest.skip(f"documentation build not checked: {', '.join(missing)} not installed (pip install -e '.[docs]')")
+    run = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 0, f"mkdocs build --strict failed:\n{run.stdout}\n{run.stderr}"
     assert (tmp_path / "site" / "model" / "index.html").is_file()

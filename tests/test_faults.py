@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import tiny_config
-from pvrnn.files import load_arrays
+from helpers import tiny_config
 from pvrnn.config import to_dict
+from pvrnn.files import load_arrays
 
 HELPER = Path(__file__).with_name("fault_helper.py")
 
@@ -32,8 +32,9 @@ def jax_cache(tmp_path_factory) -> Path:
 def _helper(plan: dict, tmp_path: Path, timeout: float) -> dict:
     plan_path, report_path = tmp_path / "plan.json", tmp_path / "report.json"
     plan_path.write_text(json.dumps(plan))
-    proc = subprocess.run([sys.executable, str(HELPER), str(plan_path), str(report_path)], capture_output=True,
-                          text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, str(HELPER), str(plan_path), str(report_path)], capture_output=True, text=True, timeout=timeout
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(report_path.read_text())
 
@@ -45,8 +46,7 @@ def _kill_plan(seed: int) -> list[dict]:
     advance about one checkpoint at most, so the run cannot finish before the 20th."""
     rng = random.Random(seed)
     kills = [{"kind": "chunk", "after_chunks": rng.randint(2, 3), "delay": rng.uniform(0, 0.01)} for _ in range(5)]
-    kills += [{"kind": "external", "after_chunks": rng.randint(2, 3), "delay": rng.uniform(0, 0.02)}
-              for _ in range(5)]
+    kills += [{"kind": "external", "after_chunks": rng.randint(2, 3), "delay": rng.uniform(0, 0.02)} for _ in range(5)]
     for phase, n in (("mid", 2), ("before_rename", 2), ("after_rename", 2)):
         kills += [{"kind": "checkpoint", "phase": phase, "occurrence": 1}] * n
     for phase, n in (("mid", 2), ("before_rename", 1), ("after_rename", 1)):
@@ -65,8 +65,14 @@ def _files(run: Path) -> dict[str, tuple[dict, dict]]:
 @pytest.mark.slow
 def test_sigkill_at_20_moments_ends_bit_identical(tmp_path, jax_cache):
     config = tiny_config(networks=2, epochs=300)
-    plan = {"mode": "faults", "config": to_dict(config), "cache": str(jax_cache),
-            "reference": str(tmp_path / "reference"), "run": str(tmp_path / "run"), "kills": _kill_plan(2026)}
+    plan = {
+        "mode": "faults",
+        "config": to_dict(config),
+        "cache": str(jax_cache),
+        "reference": str(tmp_path / "reference"),
+        "run": str(tmp_path / "run"),
+        "kills": _kill_plan(2026),
+    }
     report = _helper(plan, tmp_path, timeout=600)
     attempts = report["attempts"]
     assert len(attempts) == 20
@@ -75,8 +81,7 @@ def test_sigkill_at_20_moments_ends_bit_identical(tmp_path, jax_cache):
     # the kills did leave half-written temporaries behind; resuming cleared them
     assert any(a["leftovers"] for a in attempts)
     ref, run = _files(tmp_path / "reference"), _files(tmp_path / "run")
-    assert list(run) == list(ref) == ["checkpoints/epoch_00000290.npz", "checkpoints/epoch_00000300.npz",
-                                      "history.npz"]
+    assert list(run) == list(ref) == ["checkpoints/epoch_00000290.npz", "checkpoints/epoch_00000300.npz", "history.npz"]
     for name, (arrays, meta) in ref.items():
         got_arrays, got_meta = run[name]
         assert got_meta == meta, name
@@ -86,9 +91,13 @@ def test_sigkill_at_20_moments_ends_bit_identical(tmp_path, jax_cache):
     history = ref["history.npz"][0]
     np.testing.assert_array_equal(history["epochs"], np.arange(0, 301, 10))
     assert (tmp_path / "run" / "config.json").read_text() == (tmp_path / "reference" / "config.json").read_text()
-    left = [p.name for d in (tmp_path / "run", tmp_path / "run" / "checkpoints") for p in d.iterdir()
-            if p.name.startswith(".")]
-    assert left == [], left   # no temporaries, no probe, no lock file
+    left = [
+        p.name
+        for d in (tmp_path / "run", tmp_path / "run" / "checkpoints")
+        for p in d.iterdir()
+        if p.name.startswith(".")
+    ]
+    assert left == [], left  # no temporaries, no probe, no lock file
 
 
 def test_sigterm_finishes_the_chunk_writes_a_checkpoint_and_exits_143(tmp_path, jax_cache):
@@ -96,17 +105,23 @@ def test_sigterm_finishes_the_chunk_writes_a_checkpoint_and_exits_143(tmp_path, 
     cfg_path = tmp_path / "config.json"
     cfg_path.write_text(json.dumps(to_dict(config)))
     run = tmp_path / "run"
-    plan = {"mode": "sigterm", "config": to_dict(config), "cache": str(jax_cache), "run": str(run),
-            "after_chunks": 3, "argv": ["train", "--config", str(cfg_path), "--out", str(run), "--quiet"]}
+    plan = {
+        "mode": "sigterm",
+        "config": to_dict(config),
+        "cache": str(jax_cache),
+        "run": str(run),
+        "after_chunks": 3,
+        "argv": ["train", "--config", str(cfg_path), "--out", str(run), "--quiet"],
+    }
     report = _helper(plan, tmp_path, timeout=300)
     assert report["exit"] == 143, report
     lines = [x for x in report["stderr"].splitlines() if x.strip()]
     stop = [x for x in lines if x.startswith("stopped by SIGTERM at epoch")]
     assert len(stop) == 1 and "--resume" in stop[0] and "Traceback" not in report["stderr"], report["stderr"]
     epoch = int(stop[0].split("at epoch ")[1].split()[0])
-    assert epoch % 5 == 0 and 0 < epoch < 100_000          # the chunk in flight was finished
+    assert epoch % 5 == 0 and 0 < epoch < 100_000  # the chunk in flight was finished
     newest = sorted((run / "checkpoints").glob("epoch_*.npz"))[-1]
     assert newest.name == f"epoch_{epoch:08d}.npz"
     history, _ = load_arrays(run / "history.npz")
-    assert history["epochs"][-1] == epoch                    # checkpoint and history agree
-    assert not (run / ".pvrnn.lock").exists()                # the lock went with the process
+    assert history["epochs"][-1] == epoch  # checkpoint and history agree
+    assert not (run / ".pvrnn.lock").exists()  # the lock went with the process

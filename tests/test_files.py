@@ -32,7 +32,7 @@ def test_atomic_write_fsyncs_the_file_then_its_directory(tmp_path, monkeypatch):
     kinds = _fsynced_kinds(monkeypatch)
     path = files.write_text(tmp_path / "sub" / "a.json", '{"x": 1}')
     assert path.read_text() == '{"x": 1}'
-    assert kinds == ["file", "directory"]            # the data before the rename, the rename after
+    assert kinds == ["file", "directory"]  # the data before the rename, the rename after
     assert sorted(p.name for p in path.parent.iterdir()) == ["a.json"]
 
 
@@ -104,8 +104,11 @@ def test_flatten_unflatten_checks_names_and_shapes():
 
 
 def test_first_non_finite_names_the_array_and_the_networks():
-    arrays = {"ok": np.zeros((3, 2)), "bad": np.array([[0.0, 1.0], [np.nan, np.inf], [0.0, 0.0]]),
-              "ints": np.array([1, 2])}
+    arrays = {
+        "ok": np.zeros((3, 2)),
+        "bad": np.array([[0.0, 1.0], [np.nan, np.inf], [0.0, 0.0]]),
+        "ints": np.array([1, 2]),
+    }
     assert files.first_non_finite(arrays) == ("bad", 2, [1])
     assert files.first_non_finite({"ok": np.zeros(2)}) is None
 
@@ -115,14 +118,15 @@ def test_digests_are_sha256_prefixes_of_fixed_byte_layouts(tmp_path):
     assert files.bytes_digest(b"") == "e3b0c44298fc1c14"
     assert files.text_digest("abc") == hashlib.sha256(b"abc").hexdigest()[:16] == "ba7816bf8f01cfea"
     value = {"b": [1, 2.5], "a": "x"}
-    assert files.json_digest(value, length=6) == hashlib.sha256(
-        json.dumps(value, sort_keys=True).encode()).hexdigest()[:6]
+    assert (
+        files.json_digest(value, length=6) == hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:6]
+    )
     x = np.arange(12, dtype=np.float64).reshape(3, 4)
     expected = hashlib.sha256(np.ascontiguousarray(x.T).tobytes() + np.array([1, 0], bool).tobytes())
     assert files.array_digest(x.T, np.array([1, 0], bool)) == expected.hexdigest()[:16]
-    assert files.array_digest(x) != files.array_digest(x.astype(np.float32))   # the caller's dtype counts
+    assert files.array_digest(x) != files.array_digest(x.astype(np.float32))  # the caller's dtype counts
     path = tmp_path / "blob"
-    path.write_bytes(os.urandom(3 << 20))   # several read blocks
+    path.write_bytes(os.urandom(3 << 20))  # several read blocks
     assert files.file_digest(path, length=64) == hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -142,7 +146,7 @@ def test_refuse_overwriting_protects_inputs_and_run_files(tmp_path):
 
 def test_ensure_writable_finds_a_bad_directory_before_work(tmp_path):
     files.ensure_writable(tmp_path / "out", 10_000)
-    assert list((tmp_path / "out").iterdir()) == []       # the probe is gone
+    assert list((tmp_path / "out").iterdir()) == []  # the probe is gone
     (tmp_path / "file").write_text("x")
     with pytest.raises(OutputError, match="nothing was computed"):
         files.ensure_writable(tmp_path / "file" / "sub")

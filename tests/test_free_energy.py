@@ -8,7 +8,7 @@ from pvrnn.model import Gaussian
 def test_kl_matches_direct_formula(rng):
     mq, mp = rng.normal(size=(7, 3)), rng.normal(size=(7, 3))
     sq, sp = np.exp(rng.normal(size=(7, 3)) * 0.5), np.exp(rng.normal(size=(7, 3)) * 0.5)
-    direct = np.sum(np.log(sp / sq) + (sq ** 2 + (mq - mp) ** 2) / (2 * sp ** 2) - 0.5, axis=-1)
+    direct = np.sum(np.log(sp / sq) + (sq**2 + (mq - mp) ** 2) / (2 * sp**2) - 0.5, axis=-1)
     got = kl_divergence(Gaussian(jnp.asarray(mq), jnp.asarray(sq)), Gaussian(jnp.asarray(mp), jnp.asarray(sp)))
     np.testing.assert_allclose(got, direct, rtol=1e-5)
 

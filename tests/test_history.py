@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from conftest import tiny_config
+from helpers import tiny_config
 from pvrnn.data import synthetic_sequences
 from pvrnn.ensemble import init_learning
 from pvrnn.errors import CheckpointError
@@ -19,7 +19,7 @@ from pvrnn.history import History, development, load_history, save_history
 def setup():
     cfg = tiny_config(networks=2)
     train, _ = synthetic_sequences(cfg.data)
-    targets = np.swapaxes(train.targets, 0, 1)          # (T, S, D)
+    targets = np.swapaxes(train.targets, 0, 1)  # (T, S, D)
     return cfg, train, targets, init_learning(cfg, targets.shape[0], targets.shape[1])
 
 
@@ -28,16 +28,18 @@ def test_a_record_has_every_measure_per_network_and_sequence_and_its_own_noise_p
     N, S = 2, targets.shape[1]
     record = development(state, cfg, targets)
     areas = [a.name for a in cfg.model.areas]
-    expected = ({f"{m}.{a}" for m in ("posterior_response", "prior_sigma", "kl") for a in areas}
-                | {f"prediction_error.{a.name}" for a in cfg.model.sensory}
-                | {"prediction_error", "kl.executive", "free_energy", "executive_mu"})
+    expected = (
+        {f"{m}.{a}" for m in ("posterior_response", "prior_sigma", "kl") for a in areas}
+        | {f"prediction_error.{a.name}" for a in cfg.model.sensory}
+        | {"prediction_error", "kl.executive", "free_energy", "executive_mu"}
+    )
     assert set(record) == expected
     assert all(v.shape[:2] == (N, S) for v in record.values())
     assert record["executive_mu"].shape == (N, S, cfg.model.executive_z_units)
     again = development(state, cfg, targets)
-    np.testing.assert_array_equal(record["free_energy"], again["free_energy"])      # fixed per epoch
+    np.testing.assert_array_equal(record["free_energy"], again["free_energy"])  # fixed per epoch
     later = development(dataclasses.replace(state, epoch=1), cfg, targets)
-    assert not np.array_equal(record["free_energy"], later["free_energy"])          # another epoch, other noise
+    assert not np.array_equal(record["free_energy"], later["free_energy"])  # another epoch, other noise
 
 
 def test_history_appends_cuts_and_round_trips(setup, tmp_path):

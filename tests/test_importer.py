@@ -5,9 +5,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from pvrnn import checkpoint, learning
-from pvrnn.importer import import_published, import_to_checkpoint, read_published
-from reference import run as reference_run
+# the imports below need torch, so they come after the skip
+from pvrnn import checkpoint, learning  # noqa: E402
+from pvrnn.importer import import_published, import_to_checkpoint, read_published  # noqa: E402
+from reference import run as reference_run  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -20,23 +21,36 @@ def imported(published):
 
 def _reference_from_state_dict(sd, res):
     """docs/model.md#one-time-step applied to the raw published arrays (float64, noise-free)."""
+
     def area(prefix, bias, out=None):
-        p = {"dd": sd[f"{prefix}.d_to_h.weight"], "dz": sd[f"{prefix}.z_to_h.weight"],
-             "top": sd[f"{prefix}.hd_to_h.weight"], "prior": sd[f"{prefix}.d_to_z.weight"], "bias": bias}
+        p = {
+            "dd": sd[f"{prefix}.d_to_h.weight"],
+            "dz": sd[f"{prefix}.z_to_h.weight"],
+            "top": sd[f"{prefix}.hd_to_h.weight"],
+            "prior": sd[f"{prefix}.d_to_z.weight"],
+            "bias": bias,
+        }
         p = {k: np.asarray(v, float) for k, v in p.items()}
         if out is not None:
             p["out"] = np.asarray(sd[out], float)
         return p
-    params = {"assoc": area("top.layers.1", res["top_bias_d"][1]),
-              "sensory": [area("prop.layers.0", res["prop_bias_d"][0], "prop_out.layer.0.weight"),
-                          area("vision.layers.0", res["vision_bias_d"][0], "vision_out.layer.0.weight")]}
+
+    params = {
+        "assoc": area("top.layers.1", res["top_bias_d"][1]),
+        "sensory": [
+            area("prop.layers.0", res["prop_bias_d"][0], "prop_out.layer.0.weight"),
+            area("vision.layers.0", res["vision_bias_d"][0], "vision_out.layer.0.weight"),
+        ],
+    }
 
     def adaptive(key, z):
         a = np.asarray(sd[key], float)
-        return np.stack([a[..., :z], a[..., z:]], axis=-2)      # (S, T, 2, z)
+        return np.stack([a[..., :z], a[..., z:]], axis=-2)  # (S, T, 2, z)
 
-    a = {"assoc": adaptive("top.layers.1.A.0", 3),
-         "sensory": [adaptive("prop.layers.0.A.0", 1), adaptive("vision.layers.0.A.0", 1)]}
+    a = {
+        "assoc": adaptive("top.layers.1.A.0", 3),
+        "sensory": [adaptive("prop.layers.0.A.0", 1), adaptive("vision.layers.0.A.0", 1)],
+    }
     a_exe = adaptive("top.layers.0.A.0", 1)[:, 0]
     return reference_run(params, a_exe, a)
 

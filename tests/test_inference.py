@@ -1,18 +1,17 @@
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import tiny_config
+from helpers import tiny_config
 from pvrnn import closed_loop as CL
 from pvrnn import inference as I
 from pvrnn.arm import ArmEnvironment, forward_kinematics
-from pvrnn.environment import sensation_vector
 from pvrnn.config import ConfigError
 from pvrnn.data import synthetic_sequences
 from pvrnn.ensemble import init_learning
+from pvrnn.environment import sensation_vector
 from pvrnn.model import prior_preactivation
 
 
@@ -21,10 +20,10 @@ def tiny():
     cfg = tiny_config(networks=1)
     train, objects = synthetic_sequences(cfg.data)
     state = init_learning(cfg, train.targets.shape[1], train.targets.shape[0])
-    net = I.Network(jax.tree_util.tree_map(lambda x: x[0], state.weights),
-                    tuple(b[0] for b in state.biases))
-    areas, exe = I.start_posterior(tuple(a[0, 0] for a in state.posterior.areas), state.posterior.executive[0],
-                                   train.is_self)
+    net = I.Network(jax.tree_util.tree_map(lambda x: x[0], state.weights), tuple(b[0] for b in state.biases))
+    areas, exe = I.start_posterior(
+        tuple(a[0, 0] for a in state.posterior.areas), state.posterior.executive[0], train.is_self
+    )
     return cfg, train, objects, state, net, areas, exe
 
 
@@ -33,8 +32,16 @@ def _arm(test, objects, K):
 
 
 def _run(state, train, model, test, objects):
-    return CL.run_trials(state.weights, state.biases, state.posterior, train.is_self, model, test,
-                         ArmEnvironment.from_test_config(test, objects), state.seeds)
+    return CL.run_trials(
+        state.weights,
+        state.biases,
+        state.posterior,
+        train.is_self,
+        model,
+        test,
+        ArmEnvironment.from_test_config(test, objects),
+        state.seeds,
+    )
 
 
 def test_window_bookkeeping(tiny):
@@ -43,7 +50,7 @@ def test_window_bookkeeping(tiny):
     H, K = test.window, 2
     env = _arm(test, objects, K)
     loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0)), env.reset(K)
-    np.testing.assert_allclose(loop.window[0][0, 0], areas[0])       # window step 0 = the median
+    np.testing.assert_allclose(loop.window[0][0, 0], areas[0])  # window step 0 = the median
     for t in range(test.length):
         before = loop
         loop, arm, _ = CL.step(net, model, test, env, loop, arm)
@@ -52,7 +59,7 @@ def test_window_bookkeeping(tiny):
         if int(loop.start) == int(before.start):
             np.testing.assert_array_equal(loop.targets[:pos], before.targets[:pos])
         else:  # the window slid: everything moved one place, nothing else changed
-            np.testing.assert_array_equal(loop.targets[:H - 2], before.targets[1:H - 1])
+            np.testing.assert_array_equal(loop.targets[: H - 2], before.targets[1 : H - 1])
     # the next step's posterior starts from its prior (from the final window pass),
     # and a full window slides, carrying the state of its first step
     loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0)), env.reset(K)
@@ -103,10 +110,10 @@ def test_sampled_goal_comes_from_iteration_zeros_pass(tiny):
         proposal, proposed = I.propose(net, model, test, loop)
         goal = proposal[motor]
         np.testing.assert_allclose(goal, traj.predictions[motor][pos], rtol=1e-5, atol=1e-6)
-        for w_proposed, w_goal in zip(proposed.window, window):   # inference starts from that pass's window
+        for w_proposed, w_goal in zip(proposed.window, window):  # inference starts from that pass's window
             np.testing.assert_allclose(w_proposed, w_goal, rtol=1e-5, atol=1e-6)
         mean_goal = I.propose(net, model, dataclasses.replace(test, goal="mean"), loop)[0][motor]
-        assert np.abs(np.asarray(goal) - np.asarray(mean_goal)).max() > 1e-4   # the noise moves the arm
+        assert np.abs(np.asarray(goal) - np.asarray(mean_goal)).max() > 1e-4  # the noise moves the arm
         if t > 0:  # posterior = prior at the new step, along that very pass
             for q, p in zip(traj.posterior, traj.prior):
                 np.testing.assert_allclose(q.mu[pos], p.mu[pos], rtol=1e-5, atol=1e-6)
@@ -155,11 +162,11 @@ def test_self_context_object_is_the_hand_and_arm_follows_goal(tiny):
     np.testing.assert_allclose(np.asarray(arm.hand)[0], np.asarray(forward_kinematics(arm.joints[0])), atol=1e-6)
     sensation = np.asarray(rec.sensation)[0]
     np.testing.assert_allclose(obj[:s], np.asarray(forward_kinematics(joints[:s].astype(np.float64))), atol=1e-5)
-    np.testing.assert_allclose(obj[s:], np.swapaxes(objects[:, s:test.length], 0, 1), atol=1e-6)
+    np.testing.assert_allclose(obj[s:], np.swapaxes(objects[:, s : test.length], 0, 1), atol=1e-6)
     np.testing.assert_array_equal(sensation[..., :3], joints)
     np.testing.assert_array_equal(sensation[..., 3:], obj)
     goal = np.clip(np.asarray(rec.proposal[cfg.model.sensory_index(test.motor_area)])[0], -0.8, 0.8)
-    assert np.abs(joints - goal).max() < 1e-4      # the PID reaches its goal (≈ 4e-6 of the distance)
+    assert np.abs(joints - goal).max() < 1e-4  # the PID reaches its goal (≈ 4e-6 of the distance)
     for k in rec.free_energy, *rec.kl, *rec.prediction_error:
         assert np.isfinite(np.asarray(k)).all()
 
@@ -208,24 +215,37 @@ def test_published_network_reproduces_the_published_test_phase(published):
     from pvrnn import analysis
     from pvrnn.data import load_test_objects
     from pvrnn.importer import import_published
+
     d = published / "trained_model"
     state, config = import_published(d / "model_00200000.pth", d / "generate_00200000.npy")
     objects = load_test_objects(published / "test_targets", 5, slice(3, 5))
     test = dataclasses.replace(config.test, published_quirks=True)
     assert test.goal == "sampled"
-    rec = CL.run_trials(state.weights, state.biases, state.posterior, np.arange(48) < 24, config.model, test,
-                        ArmEnvironment.from_test_config(test, objects), state.seeds).records
+    rec = CL.run_trials(
+        state.weights,
+        state.biases,
+        state.posterior,
+        np.arange(48) < 24,
+        config.model,
+        test,
+        ArmEnvironment.from_test_config(test, objects),
+        state.seeds,
+    ).records
     # published trial 0: (response self, response external, prior sigma self, prior sigma external)
     reference = {1: (0.054, 0.263, 0.066, 0.272), 2: (0.036, 0.293, 0.051, 0.264)}
     for k, ref in reference.items():
-        mu = np.swapaxes(np.asarray(rec.posterior_mu[k])[0], 0, 1)        # (8, 200, 1)
+        mu = np.swapaxes(np.asarray(rec.posterior_mu[k])[0], 0, 1)  # (8, 200, 1)
         sigma = np.swapaxes(np.asarray(rec.prior_sigma[k])[0], 0, 1)
-        got = (analysis.posterior_response(mu, 0, 100, "published"), analysis.posterior_response(mu, 100, 200, "published"),
-               analysis.prior_sigma(sigma, 0, 100, "published"), analysis.prior_sigma(sigma, 100, 200, "published"))
+        got = (
+            analysis.posterior_response(mu, 0, 100, "published"),
+            analysis.posterior_response(mu, 100, 200, "published"),
+            analysis.prior_sigma(sigma, 0, 100, "published"),
+            analysis.prior_sigma(sigma, 100, 200, "published"),
+        )
         means = np.array([g.mean() for g in got])
         np.testing.assert_allclose(means, ref, rtol=0.30, err_msg=f"area {k}: {np.round(means, 3)} vs {ref}")
-        assert np.all(got[1] > 2.5 * got[0]) and np.all(got[3] > 2.5 * got[2])   # every trial attenuates
-    exe = np.asarray(rec.executive_mu)[0, :, :, 0]                       # (200, 8)
+        assert np.all(got[1] > 2.5 * got[0]) and np.all(got[3] > 2.5 * got[2])  # every trial attenuates
+    exe = np.asarray(rec.executive_mu)[0, :, :, 0]  # (200, 8)
     assert np.all(exe[90:100] < 0)
     switched = (exe[100:116] > 0).any(axis=0)
     assert switched.sum() >= 7, np.argmax(exe[100:] > 0, axis=0)

@@ -176,8 +176,7 @@ def test_networks_spread_over_devices_learn_the_same():
     cfg = tiny_config(networks=2)
     train, _ = synthetic_sequences(cfg.data)
     state = init_learning(cfg, cfg.data.length, train.targets.shape[0])
-    runs = [learning.train_epochs(state, learning.make_train_chunk(cfg, _targets(train), devices=d), 5)
-            for d in (1, 2)]
+    runs = [learning.train_epochs(state, learning.make_train_chunk(cfg, _targets(train), devices=d), 5) for d in (1, 2)]
     (one, f_one), (two, f_two) = runs
     np.testing.assert_allclose(f_one[0], f_two[0], rtol=1e-5)
     for a, b in zip(_jax.tree_util.tree_leaves(one.weights), _jax.tree_util.tree_leaves(two.weights)):

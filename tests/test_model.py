@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import tiny_model
+from helpers import tiny_model
 from pvrnn import model as M
 from pvrnn.errors import ConfigError
 from pvrnn.free_energy import free_energy, free_energy_terms
@@ -18,22 +18,31 @@ def _random_network(seed, cfg, T=12, S=3):
     ka, ke = jax.random.split(jax.random.fold_in(key, 9))
     post = M.Posterior(
         0.5 * jax.random.normal(ka, (S, 2, cfg.executive_z_units)),
-        tuple(0.5 * jax.random.normal(jax.random.fold_in(ka, i), (T, S, 2, a.z_units))
-              for i, a in enumerate(cfg.areas)))
+        tuple(
+            0.5 * jax.random.normal(jax.random.fold_in(ka, i), (T, S, 2, a.z_units)) for i, a in enumerate(cfg.areas)
+        ),
+    )
     noise = M.draw_noise(ke, cfg, T, S)
     return w, b, post, noise
 
 
 def _reference_params(w, b):
     def area(aw, bias, out=None):
-        p = {"dd": np.asarray(aw.recurrent, float), "dz": np.asarray(aw.latent, float),
-             "top": np.asarray(aw.top_down, float), "prior": np.asarray(aw.prior, float),
-             "bias": np.asarray(bias, float)}
+        p = {
+            "dd": np.asarray(aw.recurrent, float),
+            "dz": np.asarray(aw.latent, float),
+            "top": np.asarray(aw.top_down, float),
+            "prior": np.asarray(aw.prior, float),
+            "bias": np.asarray(bias, float),
+        }
         if out is not None:
             p["out"] = np.asarray(out, float)
         return p
-    return {"assoc": area(w.areas[0], b[0]),
-            "sensory": [area(aw, bb, o) for aw, bb, o in zip(w.areas[1:], b[1:], w.readouts)]}
+
+    return {
+        "assoc": area(w.areas[0], b[0]),
+        "sensory": [area(aw, bb, o) for aw, bb, o in zip(w.areas[1:], b[1:], w.readouts)],
+    }
 
 
 def _bm(x):  # (T, S, ...) → (S, T, ...)
@@ -106,6 +115,7 @@ def test_lean_reverse_pass_equals_autodiff(rng):
         def f(W, u, h0, d0):
             hs, ds = leaky_recurrence(W, u, h0, d0, keep, gain, impl)
             return jnp.sum(hs * ch) + jnp.sum(jnp.sin(ds) * cd)
+
         return f
 
     g1 = jax.grad(loss("custom"), argnums=(0, 1, 2, 3))(W, u, h0, d0)
@@ -145,7 +155,7 @@ def _check_finite_differences(fn, tree, grads, rng, eps=1e-6):
         for sign in (1, -1):
             x = leaf.copy()
             x[idx] += sign * eps
-            shifted.append(fn(jax.tree_util.tree_unflatten(treedef, leaves[:i] + [jnp.asarray(x)] + leaves[i + 1:])))
+            shifted.append(fn(jax.tree_util.tree_unflatten(treedef, leaves[:i] + [jnp.asarray(x)] + leaves[i + 1 :])))
         fd = (shifted[0] - shifted[1]) / (2 * eps)
         np.testing.assert_allclose(np.asarray(grad)[idx], fd, rtol=1e-5, atol=1e-7)
 
@@ -157,8 +167,10 @@ def test_trajectory_arrays_are_keyed_by_area_name():
     arrays = M.trajectory_arrays(traj, cfg)
     areas = ["association", "proprioception", "exteroception"]
     per_area = ("d", "h", "posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma")
-    assert set(arrays) == ({f"{f}.{a}" for f in per_area for a in areas}
-                           | {"prediction.proprioception", "prediction.exteroception", "executive_mu", "executive_sigma"})
+    assert set(arrays) == (
+        {f"{f}.{a}" for f in per_area for a in areas}
+        | {"prediction.proprioception", "prediction.exteroception", "executive_mu", "executive_sigma"}
+    )
     assert all(isinstance(x, np.ndarray) for x in arrays.values())
     # each name holds its own area's values
     for k, area in enumerate(areas):
@@ -172,4 +184,3 @@ def test_trajectory_arrays_are_keyed_by_area_name():
     other = tiny_model(sensory=cfg.sensory[:1])
     with pytest.raises(ConfigError, match="3 areas"):
         M.trajectory_arrays(traj, other)
-

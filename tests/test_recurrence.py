@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import tiny_config
+from helpers import tiny_config
 from pvrnn import _native, recurrence
 from pvrnn import model as M
 from pvrnn.free_energy import free_energy, free_energy_terms
@@ -46,6 +46,7 @@ def test_native_equals_scan_values_and_gradients(rng, N, T, S, D):
         def f(W, u, h0, d0, ch, cd):
             hs, ds = leaky_recurrence(W, u, h0, d0, keep, gain, impl)
             return jnp.sum(hs * ch) + jnp.sum(jnp.sin(ds) * cd), (hs, ds)
+
         return jax.jit(jax.vmap(jax.grad(f, argnums=(0, 1, 2, 3), has_aux=True)))(W, u, h0, d0, ch, cd)
 
     g_native, out_native = grads("native")
@@ -64,6 +65,7 @@ def test_lowrank_native_equals_scan_and_skips_zero_cotangents(rng):
         def f(W, L, z, c, h0, d0):
             _, ds = leaky_recurrence_lowrank(W, L, z, c, h0, d0, keep, gain, impl)
             return jnp.sum(jnp.sin(ds) * cd[0])
+
         return jax.jit(jax.vmap(jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4, 5))))(W, L, z, c, h0, d0)
 
     (v1, g1), (v2, g2) = grads("native"), grads("scan")
@@ -76,13 +78,22 @@ def test_lowrank_native_equals_scan_and_skips_zero_cotangents(rng):
 def test_native_tanh_is_accurate_and_keeps_nan():
     x = jnp.linspace(-12, 12, 100001, dtype=jnp.float32)
     one = jnp.ones(1)
-    _, ds = leaky_recurrence(jnp.zeros((1, 1)), x.reshape(1, -1, 1), jnp.zeros((x.size, 1)), jnp.zeros((x.size, 1)),
-                             jnp.zeros(1), one, "native")
+    _, ds = leaky_recurrence(
+        jnp.zeros((1, 1)),
+        x.reshape(1, -1, 1),
+        jnp.zeros((x.size, 1)),
+        jnp.zeros((x.size, 1)),
+        jnp.zeros(1),
+        one,
+        "native",
+    )
     ref = np.tanh(np.asarray(x, np.float64))
     ulp = np.abs(np.asarray(ds).ravel() - ref) / np.spacing(np.abs(ref).astype(np.float32))
     assert ulp.max() <= 2.0
     special = jnp.array([np.nan, np.inf, -np.inf], jnp.float32).reshape(1, 3, 1)
-    _, ds = leaky_recurrence(jnp.zeros((1, 1)), special, jnp.zeros((3, 1)), jnp.zeros((3, 1)), jnp.zeros(1), one, "native")
+    _, ds = leaky_recurrence(
+        jnp.zeros((1, 1)), special, jnp.zeros((3, 1)), jnp.zeros((3, 1)), jnp.zeros(1), one, "native"
+    )
     out = np.asarray(ds).ravel()
     assert np.isnan(out[0]) and out[1] == 1.0 and out[2] == -1.0
 
@@ -116,8 +127,15 @@ def test_scan_switch_and_bad_values(monkeypatch):
     with pytest.raises(ValueError, match="PVRNN_RECURRENCE"):
         recurrence.native_selected("custom")
     with pytest.raises(ValueError, match="recurrence implementation"):
-        leaky_recurrence(jnp.zeros((2, 2)), jnp.zeros((3, 1, 2)), jnp.zeros((1, 2)), jnp.zeros((1, 2)),
-                         jnp.ones(2), jnp.ones(2), impl="fast")
+        leaky_recurrence(
+            jnp.zeros((2, 2)),
+            jnp.zeros((3, 1, 2)),
+            jnp.zeros((1, 2)),
+            jnp.zeros((1, 2)),
+            jnp.ones(2),
+            jnp.ones(2),
+            impl="fast",
+        )
 
 
 def test_float64_uses_scan():
@@ -134,8 +152,9 @@ def test_missing_compiler_falls_back_with_a_warning(monkeypatch, tmp_path):
         assert not _native.available()
     assert not recurrence.native_selected("custom")
     assert "no C++ compiler" in _native.status()
-    hs, ds = leaky_recurrence(jnp.zeros((2, 2)), jnp.ones((3, 1, 2)), jnp.zeros((1, 2)), jnp.zeros((1, 2)),
-                              jnp.full(2, 0.5), jnp.full(2, 0.5))
+    hs, ds = leaky_recurrence(
+        jnp.zeros((2, 2)), jnp.ones((3, 1, 2)), jnp.zeros((1, 2)), jnp.zeros((1, 2)), jnp.full(2, 0.5), jnp.full(2, 0.5)
+    )
     assert np.isfinite(np.asarray(ds)).all()
 
 
@@ -170,4 +189,5 @@ def test_xla_flags_are_left_alone_once_the_backend_runs(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
     assert _native.tune_xla() == []
     import os
+
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"

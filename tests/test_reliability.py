@@ -17,16 +17,15 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from conftest import tiny_config
+from helpers import tiny_config
 from pvrnn import analysis, learning, runlock
 from pvrnn.checkpoint import load_checkpoint, save_checkpoint
-from pvrnn.errors import CheckpointError
-from pvrnn.files import load_arrays, save_arrays, write_text
-from pvrnn.history import load_history
 from pvrnn.cli import main
 from pvrnn.config import ConfigError, load_config, to_dict
 from pvrnn.data import DataError, load_sequences
-from pvrnn.errors import OutputError, PvrnnError, RunLocked, TrainingDiverged
+from pvrnn.errors import CheckpointError, OutputError, PvrnnError, RunLocked, TrainingDiverged
+from pvrnn.files import load_arrays, save_arrays, write_text
+from pvrnn.history import load_history
 
 
 def cli(args, cwd: Path | None = None):
@@ -55,12 +54,27 @@ def made(tmp_path_factory) -> Path:
     """Data in the authors' layout and a small run learned from it (20 epochs, both
     checkpoints kept), made through the command line with a relative --data."""
     root = tmp_path_factory.mktemp("made")
-    assert cli(["data", "synth", "d", "--self-count", "4", "--length", "20", "--test-count", "2"], cwd=root).exit_code == 0
+    assert (
+        cli(["data", "synth", "d", "--self-count", "4", "--length", "20", "--test-count", "2"], cwd=root).exit_code == 0
+    )
     cfg = to_dict(tiny_config(networks=2, epochs=20))
     cfg["test"]["trials"] = 2
     (root / "tiny.json").write_text(json.dumps(cfg))
-    res = cli(["train", "--config", "tiny.json", "--data", "d", "--out", "run", "--quiet",
-               "--set", "train.checkpoint_every=10"], cwd=root)
+    res = cli(
+        [
+            "train",
+            "--config",
+            "tiny.json",
+            "--data",
+            "d",
+            "--out",
+            "run",
+            "--quiet",
+            "--set",
+            "train.checkpoint_every=10",
+        ],
+        cwd=root,
+    )
     assert res.exit_code == 0, res.output
     return root
 
@@ -72,13 +86,13 @@ def run(made, tmp_path) -> Path:
     return dst
 
 
-def _rewrite(path: Path, meta_bytes: bytes | None = None, **replace) -> None:
+def _rewrite(path: Path, meta_bytes: bytes | None = None, replace: dict[str, np.ndarray] | None = None) -> None:
     """Rewrite an .npz with other metadata bytes or arrays (a hand edit)."""
     with np.load(path) as z:
         arrays = {k: z[k] for k in z.files}
     if meta_bytes is not None:
         arrays["__meta__"] = np.frombuffer(meta_bytes, np.uint8)
-    arrays.update(replace)
+    arrays.update(replace or {})
     with open(path, "wb") as f:
         np.savez(f, **arrays)
 
@@ -87,9 +101,10 @@ def _rewrite(path: Path, meta_bytes: bytes | None = None, **replace) -> None:
 
 
 def test_errors_share_one_base_and_keep_their_builtin_bases():
-    from pvrnn.errors import CheckpointError as C2
     from pvrnn.config import ConfigError as C1
     from pvrnn.data import DataError as C3
+    from pvrnn.errors import CheckpointError as C2
+
     for cls in (C1, C2, C3, OutputError):
         assert issubclass(cls, PvrnnError) and issubclass(cls, ValueError)
     assert issubclass(TrainingDiverged, RuntimeError) and issubclass(RunLocked, PvrnnError)
@@ -106,12 +121,15 @@ def _data_dir(tmp_path: Path, names: list[str], content: bytes = b"0.1 0.2 0.3 0
     return d
 
 
-@pytest.mark.parametrize("content, message", [
-    ("0.1 0.2 0.3 0.4 0.5 # 10°\n".encode("latin-1"), r"target_0001.txt:1: byte 0xb0 at offset 24 is not UTF-8"),
-    ("0.1 0.2 0.3 0.4 0.5\n".encode("utf-16"), "target_0001.txt: a UTF-16 text file"),
-    ("0.1 0.2 0.3 0.4 0.5\n".encode("utf-16-le"), "target_0001.txt: holds a NUL byte at offset 1"),
-    (bytes(range(256)), "target_0001.txt: holds a NUL byte at offset 0"),
-])
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("0.1 0.2 0.3 0.4 0.5 # 10°\n".encode("latin-1"), r"target_0001.txt:1: byte 0xb0 at offset 24 is not UTF-8"),
+        ("0.1 0.2 0.3 0.4 0.5\n".encode("utf-16"), "target_0001.txt: a UTF-16 text file"),
+        ("0.1 0.2 0.3 0.4 0.5\n".encode("utf-16-le"), "target_0001.txt: holds a NUL byte at offset 1"),
+        (bytes(range(256)), "target_0001.txt: holds a NUL byte at offset 0"),
+    ],
+)
 def test_non_utf8_data_files_are_named(tmp_path, content, message):
     d = _data_dir(tmp_path, ["target_0000.txt"])
     (d / "target_0001.txt").write_bytes(content)
@@ -141,12 +159,15 @@ def test_gaps_and_duplicates_in_the_numbering_are_refused(tmp_path):
 # ------------------------------------------------------------------- config
 
 
-@pytest.mark.parametrize("name, text, message", [
-    ("c.json", "[1, 2]", "expected a JSON table of sections .* got a list"),
-    ("c.json", '"train"', "got a str"),
-    ("c.toml", "model = 3", "model: expected a table, got int"),
-    ("c.toml", "[test]\nswitch_step = 200\n", r"test.switch_step: expected within the trial, 2 ... 199"),
-])
+@pytest.mark.parametrize(
+    "name, text, message",
+    [
+        ("c.json", "[1, 2]", "expected a JSON table of sections .* got a list"),
+        ("c.json", '"train"', "got a str"),
+        ("c.toml", "model = 3", "model: expected a table, got int"),
+        ("c.toml", "[test]\nswitch_step = 200\n", r"test.switch_step: expected within the trial, 2 ... 199"),
+    ],
+)
 def test_config_files_of_the_wrong_shape(tmp_path, name, text, message):
     path = tmp_path / name
     path.write_text(text)
@@ -158,7 +179,7 @@ def test_config_files_of_the_wrong_shape(tmp_path, name, text, message):
 def test_switch_must_leave_both_contexts_non_empty():
     for bad in (0, 1, 20):
         with pytest.raises(ConfigError, match="switch_step"):
-            load_config(overrides=["test.length=20", "test.switch_step=%d" % bad, "test.window=4"])
+            load_config(overrides=["test.length=20", f"test.switch_step={bad}", "test.window=4"])
     load_config(overrides=["test.length=20", "test.switch_step=19", "test.window=4"])
 
 
@@ -172,13 +193,16 @@ def test_truncated_run_config_is_one_line(run):
 # -------------------------------------------------------------- checkpoints
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda m: {**m, "epoch": "abc"}, "metadata epoch is 'abc', expected an integer"),
-    (lambda m: {k: v for k, v in m.items() if k != "seeds"}, "the metadata lack seeds"),
-    (lambda m: [m], "the metadata .* is a JSON list"),
-    (lambda m: {**m, "config": {**m["config"], "model": 3}}, r"metadata config\): model: expected a table"),
-    (None, "the metadata .* is not valid JSON"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda m: {**m, "epoch": "abc"}, "metadata epoch is 'abc', expected an integer"),
+        (lambda m: {k: v for k, v in m.items() if k != "seeds"}, "the metadata lack seeds"),
+        (lambda m: [m], "the metadata .* is a JSON list"),
+        (lambda m: {**m, "config": {**m["config"], "model": 3}}, r"metadata config\): model: expected a table"),
+        (None, "the metadata .* is not valid JSON"),
+    ],
+)
 def test_hand_edited_checkpoint_metadata(run, tmp_path, edit, message):
     ck = run / "checkpoints" / "epoch_00000020.npz"
     _, meta = load_arrays(ck)
@@ -195,18 +219,21 @@ def test_non_finite_checkpoint_is_refused_on_load(run, tmp_path):
     arrays, _ = load_arrays(ck)
     w = arrays["weights.areas[1].recurrent"].copy()
     w[1, 0, 0] = np.nan
-    _rewrite(ck, **{"weights.areas[1].recurrent": w})
+    _rewrite(ck, replace={"weights.areas[1].recurrent": w})
     for args in (["test", run, "--out", tmp_path / "o.npz"], ["forward", ck, "--out", tmp_path / "f.npz"]):
         line = one_line(cli(args))
-        assert "epoch_00000020.npz: array weights.areas[1].recurrent holds 1 non-finite value(s) (network(s) of seed 1)" in line
+        assert (
+            "epoch_00000020.npz: array weights.areas[1].recurrent holds 1 non-finite value(s) (network(s) of seed 1)"
+            in line
+        )
     assert not (tmp_path / "o.npz").exists() and not (tmp_path / "f.npz").exists()
 
 
 def test_nan_is_never_an_executive_sign_change():
     exe = np.full((3, 10, 2), -0.5)
-    exe[0, 6:, :] = 0.5          # network 0: both trials change sign after the switch at 5
-    exe[1, 7, 0] = np.nan        # network 1: a NaN is no change of sign
-    exe[2, :, 1] = np.nan        # network 2: NaN throughout
+    exe[0, 6:, :] = 0.5  # network 0: both trials change sign after the switch at 5
+    exe[1, 7, 0] = np.nan  # network 1: a NaN is no change of sign
+    exe[2, :, 1] = np.nan  # network 2: NaN throughout
     assert analysis.executive_sign_changes(exe, 5) == 2
 
 
@@ -256,16 +283,42 @@ def test_files_follow_the_umask(tmp_path):
 def test_second_writer_is_refused_with_the_holders_pid(tmp_path, capsys):
     target = tmp_path / "R"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from pvrnn import runlock; "
-         "runlock.acquire(sys.argv[1], 'pvrnn train'); print('locked', flush=True); time.sleep(120)", str(target)],
-        stdout=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from pvrnn import runlock; "
+            "runlock.acquire(sys.argv[1], 'pvrnn train'); print('locked', flush=True); time.sleep(120)",
+            str(target),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
+        assert holder.stdout is not None
         assert holder.stdout.readline().strip() == "locked"
         with pytest.raises(RunLocked, match=f"in use by process {holder.pid} \\(pvrnn train\\)"):
             runlock.acquire(target)
-        line = one_line(cli(["train", "--out", target, "--epochs", "0", "--set", "train.networks=1",
-                             "--set", "data.self_count=2", "--set", "data.length=20", "--set", "test.length=20",
-                             "--set", "test.switch_step=10"]))
+        line = one_line(
+            cli(
+                [
+                    "train",
+                    "--out",
+                    target,
+                    "--epochs",
+                    "0",
+                    "--set",
+                    "train.networks=1",
+                    "--set",
+                    "data.self_count=2",
+                    "--set",
+                    "data.length=20",
+                    "--set",
+                    "test.length=20",
+                    "--set",
+                    "test.switch_step=10",
+                ]
+            )
+        )
         assert f"in use by process {holder.pid}" in line
     finally:
         holder.kill()
@@ -273,7 +326,7 @@ def test_second_writer_is_refused_with_the_holders_pid(tmp_path, capsys):
     # the holder died by SIGKILL: its lock file stays, the lock itself went with it
     assert (target / runlock.LOCK_NAME).read_text().startswith(str(holder.pid))
     with runlock.locked(target, "test"):
-        with runlock.locked(target, "nested"):   # re-entrant within a process
+        with runlock.locked(target, "nested"):  # re-entrant within a process
             assert runlock.holds(target)
     assert f"left by process {holder.pid}" in capsys.readouterr().err
     assert not (target / runlock.LOCK_NAME).exists()
@@ -307,6 +360,7 @@ def _fill(mnt: Path) -> None:
 def test_full_disk_fails_fast_with_one_line(run, small_disk, monkeypatch):
     _fill(small_disk)
     from pvrnn import experiment
+
     monkeypatch.setattr(experiment, "test_phase", lambda *a, **k: pytest.fail("the test phase ran on a full disk"))
     line = one_line(cli(["test", run, "--out", small_disk / "results.npz"]))
     assert "No space left on device (ENOSPC)" in line or "KiB free on that file system" in line
@@ -315,7 +369,7 @@ def test_full_disk_fails_fast_with_one_line(run, small_disk, monkeypatch):
     assert "results" not in line and str(small_disk) in line
     with pytest.raises(OutputError, match=r"cannot write .*big.txt: No space left on device \(ENOSPC\)"):
         write_text(small_disk / "big.txt", "x" * (1 << 20))
-    assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]   # no temporary left behind
+    assert sorted(p.name for p in small_disk.iterdir()) == ["filler"]  # no temporary left behind
 
 
 def test_read_only_directory_is_one_line(run, small_disk):
@@ -325,15 +379,26 @@ def test_read_only_directory_is_one_line(run, small_disk):
     line = one_line(cli(["train", "--out", small_disk / "r", "--epochs", "0"]))
     assert "cannot create the run directory" in line and "EROFS" in line
     line = one_line(cli(["data", "synth", small_disk / "s", "--self-count", "2", "--length", "20"]))
-    assert str(small_disk / "s") in line and "Read-only file system (EROFS)" in line   # any OS error: one line
+    assert str(small_disk / "s") in line and "Read-only file system (EROFS)" in line  # any OS error: one line
 
 
 # ---------------------------------------------------------------- resuming
 
 
 def _train_args(made: Path, run: Path, *extra) -> list:
-    return ["train", "--config", made / "tiny.json", "--data", made / "d", "--out", run, "--quiet",
-            "--set", "train.checkpoint_every=10", *extra]
+    return [
+        "train",
+        "--config",
+        made / "tiny.json",
+        "--data",
+        made / "d",
+        "--out",
+        run,
+        "--quiet",
+        "--set",
+        "train.checkpoint_every=10",
+        *extra,
+    ]
 
 
 def test_resume_refusals(made, run, tmp_path):
@@ -349,30 +414,31 @@ def test_resume_refusals(made, run, tmp_path):
     assert "config.train.beta2" in line
     line = one_line(cli(["train", "--data", made / "d", "--out", made / "d"]))
     assert "is the data directory" in line
-    assert (run / "config.json").read_text() == config_before   # refusals change nothing
+    assert (run / "config.json").read_text() == config_before  # refusals change nothing
 
 
 def test_resume_falls_back_past_a_truncated_checkpoint_and_records_changes(made, run, tmp_path):
     newest = run / "checkpoints" / "epoch_00000020.npz"
     data = newest.read_bytes()
     newest.write_bytes(data[: len(data) // 3])
-    (run / "checkpoints" / ".epoch_00000030.npz.abcd1234.tmp").write_bytes(b"half")   # as a kill leaves it
+    (run / "checkpoints" / ".epoch_00000030.npz.abcd1234.tmp").write_bytes(b"half")  # as a kill leaves it
     line = one_line(cli(["test", run, "--out", tmp_path / "o.npz"]))
     assert "epoch_00000020.npz: not a readable pvrnn file" in line and "epoch_00000010.npz is intact" in line
     # resume from another working directory, the data spelled differently (absolute),
     # with a lower learning rate and more epochs: allowed, said and recorded
     stored = json.loads((run / "config.json").read_text())["data"]["source"]
     assert stored == str((made / "d").resolve())
-    res = cli(_train_args(made, run, "--resume", "--epochs", "30", "--set", "train.learning_rate=0.0005"),
-              cwd=tmp_path)
+    res = cli(_train_args(made, run, "--resume", "--epochs", "30", "--set", "train.learning_rate=0.0005"), cwd=tmp_path)
     assert res.exit_code == 0, res.output
     assert "resuming from the older" in res.output and "epoch_00000010.npz (epoch 10)" in res.output
     assert "train.learning_rate 0.001 -> 0.0005" in res.output
     assert "removed 1 temporary file(s)" in res.output
     state, config, meta = load_checkpoint(run)
     assert state.epoch == 30 and config.train.learning_rate == 0.0005
-    assert meta["changes"] == [{"epoch": 10, "key": "train.learning_rate", "old": 0.001, "new": 0.0005},
-                               {"epoch": 10, "key": "train.epochs", "old": 20, "new": 30}]
+    assert meta["changes"] == [
+        {"epoch": 10, "key": "train.learning_rate", "old": 0.001, "new": 0.0005},
+        {"epoch": 10, "key": "train.epochs", "old": 20, "new": 30},
+    ]
     history, hmeta = load_history(run / "history.npz")
     np.testing.assert_array_equal(history.epochs, [0, 10, 20, 30])
     assert hmeta["changes"] == meta["changes"]
@@ -382,6 +448,7 @@ def test_resume_falls_back_past_a_truncated_checkpoint_and_records_changes(made,
 def test_divergence_with_a_finite_but_exploding_free_energy(tmp_path, monkeypatch):
     cfg = tiny_config(networks=2, epochs=30)
     from pvrnn.data import synthetic_sequences
+
     train, _ = synthetic_sequences(cfg.data)
     real = learning.train_epochs
 

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import tiny_config
+from helpers import tiny_config
 from pvrnn import pipeline
 from pvrnn.report import RunSummary, report_html
 
@@ -53,8 +53,10 @@ def chromium_binary() -> str | None:
 
 #: Run as ``python -c ON_FDS_3_AND_4 R W BROWSER ARGS...``: moves fds R and W to 3 and 4
 #: (dup2 leaves the copies inheritable) and executes the browser.
-ON_FDS_3_AND_4 = ("import os, sys; r, w = int(sys.argv[1]), int(sys.argv[2]); os.dup2(r, 3); os.dup2(w, 4); "
-                  "os.close(r); os.close(w); os.execv(sys.argv[3], sys.argv[3:])")
+ON_FDS_3_AND_4 = (
+    "import os, sys; r, w = int(sys.argv[1]), int(sys.argv[2]); os.dup2(r, 3); os.dup2(w, 4); "
+    "os.close(r); os.close(w); os.execv(sys.argv[3], sys.argv[3:])"
+)
 
 
 class DevToolsPipe:
@@ -74,17 +76,34 @@ class DevToolsPipe:
         os.close(to_browser_r)
         os.close(from_browser_w)
         self._log = log.open("wb")
-        args = [binary, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                "--remote-debugging-pipe", f"--user-data-dir={profile}", "--no-first-run",
-                "--no-default-browser-check", "--disable-extensions", "--disable-background-networking",
-                "--disable-component-update", "--disable-sync", "about:blank"]
+        args = [
+            binary,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-dev-shm-usage",
+            "--remote-debugging-pipe",
+            f"--user-data-dir={profile}",
+            "--no-first-run",
+            "--no-default-browser-check",
+            "--disable-extensions",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "about:blank",
+        ]
         # A small Python trampoline puts the pipe ends on 3 and 4 and becomes the browser
         # (exec), instead of a preexec_fn, which would run Python between fork and exec
         # in this multithreaded (JAX) process. Its own process group lets a hung browser
         # and its helpers be ended together.
-        self.process = subprocess.Popen([sys.executable, "-I", "-S", "-c", ON_FDS_3_AND_4, str(child_r), str(child_w),
-                                         *args], pass_fds=(child_r, child_w), start_new_session=True,
-                                        stdin=subprocess.DEVNULL, stdout=self._log, stderr=self._log)
+        self.process = subprocess.Popen(
+            [sys.executable, "-I", "-S", "-c", ON_FDS_3_AND_4, str(child_r), str(child_w), *args],
+            pass_fds=(child_r, child_w),
+            start_new_session=True,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=self._log,
+        )
         os.close(child_r)
         os.close(child_w)
         self._buffer = b""
@@ -172,8 +191,11 @@ def open_page(browser: DevToolsPipe, url: str, width: int, mobile: bool = False)
     session = browser.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
     for domain in ("Page", "Runtime", "Log", "Network"):
         browser.call(f"{domain}.enable", session=session)
-    browser.call("Emulation.setDeviceMetricsOverride", {"width": width, "height": 900, "deviceScaleFactor": 1,
-                                                         "mobile": mobile}, session=session)
+    browser.call(
+        "Emulation.setDeviceMetricsOverride",
+        {"width": width, "height": 900, "deviceScaleFactor": 1, "mobile": mobile},
+        session=session,
+    )
     navigated = browser.call("Page.navigate", {"url": url}, session=session)
     assert "errorText" not in navigated, navigated
     browser.wait_for("Page.loadEventFired", session, since)
@@ -207,7 +229,7 @@ def requested_urls(events: list[dict]) -> list[str]:
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
     """A small real run directory with its report (learning, both weightings, the animation)."""
-    run_dir = tmp_path_factory.mktemp("report") / "run <&'\">"      # a name the page must escape
+    run_dir = tmp_path_factory.mktemp("report") / "run <&'\">"  # a name the page must escape
     pipeline.reproduce(tiny_config(networks=2, epochs=20), run_dir, progress=False, animation=True)
     return run_dir
 
@@ -229,18 +251,36 @@ def expected_rows(summary: dict) -> dict[str, list[str]]:
     """The report's table rows as the test formats them from ``summary.json`` (row header → cells)."""
     rows = {}
     for name, s in summary["test"]["tests"].items():
-        rows[name] = [name, f"{s['mean_a']:.4f} ± {s['sd_a']:.4f}", f"{s['mean_b']:.4f} ± {s['sd_b']:.4f}",
-                      f"{s['t']:.2f}", str(s["df"]), f"{s['p']:.3g}", f"{s['cohen_dz']:.2f}"]
-    for label, w in (("once per window", summary["weightings"]["once"]),
-                     ("at every window step", summary["weightings"]["every_step"])):
+        rows[name] = [
+            name,
+            f"{s['mean_a']:.4f} ± {s['sd_a']:.4f}",
+            f"{s['mean_b']:.4f} ± {s['sd_b']:.4f}",
+            f"{s['t']:.2f}",
+            str(s["df"]),
+            f"{s['p']:.3g}",
+            f"{s['cohen_dz']:.2f}",
+        ]
+    for label, w in (
+        ("once per window", summary["weightings"]["once"]),
+        ("at every window step", summary["weightings"]["every_step"]),
+    ):
         r, g = w["response"], w["sigma"]
-        rows[label] = [label, f"{r['self']:.4f} / {r['external']:.4f}",
-                       f"t({r['df']}) = {r['t']:.2f}, p = {r['p']:.3g}",
-                       f"{g['self']:.4f} / {g['external']:.4f}", f"t({g['df']}) = {g['t']:.2f}, p = {g['p']:.3g}",
-                       f"{w['executive_flips']} of {w['networks'] * w['trials']} trials"]
+        rows[label] = [
+            label,
+            f"{r['self']:.4f} / {r['external']:.4f}",
+            f"t({r['df']}) = {r['t']:.2f}, p = {r['p']:.3g}",
+            f"{g['self']:.4f} / {g['external']:.4f}",
+            f"t({g['df']}) = {g['t']:.2f}, p = {g['p']:.3g}",
+            f"{w['executive_flips']} of {w['networks'] * w['trials']} trials",
+        ]
     for area, v in summary["learning"]["areas"].items():
-        rows[f"learning {area}"] = [area, f"{v['response']['self']:.4f}", f"{v['response']['external']:.4f}",
-                                    f"{v['sigma']['self']:.4f}", f"{v['sigma']['external']:.4f}"]
+        rows[f"learning {area}"] = [
+            area,
+            f"{v['response']['self']:.4f}",
+            f"{v['response']['external']:.4f}",
+            f"{v['sigma']['self']:.4f}",
+            f"{v['sigma']['external']:.4f}",
+        ]
     return rows
 
 
@@ -270,18 +310,33 @@ def test_report_page_in_chromium(browser, run, tmp_path):
         assert img["complete"] and img["naturalWidth"] > 0 and 0 < img["shownWidth"] <= 1280, img
         assert len(img["alt"]) > 20, img
     sections = {name: img["section"] for name, img in images.items()}
-    assert sections == {"fig2_trial": "test-phase", "fig3_free_energy": "test-phase", "fig4ab_boxplots": "test-phase",
-                        "video_s1": "test-phase", "fig4cd_development": "learning", "figS3ab_association": "learning",
-                        "figS3c_executive": "learning", "figS8_learning": "learning"}
+    assert sections == {
+        "fig2_trial": "test-phase",
+        "fig3_free_energy": "test-phase",
+        "fig4ab_boxplots": "test-phase",
+        "video_s1": "test-phase",
+        "fig4cd_development": "learning",
+        "figS3ab_association": "learning",
+        "figS3c_executive": "learning",
+        "figS8_learning": "learning",
+    }
     assert facts["sections"] == ["test-phase", "executive-kl", "learning", "stages", "configuration", "versions"]
 
     # the tables show summary.json's numbers, in the same form as report.md
     expected = expected_rows(summary)
     tests = table_in(facts, "test-phase", "measure")
-    assert tests["headers"] == ["measure", "self (mean ± sd)", "external (mean ± sd)", "t", "df", "p", "Cohen d_z",
-                                "paper"]
+    assert tests["headers"] == [
+        "measure",
+        "self (mean ± sd)",
+        "external (mean ± sd)",
+        "t",
+        "df",
+        "p",
+        "Cohen d_z",
+        "paper",
+    ]
     assert [row[:7] for row in tests["rows"]] == [expected["posterior response"], expected["prior sigma"]]
-    assert tests["rows"][0][7] == "t(9) = -3.38, p = 0.0082"                      # the paper's, beside ours
+    assert tests["rows"][0][7] == "t(9) = -3.38, p = 0.0082"  # the paper's, beside ours
     assert "Paired two-tailed t-tests" in tests["caption"]
     weightings = table_in(facts, "executive-kl", "executive KL counted")
     assert weightings["rows"] == [expected["once per window"], expected["at every window step"]]
@@ -305,8 +360,10 @@ def test_report_page_in_chromium(browser, run, tmp_path):
 
     # the checks see a broken page: an image that does not decode, a script error, a missing file
     bad = tmp_path / "broken.html"
-    bad.write_text('<!doctype html><title>broken</title><img alt="x" src="data:image/png;base64,AAAA">'
-                   '<img alt="y" src="missing.png"><script>console.error("boom"); notDefined();</script>')
+    bad.write_text(
+        '<!doctype html><title>broken</title><img alt="x" src="data:image/png;base64,AAAA">'
+        '<img alt="y" src="missing.png"><script>console.error("boom"); notDefined();</script>'
+    )
     facts, events = open_page(browser, bad.as_uri(), width=800)
     assert [img["naturalWidth"] for img in facts["images"]] == [0, 0]
     errors = page_errors(events)
@@ -343,8 +400,9 @@ def test_report_page_escapes_and_needs_nothing_else(run):
     assert "script" not in tags and "link" not in tags and "pre" not in tags
     assert tags.count("table") == 5 and tags.count("img") == 8
     # every image is embedded, every link stays in the page
-    assert all(a["src"].startswith(("data:image/png;base64,", "data:image/gif;base64,"))
-               for t, a in markup.tags if t == "img")
+    assert all(
+        a["src"].startswith(("data:image/png;base64,", "data:image/gif;base64,")) for t, a in markup.tags if t == "img"
+    )
     assert all(a["href"].startswith("#") for t, a in markup.tags if t == "a")
     # the run directory's name <&'"> is shown as text, never as markup
     assert str(run) in "".join(markup.text) and "run <&'\">" not in page

@@ -18,7 +18,7 @@ import pytest
 import tomli_w
 from click.testing import CliRunner
 
-from conftest import tiny_config
+from helpers import tiny_config
 from pvrnn import sweep as sw
 from pvrnn.cli import main
 from pvrnn.config import ConfigError, to_dict
@@ -41,7 +41,8 @@ def sweep_file(tmp_path_factory):
         'title = "tiny"\n'
         '[base]\nconfig = "tiny.toml"\n'
         '[grid]\n"model.association.z_units" = [1, 2]\n'
-        '[[setting]]\nname = "broken"\nset = { "data.source" = "/nonexistent/pvrnn-data" }\n')
+        '[[setting]]\nname = "broken"\nset = { "data.source" = "/nonexistent/pvrnn-data" }\n'
+    )
     return root / "sweep.toml"
 
 
@@ -53,10 +54,15 @@ def compilation_cache(tmp_path_factory):
     environment; it is removed again afterwards."""
     import jax
     from jax.experimental.compilation_cache import compilation_cache as cc
+
     cache = str(tmp_path_factory.mktemp("jax-cache"))
     env = {"JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     saved = {k: os.environ.get(k) for k in env}
-    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    # jax.config's options are attributes made at run time, unknown to type checkers
+    before = (
+        jax.config.jax_compilation_cache_dir,  # type: ignore[attr-defined]
+        jax.config.jax_persistent_cache_min_compile_time_secs,  # type: ignore[attr-defined]
+    )
     os.environ.update(env)
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
@@ -82,7 +88,7 @@ def ray_session():
 @pytest.fixture(scope="module")
 def ray_run(ray_session, sweep_file, tmp_path_factory):
     out = tmp_path_factory.mktemp("ray") / "sweep"
-    res = invoke(["sweep", sweep_file, "--out", out, "--no-animation"])   # joins the module's Ray
+    res = invoke(["sweep", sweep_file, "--out", out, "--no-animation"])  # joins the module's Ray
     return out, res
 
 
@@ -113,28 +119,46 @@ def _summary(out, name):
 
 
 BAD = {
-    "unknown top-level key": ('[base]\nconfig = "tiny.toml"\nsettngs = 1\n[[setting]]\nname = "a"\n', "settngs: unknown key"),
+    "unknown top-level key": (
+        '[base]\nconfig = "tiny.toml"\nsettngs = 1\n[[setting]]\nname = "a"\n',
+        "settngs: unknown key",
+    ),
     "unknown base key": ('[base]\nprofil = "x.toml"\n[[setting]]\nname = "a"\n', "base.profil: unknown key"),
     "empty grid": ('[base]\nconfig = "tiny.toml"\n[grid]\n', "the grid is empty"),
     "grid without values": ('[base]\nconfig = "tiny.toml"\n[grid]\n"train.seed" = []\n', "non-empty list"),
     "no settings": ('[base]\nconfig = "tiny.toml"\n', "no settings"),
-    "duplicate names": ('[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\nset = { "train.seed" = 1 }\n'
-                        '[[setting]]\nname = "a"\nset = { "train.seed" = 2 }\n', "'a' appears 2 times"),
-    "unknown config key": ('[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\n'
-                           'set = { "model.association.z_unit" = 2 }\n', "model.association.z_unit: unknown key"),
-    "bad config value": ('[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\nset = { "train.epochs" = -1 }\n',
-                         "train.epochs: expected >= 0"),
-    "index out of range": ('[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\n'
-                           'set = { "model.sensory[5].d_units" = 2 }\n', "index 5 of a list of 2"),
-    "unknown area": ('[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\n'
-                     'set = { "model.sensory[touch].d_units" = 2 }\n', "no element named 'touch'"),
+    "duplicate names": (
+        '[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\nset = { "train.seed" = 1 }\n'
+        '[[setting]]\nname = "a"\nset = { "train.seed" = 2 }\n',
+        "'a' appears 2 times",
+    ),
+    "unknown config key": (
+        '[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\nset = { "model.association.z_unit" = 2 }\n',
+        "model.association.z_unit: unknown key",
+    ),
+    "bad config value": (
+        '[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\nset = { "train.epochs" = -1 }\n',
+        "train.epochs: expected >= 0",
+    ),
+    "index out of range": (
+        '[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\nset = { "model.sensory[5].d_units" = 2 }\n',
+        "index 5 of a list of 2",
+    ),
+    "unknown area": (
+        '[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\nset = { "model.sensory[touch].d_units" = 2 }\n',
+        "no element named 'touch'",
+    ),
     "missing base config": ('[base]\nconfig = "nope.toml"\n[[setting]]\nname = "a"\n', "base.config: no such file"),
     "bad setting name": ('[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "../up"\n', "expected a directory name"),
-    "figure of an unknown setting": ('[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\n'
-                                     '[[figure]]\nname = "f"\nkind = "attenuation"\nsettings = ["b"]\n',
-                                     "no setting named 'b'"),
-    "same config twice": ('[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\n[[setting]]\nname = "b"\n',
-                          "have the same config"),
+    "figure of an unknown setting": (
+        '[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\n'
+        '[[figure]]\nname = "f"\nkind = "attenuation"\nsettings = ["b"]\n',
+        "no setting named 'b'",
+    ),
+    "same config twice": (
+        '[base]\nconfig = "tiny.toml"\n[[setting]]\nname = "a"\n[[setting]]\nname = "b"\n',
+        "have the same config",
+    ),
     "not TOML": ("[base\n", "not a valid TOML file"),
 }
 
@@ -161,7 +185,7 @@ def test_bad_set_on_the_command_line(sweep_file, tmp_path):
 
 
 def test_without_ray_one_clear_error(sweep_file, tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "ray", None)     # import ray now raises ImportError
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray now raises ImportError
     res = invoke(["sweep", sweep_file, "--out", tmp_path / "out"])
     assert res.exit_code == 1
     assert "pip install 'pvrnn[ray]'" in res.output and "--local" in res.output
@@ -178,21 +202,28 @@ def test_unreachable_cluster_one_line_nothing_written(sweep_file, tmp_path):
 def test_overrides_reach_every_area():
     spec = sw.load_sweep(os.path.join(ROOT, "configs", "sweeps", "all.toml"))
     configs = {s.name: c for s, c in sw.plan(spec)}
-    assert len(configs) == 15                           # the baseline of the included files once
-    assert [f.name for f in spec.figures] == ["S4a", "S4b", "S5-S7_sensory", "S5-S7_association",
-                                              "S5-S7_executive", "S8", "S9a", "S9b"]
+    assert len(configs) == 15  # the baseline of the included files once
+    assert [f.name for f in spec.figures] == [
+        "S4a",
+        "S4b",
+        "S5-S7_sensory",
+        "S5-S7_association",
+        "S5-S7_executive",
+        "S8",
+        "S9a",
+        "S9b",
+    ]
     base = configs["baseline"]
-    assert (base.train.epochs, base.train.learning_rate, base.train.networks) == (20000, 0.005, 10)   # fast profile
+    assert (base.train.epochs, base.train.learning_rate, base.train.networks) == (20000, 0.005, 10)  # fast profile
     assert [a.meta_prior for a in configs["sensory_w0.025"].model.sensory] == [0.025, 0.025]
     assert configs["sensory_w0.025"].model.association.meta_prior == 0.005
     assert [a.d_units for a in configs["units20"].model.areas] == [20, 20, 20]
     assert all(a.tau == (2.0,) for a in configs["single_timescale"].model.areas)
     assert configs["executive_z0"].model.executive_z_units == 0
     full = dict((s.name, c) for s, c in sw.plan(sw.load_sweep(spec.path, full=True)))["baseline"]
-    assert (full.train.epochs, full.train.learning_rate) == (200000, 0.001)                # --full: the paper
+    assert (full.train.epochs, full.train.learning_rate) == (200000, 0.001)  # --full: the paper
     # one sensory area by name; a table merges into it
-    one = sw.Setting("x", (("model.sensory[exteroception].d_units", 7),
-                           ("model.sensory[0]", {"z_units": 2})))
+    one = sw.Setting("x", (("model.sensory[exteroception].d_units", 7), ("model.sensory[0]", {"z_units": 2})))
     c = sw.setting_config(spec, one)
     assert [(a.d_units, a.z_units) for a in c.model.sensory] == [(15, 2), (7, 1)]
     # a relative data directory is taken from here, as pvrnn reproduce takes it, and sent on absolute
@@ -209,8 +240,10 @@ def test_a_task_that_cannot_see_the_sweep_directory_fails_clearly(tmp_path):
 
 def test_grid_names(tmp_path):
     path = tmp_path / "g.toml"
-    path.write_text('[grid]\n"model.association.z_units" = [1, 2]\n"model.sensory[*].z_units" = [1, 3]\n'
-                    'train.learning_rate = [0.001]\n')
+    path.write_text(
+        '[grid]\n"model.association.z_units" = [1, 2]\n"model.sensory[*].z_units" = [1, 3]\n'
+        "train.learning_rate = [0.001]\n"
+    )
     names = [s.name for s in sw.load_sweep(path).settings]
     assert names[0] == "association.z_units-1_sensory.z_units-1_learning_rate-0.001" and len(names) == 4
     with pytest.raises(ConfigError, match="no such directory"):
@@ -222,12 +255,15 @@ def test_grid_names(tmp_path):
 
 def test_ray_sweep(ray_run):
     out, res = ray_run
-    assert res.exit_code == 1, res.output                                   # one setting failed ...
+    assert res.exit_code == 1, res.output  # one setting failed ...
     assert "broken: FAILED: DataError" in res.output and "sweep: 2 done" in res.output
     state = json.loads((out / "sweep.json").read_text())
-    assert {n: e["status"] for n, e in state["settings"].items()} == {"broken": "failed", **{n: "done" for n in SETTINGS}}
+    assert {n: e["status"] for n, e in state["settings"].items()} == {
+        "broken": "failed",
+        **{n: "done" for n in SETTINGS},
+    }
     assert "/nonexistent/pvrnn-data" in state["settings"]["broken"]["error"]
-    for name in SETTINGS:                                                     # ... the others went on
+    for name in SETTINGS:  # ... the others went on
         run = out / name
         assert (run / "report.html").is_file() and (run / "test_results.npz").is_file()
         assert json.loads((run / "stages.json").read_text())["learn"]["epoch"] == 20
@@ -238,7 +274,7 @@ def test_ray_sweep(ray_run):
     assert "z_units-1/report.html" in html and "[report](z_units-2/report.html)" in md
     assert "DataError" in md
     before = (out / "sweep_report.md").stat().st_mtime_ns
-    res = invoke(["sweep-report", out])                                      # redrawn from the directory alone
+    res = invoke(["sweep-report", out])  # redrawn from the directory alone
     assert res.exit_code == 0 and (out / "sweep_report.md").stat().st_mtime_ns > before
 
 
@@ -276,13 +312,13 @@ def test_rerun_skips_finished_and_resumes_a_killed_setting(local_run, tmp_path):
     untouched = {f: (out / done / f).stat().st_mtime_ns for f in ("stages.json", "report.html", "summary.json")}
     kept = ckpts[0].stat().st_mtime_ns
 
-    res = invoke(["sweep", out.parent / "nowhere.toml", "--out", out, "--local"])   # a missing file: one line
+    res = invoke(["sweep", out.parent / "nowhere.toml", "--out", out, "--local"])  # a missing file: one line
     assert res.exit_code == 1 and "cannot read sweep file" in res.output
     sweep_file = state["sweep_file"]
     res = invoke(["sweep", sweep_file, "--out", out, "--local", "--no-animation", "--only", done, "--only", killed])
     assert res.exit_code == 0, res.output
     assert f"{done}: done already with this config, skipped" in res.output
-    assert ckpts[0].stat().st_mtime_ns == kept and ckpts[1].is_file()        # resumed from its checkpoint
+    assert ckpts[0].stat().st_mtime_ns == kept and ckpts[1].is_file()  # resumed from its checkpoint
     assert {f: (out / done / f).stat().st_mtime_ns for f in untouched} == untouched
     state = json.loads((out / "sweep.json").read_text())
     assert state["settings"][killed]["status"] == "done" and state["settings"]["broken"]["status"] == "failed"

@@ -12,17 +12,62 @@ phase), :mod:`~pvrnn.closed_loop` (network and environment), :mod:`~pvrnn.result
 
 from importlib.metadata import PackageNotFoundError, version
 
-from . import (analysis, arm, checkpoint, closed_loop, data, ensemble, environment, experiment, files, free_energy,
-               history, inference, learning, model, results)
-from .config import (AreaConfig, ConfigError, DataConfig, ExperimentConfig, ModelConfig, TestConfig,
-                     TrainConfig, load_config)
+from . import (
+    analysis,
+    arm,
+    checkpoint,
+    closed_loop,
+    data,
+    ensemble,
+    environment,
+    experiment,
+    files,
+    free_energy,
+    history,
+    inference,
+    learning,
+    model,
+    results,
+)
+from .config import (
+    AreaConfig,
+    ConfigError,
+    DataConfig,
+    ExperimentConfig,
+    ModelConfig,
+    TestConfig,
+    TrainConfig,
+    load_config,
+)
 
 try:
     __version__ = version("pvrnn")
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0+unknown"
 
-__all__ = ["AreaConfig", "ConfigError", "DataConfig", "ExperimentConfig", "ModelConfig", "TestConfig",
-           "TrainConfig", "load_config", "analysis", "arm", "checkpoint", "closed_loop", "data", "ensemble",
-           "environment", "experiment", "files", "free_energy", "history", "inference", "learning", "model",
-           "results", "__version__"]
+__all__ = [
+    "AreaConfig",
+    "ConfigError",
+    "DataConfig",
+    "ExperimentConfig",
+    "ModelConfig",
+    "TestConfig",
+    "TrainConfig",
+    "load_config",
+    "analysis",
+    "arm",
+    "checkpoint",
+    "closed_loop",
+    "data",
+    "ensemble",
+    "environment",
+    "experiment",
+    "files",
+    "free_energy",
+    "history",
+    "inference",
+    "learning",
+    "model",
+    "results",
+    "__version__",
+]

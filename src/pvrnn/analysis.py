@@ -31,8 +31,7 @@ def step_response(mu: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.diff(mu, axis=-2), axis=-1) / mu.shape[-1]
 
 
-def posterior_response(mu: np.ndarray, start: int = 0, stop: int | None = None,
-                       formula: str = "paper") -> np.ndarray:
+def posterior_response(mu: np.ndarray, start: int = 0, stop: int | None = None, formula: str = "paper") -> np.ndarray:
     """Mean posterior response over steps [start, stop): (..., T, z) → (...).
 
     A step t counts its change from t−1 (the first step of a sequence has none), so
@@ -41,14 +40,13 @@ def posterior_response(mu: np.ndarray, start: int = 0, stop: int | None = None,
     _check_formula(formula)
     T = mu.shape[-2]
     stop = T if stop is None else stop
-    diffs = step_response(mu)[..., max(start, 1) - 1:stop - 1]
+    diffs = step_response(mu)[..., max(start, 1) - 1 : stop - 1]
     if formula == "published":
         return diffs.sum(axis=-1) / (stop - start)
     return diffs.mean(axis=-1)
 
 
-def prior_sigma(sigma: np.ndarray, start: int = 0, stop: int | None = None,
-                formula: str = "paper") -> np.ndarray:
+def prior_sigma(sigma: np.ndarray, start: int = 0, stop: int | None = None, formula: str = "paper") -> np.ndarray:
     """Mean prior σ over steps [start, stop) and units: (..., T, z) → (...).
 
     The paper formula leaves out step 0 (a fixed N(0, 1)); the published one keeps it.
@@ -96,7 +94,7 @@ def executive_sign_changes(exe_mu: np.ndarray, switch: int, horizon: int = 30) -
     T = exe.shape[1]
     if not 0 < switch < T:
         return 0
-    before, after = exe[:, switch - 1], exe[:, switch:min(switch + horizon, T)]
+    before, after = exe[:, switch - 1], exe[:, switch : min(switch + horizon, T)]
     valid = np.isfinite(before) & np.isfinite(after).all(axis=1)
     changed = (np.sign(after) != np.sign(before)[:, None]).any(axis=1) & (before != 0)
     return int(np.sum(changed & valid))
@@ -125,7 +123,9 @@ def paired_t_test(a: np.ndarray, b: np.ndarray) -> PairedTest:
     """Paired two-tailed t-test (SciPy) with effect sizes; ``a``, ``b`` of shape (n,)."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.shape != b.shape or a.ndim != 1 or a.size < 2:
-        raise ValueError(f"paired_t_test: need two equal-length vectors of at least 2 values, got {a.shape} and {b.shape}")
+        raise ValueError(
+            f"paired_t_test: need two equal-length vectors of at least 2 values, got {a.shape} and {b.shape}"
+        )
     res = stats.ttest_rel(a, b)
     diff = a - b
     sd = diff.std(ddof=1)
@@ -134,8 +134,17 @@ def paired_t_test(a: np.ndarray, b: np.ndarray) -> PairedTest:
     sd_av = (a.std(ddof=1) + b.std(ddof=1)) / 2
     d_av = diff.mean() / sd_av if sd_av > 0 else np.nan
     correction = 1 - 3 / (4 * (n - 1) - 1)
-    return PairedTest(float(res.statistic), n - 1, float(res.pvalue), float(a.mean()), float(b.mean()),
-                      float(diff.mean()), float(dz), float(d_av * correction), n)
+    return PairedTest(
+        float(res.statistic),
+        n - 1,
+        float(res.pvalue),
+        float(a.mean()),
+        float(b.mean()),
+        float(diff.mean()),
+        float(dz),
+        float(d_av * correction),
+        n,
+    )
 
 
 # ------------------------------------------------------------ the test phase
@@ -160,12 +169,16 @@ def context_spans(switch: int, length: int, direction: str = "self_to_external")
     return {"external": first, "self": second}
 
 
-def test_context_measures(posterior_mus: dict[str, np.ndarray], prior_sigmas: dict[str, np.ndarray],
-                          spans: dict[str, tuple[int, int]], formula: str = "paper") -> ContextMeasures:
+def test_context_measures(
+    posterior_mus: dict[str, np.ndarray],
+    prior_sigmas: dict[str, np.ndarray],
+    spans: dict[str, tuple[int, int]],
+    formula: str = "paper",
+) -> ContextMeasures:
     """Context measures from recorded (N, T, K, z) arrays keyed by area name."""
     resp, sig = {}, {}
     for area, mu in posterior_mus.items():
-        m = np.moveaxis(np.asarray(mu), 1, 2)                          # (N, K, T, z)
+        m = np.moveaxis(np.asarray(mu), 1, 2)  # (N, K, T, z)
         s = np.moveaxis(np.asarray(prior_sigmas[area]), 1, 2)
         resp[area] = {c: posterior_response(m, a, b, formula) for c, (a, b) in spans.items()}
         sig[area] = {c: prior_sigma(s, a, b, formula) for c, (a, b) in spans.items()}
@@ -193,5 +206,6 @@ def development_by_context(values: np.ndarray, is_self: np.ndarray) -> dict[str,
 
 
 def attenuation_level(response_self: np.ndarray, response_external: np.ndarray) -> np.ndarray:
-    """Attenuation level (docs/model.md#attenuation-level; Idei et al. 2022, Fig. S4/S9): external − self sensory posterior response."""
+    """Attenuation level (docs/model.md#attenuation-level; Idei et al. 2022, Fig. S4/S9):
+    external − self sensory posterior response."""
     return np.asarray(response_external) - np.asarray(response_self)

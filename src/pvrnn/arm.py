@@ -18,8 +18,18 @@ import numpy as np
 
 from .errors import ConfigError
 
-__all__ = ["LINKS", "JOINT_LIMIT", "SET_POSTURE", "joint_radians", "forward_kinematics", "PID", "pid_track",
-           "ArmState", "ArmRecord", "ArmEnvironment"]
+__all__ = [
+    "LINKS",
+    "JOINT_LIMIT",
+    "SET_POSTURE",
+    "joint_radians",
+    "forward_kinematics",
+    "PID",
+    "pid_track",
+    "ArmState",
+    "ArmRecord",
+    "ArmEnvironment",
+]
 
 #: Link lengths (shoulder, upper arm, forearm).
 LINKS = (0.1, 0.3, 0.5)
@@ -139,7 +149,7 @@ class ArmEnvironment:
     object_area: str = _static("exteroception")
 
     @classmethod
-    def from_test_config(cls, test, objects, joints0=SET_POSTURE) -> "ArmEnvironment":
+    def from_test_config(cls, test, objects, joints0=SET_POSTURE) -> ArmEnvironment:
         """The arm of a :class:`~pvrnn.config.TestConfig`.
 
         Args:
@@ -155,12 +165,19 @@ class ArmEnvironment:
         if test.trials != -1:
             if test.trials > objects.shape[0]:
                 raise ConfigError(f"test.trials = {test.trials}, but only {objects.shape[0]} test trajectories exist")
-            objects = objects[:test.trials]
+            objects = objects[: test.trials]
         K = objects.shape[0]
         joints0 = jnp.broadcast_to(jnp.asarray(joints0, jnp.float32), (K, 3))
-        return cls(jnp.swapaxes(objects[:, :test.length], 0, 1), joints0,
-                   PID(test.kp, test.ki, test.kd, test.pid_updates), test.switch_step,
-                   test.direction == "self_to_external", test.published_quirks, test.motor_area, test.object_area)
+        return cls(
+            jnp.swapaxes(objects[:, : test.length], 0, 1),
+            joints0,
+            PID(test.kp, test.ki, test.kd, test.pid_updates),
+            test.switch_step,
+            test.direction == "self_to_external",
+            test.published_quirks,
+            test.motor_area,
+            test.object_area,
+        )
 
     @property
     def action_area(self) -> str:

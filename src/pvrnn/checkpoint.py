@@ -29,10 +29,23 @@ from .ensemble import LearningState, state_shapes
 from .errors import CheckpointError, ConfigError, TrainingDiverged
 from .files import array_digest, first_non_finite, flatten, load_arrays, save_arrays, unflatten
 
-__all__ = ["FORMAT", "VERSION", "HISTORY_PREFIX", "data_fingerprint", "checkpoint_arrays",
-           "save_checkpoint", "load_checkpoint", "load_checkpoint_record", "newest_usable_checkpoint",
-           "checkpoint_dir", "checkpoint_path", "list_checkpoints", "latest_checkpoint", "prune_checkpoints",
-           "config_differences"]
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "HISTORY_PREFIX",
+    "data_fingerprint",
+    "checkpoint_arrays",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_checkpoint_record",
+    "newest_usable_checkpoint",
+    "checkpoint_dir",
+    "checkpoint_path",
+    "list_checkpoints",
+    "latest_checkpoint",
+    "prune_checkpoints",
+    "config_differences",
+]
 
 #: ``meta["format"]`` of every checkpoint.
 FORMAT = "pvrnn-checkpoint"
@@ -64,22 +77,34 @@ def checkpoint_arrays(state: LearningState) -> dict[str, np.ndarray]:
     return out
 
 
-def save_checkpoint(path: str | Path, state: LearningState, config: ExperimentConfig, extra: dict | None = None,
-                    record: dict[str, np.ndarray] | None = None) -> Path:
+def save_checkpoint(
+    path: str | Path,
+    state: LearningState,
+    config: ExperimentConfig,
+    extra: dict | None = None,
+    record: dict[str, np.ndarray] | None = None,
+) -> Path:
     """Write a learning state atomically (``.npz``, no pickle) with its config.
 
     ``extra``: more metadata (learning's data fingerprint, sequence names, ...).
     ``record``: the learning-history record at this epoch, stored in the same file.
     Refuses (:class:`TrainingDiverged`) to write a state with any non-finite array.
     """
-    meta = {"format": FORMAT, "version": VERSION, "epoch": state.epoch, "seeds": list(state.seeds),
-            "config": to_dict(config)}
+    meta = {
+        "format": FORMAT,
+        "version": VERSION,
+        "epoch": state.epoch,
+        "seeds": list(state.seeds),
+        "config": to_dict(config),
+    }
     meta.update(extra or {})
     arrays = checkpoint_arrays(state)
     bad = first_non_finite(arrays)
     if bad is not None:
-        raise TrainingDiverged(f"{path}: not written: {bad[0]} holds {bad[1]} non-finite value(s) (network(s) "
-                               f"of seed {[state.seeds[i] for i in bad[2]]}) at epoch {state.epoch}")
+        raise TrainingDiverged(
+            f"{path}: not written: {bad[0]} holds {bad[1]} non-finite value(s) (network(s) "
+            f"of seed {[state.seeds[i] for i in bad[2]]}) at epoch {state.epoch}"
+        )
     if record is not None:
         arrays.update({HISTORY_PREFIX + k: np.asarray(v) for k, v in record.items()})
         meta["history_record"] = True
@@ -96,8 +121,11 @@ def _checked_meta(path: Path, meta: dict) -> tuple[int, tuple[int, ...], dict]:
     epoch, seeds = meta["epoch"], meta["seeds"]
     if not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0:
         raise CheckpointError(f"{path}: metadata epoch is {epoch!r}, expected an integer >= 0")
-    if (not isinstance(seeds, list) or not seeds
-            or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)):
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(x, int) and not isinstance(x, bool) for x in seeds)
+    ):
         raise CheckpointError(f"{path}: metadata seeds is {seeds!r}, expected a non-empty list of integers")
     if not isinstance(meta["config"], dict):
         raise CheckpointError(f"{path}: metadata config is a {type(meta['config']).__name__}, expected an object")
@@ -115,8 +143,10 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, np.ndarray], dict, int, tupl
     bad = first_non_finite(arrays)
     if bad is not None:
         nets = ", ".join(str(seeds[i]) if i < len(seeds) else str(i) for i in bad[2])
-        raise CheckpointError(f"{path}: array {bad[0]} holds {bad[1]} non-finite value(s) (network(s) of seed "
-                              f"{nets}); the checkpoint is not usable")
+        raise CheckpointError(
+            f"{path}: array {bad[0]} holds {bad[1]} non-finite value(s) (network(s) of seed "
+            f"{nets}); the checkpoint is not usable"
+        )
     return arrays, meta, epoch, seeds, saved
 
 
@@ -131,12 +161,15 @@ def _with_alternative(path: Path, err: CheckpointError) -> CheckpointError:
             _read_checkpoint(other)
         except CheckpointError:
             continue
-        return CheckpointError(f"{err}; the checkpoint {other} is intact: use it instead "
-                               "(pvrnn train --resume falls back to it by itself)")
+        return CheckpointError(
+            f"{err}; the checkpoint {other} is intact: use it instead (pvrnn train --resume falls back to it by itself)"
+        )
     return err
 
 
-def load_checkpoint(path: str | Path, config: ExperimentConfig | None = None) -> tuple[LearningState, ExperimentConfig, dict]:
+def load_checkpoint(
+    path: str | Path, config: ExperimentConfig | None = None
+) -> tuple[LearningState, ExperimentConfig, dict]:
     """Read a checkpoint file (or the latest checkpoint of a run directory).
 
     With ``config`` given, its model must match the checkpoint's architecture (sizes,
@@ -148,16 +181,19 @@ def load_checkpoint(path: str | Path, config: ExperimentConfig | None = None) ->
     return state, config, meta
 
 
-def load_checkpoint_record(path: str | Path, config: ExperimentConfig | None = None, suggest: bool = True
-                           ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray]]:
+def load_checkpoint_record(
+    path: str | Path, config: ExperimentConfig | None = None, suggest: bool = True
+) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray]]:
     """:func:`load_checkpoint` plus the history record the checkpoint carries (``{}`` in
     checkpoints without one). ``suggest``: name an intact older checkpoint in the error."""
     path = Path(path)
     if path.is_dir():
         found = latest_checkpoint(path)
         if found is None:
-            raise CheckpointError(f"{path}: no checkpoints (checkpoints/epoch_*.npz) in this directory; "
-                                  f"learn first with pvrnn train --out {path}")
+            raise CheckpointError(
+                f"{path}: no checkpoints (checkpoints/epoch_*.npz) in this directory; "
+                f"learn first with pvrnn train --out {path}"
+            )
         path = found
     try:
         arrays, meta, epoch, seeds, saved = _read_checkpoint(path)
@@ -174,17 +210,21 @@ def load_checkpoint_record(path: str | Path, config: ExperimentConfig | None = N
     if "keys" not in arrays or arrays["keys"].shape[0] != N:
         raise CheckpointError(f"{path}: no PRNG keys for the {N} network(s) the metadata name")
     template = jax.eval_shape(lambda: state_shapes(config, T, S, N))
-    weights, biases, posterior, opt_state = (unflatten(t, arrays, prefix, str(path)) for t, prefix in
-                                             zip(template, ("weights", "biases", "posterior", "opt_state")))
+    weights, biases, posterior, opt_state = (
+        unflatten(t, arrays, prefix, str(path))
+        for t, prefix in zip(template, ("weights", "biases", "posterior", "opt_state"))
+    )
     to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)
-    state = LearningState(to_jnp(weights), to_jnp(biases), to_jnp(posterior), to_jnp(opt_state),
-                          jnp.asarray(arrays["keys"]), seeds, epoch)
-    record = {k[len(HISTORY_PREFIX):]: v for k, v in arrays.items() if k.startswith(HISTORY_PREFIX)}
+    state = LearningState(
+        to_jnp(weights), to_jnp(biases), to_jnp(posterior), to_jnp(opt_state), jnp.asarray(arrays["keys"]), seeds, epoch
+    )
+    record = {k[len(HISTORY_PREFIX) :]: v for k, v in arrays.items() if k.startswith(HISTORY_PREFIX)}
     return state, config, meta, record
 
 
-def newest_usable_checkpoint(files: list[Path]
-                             ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray], Path, list[str]]:
+def newest_usable_checkpoint(
+    files: list[Path],
+) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray], Path, list[str]]:
     """The newest of ``files`` (sorted oldest first) that loads.
 
     Returns (state, its config, meta, history record, path, the errors of the damaged

@@ -37,6 +37,7 @@ def _friendly(fn):
     A learning run stopped by SIGINT/SIGTERM (after writing its checkpoint) exits
     with 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM).
     """
+
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
@@ -51,6 +52,7 @@ def _friendly(fn):
         except KeyboardInterrupt:
             click.echo("interrupted; files written so far are complete (every write is atomic)", err=True)
             sys.exit(130)
+
     return wrapper
 
 
@@ -65,11 +67,14 @@ def _writing_into_run(out: Path, command: str):
     import contextlib
 
     from .runlock import locked
+
     run = _run_dir_of(out)
     return locked(run, command) if run is not None else contextlib.nullcontext()
 
 
-def _config(config_path: str | None, overrides: tuple[str, ...], base: ExperimentConfig | None = None) -> ExperimentConfig:
+def _config(
+    config_path: str | None, overrides: tuple[str, ...], base: ExperimentConfig | None = None
+) -> ExperimentConfig:
     return load_config(config_path, overrides, base=base)
 
 
@@ -104,10 +109,20 @@ def _report_stages(quiet: bool) -> None:
     logging.getLogger("pvrnn").setLevel(logging.WARNING if quiet else logging.INFO)
 
 
-config_option = click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
-                             help="TOML or JSON config file (defaults: the paper's values).")
-set_option = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-                          help="Override one config value, e.g. --set train.epochs=1000 (repeatable).")
+config_option = click.option(
+    "--config",
+    "config_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="TOML or JSON config file (defaults: the paper's values).",
+)
+set_option = click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override one config value, e.g. --set train.epochs=1000 (repeatable).",
+)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -135,8 +150,12 @@ def data() -> None:
 @click.argument("out", type=click.Path(file_okay=False))
 @config_option
 @set_option
-@click.option("--self-count", type=int, default=None, help="Self-produced sequences, as many externally produced "
-              "(default: data.self_count of the config).")
+@click.option(
+    "--self-count",
+    type=int,
+    default=None,
+    help="Self-produced sequences, as many externally produced (default: data.self_count of the config).",
+)
 @click.option("--length", type=int, default=None, help="Steps per sequence (default: data.length).")
 @click.option("--test-count", type=int, default=None, help="Test object trajectories (default: data.test_count).")
 @click.option("--seed", type=int, default=None, help="Seed of the synthetic data (default: data.seed).")
@@ -144,12 +163,16 @@ def data() -> None:
 def data_synth(out: str, config_path, overrides, self_count, length, test_count, seed) -> None:
     """Write synthetic sequences to OUT/training_targets and OUT/test_targets."""
     from .data import write_synthetic
-    options = _option_overrides({"data.self_count": self_count, "data.length": length,
-                                 "data.test_count": test_count, "data.seed": seed})
+
+    options = _option_overrides(
+        {"data.self_count": self_count, "data.length": length, "data.test_count": test_count, "data.seed": seed}
+    )
     cfg = _data_config(config_path, overrides + options)
     train_files, test_files = write_synthetic(cfg, out)
-    click.echo(f"wrote {len(train_files)} training sequences ({cfg.self_count} self-produced, then {cfg.self_count} "
-               f"externally produced) and {len(test_files)} test trajectories of {cfg.length} steps to {out}")
+    click.echo(
+        f"wrote {len(train_files)} training sequences ({cfg.self_count} self-produced, then {cfg.self_count} "
+        f"externally produced) and {len(test_files)} test trajectories of {cfg.length} steps to {out}"
+    )
 
 
 def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataConfig:
@@ -160,6 +183,7 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataCon
     command that writes data alone.
     """
     from .config import from_dict, parse_override, to_dict
+
     section = to_dict(_config(config_path, ()).data)
     for text in overrides:
         parsed = parse_override(text)
@@ -175,11 +199,19 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataCon
 @main.command()
 @config_option
 @set_option
-@click.option("--data", "data_dir", type=click.Path(), default=None,
-              help="Directory of target_*.txt files, or one with training_targets/ and test_targets/ "
-                   "(default: synthetic data).")
-@click.option("--self-count", type=int, default=None,
-              help="Number of leading self-produced files (default: the authors' layout, first half).")
+@click.option(
+    "--data",
+    "data_dir",
+    type=click.Path(),
+    default=None,
+    help="Directory of target_*.txt files, or one with training_targets/ and test_targets/ (default: synthetic data).",
+)
+@click.option(
+    "--self-count",
+    type=int,
+    default=None,
+    help="Number of leading self-produced files (default: the authors' layout, first half).",
+)
 @click.option("--networks", type=int, default=None, help="Networks (seeds) learned at once.")
 @click.option("--epochs", type=int, default=None)
 @click.option("--seed", type=int, default=None, help="Seed of the first network.")
@@ -190,35 +222,48 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataCon
 def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, quiet) -> None:
     """Learn an ensemble of networks (docs/model.md#learning), checkpointing into --out."""
     from .experiment import experiment_data, learn
+
     extra = {"data.self_count": self_count}
     if data_dir is not None:
         # stored absolute: the run's files must find the data from any working directory
-        extra = {"data.source": _toml_str(str(Path(data_dir).resolve())),
-                 "data.self_count": self_count if self_count is not None else -1}
+        extra = {
+            "data.source": _toml_str(str(Path(data_dir).resolve())),
+            "data.self_count": self_count if self_count is not None else -1,
+        }
     extra.update({"train.networks": networks, "train.epochs": epochs, "train.seed": seed})
     config = _config(config_path, overrides + _option_overrides(extra))
     if config.data.source != "synthetic":
         from .data import resolve_data_dirs
+
         data_dirs = {Path(config.data.source).resolve(), resolve_data_dirs(config.data.source)[0].resolve()}
         if Path(run_dir).resolve() in data_dirs:
-            raise click.ClickException(f"--out {run_dir}: is the data directory; the run's files would mix with "
-                                       "the data, choose another directory")
+            raise click.ClickException(
+                f"--out {run_dir}: is the data directory; the run's files would mix with "
+                "the data, choose another directory"
+            )
     # read once: the summary and learning share the sequences
     data_set, _ = experiment_data(config)
     click.echo(_data_summary(config, data_set), err=True)
     state = learn(config, run_dir, resume=resume, progress=not quiet, data=data_set)
-    click.echo(f"learned {state.networks} network(s) to epoch {state.epoch}; checkpoints in {Path(run_dir) / 'checkpoints'}")
+    click.echo(
+        f"learned {state.networks} network(s) to epoch {state.epoch}; checkpoints in {Path(run_dir) / 'checkpoints'}"
+    )
 
 
 def _data_summary(config: ExperimentConfig, data_set: SequenceSet) -> str:
     """One line on the training sequences: how many, where from, which are self-produced and why."""
     n_self = int(data_set.is_self.sum())
-    how = ("the authors' layout: the first half" if config.data.source != "synthetic" and config.data.self_count == -1
-           else f"data.self_count = {n_self}")
+    how = (
+        "the authors' layout: the first half"
+        if config.data.source != "synthetic" and config.data.self_count == -1
+        else f"data.self_count = {n_self}"
+    )
     names = list(data_set.names)
     which = f" ({names[0]} ... {names[n_self - 1]})" if n_self else ""
-    return (f"data: {len(names)} sequences × {data_set.targets.shape[1]} steps from {data_set.source}; "
-            f"self-produced: the first {n_self}{which} ({how}), then externally produced")
+    return (
+        f"data: {len(names)} sequences × {data_set.targets.shape[1]} steps from {data_set.source}; "
+        f"self-produced: the first {n_self}{which} ({how}), then externally produced"
+    )
 
 
 def _toml_str(s: str) -> str:
@@ -237,6 +282,7 @@ def import_(model_pth, generate_npy, out) -> None:
     """Import the authors' trained network (needs the torch extra)."""
     from .files import refuse_overwriting
     from .importer import import_to_checkpoint
+
     refuse_overwriting(out, [model_pth, generate_npy])
     path = import_to_checkpoint(model_pth, generate_npy, out)
     click.echo(f"imported {model_pth} into {path}")
@@ -249,8 +295,12 @@ def import_(model_pth, generate_npy, out) -> None:
 @click.argument("checkpoint", type=click.Path())
 @click.option("--mode", type=click.Choice(PASS_MODES), default=PASS_MODES[0], show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--out", type=click.Path(dir_okay=False), required=True,
-              help="Output .npz: arrays (N, T, S, ...) named by area as in the test results.")
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False),
+    required=True,
+    help="Output .npz: arrays (N, T, S, ...) named by area as in the test results.",
+)
 @_friendly
 def forward(checkpoint, mode, seed, out) -> None:
     """One pass over the training sequences: noise-free, or sampled from posterior or prior."""
@@ -258,14 +308,17 @@ def forward(checkpoint, mode, seed, out) -> None:
     from .files import ensure_writable, refuse_overwriting, save_arrays
     from .learning import ensemble_pass
     from .model import trajectory_arrays
+
     refuse_overwriting(out, [checkpoint])
     state, config, meta = load_checkpoint(checkpoint)
     ensure_writable(Path(out).parent, what=str(out))
     traj = ensemble_pass(state, config.model, mode, seed)
     with _writing_into_run(Path(out), "pvrnn forward"):
-        save_arrays(out, trajectory_arrays(traj, config.model),
-                    {"checkpoint": str(checkpoint), "mode": mode, "seed": seed,
-                     "areas": [a.name for a in config.model.areas]})
+        save_arrays(
+            out,
+            trajectory_arrays(traj, config.model),
+            {"checkpoint": str(checkpoint), "mode": mode, "seed": seed, "areas": [a.name for a in config.model.areas]},
+        )
     click.echo(f"wrote the {mode} pass of {state.networks} network(s) to {out}")
 
 
@@ -276,18 +329,23 @@ def forward(checkpoint, mode, seed, out) -> None:
 @click.argument("checkpoint", type=click.Path())
 @config_option
 @set_option
-@click.option("--objects", type=click.Path(file_okay=False), default=None,
-              help="Directory of test target_*.txt files (object = last two columns).")
+@click.option(
+    "--objects",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Directory of test target_*.txt files (object = last two columns).",
+)
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Results file (.npz).")
 @click.option("--published-quirks", is_flag=True, help="Reproduce the published code's test-phase quirks.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @_friendly
 def test(checkpoint, config_path, overrides, objects, out, published_quirks, quiet) -> None:
     """Closed-loop test phase (docs/model.md#test-phase) of every network of CHECKPOINT (file or run directory)."""
-    from .files import ensure_writable, refuse_overwriting
+    from .checkpoint import load_checkpoint
     from .data import load_test_objects
     from .experiment import test_phase
-    from .checkpoint import load_checkpoint
+    from .files import ensure_writable, refuse_overwriting
+
     refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
     # read once: the checkpoint's config is the base of the overrides, its size that
     # of the results, and test_phase runs the networks it holds
@@ -310,8 +368,18 @@ def _results_bytes(config: ExperimentConfig, networks: int, objects) -> int:
     """About how large a test-results file will be (float32 per network, step and trial)."""
     m, t = config.model, config.test
     trials = len(objects) if objects is not None else (t.trials if t.trials > 0 else config.data.test_count)
-    per_step = (4 * sum(a.z_units for a in m.areas) + 2 * m.executive_z_units + 2 * m.sensory_dim
-                + 3 + 3 + 2 + 2 + len(m.sensory) + len(m.areas) + 2)
+    per_step = (
+        4 * sum(a.z_units for a in m.areas)
+        + 2 * m.executive_z_units
+        + 2 * m.sensory_dim
+        + 3
+        + 3
+        + 2
+        + 2
+        + len(m.sensory)
+        + len(m.areas)
+        + 2
+    )
     return 4 * networks * t.length * trials * per_step
 
 
@@ -325,21 +393,30 @@ def _results_bytes(config: ExperimentConfig, networks: int, objects) -> int:
 def analyze(run_dir, formula) -> None:
     """Metrics and paired t-tests of a run directory (learning history and test results)."""
     from .report import analyze_run
+
     summary = analyze_run(run_dir, formula=formula)
     click.echo(summary.to_markdown())
 
 
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False))
-@click.option("--export", "export_dir", type=click.Path(file_okay=False), default=None,
-              help="Also copy report.md, summary.json and the PNG figures here (e.g. docs/results/NAME).")
-@click.option("--command", "run_command", default="", help="With --export: the command that made the run, for its README.")
+@click.option(
+    "--export",
+    "export_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Also copy report.md, summary.json and the PNG figures here (e.g. docs/results/NAME).",
+)
+@click.option(
+    "--command", "run_command", default="", help="With --export: the command that made the run, for its README."
+)
 @_friendly
 def report(run_dir, export_dir, run_command) -> None:
     """Figures and the HTML/Markdown report of a run directory."""
     from .files import ensure_writable
     from .report import write_report
     from .runlock import locked
+
     if not Path(run_dir).is_dir():
         raise click.ClickException(f"{run_dir}: no such run directory")
     with locked(run_dir, "pvrnn report"):
@@ -348,6 +425,7 @@ def report(run_dir, export_dir, run_command) -> None:
     click.echo(f"report: {html}")
     if export_dir is not None:
         from .report import export_report
+
         click.echo(f"exported: {export_report(run_dir, export_dir, run_command)}")
 
 
@@ -355,20 +433,28 @@ def report(run_dir, export_dir, run_command) -> None:
 @config_option
 @set_option
 @click.option("--full", is_flag=True, help="The paper's scale: 10 networks, 200,000 epochs, 8 test trials each.")
-@click.option("--data", "data_dir", type=click.Path(), default=None,
-              help="Use recordings (a directory with training_targets/ and test_targets/).")
+@click.option(
+    "--data",
+    "data_dir",
+    type=click.Path(),
+    default=None,
+    help="Use recordings (a directory with training_targets/ and test_targets/).",
+)
 @click.option("--out", "run_dir", type=click.Path(file_okay=False), default="results/reproduce", show_default=True)
 @click.option("--quiet", is_flag=True, help="No stage lines, no progress bars.")
 @_friendly
 def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
     """data → learning → test → analysis → report, each stage resumable."""
-    from .pipeline import default_config, reproduce as run
+    from .pipeline import default_config
+    from .pipeline import reproduce as run
     from .runlock import locked
+
     _report_stages(quiet)
     base = default_config(full=full, data_dir=data_dir)
     config = _config(config_path, overrides, base=base)
     with locked(run_dir, "pvrnn reproduce"):
         from .files import ensure_writable
+
         ensure_writable(Path(run_dir), 8 << 20, "the run")
         html = run(config, run_dir, progress=not quiet)
     click.echo(f"done; report: {html}")
@@ -380,39 +466,87 @@ def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
 @main.command()
 @click.argument("sweep_file", type=click.Path(dir_okay=False))
 @set_option
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
-              help="Sweep directory, one run directory per setting in it (default: results/<sweep file's name>).")
-@click.option("--address", default=None, metavar="ADDR",
-              help="Join a Ray cluster: 'auto' (this machine is a node) or 'ray://HOST:10001'. "
-                   "Default: a local Ray sized to this machine.")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Sweep directory, one run directory per setting in it (default: results/<sweep file's name>).",
+)
+@click.option(
+    "--address",
+    default=None,
+    metavar="ADDR",
+    help="Join a Ray cluster: 'auto' (this machine is a node) or 'ray://HOST:10001'. "
+    "Default: a local Ray sized to this machine.",
+)
 @click.option("--local", is_flag=True, help="Run the settings one after another in this process, without Ray.")
-@click.option("--full", is_flag=True, help="The paper's scale (10 networks × 200,000 epochs at learning rate 0.001): "
-                                           "the base's profile (e.g. configs/fast.toml) is left out.")
-@click.option("--data", "data_dir", type=click.Path(file_okay=False), default=None,
-              help="Directory of recordings for every setting (replaces the sweep file's base.data).")
+@click.option(
+    "--full",
+    is_flag=True,
+    help="The paper's scale (10 networks × 200,000 epochs at learning rate 0.001): "
+    "the base's profile (e.g. configs/fast.toml) is left out.",
+)
+@click.option(
+    "--data",
+    "data_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Directory of recordings for every setting (replaces the sweep file's base.data).",
+)
 @click.option("--only", multiple=True, metavar="NAME", help="Run only this setting (repeatable).")
-@click.option("--cpus-per-setting", type=float, default=1.0, show_default=True,
-              help="CPUs each Ray task declares (JAX uses every core of its node; this sets how many share one).")
-@click.option("--gpus-per-setting", type=float, default=None,
-              help="GPUs each Ray task declares (default: 1 when the cluster has GPUs, else 0).")
+@click.option(
+    "--cpus-per-setting",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="CPUs each Ray task declares (JAX uses every core of its node; this sets how many share one).",
+)
+@click.option(
+    "--gpus-per-setting",
+    type=float,
+    default=None,
+    help="GPUs each Ray task declares (default: 1 when the cluster has GPUs, else 0).",
+)
 @click.option("--no-animation", is_flag=True, help="Leave out each setting's video_s1.gif.")
 @_friendly
-def sweep(sweep_file, overrides, out_dir, address, local, full, data_dir, only, cpus_per_setting, gpus_per_setting,
-          no_animation) -> None:
+def sweep(
+    sweep_file,
+    overrides,
+    out_dir,
+    address,
+    local,
+    full,
+    data_dir,
+    only,
+    cpus_per_setting,
+    gpus_per_setting,
+    no_animation,
+) -> None:
     """Run the settings of SWEEP_FILE, each a complete `pvrnn reproduce` run, on Ray or --local.
 
     Settings finished earlier with the same config are skipped; a setting stopped
     mid-learning continues from its checkpoint. Exit status 1 if any setting failed.
     """
     from . import sweep as sw
+
     if local and address:
         raise click.UsageError("--local runs without Ray; leave out --address")
     spec = sw.load_sweep(sweep_file, full=full, data=data_dir)
     out = Path(out_dir) if out_dir else Path("results") / Path(sweep_file).stem
     try:
-        outcome = sw.run_sweep(spec, out, sw.parse_sets(overrides), local=local, address=address,
-                               cpus_per_setting=cpus_per_setting, gpus_per_setting=gpus_per_setting, only=only,
-                               animation=not no_animation, echo=lambda m: click.echo(m, err=True))
+        outcome = sw.run_sweep(
+            spec,
+            out,
+            sw.parse_sets(overrides),
+            local=local,
+            address=address,
+            cpus_per_setting=cpus_per_setting,
+            gpus_per_setting=gpus_per_setting,
+            only=only,
+            animation=not no_animation,
+            echo=lambda m: click.echo(m, err=True),
+        )
     except ConnectionError as err:
         raise click.ClickException(str(err)) from None
     click.echo(sw.sweep_summary(outcome))
@@ -426,6 +560,7 @@ def sweep(sweep_file, overrides, out_dir, address, local, full, data_dir, only, 
 def sweep_report(out_dir) -> None:
     """Redraw the figures and report of a sweep directory (also while it runs)."""
     from .sweep_report import write_sweep_report
+
     click.echo(f"sweep report: {write_sweep_report(out_dir)}")
 
 

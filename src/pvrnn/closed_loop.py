@@ -44,8 +44,9 @@ class TestResults:
     environment: Any
 
 
-def closed_loop_step(net: Network, model: ModelConfig, test: TestConfig, env, loop: LoopState,
-                     env_state) -> tuple[LoopState, Any, Any]:
+def closed_loop_step(
+    net: Network, model: ModelConfig, test: TestConfig, env, loop: LoopState, env_state
+) -> tuple[LoopState, Any, Any]:
     """One step: propose → the environment acts and senses → observe.
 
     Returns (the network's loop state, the environment's state, the environment's
@@ -58,15 +59,16 @@ def closed_loop_step(net: Network, model: ModelConfig, test: TestConfig, env, lo
     return observe(net, model, test, loop, sensation, proposal), env_state, env_record
 
 
-def _advance_local(nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig,
-                   steps: int):
+def _advance_local(nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig, steps: int):
     """``steps`` closed-loop steps of every network (leading axis N), ``vmap``ped; the
     environment's records of these steps (N, steps, K, ...)."""
+
     def one(net, loop, env_state):
         def body(carry, _):
             loop, env_state = carry
             loop, env_state, record = closed_loop_step(net, model, test, env, loop, env_state)
             return (loop, env_state), record
+
         (loop, env_state), records = jax.lax.scan(body, (loop, env_state), None, length=steps)
         return loop, env_state, records
 
@@ -74,14 +76,16 @@ def _advance_local(nets: Network, loops: LoopState, env_states, env, model: Mode
 
 
 @partial(jax.jit, static_argnums=(4, 5, 6, 7))
-def _advance(nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig,
-             steps: int, devices: int):
+def _advance(
+    nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig, steps: int, devices: int
+):
     """:func:`_advance_local` with the networks split evenly over ``devices`` devices
     (N a multiple of ``devices``), each device running its share in parallel."""
     split, whole = jax.sharding.PartitionSpec(AXIS), jax.sharding.PartitionSpec()
     local = partial(_advance_local, model=model, test=test, steps=steps)
-    sharded = over_networks(lambda n, l, e, env_: local(n, l, e, env_), devices,
-                            in_specs=(split, split, split, whole), out_specs=split)
+    sharded = over_networks(
+        lambda n, l, e, env_: local(n, l, e, env_), devices, in_specs=(split, split, split, whole), out_specs=split
+    )
     return sharded(nets, loops, env_states, env)
 
 
@@ -108,16 +112,27 @@ def trial_keys(test: TestConfig, seeds: tuple[int, ...]) -> Array:
 def _starts(posterior: Posterior, is_self: np.ndarray, lower: bool):
     """Start posteriors of every network: per area (N, 2, z) and the executive (N, 2, z_C)."""
     N = posterior.executive.shape[0]
-    per = [start_posterior(tuple(a[n, 0] for a in posterior.areas), posterior.executive[n], is_self, lower)
-           for n in range(N)]
-    return (tuple(jnp.stack([p[0][k] for p in per]) for k in range(len(per[0][0]))),
-            jnp.stack([p[1] for p in per]))
+    per = [
+        start_posterior(tuple(a[n, 0] for a in posterior.areas), posterior.executive[n], is_self, lower)
+        for n in range(N)
+    ]
+    return (tuple(jnp.stack([p[0][k] for p in per]) for k in range(len(per[0][0]))), jnp.stack([p[1] for p in per]))
 
 
-def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior, is_self: np.ndarray,
-               model: ModelConfig, test: TestConfig, environment, seeds: tuple[int, ...],
-               trials: int | None = None, progress: bool = False, chunk: int = 20,
-               devices: int | None = None) -> TestResults:
+def run_trials(
+    weights: Weights,
+    biases: tuple[Array, ...],
+    posterior: Posterior,
+    is_self: np.ndarray,
+    model: ModelConfig,
+    test: TestConfig,
+    environment,
+    seeds: tuple[int, ...],
+    trials: int | None = None,
+    progress: bool = False,
+    chunk: int = 20,
+    devices: int | None = None,
+) -> TestResults:
     """The test phase of every network (leading axis N of the parameters) in
     ``environment``, all in one compiled program (advanced ``chunk`` steps per call
     so that a progress bar can follow).
@@ -152,10 +167,11 @@ def run_trials(weights: Weights, biases: tuple[Array, ...], posterior: Posterior
     pad = -N % devices
     starts = _starts(posterior, is_self, test.published_quirks)
     nets = _pad_networks(Network(weights, biases), pad)
-    loops, env_states = _pad_networks(_start_all(starts, trial_keys(test, seeds), environment, model, test, trials), pad)
+    loops, env_states = _pad_networks(
+        _start_all(starts, trial_keys(test, seeds), environment, model, test, trials), pad
+    )
     env_records = []
-    bar = tqdm(total=test.length, unit="step", disable=not progress,
-               desc=f"test phase ({len(seeds)}×{trials} trials)")
+    bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
     done = 0
     while done < test.length:
         n = min(chunk, test.length - done)

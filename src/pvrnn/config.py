@@ -32,8 +32,20 @@ import numpy as np
 from .errors import ConfigError
 
 __all__ = [
-    "AreaConfig", "ConfigError", "DataConfig", "ExperimentConfig", "ModelConfig", "TestConfig", "TrainConfig",
-    "choices", "config_from_json", "config_to_json", "from_dict", "load_config", "parse_override", "to_dict",
+    "AreaConfig",
+    "ConfigError",
+    "DataConfig",
+    "ExperimentConfig",
+    "ModelConfig",
+    "TestConfig",
+    "TrainConfig",
+    "choices",
+    "config_from_json",
+    "config_to_json",
+    "from_dict",
+    "load_config",
+    "parse_override",
+    "to_dict",
     "with_overrides",
 ]
 
@@ -102,27 +114,39 @@ def _canonical(tp: Any, value: Any, require: Callable[[bool, str, str], None], n
     origin = typing.get_origin(tp)
     if origin is Literal:
         allowed = typing.get_args(tp)
-        require(isinstance(value, str) and value in allowed, name,
-                f"expected one of {_describe_choices(allowed)}, got {value!r}")
+        require(
+            isinstance(value, str) and value in allowed,
+            name,
+            f"expected one of {_describe_choices(allowed)}, got {value!r}",
+        )
         return value
     if origin is tuple:
         require(isinstance(value, (tuple, list)), name, f"expected a list, got {value!r}")
-        item_type = typing.get_args(tp)[0]   # tuple[X, ...]: the only tuple form used here
+        item_type = typing.get_args(tp)[0]  # tuple[X, ...]: the only tuple form used here
         return tuple(_canonical(item_type, v, require, f"{name}[{i}]") for i, v in enumerate(value))
-    if dataclasses.is_dataclass(tp):
-        require(isinstance(value, tp), name,
-                f"expected a {tp.__name__} (a table in a config file), got {type(value).__name__}")
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        require(
+            isinstance(value, tp),
+            name,
+            f"expected a {tp.__name__} (a table in a config file), got {type(value).__name__}",
+        )
         return value
     if tp is bool:
         require(isinstance(value, (bool, np.bool_)), name, f"expected true/false, got {value!r}")
         return bool(value)
     if tp is int:
-        require(isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)), name,
-                f"expected an integer, got {value!r}")
+        require(
+            isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)),
+            name,
+            f"expected an integer, got {value!r}",
+        )
         return int(value)
     if tp is float:
-        require(isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)), name,
-                f"expected a number, got {value!r}")
+        require(
+            isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)),
+            name,
+            f"expected a number, got {value!r}",
+        )
         require(math.isfinite(value), name, f"expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
@@ -135,7 +159,8 @@ def _check_types(obj: Any, section: str) -> None:
     """Check every field of dataclass ``obj`` against its annotation and store its
     canonical form (see :func:`_canonical`); the one place types and choices are checked."""
     require = _checker(section)
-    for name, tp in _field_types(type(obj)).items():
+    # classes are hashable; mypy does not match type[...] to functools.cache's Hashable
+    for name, tp in _field_types(type(obj)).items():  # type: ignore[arg-type]
         value = getattr(obj, name)
         canonical = _canonical(tp, value, require, name)
         if canonical is not value:
@@ -254,20 +279,29 @@ class ModelConfig:
         _check_types(self, "model")
         require = _checker("model")
         require(self.executive_z_units >= 0, "executive_z_units", f"expected >= 0, got {self.executive_z_units}")
-        require(self.executive_meta_prior >= 0, "executive_meta_prior",
-                f"expected >= 0, got {self.executive_meta_prior}")
+        require(
+            self.executive_meta_prior >= 0, "executive_meta_prior", f"expected >= 0, got {self.executive_meta_prior}"
+        )
         require(self.pe_factor > 0, "pe_factor", f"expected > 0, got {self.pe_factor}")
-        require(self.association.dim == 0, "association.dim",
-                f"the association area predicts no sensation, expected 0, got {self.association.dim}")
+        require(
+            self.association.dim == 0,
+            "association.dim",
+            f"the association area predicts no sensation, expected 0, got {self.association.dim}",
+        )
         require(len(self.sensory) >= 1, "sensory", "expected at least one sensory area")
         for i, s in enumerate(self.sensory):
             require(s.dim >= 1, f"sensory[{i}].dim", f"a sensory area needs dim >= 1, got {s.dim}")
         names = [a.name for a in self.areas]
         require(len(set(names)) == len(names), "sensory", f"area names repeat: {names}")
-        for path, area in (("association", self.association),
-                           *((f"sensory[{i}]", s) for i, s in enumerate(self.sensory))):
-            require(area.name != _EXECUTIVE, f"{path}.name",
-                    f"{_EXECUTIVE!r} names the executive area (in test.infer_areas); choose another name")
+        for path, area in (
+            ("association", self.association),
+            *((f"sensory[{i}]", s) for i, s in enumerate(self.sensory)),
+        ):
+            require(
+                area.name != _EXECUTIVE,
+                f"{path}.name",
+                f"{_EXECUTIVE!r} names the executive area (in test.infer_areas); choose another name",
+            )
 
     @property
     def areas(self) -> tuple[AreaConfig, ...]:
@@ -326,8 +360,11 @@ class DataConfig:
         if self.source == "synthetic":
             require(self.self_count >= 1, "self_count", f"expected >= 1, got {self.self_count}")
         else:
-            require(self.self_count >= -1, "self_count",
-                    f"expected >= 0 (or -1 for half of the files), got {self.self_count}")
+            require(
+                self.self_count >= -1,
+                "self_count",
+                f"expected >= 0 (or -1 for half of the files), got {self.self_count}",
+            )
         require(self.length >= 2, "length", f"expected >= 2, got {self.length}")
         require(self.test_count >= 1, "test_count", f"expected >= 1, got {self.test_count}")
         require(self.seed >= 0, "seed", f"expected >= 0, got {self.seed}")
@@ -440,9 +477,12 @@ class TestConfig:
         # Both contexts must hold steps: the first needs two (a response is a change
         # from the step before, and the paper's prior sigma leaves out step 0), the
         # second at least one; otherwise every context statistic is NaN.
-        require(2 <= self.switch_step <= self.length - 1, "switch_step",
-                f"expected within the trial, 2 ... {self.length - 1} (test.length - 1), so that both contexts "
-                f"hold steps, got {self.switch_step}")
+        require(
+            2 <= self.switch_step <= self.length - 1,
+            "switch_step",
+            f"expected within the trial, 2 ... {self.length - 1} (test.length - 1), so that both contexts "
+            f"hold steps, got {self.switch_step}",
+        )
         for gain in ("kp", "ki", "kd"):
             require(getattr(self, gain) >= 0, gain, f"expected >= 0, got {getattr(self, gain)}")
         require(self.pid_updates >= 1, "pid_updates", f"expected >= 1, got {self.pid_updates}")
@@ -471,13 +511,22 @@ class ExperimentConfig:
         names = {a.name for a in model.areas} | {_EXECUTIVE}
         for i, n in enumerate(test.infer_areas):
             require(n in names, f"test.infer_areas[{i}]", f"unknown area {n!r}; have {sorted(names)}")
-        require(test.window <= test.length, "test.window",
-                f"the window ({test.window}) is longer than the trial (test.length = {test.length})")
+        require(
+            test.window <= test.length,
+            "test.window",
+            f"the window ({test.window}) is longer than the trial (test.length = {test.length})",
+        )
         if data.source == "synthetic":
-            require(test.trials <= data.test_count, "test.trials",
-                    f"{test.trials} trials per network, but data.test_count = {data.test_count}")
-            require(test.length <= data.length, "test.length",
-                    f"{test.length} steps, but the synthetic test trajectories have data.length = {data.length}")
+            require(
+                test.trials <= data.test_count,
+                "test.trials",
+                f"{test.trials} trials per network, but data.test_count = {data.test_count}",
+            )
+            require(
+                test.length <= data.length,
+                "test.length",
+                f"{test.length} steps, but the synthetic test trajectories have data.length = {data.length}",
+            )
         sensory = [s.name for s in model.sensory]
         for key in ("motor_area", "object_area"):
             n = getattr(test, key)
@@ -490,7 +539,7 @@ class ExperimentConfig:
 def _structure(tp: Any, value: Any, where: str) -> Any:
     """Tables of ``value`` built into the dataclasses ``tp`` calls for (lists of tables
     into tuples of them); anything else is passed on for the dataclass to check."""
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
         return from_dict(tp, value, where)
@@ -579,21 +628,24 @@ def _read_config_file(path: Path) -> dict:
     except OSError as err:
         raise ConfigError(f"{path}: cannot read config file ({err.strerror})") from None
     except UnicodeDecodeError as err:
-        raise ConfigError(f"{path}: not a UTF-8 text file (byte {err.object[err.start]:#04x} at offset "
-                          f"{err.start})") from None
+        raise ConfigError(
+            f"{path}: not a UTF-8 text file (byte {err.object[err.start]:#04x} at offset {err.start})"
+        ) from None
     kind = "JSON" if path.suffix == ".json" else "TOML"
     try:
         loaded = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
         raise ConfigError(f"{path}: not a valid {kind} file: {err}") from None
     if not isinstance(loaded, dict):
-        raise ConfigError(f"{path}: expected a {kind} table of sections (model, data, train, test), "
-                          f"got a {type(loaded).__name__}")
+        raise ConfigError(
+            f"{path}: expected a {kind} table of sections (model, data, train, test), got a {type(loaded).__name__}"
+        )
     return loaded
 
 
-def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
-                base: ExperimentConfig | None = None) -> ExperimentConfig:
+def load_config(
+    path: str | Path | None = None, overrides: Iterable[str] = (), base: ExperimentConfig | None = None
+) -> ExperimentConfig:
     """Read a TOML or JSON config file (optional), then apply ``KEY=VALUE`` overrides
     with :func:`with_overrides`.
 
@@ -635,8 +687,9 @@ def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
     except json.JSONDecodeError as err:
         raise ConfigError(f"{where}not valid JSON ({err}); the file is truncated or was edited by hand") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"{where}expected a JSON object of sections (model, data, train, test), "
-                          f"got a {type(data).__name__}")
+        raise ConfigError(
+            f"{where}expected a JSON object of sections (model, data, train, test), got a {type(data).__name__}"
+        )
     try:
         return from_dict(ExperimentConfig, data)
     except ConfigError as err:

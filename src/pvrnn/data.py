@@ -6,10 +6,12 @@ A data row holds the sensations of every sensory area, concatenated in the order
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -57,13 +59,14 @@ def context_shuffle(n: int) -> np.ndarray:
     for start in range(0, n, 8):
         r = min(8, n - start)
         if r == 8:
-            perm[start:start + 8] = start + np.asarray(BLOCK_SHUFFLE)
+            perm[start : start + 8] = start + np.asarray(BLOCK_SHUFFLE)
         elif r >= 2:
-            perm[start:start + r] = start + (np.arange(r) + 1) % r
+            perm[start : start + r] = start + (np.arange(r) + 1) % r
         else:
             raise ConfigError(
                 f"data.self_count: {n} sequences leave a last block of one, which cannot be "
-                "paired with another sequence's object; use a count that is not 1 more than a multiple of 8")
+                "paired with another sequence's object; use a count that is not 1 more than a multiple of 8"
+            )
     return perm
 
 
@@ -111,14 +114,18 @@ def _decode(path: Path, raw: bytes) -> str:
         raise DataError(f"{path}: a UTF-16 text file; expected UTF-8 (or ASCII) text, e.g. re-save it as UTF-8")
     nul = raw.find(b"\0")
     if nul >= 0:
-        raise DataError(f"{path}: holds a NUL byte at offset {nul}; a binary or UTF-16 file, "
-                        "expected UTF-8 text with rows of numbers")
+        raise DataError(
+            f"{path}: holds a NUL byte at offset {nul}; a binary or UTF-16 file, "
+            "expected UTF-8 text with rows of numbers"
+        )
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:
-        line = raw[:err.start].count(b"\n") + 1
-        raise DataError(f"{path}:{line}: byte {raw[err.start]:#04x} at offset {err.start} is not UTF-8; expected "
-                        "UTF-8 (or ASCII) text with rows of numbers (a Latin-1 or binary file?)") from None
+        line = raw[: err.start].count(b"\n") + 1
+        raise DataError(
+            f"{path}:{line}: byte {raw[err.start]:#04x} at offset {err.start} is not UTF-8; expected "
+            "UTF-8 (or ASCII) text with rows of numbers (a Latin-1 or binary file?)"
+        ) from None
 
 
 def _is_float(s: str) -> bool:
@@ -137,7 +144,12 @@ def target_files(directory: str | Path) -> list[Path]:
     files = [p for p in directory.iterdir() if TARGET_PATTERN.fullmatch(p.name)]
     if not files:
         raise DataError(f"{directory}: no target_*.txt files")
-    number = lambda p: int(TARGET_PATTERN.fullmatch(p.name).group(1))
+
+    def number(p: Path) -> int:
+        match = TARGET_PATTERN.fullmatch(p.name)
+        assert match is not None  # files holds only names that match
+        return int(match.group(1))
+
     files.sort(key=lambda p: (number(p), p.name))
     for a, b in zip(files, files[1:]):
         if number(a) == number(b):
@@ -149,9 +161,11 @@ def target_files(directory: str | Path) -> list[Path]:
         present = {number(p) for p in files}
         missing = [n for n in range(first, last + 1) if n not in present]
         shown = ", ".join(map(str, missing[:5])) + (" ..." if len(missing) > 5 else "")
-        raise DataError(f"{directory}: the target files are numbered {first}-{last} but {len(missing)} number(s) "
-                        f"are missing ({shown}); the context of a file follows from its position, so renumber "
-                        "the files without gaps")
+        raise DataError(
+            f"{directory}: the target files are numbered {first}-{last} but {len(missing)} number(s) "
+            f"are missing ({shown}); the context of a file follows from its position, so renumber "
+            "the files without gaps"
+        )
     return files
 
 
@@ -165,8 +179,7 @@ def read_directory(directory: str | Path, columns: int, limit: int | None = None
     if len(lengths) > 1:
         first = arrays[0].shape[0]
         odd, rows = next((f, a.shape[0]) for f, a in zip(files, arrays) if a.shape[0] != first)
-        raise DataError(f"{odd}: {rows} rows, but {files[0].name} has {first}; "
-                        "all sequences must have the same length")
+        raise DataError(f"{odd}: {rows} rows, but {files[0].name} has {first}; all sequences must have the same length")
     return np.stack(arrays), files
 
 
@@ -181,8 +194,10 @@ def load_sequences(directory: str | Path, columns: int, self_count: int = -1) ->
     n = len(files)
     if self_count == -1:
         if n % 2:
-            raise DataError(f"{directory}: {n} files cannot follow the authors' layout (half self-produced, "
-                            "half externally produced); give data.self_count explicitly")
+            raise DataError(
+                f"{directory}: {n} files cannot follow the authors' layout (half self-produced, "
+                "half externally produced); give data.self_count explicitly"
+            )
         self_count = n // 2
     if not 0 <= self_count <= n:
         raise DataError(f"{directory}: data.self_count = {self_count}, but the directory holds {n} files")
@@ -222,7 +237,7 @@ def synthetic_joints(rng: np.random.Generator, count: int, length: int) -> np.nd
     scale = rng.uniform(0.9, 1.1, size=(count, 1, 1))  # sequences differ in vigour
     free = np.empty((count, length, 3))
     x = rng.normal(size=(count, 3))
-    innov = math.sqrt(1 - _FREE_RHO ** 2)
+    innov = math.sqrt(1 - _FREE_RHO**2)
     for k in range(length):
         x = _FREE_RHO * x + innov * rng.normal(size=(count, 3))
         free[:, k] = x
@@ -256,8 +271,12 @@ def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
     test_hand = forward_kinematics(test_joints)
     if config.test_count >= 2:
         test_hand = test_hand[context_shuffle(config.test_count)]
-    return (SequenceSet(targets, is_self, names, f"synthetic(seed={config.seed})"),
-            test_hand.astype(np.float32))
+    return (SequenceSet(targets, is_self, names, f"synthetic(seed={config.seed})"), test_hand.astype(np.float32))
+
+
+def _write_sequence_text(f: IO[bytes], seq: np.ndarray) -> None:
+    """One (T, D) sequence as tab-separated text, full float64 precision."""
+    np.savetxt(f, np.asarray(seq, np.float64), delimiter="\t", fmt="%.18e")
 
 
 def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) -> list[Path]:
@@ -267,7 +286,7 @@ def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) 
     paths = []
     for i, seq in enumerate(targets):
         path = directory / f"target_{start + i:04d}.txt"
-        atomic_write(path, lambda f, seq=seq: np.savetxt(f, np.asarray(seq, np.float64), delimiter="\t", fmt="%.18e"))
+        atomic_write(path, functools.partial(_write_sequence_text, seq=seq))
         paths.append(path)
     return paths
 
@@ -286,6 +305,7 @@ def write_synthetic(config: DataConfig, directory: str | Path) -> tuple[list[Pat
     already (files of another data set would mix with these).
     """
     from .errors import OutputError
+
     if config.self_count < 1:
         raise ConfigError(f"data.self_count: synthetic data need >= 1 self-produced sequence, got {config.self_count}")
     directory = Path(directory)
@@ -319,7 +339,9 @@ def cycle_statistics(joints: np.ndarray) -> dict[str, float]:
         "hold_spread": float(hold_pos.std(axis=(0, 1)).max()),
         "min": float(joints.min()),
         "max": float(joints.max()),
-        "move_std": joints[:, (np.arange(joints.shape[1]) % CYCLE >= 2) & (np.arange(joints.shape[1]) % CYCLE <= 13)].std(axis=(0, 1)),
+        "move_std": joints[
+            :, (np.arange(joints.shape[1]) % CYCLE >= 2) & (np.arange(joints.shape[1]) % CYCLE <= 13)
+        ].std(axis=(0, 1)),
     }
 
 
@@ -341,10 +363,13 @@ def load_data(config: DataConfig, columns: int, object_columns: slice) -> tuple[
 
     The test objects are None for a data directory without ``test_source``.
     """
+    test: np.ndarray | None
     if config.source == "synthetic":
         if columns != 5:
-            raise ConfigError(f"data.source: synthetic data has 5 columns (3 joints, object x, y), "
-                              f"but the model's sensory areas need {columns}; give a data directory")
+            raise ConfigError(
+                f"data.source: synthetic data has 5 columns (3 joints, object x, y), "
+                f"but the model's sensory areas need {columns}; give a data directory"
+            )
         train, test = synthetic_sequences(config)
     else:
         train_dir, test_dir = resolve_data_dirs(config.source)

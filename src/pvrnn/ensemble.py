@@ -22,17 +22,25 @@ import optax
 from .config import ExperimentConfig, ModelConfig, TrainConfig
 from .model import Posterior, Weights, init_biases, init_weights, initial_posterior, network_key
 
-__all__ = ["NOISE_TAG", "INIT_TAG", "WEIGHT_TAG", "HISTORY_TAG", "LearningState", "optimizer",
-           "init_learning", "state_shapes"]
+__all__ = [
+    "NOISE_TAG",
+    "INIT_TAG",
+    "WEIGHT_TAG",
+    "HISTORY_TAG",
+    "LearningState",
+    "optimizer",
+    "init_learning",
+    "state_shapes",
+]
 
 Array = jax.Array
 
 # fold_in tags of a network's root key: one stream per use (the values are part of
 # what a seed computes: changing one changes every result learned before)
-NOISE_TAG = 1       #: the latent noise of each learning epoch
-INIT_TAG = 2        #: the pass from the prior that initialises the adaptive variables
-WEIGHT_TAG = 3      #: the initial weights
-HISTORY_TAG = 4     #: the noise of the development records (pvrnn.history)
+NOISE_TAG = 1  #: the latent noise of each learning epoch
+INIT_TAG = 2  #: the pass from the prior that initialises the adaptive variables
+WEIGHT_TAG = 3  #: the initial weights
+HISTORY_TAG = 4  #: the noise of the development records (pvrnn.history)
 
 
 @dataclass(frozen=True)
@@ -81,8 +89,9 @@ def _init_networks(keys: Array, biases: tuple[Array, ...], model: ModelConfig, s
     return jax.vmap(one)(keys, biases)
 
 
-def init_learning(config: ExperimentConfig, steps: int, sequences: int,
-                  seeds: tuple[int, ...] | None = None) -> LearningState:
+def init_learning(
+    config: ExperimentConfig, steps: int, sequences: int, seeds: tuple[int, ...] | None = None
+) -> LearningState:
     """The ensemble at epoch 0. Seeds default to ``train.seed + range(train.networks)``.
 
     Network ``s``: weights from ``fold_in(PRNGKey(s), ·)``, biases from a NumPy
@@ -105,7 +114,9 @@ def state_shapes(config: ExperimentConfig, steps: int, sequences: int, networks:
     model = config.model
     w = jax.vmap(lambda k: init_weights(k, model))(jax.random.split(jax.random.PRNGKey(0), networks))
     b = tuple(jnp.zeros((networks, a.d_units)) for a in model.areas)
-    p = Posterior(jnp.zeros((networks, sequences, 2, model.executive_z_units)),
-                  tuple(jnp.zeros((networks, steps, sequences, 2, a.z_units)) for a in model.areas))
+    p = Posterior(
+        jnp.zeros((networks, sequences, 2, model.executive_z_units)),
+        tuple(jnp.zeros((networks, steps, sequences, 2, a.z_units)) for a in model.areas),
+    )
     o = jax.vmap(optimizer(config.train).init)((w, p))
     return w, b, p, o

@@ -72,12 +72,16 @@ def check_environment(env: Any, model: ModelConfig) -> None:
     """
     missing = [m for m in ("action_area", "reset", "step") if not hasattr(env, m)]
     if missing:
-        raise ConfigError(f"environment {type(env).__name__}: lacks {', '.join(missing)}; an environment "
-                          "needs action_area, reset(trials) and step(state, action, t) (pvrnn.environment)")
+        raise ConfigError(
+            f"environment {type(env).__name__}: lacks {', '.join(missing)}; an environment "
+            "needs action_area, reset(trials) and step(state, action, t) (pvrnn.environment)"
+        )
     names = [a.name for a in model.sensory]
     if env.action_area not in names:
-        raise ConfigError(f"environment {type(env).__name__}: action_area {env.action_area!r} is not a sensory "
-                          f"area of the model (sensory areas: {', '.join(names)})")
+        raise ConfigError(
+            f"environment {type(env).__name__}: action_area {env.action_area!r} is not a sensory "
+            f"area of the model (sensory areas: {', '.join(names)})"
+        )
 
 
 def sensation_vector(model: ModelConfig, sensation: Sensation, env_name: str = "environment") -> Array:
@@ -90,13 +94,17 @@ def sensation_vector(model: ModelConfig, sensation: Sensation, env_name: str = "
     extra = sorted(set(sensation) - set(names))
     missing = [n for n in names if n not in sensation]
     if missing or extra:
-        raise ConfigError(f"{env_name}: senses {sorted(sensation)}, but the model's sensory areas are {names}"
-                          + (f"; missing {missing}" if missing else "") + (f"; unknown {extra}" if extra else ""))
+        raise ConfigError(
+            f"{env_name}: senses {sorted(sensation)}, but the model's sensory areas are {names}"
+            + (f"; missing {missing}" if missing else "")
+            + (f"; unknown {extra}" if extra else "")
+        )
     parts = []
     for area in model.sensory:
         x = jnp.asarray(sensation[area.name])
         if x.ndim != 2 or x.shape[-1] != area.dim:
-            raise ConfigError(f"{env_name}: area {area.name!r} sensed shape {tuple(x.shape)}, expected "
-                              f"(trials, {area.dim})")
+            raise ConfigError(
+                f"{env_name}: area {area.name!r} sensed shape {tuple(x.shape)}, expected (trials, {area.dim})"
+            )
         parts.append(x)
     return jnp.concatenate(parts, axis=-1)

@@ -15,16 +15,16 @@ from pathlib import Path
 
 import numpy as np
 
+from .arm import ArmEnvironment
 from .checkpoint import latest_checkpoint, load_checkpoint
+from .closed_loop import TestResults, run_trials
 from .config import ExperimentConfig, TestConfig, choices, to_dict
 from .data import SequenceSet, load_data
-from .arm import ArmEnvironment
-from .closed_loop import TestResults, run_trials
-from .results import save_results
 from .ensemble import LearningState
 from .errors import CheckpointError
 from .files import array_digest, file_digest
 from .learning import train
+from .results import save_results
 
 
 def experiment_data(config: ExperimentConfig) -> tuple[SequenceSet, np.ndarray | None]:
@@ -34,8 +34,14 @@ def experiment_data(config: ExperimentConfig) -> tuple[SequenceSet, np.ndarray |
     return load_data(config.data, model.sensory_dim, obj)
 
 
-def learn(config: ExperimentConfig, run_dir: str | Path, resume: bool = False, progress: bool = True,
-          keep_checkpoints: int = 2, data: SequenceSet | None = None) -> LearningState:
+def learn(
+    config: ExperimentConfig,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    keep_checkpoints: int = 2,
+    data: SequenceSet | None = None,
+) -> LearningState:
     """Learn the networks of ``config`` on its data into ``run_dir`` (see :func:`pvrnn.learning.train`).
 
     ``data``: the training sequences of ``config`` when already read
@@ -60,8 +66,12 @@ def executive_kl_variants(test: TestConfig) -> dict[str, TestConfig]:
     """The test configs that compare executive-KL weightings with ``test``: ``once`` and
     ``every_step`` (without the published quirks, all else equal), less ``test``'s own."""
     own = executive_kl_label(test)
-    return {w: dataclasses.replace(test, executive_kl=w, published_quirks=False)
-            for w in choices(TestConfig, "executive_kl") if w != own}
+    # w is one of the field's Literal values (read from the annotation at run time, so typed str)
+    return {
+        w: dataclasses.replace(test, executive_kl=w, published_quirks=False)  # type: ignore[arg-type]
+        for w in choices(TestConfig, "executive_kl")
+        if w != own
+    }
 
 
 def variant_results_path(run_dir: str | Path, weighting: str) -> Path:
@@ -69,10 +79,14 @@ def variant_results_path(run_dir: str | Path, weighting: str) -> Path:
     return Path(run_dir) / f"test_results_{weighting}.npz"
 
 
-def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, objects: np.ndarray | None = None,
-               out: str | Path | None = None, progress: bool = True,
-               loaded: tuple[LearningState, ExperimentConfig, dict] | None = None
-               ) -> tuple[TestResults, ExperimentConfig, dict]:
+def test_phase(
+    checkpoint: str | Path,
+    config: ExperimentConfig | None = None,
+    objects: np.ndarray | None = None,
+    out: str | Path | None = None,
+    progress: bool = True,
+    loaded: tuple[LearningState, ExperimentConfig, dict] | None = None,
+) -> tuple[TestResults, ExperimentConfig, dict]:
     """Run the closed-loop test phase of every network of a checkpoint with the arm
     (:class:`pvrnn.arm.ArmEnvironment`; for another environment, call
     :func:`pvrnn.closed_loop.run_trials`).
@@ -101,20 +115,38 @@ def test_phase(checkpoint: str | Path, config: ExperimentConfig | None = None, o
     if objects is None:
         data_cfg = config.data
         if "imported_from" in ck_meta and data_cfg.source == "synthetic":
-            raise CheckpointError(f"{path}: an imported network needs its test trajectories; give --objects DIR "
-                                  "(e.g. the published test_targets)")
+            raise CheckpointError(
+                f"{path}: an imported network needs its test trajectories; give --objects DIR "
+                "(e.g. the published test_targets)"
+            )
         _, objects = experiment_data(config)
         if objects is None:
-            raise CheckpointError("no test trajectories: the data directory has no test_targets/; give data.test_source")
+            raise CheckpointError(
+                "no test trajectories: the data directory has no test_targets/; give data.test_source"
+            )
     is_self = np.asarray(ck_meta.get("is_self", []), bool)
     if is_self.size != state.posterior.executive.shape[1]:
         raise CheckpointError(f"{path}: the checkpoint does not say which training sequences were self-produced")
     environment = ArmEnvironment.from_test_config(config.test, objects)
-    results = run_trials(state.weights, state.biases, state.posterior, is_self, config.model, config.test,
-                         environment, state.seeds, progress=progress)
-    meta = {"checkpoint": str(path), "checkpoint_sha256": file_digest(path), "checkpoint_epoch": state.epoch,
-            "seeds": list(state.seeds), "is_self": is_self.astype(int).tolist(),
-            "objects_sha256": array_digest(np.asarray(objects, np.float32))}
+    results = run_trials(
+        state.weights,
+        state.biases,
+        state.posterior,
+        is_self,
+        config.model,
+        config.test,
+        environment,
+        state.seeds,
+        progress=progress,
+    )
+    meta = {
+        "checkpoint": str(path),
+        "checkpoint_sha256": file_digest(path),
+        "checkpoint_epoch": state.epoch,
+        "seeds": list(state.seeds),
+        "is_self": is_self.astype(int).tolist(),
+        "objects_sha256": array_digest(np.asarray(objects, np.float32)),
+    }
     if out is not None:
         save_results(out, results, config, meta)
     return results, config, meta

@@ -7,6 +7,7 @@ externally produced orange, as in the paper.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import matplotlib
@@ -29,7 +30,7 @@ def save_figure(fig, stem: str | Path) -> list[Path]:
     paths = []
     for ext, kw in (("png", {"dpi": 150}), ("svg", {})):
         path = stem.with_suffix(f".{ext}")
-        atomic_write(path, lambda f, ext=ext, kw=kw: fig.savefig(f, format=ext, bbox_inches="tight", **kw))
+        atomic_write(path, functools.partial(fig.savefig, format=ext, bbox_inches="tight", **kw))
         paths.append(path)
     plt.close(fig)
     return paths
@@ -39,8 +40,9 @@ def _switch_line(ax, switch: int) -> None:
     ax.axvline(switch, color="k", lw=0.8, ls="--")
 
 
-def trial_figure(trial: dict[str, np.ndarray], area_names: list[str], sensory_names: list[str], switch: int,
-                 title: str = "") -> plt.Figure:
+def trial_figure(
+    trial: dict[str, np.ndarray], area_names: list[str], sensory_names: list[str], switch: int, title: str = ""
+) -> plt.Figure:
     """Fig. 2: one trial's time series.
 
     ``trial`` holds (T, ...) arrays: ``executive_mu``, per area ``posterior_mu.<a>``,
@@ -60,21 +62,27 @@ def trial_figure(trial: dict[str, np.ndarray], area_names: list[str], sensory_na
             ax = axes[r]
             q, p = trial[f"posterior_{kind}.{a}"], trial[f"prior_{kind}.{a}"]
             for j in range(q.shape[-1]):
-                ax.plot(t, q[:, j], color="C%d" % j, lw=1.0, label="posterior" if j == 0 else None)
-                ax.plot(t, p[:, j], color="C%d" % j, lw=1.0, ls=":", label="prior" if j == 0 else None)
+                ax.plot(t, q[:, j], color=f"C{j}", lw=1.0, label="posterior" if j == 0 else None)
+                ax.plot(t, p[:, j], color=f"C{j}", lw=1.0, ls=":", label="prior" if j == 0 else None)
             ax.set_ylabel(f"{a[:5]}. {label}")
             r += 1
     axes[1].legend(loc="upper right", fontsize=7, ncol=2)
     ax = axes[r]
     for j, s in enumerate(sensory_names):
-        ax.plot(t, trial[f"prediction_error.{s}"], label=s, color="C%d" % (j + 2))
+        ax.plot(t, trial[f"prediction_error.{s}"], label=s, color=f"C{j + 2}")
     ax.set_ylabel("PE")
     ax.legend(loc="upper right", fontsize=7)
     ax = axes[r + 1]
-    for j, (name, key) in enumerate((("hand", "hand"), ("object", "object"))):
+    for name, key in (("hand", "hand"), ("object", "object")):
         for c in range(2):
-            ax.plot(t, trial[key][:, c], color=("k" if name == "hand" else "r"), ls=("-" if c == 0 else "--"),
-                    lw=1.0, label=f"{name} {'xy'[c]}")
+            ax.plot(
+                t,
+                trial[key][:, c],
+                color=("k" if name == "hand" else "r"),
+                ls=("-" if c == 0 else "--"),
+                lw=1.0,
+                label=f"{name} {'xy'[c]}",
+            )
     ax.set_ylabel("position")
     ax.legend(loc="upper right", fontsize=7, ncol=4)
     ax.set_xlabel("step")
@@ -89,7 +97,7 @@ def trial_figure(trial: dict[str, np.ndarray], area_names: list[str], sensory_na
 def free_energy_figure(free_energy: np.ndarray, spans: dict[str, tuple[int, int]], window: int = 20) -> plt.Figure:
     """Fig. 3: the per-step free energy's moving average over all trials (N, T, K),
     with the context means."""
-    ma = analysis.free_energy_series(free_energy, window)             # (N, K, T)
+    ma = analysis.free_energy_series(free_energy, window)  # (N, K, T)
     flat = ma.reshape(-1, ma.shape[-1])
     mean, sd = flat.mean(0), flat.std(0)
     raw = np.moveaxis(free_energy, 1, 2).reshape(-1, free_energy.shape[1])
@@ -125,8 +133,9 @@ def paired_boxplots(values: dict[str, dict[str, np.ndarray]], tests: dict[str, a
     return fig
 
 
-def development_figure(epochs: np.ndarray, series: dict[str, dict[str, dict[str, np.ndarray]]],
-                       title: str = "") -> plt.Figure:
+def development_figure(
+    epochs: np.ndarray, series: dict[str, dict[str, dict[str, np.ndarray]]], title: str = ""
+) -> plt.Figure:
     """Fig. 4c–d (and S3a–b): measures over learning, per area and context.
 
     ``series[measure][area][context]`` is (R, N); curves are means over networks with
@@ -134,8 +143,9 @@ def development_figure(epochs: np.ndarray, series: dict[str, dict[str, dict[str,
     """
     measures = list(series)
     areas = list(series[measures[0]])
-    fig, axes = plt.subplots(len(measures), len(areas), figsize=(3.3 * len(areas), 2.6 * len(measures)),
-                             squeeze=False, sharex=True)
+    fig, axes = plt.subplots(
+        len(measures), len(areas), figsize=(3.3 * len(areas), 2.6 * len(measures)), squeeze=False, sharex=True
+    )
     for i, m in enumerate(measures):
         for j, a in enumerate(areas):
             ax = axes[i, j]
@@ -154,7 +164,7 @@ def development_figure(epochs: np.ndarray, series: dict[str, dict[str, dict[str,
 
 def executive_figure(epochs: np.ndarray, executive_mu: np.ndarray, is_self: np.ndarray) -> plt.Figure:
     """S3c and the executive posteriors per epoch: (R, N, S, z) executive means."""
-    dist = analysis.executive_distance(executive_mu, is_self)[..., 0]          # (R, N)
+    dist = analysis.executive_distance(executive_mu, is_self)[..., 0]  # (R, N)
     fig, axes = plt.subplots(1, 2, figsize=(9, 3))
     ax = axes[0]
     ax.plot(epochs, dist.mean(1), color="k")
@@ -188,8 +198,16 @@ def learning_curves_figure(epochs: np.ndarray, pe: dict[str, np.ndarray], fe: di
     return fig
 
 
-def trial_animation(path: str | Path, joints: np.ndarray, obj: np.ndarray, predicted_hand: np.ndarray,
-                    predicted_object: np.ndarray, switch: int, fps: int = 20, every: int = 2) -> Path:
+def trial_animation(
+    path: str | Path,
+    joints: np.ndarray,
+    obj: np.ndarray,
+    predicted_hand: np.ndarray,
+    predicted_object: np.ndarray,
+    switch: int,
+    fps: int = 20,
+    every: int = 2,
+) -> Path:
     """Video S1 as a GIF: the arm, the object and the predicted hand and object.
 
     ``joints`` (T, 3), the others (T, 2).
@@ -197,15 +215,16 @@ def trial_animation(path: str | Path, joints: np.ndarray, obj: np.ndarray, predi
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     from .arm import LINKS, joint_radians
+
     path = Path(path)
     fig, ax = plt.subplots(figsize=(4, 4))
     ax.set_xlim(-1, 1)
     ax.set_ylim(-1, 1)
     ax.set_aspect("equal")
-    arm_line, = ax.plot([], [], "-o", color="k", lw=3, ms=4)
-    obj_pt, = ax.plot([], [], "o", color="r", ms=10, label="object")
-    ph, = ax.plot([], [], "x", color="k", ms=8, label="predicted hand")
-    po, = ax.plot([], [], "x", color="r", ms=8, label="predicted object")
+    (arm_line,) = ax.plot([], [], "-o", color="k", lw=3, ms=4)
+    (obj_pt,) = ax.plot([], [], "o", color="r", ms=10, label="object")
+    (ph,) = ax.plot([], [], "x", color="k", ms=8, label="predicted hand")
+    (po,) = ax.plot([], [], "x", color="r", ms=8, label="predicted object")
     text = ax.text(-0.95, 0.9, "", fontsize=8)
     ax.legend(loc="lower right", fontsize=7)
 
@@ -221,7 +240,7 @@ def trial_animation(path: str | Path, joints: np.ndarray, obj: np.ndarray, predi
         return arm_line, obj_pt, ph, po, text
 
     anim = FuncAnimation(fig, frame, frames=range(0, joints.shape[0], every), blit=True)
-    with atomic_path(path, suffix=".gif") as tmp:      # Pillow names the format by the suffix
+    with atomic_path(path, suffix=".gif") as tmp:  # Pillow names the format by the suffix
         anim.save(tmp, writer=PillowWriter(fps=fps))
     plt.close(fig)
     return path

@@ -25,8 +25,9 @@ import json
 import os
 import re
 import tempfile
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import IO, Any, Callable, Iterable, Iterator
+from typing import IO, Any
 
 import jax
 import numpy as np
@@ -34,11 +35,25 @@ import numpy as np
 from .errors import CheckpointError, OutputError, os_error_line
 
 __all__ = [
-    "META_KEY", "TEMPORARY", "DIGEST_LENGTH",
-    "atomic_path", "atomic_write", "write_text", "save_arrays", "load_arrays",
-    "flatten", "unflatten", "first_non_finite",
-    "remove_temporaries", "ensure_writable", "refuse_overwriting",
-    "bytes_digest", "text_digest", "json_digest", "array_digest", "file_digest",
+    "META_KEY",
+    "TEMPORARY",
+    "DIGEST_LENGTH",
+    "atomic_path",
+    "atomic_write",
+    "write_text",
+    "save_arrays",
+    "load_arrays",
+    "flatten",
+    "unflatten",
+    "first_non_finite",
+    "remove_temporaries",
+    "ensure_writable",
+    "refuse_overwriting",
+    "bytes_digest",
+    "text_digest",
+    "json_digest",
+    "array_digest",
+    "file_digest",
 ]
 
 #: The key of the JSON metadata in an ``.npz`` file of :func:`save_arrays`.
@@ -134,7 +149,8 @@ def save_arrays(path: str | Path, arrays: dict[str, np.ndarray], meta: dict) -> 
     """Atomically write named arrays plus a JSON ``meta`` dict to an ``.npz`` file."""
     payload = dict(arrays)
     payload[META_KEY] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
-    return atomic_write(path, lambda f: np.savez(f, **payload))
+    # numpy's stub reads **payload as possibly carrying allow_pickle (a bool); names here are array names
+    return atomic_write(path, lambda f: np.savez(f, **payload))  # type: ignore[arg-type]
 
 
 def load_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
@@ -152,11 +168,11 @@ def load_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     try:
         meta = json.loads(arrays.pop(META_KEY).tobytes().decode())
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise CheckpointError(f"{path}: the metadata ({META_KEY}) is not valid JSON ({err}); "
-                              "the file was edited or damaged") from None
+        raise CheckpointError(
+            f"{path}: the metadata ({META_KEY}) is not valid JSON ({err}); the file was edited or damaged"
+        ) from None
     if not isinstance(meta, dict):
-        raise CheckpointError(f"{path}: the metadata ({META_KEY}) is a JSON {type(meta).__name__}, "
-                              "expected an object")
+        raise CheckpointError(f"{path}: the metadata ({META_KEY}) is a JSON {type(meta).__name__}, expected an object")
     return arrays, meta
 
 
@@ -177,13 +193,16 @@ def unflatten(template: Any, arrays: dict[str, np.ndarray], prefix: str, source:
     for path, leaf in leaves:
         name = prefix + jax.tree_util.keystr(path)
         if name not in arrays:
-            raise CheckpointError(f"{source}: no array {name!r}; the file was written for another "
-                                  "architecture or by another program")
+            raise CheckpointError(
+                f"{source}: no array {name!r}; the file was written for another architecture or by another program"
+            )
         value = arrays[name]
         expected = tuple(np.shape(leaf))
         if value.shape != expected:
-            raise CheckpointError(f"{source}: {name} has shape {value.shape}, the config expects {expected} "
-                                  "(checkpoint from another architecture?)")
+            raise CheckpointError(
+                f"{source}: {name} has shape {value.shape}, the config expects {expected} "
+                "(checkpoint from another architecture?)"
+            )
         out.append(value)
     return jax.tree_util.tree_unflatten(treedef, out)
 
@@ -241,8 +260,10 @@ def ensure_writable(directory: str | Path, nbytes: int = 1 << 16, what: str = "t
         st = os.statvfs(directory)
         free = st.f_bavail * st.f_frsize
         if free < nbytes:
-            raise OutputError(f"cannot write {what} in {directory}: about {_size(nbytes)} needed, "
-                              f"{_size(free)} free on that file system")
+            raise OutputError(
+                f"cannot write {what} in {directory}: about {_size(nbytes)} needed, "
+                f"{_size(free)} free on that file system"
+            )
         block = b"\0" * min(nbytes, 1 << 20)
         fd, probe = tempfile.mkstemp(prefix=".pvrnn-write-probe.", suffix=".tmp", dir=directory)
         try:
@@ -252,7 +273,7 @@ def ensure_writable(directory: str | Path, nbytes: int = 1 << 16, what: str = "t
                     f.write(block[:left])
                     left -= len(block)
                 f.flush()
-                os.fsync(f.fileno())   # a full disk may only show here
+                os.fsync(f.fileno())  # a full disk may only show here
         finally:
             Path(probe).unlink(missing_ok=True)
     except OutputError as err:

@@ -12,14 +12,27 @@ t = 0, once per sequence), :func:`window_executive_weight` in the test phase (pe
 
 from __future__ import annotations
 
+import functools
+import operator
+
 import jax
 import jax.numpy as jnp
 
 from .config import ModelConfig, TestConfig
 from .model import Gaussian, Trajectory, pytree_dataclass
 
-__all__ = ["kl_divergence", "standard_normal_like", "FreeEnergyTerms", "split_sensations", "free_energy_terms",
-           "weighted_kl", "executive_weight_once", "window_executive_weight", "free_energy_per_step", "free_energy"]
+__all__ = [
+    "kl_divergence",
+    "standard_normal_like",
+    "FreeEnergyTerms",
+    "split_sensations",
+    "free_energy_terms",
+    "weighted_kl",
+    "executive_weight_once",
+    "window_executive_weight",
+    "free_energy_per_step",
+    "free_energy",
+]
 
 Array = jax.Array
 
@@ -29,8 +42,9 @@ def kl_divergence(q: Gaussian, p: Gaussian) -> Array:
 
     KL = Σ_j [ log σ_p − log σ_q + ((μ_q − μ_p)² + σ_q²) / (2σ_p²) − ½ ].
     """
-    return jnp.sum(jnp.log(p.sigma) - jnp.log(q.sigma)
-                   + ((q.mu - p.mu) ** 2 + q.sigma ** 2) / (2.0 * p.sigma ** 2) - 0.5, axis=-1)
+    return jnp.sum(
+        jnp.log(p.sigma) - jnp.log(q.sigma) + ((q.mu - p.mu) ** 2 + q.sigma**2) / (2.0 * p.sigma**2) - 0.5, axis=-1
+    )
 
 
 def standard_normal_like(g: Gaussian) -> Gaussian:
@@ -60,10 +74,11 @@ def split_sensations(x: Array, config: ModelConfig) -> tuple[Array, ...]:
 
 def free_energy_terms(traj: Trajectory, targets: Array, config: ModelConfig) -> FreeEnergyTerms:
     """Prediction errors and KL terms of a trajectory against ``targets`` (T, S, D)."""
-    pe = tuple(config.pe_factor * jnp.sum((x - xh) ** 2, axis=-1) / area.dim
-               for x, xh, area in zip(split_sensations(targets, config), traj.predictions, config.sensory))
-    kl = tuple(kl_divergence(q, p) / area.z_units
-               for q, p, area in zip(traj.posterior, traj.prior, config.areas))
+    pe = tuple(
+        config.pe_factor * jnp.sum((x - xh) ** 2, axis=-1) / area.dim
+        for x, xh, area in zip(split_sensations(targets, config), traj.predictions, config.sensory)
+    )
+    kl = tuple(kl_divergence(q, p) / area.z_units for q, p, area in zip(traj.posterior, traj.prior, config.areas))
     if config.executive_z_units:
         q = traj.executive_posterior
         kl_exe = kl_divergence(q, standard_normal_like(q)) / config.executive_z_units
@@ -74,7 +89,7 @@ def free_energy_terms(traj: Trajectory, targets: Array, config: ModelConfig) -> 
 
 def weighted_kl(terms: FreeEnergyTerms, config: ModelConfig) -> Array:
     """Σ_areas W · KL_t / z per step and sequence (T, S), executive excluded."""
-    return sum(area.meta_prior * k for area, k in zip(config.areas, terms.kl))
+    return functools.reduce(operator.add, (area.meta_prior * k for area, k in zip(config.areas, terms.kl)))
 
 
 def executive_weight_once(steps: int) -> Array:
@@ -98,14 +113,13 @@ def window_executive_weight(test: TestConfig, window_start: Array, window: int) 
     return jnp.where(window_start == 0, first, jnp.ones(window))
 
 
-def free_energy_per_step(terms: FreeEnergyTerms, config: ModelConfig,
-                         executive_weight: Array | None = None) -> Array:
+def free_energy_per_step(terms: FreeEnergyTerms, config: ModelConfig, executive_weight: Array | None = None) -> Array:
     """Free energy of each step and sequence (T, S).
 
     ``executive_weight`` (T,) is e_t, where the executive KL counts (default
     :func:`executive_weight_once`); zeros leave the executive out.
     """
-    pe = sum(terms.prediction_error)
+    pe = functools.reduce(operator.add, terms.prediction_error)
     T = pe.shape[0]
     if executive_weight is None:
         executive_weight = executive_weight_once(T)
@@ -113,8 +127,9 @@ def free_energy_per_step(terms: FreeEnergyTerms, config: ModelConfig,
     return pe + weighted_kl(terms, config) + exe
 
 
-def free_energy(terms: FreeEnergyTerms, config: ModelConfig, mask: Array | None = None,
-                executive_weight: Array | None = None) -> Array:
+def free_energy(
+    terms: FreeEnergyTerms, config: ModelConfig, mask: Array | None = None, executive_weight: Array | None = None
+) -> Array:
     """Total free energy, summed over sequences and (masked) steps: a scalar.
 
     ``mask`` (T, S) or (T, 1): which steps count (the test phase: the window's steps

@@ -10,8 +10,9 @@ checkpoint (:data:`pvrnn.checkpoint.HISTORY_PREFIX`) and all of them in the run'
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
-from functools import partial
+from functools import partial, reduce
 from pathlib import Path
 
 import jax
@@ -32,8 +33,9 @@ __all__ = ["development", "History", "save_history", "load_history"]
 _VALUE_PREFIX = "value."
 
 
-def development(state: LearningState, config: ExperimentConfig, targets: np.ndarray,
-                formula: str = "paper") -> dict[str, np.ndarray]:
+def development(
+    state: LearningState, config: ExperimentConfig, targets: np.ndarray, formula: str = "paper"
+) -> dict[str, np.ndarray]:
     """The development measures of docs/model.md#analyses on the training sequences, per network and
     sequence (N, S), from a pass sampled with a noise stream of its own (fixed per epoch).
 
@@ -41,20 +43,27 @@ def development(state: LearningState, config: ExperimentConfig, targets: np.ndar
     ``kl.<area>`` (unweighted, / z, summed over steps), ``prediction_error.<area>``,
     ``prediction_error``, ``kl.executive``, ``free_energy``, and ``executive_mu`` (N, S, z_C).
     """
-    traj, terms, F = _evaluate(state.weights, state.biases, state.posterior, state.keys,
-                               jnp.asarray(state.epoch), jnp.asarray(targets), config.model)
+    traj, terms, F = _evaluate(
+        state.weights,
+        state.biases,
+        state.posterior,
+        state.keys,
+        jnp.asarray(state.epoch),
+        jnp.asarray(targets),
+        config.model,
+    )
     model = config.model
     out: dict[str, np.ndarray] = {}
     for area, q, p, kl in zip(model.areas, traj.posterior, traj.prior, terms.kl):
         # (N, T, S, z) → (N, S, T, z): time on the second-to-last axis for analysis.
         out[f"posterior_response.{area.name}"] = analysis.posterior_response(
-            np.swapaxes(np.asarray(q.mu), 1, 2), formula=formula)
-        out[f"prior_sigma.{area.name}"] = analysis.prior_sigma(
-            np.swapaxes(np.asarray(p.sigma), 1, 2), formula=formula)
+            np.swapaxes(np.asarray(q.mu), 1, 2), formula=formula
+        )
+        out[f"prior_sigma.{area.name}"] = analysis.prior_sigma(np.swapaxes(np.asarray(p.sigma), 1, 2), formula=formula)
         out[f"kl.{area.name}"] = np.asarray(kl.sum(1))
     for area, pe in zip(model.sensory, terms.prediction_error):
         out[f"prediction_error.{area.name}"] = np.asarray(pe.sum(1))
-    out["prediction_error"] = sum(out[f"prediction_error.{a.name}"] for a in model.sensory)
+    out["prediction_error"] = reduce(operator.add, (out[f"prediction_error.{a.name}"] for a in model.sensory))
     out["kl.executive"] = np.asarray(terms.kl_executive)
     out["free_energy"] = np.asarray(F)
     out["executive_mu"] = np.asarray(traj.executive_posterior.mu)
@@ -83,7 +92,7 @@ class History:
     values: dict[str, np.ndarray]
     is_self: np.ndarray
 
-    def append(self, epoch: int, record: dict[str, np.ndarray]) -> "History":
+    def append(self, epoch: int, record: dict[str, np.ndarray]) -> History:
         """The history with ``record`` (arrays (N, S[, z]) of :func:`development`) as its newest entry."""
         if not self.values:
             values = {k: v[None] for k, v in record.items()}
@@ -91,7 +100,7 @@ class History:
             values = {k: np.concatenate([self.values[k], record[k][None]]) for k in self.values}
         return History(np.append(self.epochs, epoch), values, self.is_self)
 
-    def upto(self, epoch: int) -> "History":
+    def upto(self, epoch: int) -> History:
         """The records of epochs up to ``epoch``, that one included."""
         keep = self.epochs <= epoch
         return History(self.epochs[keep], {k: v[keep] for k, v in self.values.items()}, self.is_self)
@@ -108,7 +117,7 @@ def load_history(path: str | Path) -> tuple[History, dict]:
     """Read ``history.npz`` of a run directory: (history, meta); refuses non-finite values."""
     arrays, meta = load_arrays(path)
     try:
-        values = {k[len(_VALUE_PREFIX):]: v for k, v in arrays.items() if k.startswith(_VALUE_PREFIX)}
+        values = {k[len(_VALUE_PREFIX) :]: v for k, v in arrays.items() if k.startswith(_VALUE_PREFIX)}
         history = History(arrays["epochs"], values, arrays["is_self"].astype(bool))
     except KeyError as err:
         raise CheckpointError(f"{path}: not a learning history (missing {err})") from None

@@ -24,16 +24,20 @@ from .errors import CheckpointError
 from .model import AreaWeights, Posterior, Weights, network_key
 
 #: (prefix of the area in the state_dict, prefix of its results in generate_*.npy)
-_SENSORY_PREFIXES = (("prop.layers.0", "prop", "prop_out.layer.0.weight"),
-                     ("vision.layers.0", "vision", "vision_out.layer.0.weight"))
+_SENSORY_PREFIXES = (
+    ("prop.layers.0", "prop", "prop_out.layer.0.weight"),
+    ("vision.layers.0", "vision", "vision_out.layer.0.weight"),
+)
 
 
 def _torch():
     try:
         import torch
     except ImportError:
-        raise ImportError("importing the authors' .pth/.npy files needs PyTorch: "
-                          "pip install 'pvrnn[torch]' (or pip install torch==2.13.0)") from None
+        raise ImportError(
+            "importing the authors' .pth/.npy files needs PyTorch: "
+            "pip install 'pvrnn[torch]' (or pip install torch==2.13.0)"
+        ) from None
     return torch
 
 
@@ -64,6 +68,7 @@ def read_published(model_path: str | Path, generate_path: str | Path) -> tuple[d
 def published_config() -> ExperimentConfig:
     """The configuration of the published network: the paper's defaults, one network."""
     from dataclasses import replace
+
     base = ExperimentConfig()
     return replace(base, train=replace(base.train, networks=1, epochs=200_000))
 
@@ -77,8 +82,9 @@ def _get(state: dict, key: str, shape: tuple[int, ...], source: Path) -> np.ndar
     return v
 
 
-def import_published(model_path: str | Path, generate_path: str | Path, epoch: int = 200_000
-                     ) -> tuple[LearningState, ExperimentConfig]:
+def import_published(
+    model_path: str | Path, generate_path: str | Path, epoch: int = 200_000
+) -> tuple[LearningState, ExperimentConfig]:
     """The published network as a one-network :class:`LearningState` (fresh Adam state)."""
     model_path = Path(model_path)
     state, result = read_published(model_path, generate_path)
@@ -88,27 +94,33 @@ def import_published(model_path: str | Path, generate_path: str | Path, epoch: i
     if S == 0:
         raise CheckpointError(f"{model_path}: no adaptive variables 'top.layers.1.A.0'")
 
+    def one(x: np.ndarray) -> jax.Array:
+        """An array as the leaf of a one-network ensemble: (...) -> (1, ...)."""
+        return jnp.asarray(x)[None]
+
     def area(prefix: str, d: int, z: int, above: int) -> AreaWeights:
         return AreaWeights(
-            recurrent=_get(state, f"{prefix}.d_to_h.weight", (d, d), model_path),
-            latent=_get(state, f"{prefix}.z_to_h.weight", (d, z), model_path),
-            top_down=_get(state, f"{prefix}.hd_to_h.weight", (d, above), model_path),
-            prior=_get(state, f"{prefix}.d_to_z.weight", (2 * z, d), model_path))
+            recurrent=one(_get(state, f"{prefix}.d_to_h.weight", (d, d), model_path)),
+            latent=one(_get(state, f"{prefix}.z_to_h.weight", (d, z), model_path)),
+            top_down=one(_get(state, f"{prefix}.hd_to_h.weight", (d, above), model_path)),
+            prior=one(_get(state, f"{prefix}.d_to_z.weight", (2 * z, d), model_path)),
+        )
 
     A = m.association
     areas = [area("top.layers.1", A.d_units, A.z_units, m.executive_z_units)]
-    readouts, posts = [], []
+    readouts: list[jax.Array] = []
+    posts: list[jax.Array] = []
     for (prefix, _, out_key), s in zip(_SENSORY_PREFIXES, m.sensory):
         areas.append(area(prefix, s.d_units, s.z_units, A.d_units))
-        readouts.append(_get(state, out_key, (s.dim, s.d_units), model_path))
+        readouts.append(one(_get(state, out_key, (s.dim, s.d_units), model_path)))
 
     def adaptive(key: str, z: int) -> np.ndarray:
-        a = _get(state, key, (S, T, 2 * z), model_path)          # (S, T, [μ…, σ…])
-        return np.swapaxes(a.reshape(S, T, 2, z), 0, 1)          # (T, S, 2, z)
+        a = _get(state, key, (S, T, 2 * z), model_path)  # (S, T, [μ…, σ…])
+        return np.swapaxes(a.reshape(S, T, 2, z), 0, 1)  # (T, S, 2, z)
 
-    posts.append(adaptive("top.layers.1.A.0", A.z_units))
+    posts.append(one(adaptive("top.layers.1.A.0", A.z_units)))
     for (prefix, _, _), s in zip(_SENSORY_PREFIXES, m.sensory):
-        posts.append(adaptive(f"{prefix}.A.0", s.z_units))
+        posts.append(one(adaptive(f"{prefix}.A.0", s.z_units)))
     exe = _get(state, "top.layers.0.A.0", (S, T, 2 * m.executive_z_units), model_path)[:, 0]
     exe = exe.reshape(S, 2, m.executive_z_units)
 
@@ -121,20 +133,20 @@ def import_published(model_path: str | Path, generate_path: str | Path, epoch: i
             raise CheckpointError(f"{generate_path}: {key}[{index}] has shape {b.shape}, expected ({d},)")
         return b
 
-    biases = [bias("top_bias_d", 1, A.d_units)]
-    biases += [bias(f"{short}_bias_d", 0, s.d_units) for (_, short, _), s in zip(_SENSORY_PREFIXES, m.sensory)]
+    bias_arrays = [bias("top_bias_d", 1, A.d_units)]
+    bias_arrays += [bias(f"{short}_bias_d", 0, s.d_units) for (_, short, _), s in zip(_SENSORY_PREFIXES, m.sensory)]
 
-    one = lambda x: jnp.asarray(x)[None]
-    weights = jax.tree_util.tree_map(one, Weights(tuple(areas), tuple(readouts)))
-    posterior = jax.tree_util.tree_map(one, Posterior(exe, tuple(posts)))
-    biases = tuple(one(b) for b in biases)
+    weights = Weights(tuple(areas), tuple(readouts))
+    posterior = Posterior(one(exe), tuple(posts))
+    biases = tuple(one(b) for b in bias_arrays)
     opt_state = jax.vmap(optimizer(config.train).init)((weights, posterior))
     keys = network_key(0)[None]
     return LearningState(weights, biases, posterior, opt_state, keys, (0,), epoch), config
 
 
-def import_to_checkpoint(model_path: str | Path, generate_path: str | Path, out_path: str | Path,
-                         data_is_self: np.ndarray | None = None) -> Path:
+def import_to_checkpoint(
+    model_path: str | Path, generate_path: str | Path, out_path: str | Path, data_is_self: np.ndarray | None = None
+) -> Path:
     """Import the published network and write it as a pvrnn checkpoint file."""
     state, config = import_published(model_path, generate_path)
     S = state.posterior.areas[0].shape[2]

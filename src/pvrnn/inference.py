@@ -37,12 +37,42 @@ import numpy as np
 import optax
 
 from .config import ConfigError, ModelConfig, TestConfig
-from .free_energy import (free_energy, free_energy_per_step, free_energy_terms, kl_divergence, standard_normal_like,
-                          window_executive_weight)
-from .model import Noise, Posterior, State, Weights, pytree_dataclass, draw_noise, generate, initial_state, prior_preactivation, zero_noise
+from .free_energy import (
+    free_energy,
+    free_energy_per_step,
+    free_energy_terms,
+    kl_divergence,
+    standard_normal_like,
+    window_executive_weight,
+)
+from .model import (
+    Noise,
+    Posterior,
+    State,
+    Weights,
+    draw_noise,
+    generate,
+    initial_state,
+    prior_preactivation,
+    pytree_dataclass,
+    zero_noise,
+)
 
-__all__ = ["Network", "Records", "LoopState", "start_posterior", "start", "iteration_noise", "with_new_step_prior",
-           "propose", "window_free_energy", "infer", "observe", "TRIAL_STREAM", "RECORD_STREAM"]
+__all__ = [
+    "Network",
+    "Records",
+    "LoopState",
+    "start_posterior",
+    "start",
+    "iteration_noise",
+    "with_new_step_prior",
+    "propose",
+    "window_free_energy",
+    "infer",
+    "observe",
+    "TRIAL_STREAM",
+    "RECORD_STREAM",
+]
 
 Array = jax.Array
 
@@ -125,8 +155,9 @@ class LoopState:
 # --------------------------------------------------------------- the start
 
 
-def start_posterior(posterior_t0: tuple[Array, ...], executive: Array, is_self: np.ndarray,
-                    lower_median: bool = False) -> tuple[tuple[Array, ...], Array]:
+def start_posterior(
+    posterior_t0: tuple[Array, ...], executive: Array, is_self: np.ndarray, lower_median: bool = False
+) -> tuple[tuple[Array, ...], Array]:
     """Element-wise median over the self-produced training sequences of the learned
     adaptive variables at t = 0.
 
@@ -138,8 +169,10 @@ def start_posterior(posterior_t0: tuple[Array, ...], executive: Array, is_self: 
     """
     is_self = np.asarray(is_self, bool)
     if not is_self.any():
-        raise ConfigError("the test phase starts from the self-produced training posteriors, "
-                          "but no training sequence is labelled self-produced")
+        raise ConfigError(
+            "the test phase starts from the self-produced training posteriors, "
+            "but no training sequence is labelled self-produced"
+        )
 
     def med(x):
         x = jnp.asarray(x)[is_self]
@@ -154,15 +187,30 @@ def _empty_records(model: ModelConfig, T: int, K: int) -> Records:
     z = lambda *s: jnp.zeros((T, K) + s)
     per_area = lambda: tuple(z(a.z_units) for a in model.areas)
     return Records(
-        posterior_mu=per_area(), posterior_sigma=per_area(), prior_mu=per_area(), prior_sigma=per_area(),
-        executive_mu=z(model.executive_z_units), executive_sigma=z(model.executive_z_units),
-        prediction=tuple(z(a.dim) for a in model.sensory), proposal=tuple(z(a.dim) for a in model.sensory),
-        sensation=z(model.sensory_dim), prediction_error=tuple(z() for _ in model.sensory),
-        kl=tuple(z() for _ in model.areas), kl_executive=z(), free_energy=z())
+        posterior_mu=per_area(),
+        posterior_sigma=per_area(),
+        prior_mu=per_area(),
+        prior_sigma=per_area(),
+        executive_mu=z(model.executive_z_units),
+        executive_sigma=z(model.executive_z_units),
+        prediction=tuple(z(a.dim) for a in model.sensory),
+        proposal=tuple(z(a.dim) for a in model.sensory),
+        sensation=z(model.sensory_dim),
+        prediction_error=tuple(z() for _ in model.sensory),
+        kl=tuple(z() for _ in model.areas),
+        kl_executive=z(),
+        free_energy=z(),
+    )
 
 
-def start(model: ModelConfig, test: TestConfig, start_areas: tuple[Array, ...], start_executive: Array,
-          trials: int, key: Array) -> LoopState:
+def start(
+    model: ModelConfig,
+    test: TestConfig,
+    start_areas: tuple[Array, ...],
+    start_executive: Array,
+    trials: int,
+    key: Array,
+) -> LoopState:
     """The loop before step 0: window position 0 holds the start posterior of every
     area (``start_areas`` per area (2, z), :func:`start_posterior`), the executive
     ``start_executive`` (2, z_C); ``trials`` K."""
@@ -171,10 +219,16 @@ def start(model: ModelConfig, test: TestConfig, start_areas: tuple[Array, ...], 
     for a, area in zip(start_areas, model.areas):
         w = jnp.zeros((H, K, 2, area.z_units))
         window.append(w.at[0].set(jnp.broadcast_to(a, (K, 2, area.z_units))))
-    return LoopState(t=jnp.int32(0), start=jnp.int32(0), carried=initial_state(model, K), window=tuple(window),
-                     executive=jnp.broadcast_to(start_executive, (K, 2, model.executive_z_units)),
-                     targets=jnp.zeros((H, K, model.sensory_dim)), key=key,
-                     records=_empty_records(model, test.length, K))
+    return LoopState(
+        t=jnp.int32(0),
+        start=jnp.int32(0),
+        carried=initial_state(model, K),
+        window=tuple(window),
+        executive=jnp.broadcast_to(start_executive, (K, 2, model.executive_z_units)),
+        targets=jnp.zeros((H, K, model.sensory_dim)),
+        key=key,
+        records=_empty_records(model, test.length, K),
+    )
 
 
 # --------------------------------------------------------- one step, pieces
@@ -228,7 +282,9 @@ def with_new_step_prior(net: Network, model: ModelConfig, state: LoopState, nois
     return tuple(out)
 
 
-def propose(net: Network, model: ModelConfig, test: TestConfig, state: LoopState) -> tuple[tuple[Array, ...], LoopState]:
+def propose(
+    net: Network, model: ModelConfig, test: TestConfig, state: LoopState
+) -> tuple[tuple[Array, ...], LoopState]:
     """The network's prediction of every sensory area at step ``state.t``, per area (K, dim).
 
     ``test.goal = "sampled"``: the predictions of the first inference iteration's
@@ -259,8 +315,9 @@ def _valid_steps(test: TestConfig, state: LoopState) -> Array:
     return jnp.arange(test.window) <= state.t - state.start
 
 
-def window_free_energy(net: Network, model: ModelConfig, test: TestConfig, state: LoopState,
-                       window, executive, noise: Noise) -> Array:
+def window_free_energy(
+    net: Network, model: ModelConfig, test: TestConfig, state: LoopState, window, executive, noise: Noise
+) -> Array:
     """F (:func:`pvrnn.free_energy.free_energy`) over the window's valid steps (steps ≤ t),
     the executive KL weighted by :func:`pvrnn.free_energy.window_executive_weight`."""
     traj = _window_pass(net, model, state, window, executive, noise)
@@ -298,8 +355,15 @@ def _write(full: Array, window_values: Array, start_: Array, valid: Array) -> Ar
     return jax.lax.dynamic_update_slice_in_dim(full, jnp.where(mask, window_values, old), start_, axis=0)
 
 
-def _record(model: ModelConfig, test: TestConfig, state: LoopState, traj, terms, sensation: Array,
-            proposal: tuple[Array, ...] | None) -> Records:
+def _record(
+    model: ModelConfig,
+    test: TestConfig,
+    state: LoopState,
+    traj,
+    terms,
+    sensation: Array,
+    proposal: tuple[Array, ...] | None,
+) -> Records:
     """The records with step t's values and the window's postdicted ones written in."""
     r, t = state.records, state.t
     valid = _valid_steps(test, state)
@@ -312,19 +376,28 @@ def _record(model: ModelConfig, test: TestConfig, state: LoopState, traj, terms,
         posterior_sigma=tuple(w(f, q.sigma) for f, q in zip(r.posterior_sigma, traj.posterior)),
         prior_mu=tuple(w(f, p.mu) for f, p in zip(r.prior_mu, traj.prior)),
         prior_sigma=tuple(w(f, p.sigma) for f, p in zip(r.prior_sigma, traj.prior)),
-        executive_mu=at_t(r.executive_mu, exe_q.mu), executive_sigma=at_t(r.executive_sigma, exe_q.sigma),
+        executive_mu=at_t(r.executive_mu, exe_q.mu),
+        executive_sigma=at_t(r.executive_sigma, exe_q.sigma),
         prediction=tuple(w(f, x) for f, x in zip(r.prediction, traj.predictions)),
         proposal=r.proposal if proposal is None else tuple(at_t(f, x) for f, x in zip(r.proposal, proposal)),
         sensation=at_t(r.sensation, sensation),
         prediction_error=tuple(w(f, x) for f, x in zip(r.prediction_error, terms.prediction_error)),
         kl=tuple(w(f, x) for f, x in zip(r.kl, terms.kl)),
-        kl_executive=at_t(r.kl_executive, kl_divergence(exe_q, standard_normal_like(exe_q))
-                          / max(model.executive_z_units, 1)),
-        free_energy=w(r.free_energy, per_step))
+        kl_executive=at_t(
+            r.kl_executive, kl_divergence(exe_q, standard_normal_like(exe_q)) / max(model.executive_z_units, 1)
+        ),
+        free_energy=w(r.free_energy, per_step),
+    )
 
 
-def observe(net: Network, model: ModelConfig, test: TestConfig, state: LoopState, sensation: Array,
-            proposal: tuple[Array, ...] | None = None) -> LoopState:
+def observe(
+    net: Network,
+    model: ModelConfig,
+    test: TestConfig,
+    state: LoopState,
+    sensation: Array,
+    proposal: tuple[Array, ...] | None = None,
+) -> LoopState:
     """Take in step t's sensation (K, D), infer, record, and prepare step t + 1.
 
     ``state`` is the one :func:`propose` returned for step t, ``proposal`` its
@@ -333,7 +406,9 @@ def observe(net: Network, model: ModelConfig, test: TestConfig, state: LoopState
     H, K = test.window, sensation.shape[0]
     t, s0 = state.t, state.start
     pos = t - s0
-    state = dataclasses.replace(state, targets=jax.lax.dynamic_update_index_in_dim(state.targets, sensation, pos, axis=0))
+    state = dataclasses.replace(
+        state, targets=jax.lax.dynamic_update_index_in_dim(state.targets, sensation, pos, axis=0)
+    )
     state = infer(net, model, test, state)
 
     # final values of the window: a posterior-mean pass, or (published code) a sampled one
@@ -350,7 +425,7 @@ def observe(net: Network, model: ModelConfig, test: TestConfig, state: LoopState
     nxt = jnp.minimum(pos + 1, H - 1)
     new_window = []
     for aw, win, d in zip(net.weights.areas, state.window, traj.d):
-        prior_next = prior_preactivation(aw, d[pos])                  # (K, 2, z)
+        prior_next = prior_preactivation(aw, d[pos])  # (K, 2, z)
         shifted = jnp.concatenate([win[1:], prior_next[None]], axis=0)
         grown = jax.lax.dynamic_update_index_in_dim(win, prior_next, nxt, axis=0)
         new_window.append(jnp.where(full, shifted, grown))
@@ -358,6 +433,12 @@ def observe(net: Network, model: ModelConfig, test: TestConfig, state: LoopState
     shifted_targets = jnp.concatenate([targets[1:], jnp.zeros_like(targets[:1])], axis=0)
     first = State(tuple(h[0] for h in traj.h), tuple(d[0] for d in traj.d))
     carried = jax.tree_util.tree_map(lambda a, b: jnp.where(full, a, b), first, state.carried)
-    return dataclasses.replace(state, t=t + 1, start=jnp.where(full, s0 + 1, s0), carried=carried,
-                               window=tuple(new_window), targets=jnp.where(full, shifted_targets, targets),
-                               records=records)
+    return dataclasses.replace(
+        state,
+        t=t + 1,
+        start=jnp.where(full, s0 + 1, s0),
+        carried=carried,
+        window=tuple(new_window),
+        targets=jnp.where(full, shifted_targets, targets),
+        records=records,
+    )

@@ -138,11 +138,19 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devi
         N = keys.shape[0]
         d = parallel_devices(N, divides=True) if devices is None else devices
         if d < 1 or N % d or d > jax.local_device_count():
-            raise ConfigError(f"devices = {d}: expected a divisor of the {N} networks that is at most "
-                              f"{jax.local_device_count()} (the devices JAX has)")
+            raise ConfigError(
+                f"devices = {d}: expected a divisor of the {N} networks that is at most "
+                f"{jax.local_device_count()} (the devices JAX has)"
+            )
         if d not in compiled:
-            compiled[d] = jax.jit(over_networks(chunk, d, in_specs=(split, split, split, split, whole),
-                                                out_specs=(split, split, per_epoch, per_epoch, per_epoch)))
+            compiled[d] = jax.jit(
+                over_networks(
+                    chunk,
+                    d,
+                    in_specs=(split, split, split, split, whole),
+                    out_specs=(split, split, per_epoch, per_epoch, per_epoch),
+                )
+            )
         return compiled[d](trainable, opt_state, keys, biases, epochs)
 
     return run

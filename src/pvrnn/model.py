@@ -2,10 +2,10 @@
 recurrence, priors and predictions.
 
 Arrays are time-major, as ``lax.scan`` runs: (T, S, ...) with T time steps and S
-sequences (or trials); d/z are an area's deterministic/latent units. Areas are data: the association area and every sensory
-area share :class:`AreaWeights` and one update rule; they differ only in sizes and in
-what comes from above (the executive's latent for the association area, the
-association's deterministic state for a sensory area).
+sequences (or trials); d/z are an area's deterministic/latent units. Areas are data:
+the association area and every sensory area share :class:`AreaWeights` and one update
+rule; they differ only in sizes and in what comes from above (the executive's latent
+for the association area, the association's deterministic state for a sensory area).
 
 The hot path is the recurrence. Everything that does not depend on it — latent
 samples of the posterior, their projections into the areas, priors, KL, outputs —
@@ -18,6 +18,7 @@ association area (of the same step) is already in the carry.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar, dataclass_transform
 
 import jax
 import jax.numpy as jnp
@@ -29,11 +30,32 @@ from .errors import ConfigError
 from .recurrence import leaky_recurrence, leaky_recurrence_lowrank, native_selected
 
 __all__ = [
-    "AreaWeights", "Weights", "Posterior", "State", "Noise", "Gaussian", "Trajectory",
-    "init_weights", "init_biases", "network_key", "draw_noise", "zero_noise", "initial_state",
-    "gaussian_from_adaptive", "prior_preactivation", "prior_gaussian", "sample", "posterior_samples",
-    "latent_drive", "recurrence", "predictions", "generate", "generate_from_prior", "initial_posterior",
-    "trajectory_arrays", "pytree_dataclass",
+    "AreaWeights",
+    "Weights",
+    "Posterior",
+    "State",
+    "Noise",
+    "Gaussian",
+    "Trajectory",
+    "init_weights",
+    "init_biases",
+    "network_key",
+    "draw_noise",
+    "zero_noise",
+    "initial_state",
+    "gaussian_from_adaptive",
+    "prior_preactivation",
+    "prior_gaussian",
+    "sample",
+    "posterior_samples",
+    "latent_drive",
+    "recurrence",
+    "predictions",
+    "generate",
+    "generate_from_prior",
+    "initial_posterior",
+    "trajectory_arrays",
+    "pytree_dataclass",
 ]
 
 Array = jax.Array
@@ -44,7 +66,13 @@ Array = jax.Array
 _BIAS_STREAM = 0xB1A5
 
 
-def pytree_dataclass(cls):
+_Class = TypeVar("_Class")
+
+
+# dataclass_transform tells type checkers that the decorated class gets a frozen
+# dataclass's __init__ and fields, which they cannot see through register_dataclass.
+@dataclass_transform(frozen_default=True)
+def pytree_dataclass(cls: type[_Class]) -> type[_Class]:
     """A frozen dataclass registered as a JAX pytree: every field is a child (array
     leaves or pytrees); fields marked ``metadata={"static": True}`` are static."""
     return jax.tree_util.register_dataclass(dataclass(frozen=True)(cls))
@@ -148,12 +176,17 @@ def trajectory_arrays(traj: Trajectory, config: ModelConfig) -> dict[str, np.nda
     areas = [a.name for a in config.areas]
     sensory = [a.name for a in config.sensory]
     if len(traj.d) != len(areas) or len(traj.predictions) != len(sensory):
-        raise ConfigError(f"model: the trajectory has {len(traj.d)} areas and {len(traj.predictions)} sensory "
-                          f"predictions, the config {len(areas)} areas ({', '.join(areas)}) and {len(sensory)} sensory")
+        raise ConfigError(
+            f"model: the trajectory has {len(traj.d)} areas and {len(traj.predictions)} sensory "
+            f"predictions, the config {len(areas)} areas ({', '.join(areas)}) and {len(sensory)} sensory"
+        )
     per_area = {
-        "d": traj.d, "h": traj.h,
-        "posterior_mu": [g.mu for g in traj.posterior], "posterior_sigma": [g.sigma for g in traj.posterior],
-        "prior_mu": [g.mu for g in traj.prior], "prior_sigma": [g.sigma for g in traj.prior],
+        "d": traj.d,
+        "h": traj.h,
+        "posterior_mu": [g.mu for g in traj.posterior],
+        "posterior_sigma": [g.sigma for g in traj.posterior],
+        "prior_mu": [g.mu for g in traj.prior],
+        "prior_sigma": [g.sigma for g in traj.prior],
     }
     out = {f"{field}.{name}": np.asarray(x) for field, xs in per_area.items() for name, x in zip(areas, xs)}
     out.update({f"prediction.{name}": np.asarray(x) for name, x in zip(sensory, traj.predictions)})
@@ -178,12 +211,14 @@ def init_weights(key: Array, config: ModelConfig) -> Weights:
     for area in config.areas:
         key, *ks = jax.random.split(key, 5)
         d, z = area.d_units, area.z_units
-        areas.append(AreaWeights(
-            recurrent=_uniform(ks[0], (d, d)),
-            latent=_uniform(ks[1], (d, z)),
-            top_down=_uniform(ks[2], (d, above)),
-            prior=_uniform(ks[3], (2 * z, d)),
-        ))
+        areas.append(
+            AreaWeights(
+                recurrent=_uniform(ks[0], (d, d)),
+                latent=_uniform(ks[1], (d, z)),
+                top_down=_uniform(ks[2], (d, above)),
+                prior=_uniform(ks[3], (2 * z, d)),
+            )
+        )
         if area is config.association:
             above = area.d_units
     for area in config.sensory:
@@ -192,8 +227,7 @@ def init_weights(key: Array, config: ModelConfig) -> Weights:
     return Weights(tuple(areas), tuple(readouts))
 
 
-def init_biases(seed: int, config: ModelConfig, variance: float = 10.0,
-                tolerance: float = 1.0) -> tuple[Array, ...]:
+def init_biases(seed: int, config: ModelConfig, variance: float = 10.0, tolerance: float = 1.0) -> tuple[Array, ...]:
     """Fixed biases of the deterministic units, per area (d,).
 
     Drawn from N(0, variance); each area's vector is redrawn until its sample
@@ -228,8 +262,10 @@ def draw_noise(key: Array, config: ModelConfig, steps: int, sequences: int) -> N
 
 def zero_noise(config: ModelConfig, steps: int, sequences: int) -> Noise:
     """ε = 0: the latent equals the posterior mean (a noise-free pass)."""
-    return Noise(jnp.zeros((steps, sequences, config.executive_z_units)),
-                 tuple(jnp.zeros((steps, sequences, a.z_units)) for a in config.areas))
+    return Noise(
+        jnp.zeros((steps, sequences, config.executive_z_units)),
+        tuple(jnp.zeros((steps, sequences, a.z_units)) for a in config.areas),
+    )
 
 
 def initial_state(config: ModelConfig, sequences: int) -> State:
@@ -263,9 +299,11 @@ def sample(g: Gaussian, eps: Array) -> Array:
     return g.mu + g.sigma * eps
 
 
-def posterior_samples(posterior: Posterior, noise: Noise) -> tuple[Array, tuple[Array, ...], Gaussian, tuple[Gaussian, ...]]:
+def posterior_samples(
+    posterior: Posterior, noise: Noise
+) -> tuple[Array, tuple[Array, ...], Gaussian, tuple[Gaussian, ...]]:
     """Latent samples of the posterior: executive (T, S, z_C) and per area (T, S, z)."""
-    exe_q = gaussian_from_adaptive(posterior.executive)          # (S, z_C)
+    exe_q = gaussian_from_adaptive(posterior.executive)  # (S, z_C)
     z_exe = exe_q.mu + exe_q.sigma * noise.executive
     qs = tuple(gaussian_from_adaptive(a) for a in posterior.areas)
     zs = tuple(sample(q, e) for q, e in zip(qs, noise.areas))
@@ -292,12 +330,11 @@ def _block_matrix(weights: Weights, config: ModelConfig) -> Array:
         r = slice(offsets[i], offsets[i + 1])
         W = W.at[r, r].set(aw.recurrent)
         if i > 0:
-            W = W.at[r, offsets[0]:offsets[1]].set(aw.top_down)
+            W = W.at[r, offsets[0] : offsets[1]].set(aw.top_down)
     return W
 
 
-def latent_drive(weights: Weights, biases: tuple[Array, ...], z_exe: Array,
-                 zs: tuple[Array, ...]) -> tuple[Array, ...]:
+def latent_drive(weights: Weights, biases: tuple[Array, ...], z_exe: Array, zs: tuple[Array, ...]) -> tuple[Array, ...]:
     """Input of each area that does not depend on the recurrence, per area (T, S, d):
     W_dz z_t + b, plus W_dC z^C_t for the association area."""
     drives = []
@@ -309,8 +346,9 @@ def latent_drive(weights: Weights, biases: tuple[Array, ...], z_exe: Array,
     return tuple(drives)
 
 
-def recurrence(weights: Weights, config: ModelConfig, drives: tuple[Array, ...],
-               start: State, impl: str = "custom") -> tuple[tuple[Array, ...], tuple[Array, ...]]:
+def recurrence(
+    weights: Weights, config: ModelConfig, drives: tuple[Array, ...], start: State, impl: str = "custom"
+) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
     """Run the multiple-timescale recurrence over T steps from ``start``.
 
     h_t = (1 − 1/τ) h_{t−1} + (1/τ)(W_dd d_{t−1} + drive_t + W_top · above_t),
@@ -335,7 +373,7 @@ def recurrence(weights: Weights, config: ModelConfig, drives: tuple[Array, ...],
     d0 = jnp.concatenate([jnp.tanh(hA0), *start.d[1:]], axis=-1)
     # Iteration k advances the association area to step k+1 and the sensory areas to k.
     assoc_in = jnp.concatenate([drives[0][1:], jnp.zeros_like(drives[0][:1])], axis=0)
-    inputs = jnp.concatenate([assoc_in, *drives[1:]], axis=-1)       # (T, S, D)
+    inputs = jnp.concatenate([assoc_in, *drives[1:]], axis=-1)  # (T, S, D)
     hs, ds = leaky_recurrence(W, inputs, h0, d0, keep, gain, impl)
     d_out = [jnp.concatenate([d0[None, :, :nA], ds[:-1, :, :nA]], axis=0)]
     h_out = [jnp.concatenate([hA0[None], hs[:-1, :, :nA]], axis=0)]
@@ -348,9 +386,15 @@ def recurrence(weights: Weights, config: ModelConfig, drives: tuple[Array, ...],
     return tuple(d_out), tuple(h_out)
 
 
-def _recurrence_from_latents(weights: Weights, biases: tuple[Array, ...], config: ModelConfig, z_exe: Array,
-                            zs: tuple[Array, ...], start: State, impl: str = "custom"
-                            ) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
+def _recurrence_from_latents(
+    weights: Weights,
+    biases: tuple[Array, ...],
+    config: ModelConfig,
+    z_exe: Array,
+    zs: tuple[Array, ...],
+    start: State,
+    impl: str = "custom",
+) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
     """:func:`recurrence` of :func:`latent_drive`'s drives, with the drives formed
     inside the loop (:func:`pvrnn.recurrence.leaky_recurrence_lowrank`).
 
@@ -374,7 +418,7 @@ def _recurrence_from_latents(weights: Weights, biases: tuple[Array, ...], config
     # Iteration k advances the association area to step k+1 and the sensory areas to k;
     # the association's input of the last iteration is never used.
     ahead = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])], axis=0)
-    z_in = jnp.concatenate([ahead(z_exe), ahead(zs[0]), *zs[1:]], axis=-1)       # (T, S, Zall)
+    z_in = jnp.concatenate([ahead(z_exe), ahead(zs[0]), *zs[1:]], axis=-1)  # (T, S, Zall)
     sizes_d = [a.d_units for a in config.areas]
     sizes_z = [zc] + [a.z_units for a in config.areas]
     d_off = np.concatenate([[0], np.cumsum(sizes_d)])
@@ -382,7 +426,7 @@ def _recurrence_from_latents(weights: Weights, biases: tuple[Array, ...], config
     L = jnp.zeros((int(d_off[-1]), int(z_off[-1])), assoc.latent.dtype)
     L = L.at[:nA, :zc].set(assoc.top_down)
     for i, aw in enumerate(weights.areas):
-        L = L.at[d_off[i]:d_off[i + 1], z_off[i + 1]:z_off[i + 2]].set(aw.latent)
+        L = L.at[d_off[i] : d_off[i + 1], z_off[i + 1] : z_off[i + 2]].set(aw.latent)
     c = jnp.concatenate(biases, axis=-1)
     hs, ds = leaky_recurrence_lowrank(W, L, z_in, c, h0, d0, keep, gain, impl)
     d_out = [jnp.concatenate([d0[None, :, :nA], ds[:-1, :, :nA]], axis=0)]
@@ -404,9 +448,15 @@ def predictions(weights: Weights, d_sensory: tuple[Array, ...]) -> tuple[Array, 
     return tuple(jnp.tanh(d @ w.T) for d, w in zip(d_sensory, weights.readouts))
 
 
-def generate(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
-             posterior: Posterior, noise: Noise, start: State | None = None,
-             impl: str = "custom") -> Trajectory:
+def generate(
+    weights: Weights,
+    biases: tuple[Array, ...],
+    config: ModelConfig,
+    posterior: Posterior,
+    noise: Noise,
+    start: State | None = None,
+    impl: str = "custom",
+) -> Trajectory:
     """One pass with latents drawn from the posterior (learning and inference).
 
     ``noise`` of zeros gives the noise-free (posterior-mean) pass.
@@ -420,8 +470,7 @@ def generate(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
     else:
         drives = latent_drive(weights, biases, z_exe, zs)
         ds, hs = recurrence(weights, config, drives, start, impl=impl)
-    priors = tuple(prior_gaussian(aw, _shift_previous(d, d0))
-                   for aw, d, d0 in zip(weights.areas, ds, start.d))
+    priors = tuple(prior_gaussian(aw, _shift_previous(d, d0)) for aw, d, d0 in zip(weights.areas, ds, start.d))
     preds = predictions(weights, ds[1:])
     return Trajectory(ds, hs, qs, priors, exe_q, preds)
 
@@ -429,9 +478,14 @@ def generate(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
 # ------------------------------------------------------------- prior generation
 
 
-def generate_from_prior(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
-                        executive: Gaussian, noise: Noise, start: State | None = None
-                        ) -> tuple[Trajectory, tuple[Array, ...]]:
+def generate_from_prior(
+    weights: Weights,
+    biases: tuple[Array, ...],
+    config: ModelConfig,
+    executive: Gaussian,
+    noise: Noise,
+    start: State | None = None,
+) -> tuple[Trajectory, tuple[Array, ...]]:
     """A pass with every area's latent drawn from its prior p(z_t | d_{t−1}).
 
     Not the hot path (the prior depends on the recurrence): a plain step-by-step scan.
@@ -450,7 +504,9 @@ def generate_from_prior(weights: Weights, biases: tuple[Array, ...], config: Mod
         h_prev, d_prev = carry
         eps_exe, eps_areas = eps
         z_exe = sample(executive, eps_exe)
-        hs, ds, pres = [], [], []
+        hs: list[Array] = []
+        ds: list[Array] = []
+        pres: list[Array] = []
         for i, aw in enumerate(weights.areas):
             pre = prior_preactivation(aw, d_prev[i])
             z = sample(gaussian_from_adaptive(pre), eps_areas[i])
@@ -468,10 +524,12 @@ def generate_from_prior(weights: Weights, biases: tuple[Array, ...], config: Mod
     return Trajectory(ds, hs, priors, priors, executive, predictions(weights, ds[1:])), pres
 
 
-def initial_posterior(weights: Weights, biases: tuple[Array, ...], config: ModelConfig,
-                      key: Array, sequences: int, steps: int) -> Posterior:
+def initial_posterior(
+    weights: Weights, biases: tuple[Array, ...], config: ModelConfig, key: Array, sequences: int, steps: int
+) -> Posterior:
     """Adaptive variables at the start of learning: the prior's pre-activations along a
-    pass sampled from the prior, so that posterior = prior; executive a = 0 (docs/model.md#parameters-and-initialisation)."""
+    pass sampled from the prior, so that posterior = prior; executive a = 0
+    (docs/model.md#parameters-and-initialisation)."""
     zc = config.executive_z_units
     exe = jnp.zeros((sequences, 2, zc))
     noise = draw_noise(key, config, steps, sequences)

@@ -15,8 +15,8 @@ import logging
 import time
 from pathlib import Path
 
-from .files import json_digest, write_text
 from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_dict
+from .files import json_digest, write_text
 
 __all__ = ["default_config", "reproduce"]
 
@@ -62,9 +62,9 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     Each stage reports what it does (and what it skips) through this module's logger
     at INFO; ``progress`` switches the progress bars of learning and the test phase.
     """
+    from .checkpoint import latest_checkpoint
     from .experiment import executive_kl_variants, experiment_data, test_phase, variant_results_path
     from .files import file_digest
-    from .checkpoint import latest_checkpoint
     from .learning import train
     from .report import write_report
 
@@ -98,14 +98,18 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         # the epoch from the name: a damaged newest checkpoint is left to train's fallback to an older one
         already = int(ckpt.stem.split("_")[-1]) if ckpt is not None else 0
         estimate = (E - already) * n * S * T * _SECONDS_PER_SEQUENCE_STEP
-        _log.info(f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {estimate / 60:.1f} min "
-                  "on a 2-core CPU")
+        _log.info(
+            f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {estimate / 60:.1f} min "
+            "on a 2-core CPU"
+        )
         t0 = time.perf_counter()
         state = train(config, data, run_dir, resume=ckpt is not None, progress=progress)
         ckpt = latest_checkpoint(run_dir)
+        assert ckpt is not None  # train writes a checkpoint at its last epoch
         earlier = done.get("seconds", 0.0) if done.get("key") == learn_key else 0.0  # a resumed run adds up
-        save_stage("learn", seconds=earlier + time.perf_counter() - t0, key=learn_key, epoch=state.epoch,
-                   checkpoint=ckpt.name)
+        save_stage(
+            "learn", seconds=earlier + time.perf_counter() - t0, key=learn_key, epoch=state.epoch, checkpoint=ckpt.name
+        )
 
     # 3. test phase
     results = run_dir / "test_results.npz"
@@ -118,9 +122,13 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     else:
         k = objects.shape[0] if config.test.trials == -1 else config.test.trials
         n = config.train.networks
-        estimate = max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80 * _SECONDS_PER_TEST_ITERATION
-        _log.info(f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
-                  f"{estimate / 60:.1f} min plus compilation")
+        estimate = (
+            max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80 * _SECONDS_PER_TEST_ITERATION
+        )
+        _log.info(
+            f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
+            f"{estimate / 60:.1f} min plus compilation"
+        )
         t0 = time.perf_counter()
         test_phase(ckpt, config, objects, results, progress=progress)
         save_stage("test", seconds=time.perf_counter() - t0, key=test_key)

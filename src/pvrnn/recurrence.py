@@ -58,8 +58,9 @@ CPU_LOOPS = ("auto", "native", "scan")
 CPU_LOOP = os.environ.get("PVRNN_RECURRENCE", "auto").strip().lower() or "auto"
 
 
-def leaky_recurrence(W: Array, u: Array, h0: Array, d0: Array, keep: Array, gain: Array,
-                     impl: str = "custom") -> tuple[Array, Array]:
+def leaky_recurrence(
+    W: Array, u: Array, h0: Array, d0: Array, keep: Array, gain: Array, impl: str = "custom"
+) -> tuple[Array, Array]:
     """Run the recurrence over the leading (time) axis.
 
     Args:
@@ -84,8 +85,9 @@ def leaky_recurrence(W: Array, u: Array, h0: Array, d0: Array, keep: Array, gain
     return _lean_native(W, *no_latents, u, h0, d0, keep, gain)
 
 
-def leaky_recurrence_lowrank(W: Array, L: Array, z: Array, c: Array, h0: Array, d0: Array, keep: Array,
-                             gain: Array, impl: str = "custom") -> tuple[Array, Array]:
+def leaky_recurrence_lowrank(
+    W: Array, L: Array, z: Array, c: Array, h0: Array, d0: Array, keep: Array, gain: Array, impl: str = "custom"
+) -> tuple[Array, Array]:
     """The recurrence with the input u_t = L z_t + c:
 
         h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c),   d_t = tanh(h_t).
@@ -118,7 +120,7 @@ def _check_impl(impl: str) -> None:
 
 
 def _loop(impl: str, dtype) -> str:
-    """"native" or "scan": which loops the lean pass runs."""
+    """ "native" or "scan": which loops the lean pass runs."""
     if impl == "scan":
         return "scan"
     if impl == "custom":
@@ -147,7 +149,7 @@ UNROLL_UP_TO = 0
 
 
 def _forward(W, u, h0, d0, keep, gain):
-    Wg = W.T * gain            # fold 1/τ into the weights and the inputs once
+    Wg = W.T * gain  # fold 1/τ into the weights and the inputs once
     ug = u * gain
 
     def step(carry, ug_t):
@@ -173,7 +175,7 @@ def _lean_fwd(W, u, h0, d0, keep, gain):
 def _reverse_lean(W, d0, keep, gain, ds, g_hs, g_ds):
     """The reverse loop as a lax.scan; the weight gradient is one product afterwards.
     Returns the cotangents of u (T, S, D), W (D, D), h0 and d0 (S, D)."""
-    Wb = gain[:, None] * W      # cotangent of d_{t−1} is (gain ⊙ δh_t) W
+    Wb = gain[:, None] * W  # cotangent of d_{t−1} is (gain ⊙ δh_t) W
     dtanh = 1.0 - ds * ds
 
     def step(carry, xs):
@@ -183,9 +185,10 @@ def _reverse_lean(W, d0, keep, gain, ds, g_hs, g_ds):
         return (total_h, total_h @ Wb), total_h
 
     zeros = jnp.zeros_like(ds[0])
-    (total_h0, g_d0), totals = jax.lax.scan(step, (zeros, zeros), (g_hs, g_ds, dtanh), reverse=True,
-                                            unroll=_unroll(ds.shape[0]))
-    g_pre = totals * gain                                   # cotangent of W d + u, (T, S, D)
+    (total_h0, g_d0), totals = jax.lax.scan(
+        step, (zeros, zeros), (g_hs, g_ds, dtanh), reverse=True, unroll=_unroll(ds.shape[0])
+    )
+    g_pre = totals * gain  # cotangent of W d + u, (T, S, D)
     d_prev = jnp.concatenate([d0[None], ds[:-1]], axis=0)
     g_W = jnp.einsum("tsi,tsj->ij", g_pre, d_prev)
     return g_pre, g_W, keep * total_h0, g_d0
@@ -215,8 +218,9 @@ def _forward_native(W, L, z, c, u, h0, d0, keep, gain):
     shape = z.shape[:-1] + (W.shape[0],)
     out = jax.ShapeDtypeStruct(shape, z.dtype)
     call = jax.ffi.ffi_call(_native.FORWARD, (out, out), vmap_method="broadcast_all")
-    return call(W, L, z, c, _placeholder(z.dtype) if u is None else u, h0, d0, keep, gain,
-                with_u=np.int32(u is not None))
+    return call(
+        W, L, z, c, _placeholder(z.dtype) if u is None else u, h0, d0, keep, gain, with_u=np.int32(u is not None)
+    )
 
 
 def _forward_equivalent(W, L, z, c, u, h0, d0, keep, gain):
@@ -227,12 +231,26 @@ def _forward_equivalent(W, L, z, c, u, h0, d0, keep, gain):
 def _reverse_native(W, L, z, keep, gain, ds, d0, g_hs, g_ds, want_u):
     like = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
     g_u_shape = like(ds) if want_u else jax.ShapeDtypeStruct((1,), ds.dtype)
-    call = jax.ffi.ffi_call(_native.BACKWARD, (g_u_shape, like(W), like(L), like(z), like(keep), like(d0), like(d0)),
-                            vmap_method="broadcast_all")
+    call = jax.ffi.ffi_call(
+        _native.BACKWARD,
+        (g_u_shape, like(W), like(L), like(z), like(keep), like(d0), like(d0)),
+        vmap_method="broadcast_all",
+    )
     ph = _placeholder(ds.dtype)
     g_u, g_W, g_L, g_z, g_c, g_h0, g_d0 = call(
-        gain[:, None] * W, L, z, keep, gain, ph if g_hs is None else g_hs, ph if g_ds is None else g_ds, ds, d0,
-        with_gh=np.int32(g_hs is not None), with_gd=np.int32(g_ds is not None), with_gu=np.int32(want_u))
+        gain[:, None] * W,
+        L,
+        z,
+        keep,
+        gain,
+        ph if g_hs is None else g_hs,
+        ph if g_ds is None else g_ds,
+        ds,
+        d0,
+        with_gh=np.int32(g_hs is not None),
+        with_gd=np.int32(g_ds is not None),
+        with_gu=np.int32(want_u),
+    )
     return (g_u if want_u else None), g_W, g_L, g_z, g_c, g_h0, g_d0
 
 
@@ -246,8 +264,9 @@ def _reverse_equivalent(W, L, z, keep, gain, ds, d0, g_hs, g_ds, want_u):
 
 @jax.custom_vjp
 def _lean_native(W, L, z, c, u, h0, d0, keep, gain):
-    return jax.lax.platform_dependent(W, L, z, c, u, h0, d0, keep, gain, cpu=_forward_native,
-                                      default=_forward_equivalent)
+    return jax.lax.platform_dependent(
+        W, L, z, c, u, h0, d0, keep, gain, cpu=_forward_native, default=_forward_equivalent
+    )
 
 
 def _lean_native_fwd(W, L, z, c, u, h0, d0, keep, gain):
@@ -269,11 +288,13 @@ def _lean_native_bwd(res, cotangents):
             it = iter(given)
             gh, gd = (next(it) if p else None for p in present)
             return reverse(W, L, z, keep, gain, ds, d0, gh, gd, want_u)
+
         return run
 
     given = [g for g in (g_hs, g_ds) if g is not None]
     g_u, g_W, g_L, g_z, g_c, g_h0, g_d0 = jax.lax.platform_dependent(
-        W, L, z, keep, gain, ds, d0, *given, cpu=with_given(_reverse_native), default=with_given(_reverse_equivalent))
+        W, L, z, keep, gain, ds, d0, *given, cpu=with_given(_reverse_native), default=with_given(_reverse_equivalent)
+    )
     return g_W, g_L, g_z, g_c, g_u, g_h0, g_d0, jnp.zeros_like(keep), jnp.zeros_like(gain)
 
 

@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import base64
 import html
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
 
 from .errors import PvrnnError
 
@@ -59,46 +59,66 @@ def table_html(table: Table, caption: str) -> str:
     (``scope="row"``), so that a screen reader names a value by its row and column.
     """
     head = "".join(f'<th scope="col">{escape(h)}</th>' for h in table.headers)
-    body = ["<tr>" + f'<th scope="row">{escape(row[0])}</th>' + "".join(f"<td>{escape(c)}</td>" for c in row[1:])
-            + "</tr>" for row in table.rows]
+    body = [
+        "<tr>" + f'<th scope="row">{escape(row[0])}</th>' + "".join(f"<td>{escape(c)}</td>" for c in row[1:]) + "</tr>"
+        for row in table.rows
+    ]
     if not table.rows and table.empty:
         body.append(f'<tr><td class="empty" colspan="{len(table.headers)}">{escape(table.empty)}</td></tr>')
     # the caption stays outside the scrolling box, so that on a narrow screen it wraps
     # to the screen's width instead of scrolling away with the table
-    return (f'<figure class="table"><figcaption>{escape(caption)}</figcaption><div class="table-scroll">'
-            f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div></figure>")
+    return (
+        f'<figure class="table"><figcaption>{escape(caption)}</figcaption><div class="table-scroll">'
+        f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table></div></figure>"
+    )
 
 
 #: What each figure of :func:`pvrnn.report.draw_figures` shows: title and description
 #: (docs/model.md#figures). The page uses them as caption and as the image's alt text.
 FIGURE_TEXTS: dict[str, tuple[str, str]] = {
-    "fig2_trial": ("Fig. 2 — one test trial",
-                   "Network 0, trial 0 of the test phase: the executive posterior mean; per area the posterior "
-                   "(solid) and prior (dotted) means μ and sigmas σ; the sensory prediction errors; the hand and "
-                   "object positions. The dashed line marks the context switch."),
-    "fig3_free_energy": ("Fig. 3 — free energy in the test phase",
-                         "The per-step free energy's 20-step moving average, mean and standard deviation over all "
-                         "trials, with each context's mean."),
-    "fig4ab_boxplots": ("Fig. 4a–b — posterior response and prior sigma per context",
-                        "Box plots of each network's sensory posterior response and sensory prior sigma in the "
-                        "self-produced and the externally produced context; grey lines join a network's two "
-                        "values; the titles give the paired t-test."),
-    "fig4cd_development": ("Fig. 4c–d — the sensory areas over learning",
-                           "Posterior response and prior sigma of each sensory area on the training sequences, per "
-                           "context, over the epochs: mean over networks, their range shaded."),
-    "figS3ab_association": ("Fig. S3a–b — the association area over learning",
-                            "Posterior response and prior sigma of the association area on the training sequences, "
-                            "per context, over the epochs: mean over networks, their range shaded."),
-    "figS3c_executive": ("Fig. S3c — the executive area over learning",
-                         "Left: the distance between the contexts' median executive posterior means (mean over "
-                         "networks, their range shaded). Right: every training sequence's executive posterior mean "
-                         "per epoch, by context."),
-    "figS8_learning": ("Fig. S8 — learning curves",
-                       "Prediction error and free energy per training sequence, per context, over the epochs (log "
-                       "scale): mean over networks, their range shaded."),
-    "video_s1": ("Video S1 — the arm in one test trial",
-                 "Animation of network 0, trial 0: the arm, the object, and the hand and object positions the "
-                 "network predicts, before and after the context switch."),
+    "fig2_trial": (
+        "Fig. 2 — one test trial",
+        "Network 0, trial 0 of the test phase: the executive posterior mean; per area the posterior "
+        "(solid) and prior (dotted) means μ and sigmas σ; the sensory prediction errors; the hand and "
+        "object positions. The dashed line marks the context switch.",
+    ),
+    "fig3_free_energy": (
+        "Fig. 3 — free energy in the test phase",
+        "The per-step free energy's 20-step moving average, mean and standard deviation over all "
+        "trials, with each context's mean.",
+    ),
+    "fig4ab_boxplots": (
+        "Fig. 4a–b — posterior response and prior sigma per context",
+        "Box plots of each network's sensory posterior response and sensory prior sigma in the "
+        "self-produced and the externally produced context; grey lines join a network's two "
+        "values; the titles give the paired t-test.",
+    ),
+    "fig4cd_development": (
+        "Fig. 4c–d — the sensory areas over learning",
+        "Posterior response and prior sigma of each sensory area on the training sequences, per "
+        "context, over the epochs: mean over networks, their range shaded.",
+    ),
+    "figS3ab_association": (
+        "Fig. S3a–b — the association area over learning",
+        "Posterior response and prior sigma of the association area on the training sequences, "
+        "per context, over the epochs: mean over networks, their range shaded.",
+    ),
+    "figS3c_executive": (
+        "Fig. S3c — the executive area over learning",
+        "Left: the distance between the contexts' median executive posterior means (mean over "
+        "networks, their range shaded). Right: every training sequence's executive posterior mean "
+        "per epoch, by context.",
+    ),
+    "figS8_learning": (
+        "Fig. S8 — learning curves",
+        "Prediction error and free energy per training sequence, per context, over the epochs (log "
+        "scale): mean over networks, their range shaded.",
+    ),
+    "video_s1": (
+        "Video S1 — the arm in one test trial",
+        "Animation of network 0, trial 0: the arm, the object, and the hand and object positions the "
+        "network predicts, before and after the context switch.",
+    ),
 }
 
 #: The image types the page embeds, by file suffix.
@@ -109,8 +129,10 @@ def data_uri(path: Path) -> str:
     """The file at ``path`` as a ``data:`` URI (base64), its type from the suffix."""
     mime = MIME_TYPES.get(path.suffix.lower())
     if mime is None:
-        raise PvrnnError(f"{path}: cannot embed a figure of type {path.suffix!r} in the report; "
-                         f"expected one of {', '.join(MIME_TYPES)}")
+        raise PvrnnError(
+            f"{path}: cannot embed a figure of type {path.suffix!r} in the report; "
+            f"expected one of {', '.join(MIME_TYPES)}"
+        )
     return f"data:{mime};base64,{base64.b64encode(path.read_bytes()).decode('ascii')}"
 
 
@@ -119,8 +141,10 @@ def figure_html(name: str, path: Path) -> str:
     title, description = FIGURE_TEXTS.get(name, (name, ""))
     alt = f"{title}. {description}" if description else title
     caption = f"<strong>{escape(title)}.</strong>" + (f" {escape(description)}" if description else "")
-    return (f'<figure id="{escape(name)}"><img src="{data_uri(path)}" alt="{escape(alt)}">'
-            f"<figcaption>{caption}</figcaption></figure>")
+    return (
+        f'<figure id="{escape(name)}"><img src="{data_uri(path)}" alt="{escape(alt)}">'
+        f"<figcaption>{caption}</figcaption></figure>"
+    )
 
 
 def subheading(text: str) -> str:
@@ -147,8 +171,9 @@ def side_by_side(text: str, *figures: str) -> str:
     the figures share what is left; empty parts are left out, and with none there is
     nothing ("").
     """
-    boxes = ([f'<div class="text">{text}</div>'] if text else []) + [f'<div class="figures">{f}</div>'
-                                                                      for f in figures if f]
+    boxes = ([f'<div class="text">{text}</div>'] if text else []) + [
+        f'<div class="figures">{f}</div>' for f in figures if f
+    ]
     return '<div class="side-by-side">' + "".join(boxes) + "</div>" if boxes else ""
 
 
@@ -232,10 +257,12 @@ def page(title: str, header: str, sections: Sequence[tuple[str, str, Sequence[st
     """
     nav = "".join(f'<li><a href="#{escape(anchor)}">{escape(heading)}</a></li>' for anchor, heading, _ in sections)
     body = "\n".join(section(anchor, heading, parts) for anchor, heading, parts in sections)
-    return ("<!doctype html>\n"
-            '<html lang="en"><head><meta charset="utf-8">'
-            '<meta name="viewport" content="width=device-width, initial-scale=1">'
-            f"<title>{escape(title)}</title><style>{STYLE}</style></head>\n"
-            f"<body><main><header><h1>{escape(title)}</h1>{header}"
-            f'<nav aria-label="Contents"><ul>{nav}</ul></nav></header>\n'
-            f"{body}\n</main></body></html>\n")
+    return (
+        "<!doctype html>\n"
+        '<html lang="en"><head><meta charset="utf-8">'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">'
+        f"<title>{escape(title)}</title><style>{STYLE}</style></head>\n"
+        f"<body><main><header><h1>{escape(title)}</h1>{header}"
+        f'<nav aria-label="Contents"><ul>{nav}</ul></nav></header>\n'
+        f"{body}\n</main></body></html>\n"
+    )

@@ -25,8 +25,14 @@ from .errors import CheckpointError
 from .files import load_arrays, save_arrays
 from .inference import Records
 
-__all__ = ["RESULTS_FORMAT", "RESULTS_VERSION", "records_to_arrays", "arrays_to_records", "save_results",
-           "load_results"]
+__all__ = [
+    "RESULTS_FORMAT",
+    "RESULTS_VERSION",
+    "records_to_arrays",
+    "arrays_to_records",
+    "save_results",
+    "load_results",
+]
 
 RESULTS_FORMAT = "pvrnn-test-results"
 #: 2: the environment's records apart from the network's (``environment.*``), and
@@ -60,13 +66,15 @@ def records_to_arrays(records: Records, model: ModelConfig) -> dict[str, np.ndar
 
 def arrays_to_records(arrays: dict[str, np.ndarray], model: ModelConfig, source: str) -> Records:
     """The inverse of :func:`records_to_arrays`; a missing array is a clear error."""
-    kw = {}
+    kw: dict[str, Any] = {}  # numpy arrays where the loop recorded jax arrays
     for f in dataclasses.fields(Records):
         names = _field_areas(f.name, model)
         try:
             kw[f.name] = arrays[f.name] if names is None else tuple(arrays[f"{f.name}.{n}"] for n in names)
         except KeyError as err:
-            raise CheckpointError(f"{source}: missing array {err}; truncated or not a pvrnn test-results file") from None
+            raise CheckpointError(
+                f"{source}: missing array {err}; truncated or not a pvrnn test-results file"
+            ) from None
     return Records(**kw)
 
 
@@ -83,8 +91,12 @@ def save_results(path: str | Path, results: TestResults, config, meta: dict) -> 
     env = _environment_fields(results.environment)
     arrays = records_to_arrays(results.records, config.model)
     arrays.update({_ENVIRONMENT + k: np.asarray(v) for k, v in env.items()})
-    full = {"format": RESULTS_FORMAT, "version": RESULTS_VERSION, "config": to_dict(config),
-            "environment_record": {"type": type(results.environment).__name__, "fields": list(env)}}
+    full = {
+        "format": RESULTS_FORMAT,
+        "version": RESULTS_VERSION,
+        "config": to_dict(config),
+        "environment_record": {"type": type(results.environment).__name__, "fields": list(env)},
+    }
     full.update(meta)
     save_arrays(path, arrays, full)
 
@@ -95,16 +107,21 @@ def load_results(path: str | Path) -> tuple[TestResults, Any, dict]:
     if meta.get("format") != RESULTS_FORMAT:
         raise CheckpointError(f"{path}: not a pvrnn test-results file")
     if meta.get("version") != RESULTS_VERSION:
-        raise CheckpointError(f"{path}: test-results version {meta.get('version')}, this pvrnn reads version "
-                              f"{RESULTS_VERSION}; run `pvrnn test` again to rewrite it")
+        raise CheckpointError(
+            f"{path}: test-results version {meta.get('version')}, this pvrnn reads version "
+            f"{RESULTS_VERSION}; run `pvrnn test` again to rewrite it"
+        )
     config = config_from_json(json.dumps(meta["config"]), source=path)
     records = arrays_to_records(arrays, config.model, str(path))
     described = meta.get("environment_record", {})
     try:
-        env = {k: arrays[_ENVIRONMENT + k] for k in described.get("fields", [])}
+        env: dict[str, Any] = {k: arrays[_ENVIRONMENT + k] for k in described.get("fields", [])}
     except KeyError as err:
         raise CheckpointError(f"{path}: missing array {err}; truncated test-results file") from None
     kind = _RECORD_TYPES.get(described.get("type"))
-    environment = kind(**env) if kind is not None and set(env) == {f.name for f in dataclasses.fields(kind)} \
+    environment = (
+        kind(**env)
+        if kind is not None and set(env) == {f.name for f in dataclasses.fields(kind)}
         else types.SimpleNamespace(**env)
+    )
     return TestResults(records, environment), config, meta

@@ -23,8 +23,8 @@ import fcntl
 import os
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 from .errors import OutputError, RunLocked, os_error_line
 
@@ -34,7 +34,7 @@ __all__ = ["LOCK_NAME", "acquire", "release", "locked", "holds"]
 LOCK_NAME = ".pvrnn.lock"
 
 _guard = threading.Lock()
-_held: dict[Path, list] = {}   # resolved run directory -> [fd, depth]
+_held: dict[Path, list] = {}  # resolved run directory -> [fd, depth]
 
 
 def _holder(path: Path) -> tuple[int | None, str]:
@@ -84,8 +84,10 @@ def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
                 os.close(fd)
                 pid, what = _holder(path)
                 who = f"process {pid}" + (f" ({what})" if what else "") if pid else "another process"
-                raise RunLocked(f"{run_dir}: in use by {who}, which holds {path.name}; wait for it to "
-                                "finish or stop it, or choose another directory") from None
+                raise RunLocked(
+                    f"{run_dir}: in use by {who}, which holds {path.name}; wait for it to "
+                    "finish or stop it, or choose another directory"
+                ) from None
             except OSError as err:  # a file system without flock (some network mounts)
                 os.close(fd)
                 err.filename = str(path)
@@ -102,8 +104,12 @@ def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
             os.close(fd)
         stale, what = _holder(path)
         if stale is not None and stale != os.getpid() and not _alive(stale):
-            print(f"note: {path} was left by process {stale}" + (f" ({what})" if what else "")
-                  + ", which has ended; taking the run directory over", file=sys.stderr)
+            print(
+                f"note: {path} was left by process {stale}"
+                + (f" ({what})" if what else "")
+                + ", which has ended; taking the run directory over",
+                file=sys.stderr,
+            )
         try:
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()} {command}\n".encode())

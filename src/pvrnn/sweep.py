@@ -66,17 +66,42 @@ import threading
 import time
 import tomllib
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, NoReturn
 
-from .config import ConfigError, ExperimentConfig, config_from_json, config_to_json, from_dict, load_config, \
-    parse_override, to_dict
+from .config import (
+    ConfigError,
+    ExperimentConfig,
+    config_from_json,
+    config_to_json,
+    from_dict,
+    load_config,
+    parse_override,
+    to_dict,
+)
 from .files import json_digest, text_digest, write_text
 
-__all__ = ["STATE_FILE", "TASK_FILE", "TOKEN_FILE", "FIGURE_KINDS", "Setting", "FigureSpec", "SweepSpec",
-           "parse_sets", "load_sweep", "base_config", "setting_config", "config_digest", "plan", "run_setting",
-           "SweepOutcome", "run_sweep", "sweep_summary"]
+__all__ = [
+    "STATE_FILE",
+    "TASK_FILE",
+    "TOKEN_FILE",
+    "FIGURE_KINDS",
+    "Setting",
+    "FigureSpec",
+    "SweepSpec",
+    "parse_sets",
+    "load_sweep",
+    "base_config",
+    "setting_config",
+    "config_digest",
+    "plan",
+    "run_setting",
+    "SweepOutcome",
+    "run_sweep",
+    "sweep_summary",
+]
 
 #: File of the sweep's state in ``OUT``.
 STATE_FILE = "sweep.json"
@@ -87,9 +112,11 @@ TOKEN_FILE = ".sweep-token"
 #: Names in ``OUT`` that are the sweep's own, not settings'.
 _RESERVED = {"figures", "sweep_report"}
 FIGURE_KINDS = ("attenuation", "development", "learning")
-_DEFAULT_TITLES = {"attenuation": "Attenuation level per setting (cf. Idei et al. 2022, Fig. S4, S9)",
-                  "development": "Sensory posterior response and prior sigma over learning (cf. Fig. S5–S7)",
-                  "learning": "Prediction error and free energy on the training data (cf. Fig. S8)"}
+_DEFAULT_TITLES = {
+    "attenuation": "Attenuation level per setting (cf. Idei et al. 2022, Fig. S4, S9)",
+    "development": "Sensory posterior response and prior sigma over learning (cf. Fig. S5–S7)",
+    "learning": "Prediction error and free energy on the training data (cf. Fig. S8)",
+}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")
 _TOP_KEYS = {"title", "description", "include", "base", "setting", "grid", "figure"}
 _BASE_KEYS = {"full", "profile", "config", "data", "set"}
@@ -168,7 +195,7 @@ class SweepSpec:
         raise KeyError(name)
 
 
-def _fail(where: str, message: str) -> None:
+def _fail(where: str, message: str) -> NoReturn:
     raise ConfigError(f"{where}: {message}")
 
 
@@ -200,7 +227,7 @@ def _overrides(value: Any, where: str) -> tuple[tuple[str, Any], ...]:
             except ConfigError as err:
                 _fail(where, str(err))
     else:
-        _fail(where, f"expected a table of KEY = VALUE or a list of \"KEY=VALUE\" strings, got {value!r}")
+        _fail(where, f'expected a table of KEY = VALUE or a list of "KEY=VALUE" strings, got {value!r}')
     for key, _ in pairs:
         _parse_key(key, where)
     return tuple(pairs)
@@ -228,8 +255,9 @@ def _string(table: dict, key: str, where: str, default: str = "") -> str:
 
 def _check_name(name: Any, where: str) -> str:
     if not isinstance(name, str) or not _NAME.match(name) or name in _RESERVED:
-        _fail(where, f"expected a directory name of letters, digits and . _ + = - (not {sorted(_RESERVED)}), "
-                     f"got {name!r}")
+        _fail(
+            where, f"expected a directory name of letters, digits and . _ + = - (not {sorted(_RESERVED)}), got {name!r}"
+        )
     return name
 
 
@@ -242,7 +270,7 @@ def _short_value(value: Any) -> str:
         return str(value)
     if isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
         return "-".join(_short_value(v) for v in value)
-    return json_digest(value, length=6)   # short: it becomes part of a directory name
+    return json_digest(value, length=6)  # short: it becomes part of a directory name
 
 
 def _grid_names(keys: list[str]) -> list[str]:
@@ -323,8 +351,10 @@ def _settings_and_figures(path: Path, doc: dict, seen: tuple[Path, ...]) -> tupl
             if twin is None:
                 settings.append(s)
             elif twin.overrides != s.overrides:  # the same name in two files must be the same setting
-                _fail(f"{inc_path}: setting {s.name!r}", f"defined differently in another included file "
-                                                         f"({twin.describe()} vs {s.describe()})")
+                _fail(
+                    f"{inc_path}: setting {s.name!r}",
+                    f"defined differently in another included file ({twin.describe()} vs {s.describe()})",
+                )
         figures.extend(inc_figures)
     own: list[Setting] = []
     tables = doc.get("setting", [])
@@ -394,6 +424,7 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
         _fail(f"{path}: base.full", f"expected true/false, got {is_full!r}")
     profile = None if full or "profile" not in base else _path(base["profile"], f"{path}: base.profile", root, "file")
     config = _path(base["config"], f"{path}: base.config", root, "file") if "config" in base else None
+    data_dir: Path | None
     if data is not None:
         data_dir = _path(str(data), "--data", Path.cwd(), "dir")
     else:
@@ -404,17 +435,26 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
     by_name = {s.name: s for s in settings}
     figures = [_figure(p, i, t, by_name) for p, i, t in raw_figures]
     if not figures:  # one figure of each kind over all settings
-        figures = [FigureSpec(k, k, _DEFAULT_TITLES[k], tuple(by_name), tuple(s.display for s in settings))
-                   for k in FIGURE_KINDS]
+        figures = [
+            FigureSpec(k, k, _DEFAULT_TITLES[k], tuple(by_name), tuple(s.display for s in settings))
+            for k in FIGURE_KINDS
+        ]
     fig_names = [f.name for f in figures]
     for n in fig_names:
         if fig_names.count(n) > 1:
             _fail(str(path), f"the figure name {n!r} appears {fig_names.count(n)} times; names must be unique")
-    return SweepSpec(path=path, title=_string(doc, "title", str(path), path.stem),
-                     description=_string(doc, "description", str(path)), full=full or is_full, profile=profile,
-                     config=config, data=data_dir,
-                     base_overrides=_overrides(base.get("set", {}), f"{path}: base.set"),
-                     settings=tuple(settings), figures=tuple(figures))
+    return SweepSpec(
+        path=path,
+        title=_string(doc, "title", str(path), path.stem),
+        description=_string(doc, "description", str(path)),
+        full=full or is_full,
+        profile=profile,
+        config=config,
+        data=data_dir,
+        base_overrides=_overrides(base.get("set", {}), f"{path}: base.set"),
+        settings=tuple(settings),
+        figures=tuple(figures),
+    )
 
 
 # --------------------------------------------------------- configs of settings
@@ -458,11 +498,12 @@ def _apply_override(data: dict, key: str, value: Any, where: str) -> None:
             if not isinstance(node, dict):
                 _fail(where, f"{key}: {'.'.join(p for p, _ in parts[:depth])} is not a table")
             if name == "areas" and depth == 1 and parts[0][0] == "model" and index is not None:
-                items = [node["association"], *node["sensory"]]    # the shared area structure
+                items = [node["association"], *node["sensory"]]  # the shared area structure
             elif index is not None:
-                items = node.get(name)
-                if not isinstance(items, list):
+                selected = node.get(name)
+                if not isinstance(selected, list):
                     _fail(where, f"{key}: {name} is not a list field; [{index}] selects list elements")
+                items = selected
             if index is None:
                 if last:
                     if isinstance(value, dict) and isinstance(node.get(name), dict):
@@ -470,7 +511,7 @@ def _apply_override(data: dict, key: str, value: Any, where: str) -> None:
                     else:
                         node[name] = value
                 else:
-                    nxt.append(node.setdefault(name, {}))       # unknown keys are caught by from_dict
+                    nxt.append(node.setdefault(name, {}))  # unknown keys are caught by from_dict
                 continue
             if index == "*":
                 chosen = list(range(len(items)))
@@ -481,8 +522,11 @@ def _apply_override(data: dict, key: str, value: Any, where: str) -> None:
             else:
                 chosen = [i for i, it in enumerate(items) if isinstance(it, dict) and it.get("name") == index]
                 if not chosen:
-                    _fail(where, f"{key}: no element named {index!r}; have "
-                                 f"{[it.get('name') for it in items if isinstance(it, dict)]}")
+                    _fail(
+                        where,
+                        f"{key}: no element named {index!r}; have "
+                        f"{[it.get('name') for it in items if isinstance(it, dict)]}",
+                    )
             if last:
                 for i in chosen:
                     if isinstance(value, dict) and isinstance(items[i], dict):
@@ -497,6 +541,7 @@ def _apply_override(data: dict, key: str, value: Any, where: str) -> None:
 def base_config(spec: SweepSpec) -> ExperimentConfig:
     """The base of every setting: default (or full) scale, data, profile and config files."""
     from .pipeline import default_config
+
     config = default_config(full=spec.full, data_dir=None if spec.data is None else str(spec.data))
     for path in (spec.profile, spec.config):
         if path is not None:
@@ -504,8 +549,9 @@ def base_config(spec: SweepSpec) -> ExperimentConfig:
     return config
 
 
-def setting_config(spec: SweepSpec, setting: Setting, cli: tuple[tuple[str, Any], ...] = (),
-                   base: ExperimentConfig | None = None) -> ExperimentConfig:
+def setting_config(
+    spec: SweepSpec, setting: Setting, cli: tuple[tuple[str, Any], ...] = (), base: ExperimentConfig | None = None
+) -> ExperimentConfig:
     """The complete, validated config of one setting (base → base.set → setting → ``cli``)."""
     data = to_dict(base if base is not None else base_config(spec))
     where = f"{spec.path}: setting {setting.name!r}"
@@ -530,8 +576,9 @@ def config_digest(config: ExperimentConfig) -> str:
     return text_digest(config_to_json(config))
 
 
-def plan(spec: SweepSpec, cli: tuple[tuple[str, Any], ...] = (), only: tuple[str, ...] = ()
-         ) -> list[tuple[Setting, ExperimentConfig]]:
+def plan(
+    spec: SweepSpec, cli: tuple[tuple[str, Any], ...] = (), only: tuple[str, ...] = ()
+) -> list[tuple[Setting, ExperimentConfig]]:
     """Every (selected) setting with its config, all checked before anything is written."""
     for n in only:
         if n not in {s.name for s in spec.settings}:
@@ -555,8 +602,9 @@ def _one_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
-def run_setting(name: str, config_json: str, run_dir: str, token: str | None = None, progress: bool = False,
-                animation: bool = True) -> dict:
+def run_setting(
+    name: str, config_json: str, run_dir: str, token: str | None = None, progress: bool = False, animation: bool = True
+) -> dict:
     """Run one setting to its report; a Ray task (or a plain call with ``--local``).
 
     Never raises for the setting's own errors: returns ``{"status": "done" | "failed",
@@ -571,8 +619,10 @@ def run_setting(name: str, config_json: str, run_dir: str, token: str | None = N
         if token is not None:  # the storage rule: OUT must be the same directory on every node
             seen = (run.parent / TOKEN_FILE).read_text().strip() if (run.parent / TOKEN_FILE).is_file() else None
             if seen != token:
-                raise FileNotFoundError(f"{run.parent} is not the sweep's directory on host {host}; put --out on "
-                                        "storage every node sees under the same path")
+                raise FileNotFoundError(
+                    f"{run.parent} is not the sweep's directory on host {host}; put --out on "
+                    "storage every node sees under the same path"
+                )
         run.mkdir(parents=True, exist_ok=True)
         write_text(run / TASK_FILE, json.dumps({"host": host, "pid": os.getpid(), "started": t0, "token": token}))
         reproduce(config_from_json(config_json), run, progress=progress, animation=animation)
@@ -597,7 +647,7 @@ class _SweepState:
     doc: dict = field(default_factory=dict)
 
     @classmethod
-    def load(cls, out: Path) -> "_SweepState":
+    def load(cls, out: Path) -> _SweepState:
         path = out / STATE_FILE
         if path.is_file():
             try:
@@ -621,9 +671,14 @@ class _SweepState:
 
 
 def _spec_record(spec: SweepSpec, chosen: list[tuple[Setting, ExperimentConfig]]) -> dict:
-    return {"sweep_file": str(spec.path), "title": spec.title, "description": spec.description,
-            "figures": [dataclasses.asdict(f) for f in spec.figures],
-            "order": [s.name for s in spec.settings], "selected": [s.name for s, _ in chosen]}
+    return {
+        "sweep_file": str(spec.path),
+        "title": spec.title,
+        "description": spec.description,
+        "figures": [dataclasses.asdict(f) for f in spec.figures],
+        "order": [s.name for s in spec.settings],
+        "selected": [s.name for s, _ in chosen],
+    }
 
 
 # ---------------------------------------------------------------- progress
@@ -659,8 +714,9 @@ class _Progress:
     phase and report (a minute or so per setting) are not in it.
     """
 
-    def __init__(self, out: Path, todo: list[tuple[Setting, ExperimentConfig]], skipped: int,
-                 echo: Callable[[str], None]):
+    def __init__(
+        self, out: Path, todo: list[tuple[Setting, ExperimentConfig]], skipped: int, echo: Callable[[str], None]
+    ):
         self.out, self.echo, self.skipped = out, echo, skipped
         self.total = {s.name: c.train.networks * c.train.epochs for s, c in todo}
         self.networks = {s.name: c.train.networks for s, c in todo}
@@ -683,15 +739,20 @@ class _Progress:
         elapsed = time.time() - self.t0
         eta = left / (gained / elapsed) if gained > 0 and elapsed > 0 else (0.0 if left == 0 else float("nan"))
         running = [f"{n} {self._stage(n, work[n])}" for n, v in self.status.items() if v == "running"]
-        parts = [f"{counts['done']} done", f"{counts['running']} running", f"{counts['failed']} failed",
-                 f"{counts['pending']} pending"]
+        parts = [
+            f"{counts['done']} done",
+            f"{counts['running']} running",
+            f"{counts['failed']} failed",
+            f"{counts['pending']} pending",
+        ]
         if self.skipped:
             parts.append(f"{self.skipped} skipped (done earlier)")
         text = ", ".join(parts)
         if running:
             text += " | " + ", ".join(running)
-        return (f"[sweep {time.strftime('%H:%M:%S')}] {text} | elapsed {_duration(elapsed)}, "
-                f"learning ETA {_duration(eta)}")
+        return (
+            f"[sweep {time.strftime('%H:%M:%S')}] {text} | elapsed {_duration(elapsed)}, learning ETA {_duration(eta)}"
+        )
 
     def _stage(self, name: str, work: int) -> str:
         """What a running setting does: its learning epoch, else the stage after learning."""
@@ -734,15 +795,27 @@ def _ray():
     try:
         import ray
     except ImportError:
-        raise ImportError("Ray is not installed: pip install 'pvrnn[ray]', or run the settings one after another "
-                          "with --local") from None
+        raise ImportError(
+            "Ray is not installed: pip install 'pvrnn[ray]', or run the settings one after another with --local"
+        ) from None
     return ray
 
 
-def run_sweep(spec: SweepSpec, out: str | Path, cli: tuple[tuple[str, Any], ...] = (), *, local: bool = False,
-              address: str | None = None, cpus_per_setting: float = 1.0, gpus_per_setting: float | None = None,
-              only: tuple[str, ...] = (), animation: bool = True, poll_seconds: float = 5.0,
-              line_every: float = 60.0, echo: Callable[[str], None] = print) -> SweepOutcome:
+def run_sweep(
+    spec: SweepSpec,
+    out: str | Path,
+    cli: tuple[tuple[str, Any], ...] = (),
+    *,
+    local: bool = False,
+    address: str | None = None,
+    cpus_per_setting: float = 1.0,
+    gpus_per_setting: float | None = None,
+    only: tuple[str, ...] = (),
+    animation: bool = True,
+    poll_seconds: float = 5.0,
+    line_every: float = 60.0,
+    echo: Callable[[str], None] = print,
+) -> SweepOutcome:
     """Run every setting not finished yet into ``out/<name>/``, then the sweep report.
 
     Args:
@@ -760,8 +833,19 @@ def run_sweep(spec: SweepSpec, out: str | Path, cli: tuple[tuple[str, Any], ...]
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a directory")
     with _terminate_as_interrupt():
-        return _start(spec, out, chosen, local, address, cpus_per_setting, gpus_per_setting, animation,
-                      poll_seconds, line_every, echo)
+        return _start(
+            spec,
+            out,
+            chosen,
+            local,
+            address,
+            cpus_per_setting,
+            gpus_per_setting,
+            animation,
+            poll_seconds,
+            line_every,
+            echo,
+        )
 
 
 @contextlib.contextmanager
@@ -782,9 +866,19 @@ def _terminate_as_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
-def _start(spec: SweepSpec, out: Path, chosen, local: bool, address: str | None, cpus_per_setting: float,
-           gpus_per_setting: float | None, animation: bool, poll_seconds: float, line_every: float,
-           echo: Callable[[str], None]) -> SweepOutcome:
+def _start(
+    spec: SweepSpec,
+    out: Path,
+    chosen,
+    local: bool,
+    address: str | None,
+    cpus_per_setting: float,
+    gpus_per_setting: float | None,
+    animation: bool,
+    poll_seconds: float,
+    line_every: float,
+    echo: Callable[[str], None],
+) -> SweepOutcome:
     ray = None if local else _ray()
     earlier = _SweepState.load(out) if (out / STATE_FILE).is_file() else None
     to_run = [s for s, c in chosen if earlier is None or not earlier.finished(s.name, config_digest(c), out / s.name)]
@@ -792,16 +886,18 @@ def _start(spec: SweepSpec, out: Path, chosen, local: bool, address: str | None,
     # no trace), and not at all when every setting is done already
     started_ray = _connect(ray, address) if ray is not None and to_run else False
     try:
-        return _run(spec, out, chosen, ray, local, cpus_per_setting, gpus_per_setting, animation, poll_seconds,
-                    line_every, echo)
+        return _run(
+            spec, out, chosen, ray, local, cpus_per_setting, gpus_per_setting, animation, poll_seconds, line_every, echo
+        )
     finally:
-        if started_ray:
+        if started_ray and ray is not None:  # the second test only tells the type checker
             ray.shutdown()
 
 
 def _connect(ray, address: str | None) -> bool:
     """Start or join Ray unless this process has already; True when started here."""
     import logging
+
     if ray.is_initialized():
         return False
     if address not in (None, "auto") and not address.startswith("ray://"):
@@ -809,8 +905,10 @@ def _connect(ray, address: str | None) -> bool:
     if address == "auto":  # ray.init would wait minutes for a cluster that has gone; look first
         current = os.environ.get("RAY_ADDRESS") or _current_cluster()
         if current is None:
-            raise ConnectionError("--address auto: no Ray cluster runs on this machine; start one with "
-                                  "'ray start --head', or leave out --address for a local Ray")
+            raise ConnectionError(
+                "--address auto: no Ray cluster runs on this machine; start one with "
+                "'ray start --head', or leave out --address for a local Ray"
+            )
         if not current.startswith("ray://"):
             _check_reachable(current, "--address auto")
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
@@ -828,6 +926,7 @@ def _connect(ray, address: str | None) -> bool:
 def _current_cluster() -> str | None:
     """The GCS address of the cluster ``ray start`` last started on this machine, if any."""
     import tempfile
+
     path = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
     try:
         return path.read_text().strip() or None
@@ -841,13 +940,25 @@ def _check_reachable(address: str, what: str, timeout: float = 5.0) -> None:
         with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
             pass
     except (OSError, ValueError):
-        raise ConnectionError(f"{what}: no Ray cluster answers at {address} (stopped? start it with "
-                              "'ray start --head', or leave out --address for a local Ray)") from None
+        raise ConnectionError(
+            f"{what}: no Ray cluster answers at {address} (stopped? start it with "
+            "'ray start --head', or leave out --address for a local Ray)"
+        ) from None
 
 
-def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting: float,
-         gpus_per_setting: float | None, animation: bool, poll_seconds: float, line_every: float,
-         echo: Callable[[str], None]) -> SweepOutcome:
+def _run(
+    spec: SweepSpec,
+    out: Path,
+    chosen,
+    ray,
+    local: bool,
+    cpus_per_setting: float,
+    gpus_per_setting: float | None,
+    animation: bool,
+    poll_seconds: float,
+    line_every: float,
+    echo: Callable[[str], None],
+) -> SweepOutcome:
     out.mkdir(parents=True, exist_ok=True)
     state = _SweepState.load(out)
     state.doc.update(_spec_record(spec, chosen))
@@ -872,8 +983,13 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
         name = result["name"]
         results[name] = result
         entry = state.settings[name]
-        entry.update(status=result["status"], error=result.get("error", ""), seconds=result.get("seconds"),
-                     host=result.get("host", ""), finished=time.time())
+        entry.update(
+            status=result["status"],
+            error=result.get("error", ""),
+            seconds=result.get("seconds"),
+            host=result.get("host", ""),
+            finished=time.time(),
+        )
         state.save()
         progress.status[name] = result["status"]
         if result["status"] == "failed":
@@ -895,8 +1011,20 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
                 state.save()
                 record(run_setting(s.name, config_to_json(c), str(out / s.name), progress=True, animation=animation))
         elif todo:
-            _run_on_ray(ray, out, todo, state, progress, record, cpus_per_setting, gpus_per_setting,
-                        animation, poll_seconds, line_every, echo)
+            _run_on_ray(
+                ray,
+                out,
+                todo,
+                state,
+                progress,
+                record,
+                cpus_per_setting,
+                gpus_per_setting,
+                animation,
+                poll_seconds,
+                line_every,
+                echo,
+            )
     finally:  # a killed sweep leaves no setting marked running
         for name, entry in state.settings.items():
             if entry.get("status") == "running" and name not in results:
@@ -904,12 +1032,29 @@ def _run(spec: SweepSpec, out: Path, chosen, ray, local: bool, cpus_per_setting:
         state.save()
     report = write_sweep_report(out)
     failed = tuple(n for n, r in results.items() if r["status"] == "failed")
-    return SweepOutcome(done=tuple(n for n, r in results.items() if r["status"] == "done"), failed=failed,
-                        skipped=tuple(skipped), report=report, errors={n: results[n]["error"] for n in failed})
+    return SweepOutcome(
+        done=tuple(n for n, r in results.items() if r["status"] == "done"),
+        failed=failed,
+        skipped=tuple(skipped),
+        report=report,
+        errors={n: results[n]["error"] for n in failed},
+    )
 
 
-def _run_on_ray(ray, out: Path, todo, state: _SweepState, progress: _Progress, record, cpus: float,
-                gpus: float | None, animation: bool, poll_seconds: float, line_every: float, echo) -> None:
+def _run_on_ray(
+    ray,
+    out: Path,
+    todo,
+    state: _SweepState,
+    progress: _Progress,
+    record,
+    cpus: float,
+    gpus: float | None,
+    animation: bool,
+    poll_seconds: float,
+    line_every: float,
+    echo,
+) -> None:
     """Submit one task per setting and follow them until every one has ended."""
     refs: dict = {}
     try:
@@ -921,14 +1066,17 @@ def _run_on_ray(ray, out: Path, todo, state: _SweepState, progress: _Progress, r
             echo(f"[sweep] --cpus-per-setting {cpus:g} is more than any node has; using {most_cpus:g}")
             cpus = most_cpus
         total = sum(r.get("CPU", 0) for r in nodes)
-        echo(f"[sweep] Ray: {len(nodes)} node(s), {total:g} CPUs{', GPUs' if gpus else ''}; each setting declares "
-             f"{cpus:g} CPU{'s' if cpus != 1 else ''}{f' and {gpus:g} GPU' if gpus else ''}, "
-             f"so up to {int(total // cpus) if cpus else len(todo)} run at once")
+        echo(
+            f"[sweep] Ray: {len(nodes)} node(s), {total:g} CPUs{', GPUs' if gpus else ''}; each setting declares "
+            f"{cpus:g} CPU{'s' if cpus != 1 else ''}{f' and {gpus:g} GPU' if gpus else ''}, "
+            f"so up to {int(total // cpus) if cpus else len(todo)} run at once"
+        )
         token = uuid.uuid4().hex
         write_text(out / TOKEN_FILE, token)
         task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=1)(run_setting)
-        refs = {task.remote(s.name, config_to_json(c), str(out / s.name), token, False, animation): s.name
-                for s, c in todo}
+        refs = {
+            task.remote(s.name, config_to_json(c), str(out / s.name), token, False, animation): s.name for s, c in todo
+        }
         last_line = 0.0
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1, timeout=poll_seconds)
@@ -937,8 +1085,13 @@ def _run_on_ray(ray, out: Path, todo, state: _SweepState, progress: _Progress, r
                 try:
                     result = ray.get(ref)
                 except Exception as err:  # noqa: BLE001 - a worker died (killed, out of memory): one line
-                    result = {"name": name, "status": "failed", "error": _one_line(err), "seconds": float("nan"),
-                              "host": ""}
+                    result = {
+                        "name": name,
+                        "status": "failed",
+                        "error": _one_line(err),
+                        "seconds": float("nan"),
+                        "host": "",
+                    }
                 record(result)
             for name in refs.values():  # a task has started when its marker with this run's token appears
                 if progress.status[name] == "pending":
@@ -965,8 +1118,10 @@ def _run_on_ray(ray, out: Path, todo, state: _SweepState, progress: _Progress, r
 
 def sweep_summary(outcome: SweepOutcome) -> str:
     """One closing line: counts, the report, and which settings failed."""
-    text = (f"sweep: {len(outcome.done)} done, {len(outcome.skipped)} skipped (done earlier), "
-            f"{len(outcome.failed)} failed; report: {outcome.report}")
+    text = (
+        f"sweep: {len(outcome.done)} done, {len(outcome.skipped)} skipped (done earlier), "
+        f"{len(outcome.failed)} failed; report: {outcome.report}"
+    )
     if outcome.failed:
         text += "\nfailed: " + "; ".join(f"{n}: {e}" for n, e in outcome.errors.items())
     return text

@@ -28,12 +28,21 @@ from pathlib import Path
 import numpy as np
 
 from . import analysis, figures
+from .config import ConfigError, ExperimentConfig, config_from_json
 from .errors import CheckpointError
 from .files import write_text
-from .config import ConfigError, ExperimentConfig, config_from_json
 
-__all__ = ["SettingData", "load_state", "setting_data", "attenuation_figure", "development_sweep_figure",
-           "learning_sweep_figure", "draw_sweep_figures", "setting_rows", "write_sweep_report"]
+__all__ = [
+    "SettingData",
+    "load_state",
+    "setting_data",
+    "attenuation_figure",
+    "development_sweep_figure",
+    "learning_sweep_figure",
+    "draw_sweep_figures",
+    "setting_rows",
+    "write_sweep_report",
+]
 
 _plt = figures.plt
 
@@ -71,6 +80,7 @@ def load_state(out: Path) -> dict:
 def setting_data(run_dir: Path) -> SettingData | None:
     """The learning measures of one run directory, or None without a learning history."""
     from .history import load_history
+
     if not (run_dir / "history.npz").is_file() or not (run_dir / "config.json").is_file():
         return None
     config: ExperimentConfig = config_from_json((run_dir / "config.json").read_text())
@@ -83,9 +93,14 @@ def setting_data(run_dir: Path) -> SettingData | None:
         return {c: np.mean([p[c] for p in per], axis=0) for c in ("self", "external")}
 
     response, sigma = sensory_mean("posterior_response"), sensory_mean("prior_sigma")
-    return SettingData(np.asarray(history.epochs), response, sigma,
-                       analysis.attenuation_level(response["self"][-1], response["external"][-1]),
-                       np.asarray(v["prediction_error"]).mean(-1), np.asarray(v["free_energy"]).mean(-1))
+    return SettingData(
+        np.asarray(history.epochs),
+        response,
+        sigma,
+        analysis.attenuation_level(response["self"][-1], response["external"][-1]),
+        np.asarray(v["prediction_error"]).mean(-1),
+        np.asarray(v["free_energy"]).mean(-1),
+    )
 
 
 def _points_and_boxes(ax, values: list[np.ndarray], labels: list[str], ylabel: str, missing: list[str]) -> None:
@@ -122,8 +137,9 @@ def development_sweep_figure(data: list[SettingData | None], labels: list[str], 
 
     One column per setting; curves are the mean over networks, the range shaded.
     """
-    fig, axes = _plt.subplots(2, len(labels), figsize=(2.8 * len(labels) + 0.6, 5.0), squeeze=False,
-                             sharex="col", sharey="row")
+    fig, axes = _plt.subplots(
+        2, len(labels), figsize=(2.8 * len(labels) + 0.6, 5.0), squeeze=False, sharex="col", sharey="row"
+    )
     for j, (d, label, why) in enumerate(zip(data, labels, missing)):
         for i, (measure, key) in enumerate((("posterior response", "response"), ("prior sigma", "sigma"))):
             ax = axes[i, j]
@@ -171,8 +187,7 @@ def learning_sweep_figure(data: list[SettingData | None], labels: list[str], tit
     return fig
 
 
-_DRAW = {"attenuation": attenuation_figure, "development": development_sweep_figure,
-         "learning": learning_sweep_figure}
+_DRAW = {"attenuation": attenuation_figure, "development": development_sweep_figure, "learning": learning_sweep_figure}
 
 
 def draw_sweep_figures(out: str | Path, state: dict | None = None) -> dict[str, Path]:
@@ -209,9 +224,16 @@ def setting_rows(out: Path, state: dict) -> list[dict]:
         if entry is None:
             continue
         run = out / name
-        row = {"name": name, "label": entry.get("label", name), "overrides": entry.get("overrides", ""),
-               "status": entry.get("status", "pending"), "error": entry.get("error", ""),
-               "seconds": entry.get("seconds"), "report": (run / "report.html").is_file(), "summary": {}}
+        row = {
+            "name": name,
+            "label": entry.get("label", name),
+            "overrides": entry.get("overrides", ""),
+            "status": entry.get("status", "pending"),
+            "error": entry.get("error", ""),
+            "seconds": entry.get("seconds"),
+            "report": (run / "report.html").is_file(),
+            "summary": {},
+        }
         if (run / "summary.json").is_file():
             try:
                 row["summary"] = json.loads((run / "summary.json").read_text())
@@ -232,8 +254,18 @@ def _test_cells(summary: dict, measure: str) -> tuple[str, str]:
     return f"{t['mean_a']:.4f} / {t['mean_b']:.4f}", f"t({t['df']}) = {t['t']:.2f}, p = {t['p']:.3g}"
 
 
-_HEADER = ("setting", "change", "status", "networks × epochs", "test response self / external", "t-test",
-          "test prior σ self / external", "t-test", "attenuation level (learning)", "PE / FE per sequence")
+_HEADER = (
+    "setting",
+    "change",
+    "status",
+    "networks × epochs",
+    "test response self / external",
+    "t-test",
+    "test prior σ self / external",
+    "t-test",
+    "attenuation level (learning)",
+    "PE / FE per sequence",
+)
 
 
 def _table_cells(rows: list[dict]) -> list[list[str]]:
@@ -247,9 +279,13 @@ def _table_cells(rows: list[dict]) -> list[list[str]]:
         sig, sig_t = _test_cells(s, "prior sigma")
         lv = s.get("learning", {})
         att = lv.get("attenuation_level")
-        att_text = (f"{np.mean(att):.3f} ± {np.std(att, ddof=1) if len(att) > 1 else 0:.3f}" if att else "–")
-        pefe = (f"{_num(np.mean(list(lv['prediction_error'].values())), '.3f')} / "
-                f"{_num(np.mean(list(lv['free_energy'].values())), '.3f')}" if lv else "–")
+        att_text = f"{np.mean(att):.3f} ± {np.std(att, ddof=1) if len(att) > 1 else 0:.3f}" if att else "–"
+        pefe = (
+            f"{_num(np.mean(list(lv['prediction_error'].values())), '.3f')} / "
+            f"{_num(np.mean(list(lv['free_energy'].values())), '.3f')}"
+            if lv
+            else "–"
+        )
         status = r["status"] + (f": {r['error']}" if r["error"] else "")
         out.append([r["name"], r["overrides"], status, size, resp, resp_t, sig, sig_t, att_text, pefe])
     return out
@@ -272,19 +308,28 @@ def _table_html(rows: list[dict]) -> str:
 
 
 def _markdown(out: Path, state: dict, rows: list[dict], made: dict[str, Path]) -> str:
-    counts = {}
+    counts: dict[str, int] = {}
     for r in rows:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
     parts = [f"# Sweep: {state.get('title', out.name)}", ""]
     if state.get("description"):
         parts += [state["description"], ""]
-    parts += [f"Sweep file: `{state.get('sweep_file', '')}`; settings: "
-              + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())) + ".", "",
-              "Test phase: per network the mean over the sensory areas and trials; paired two-tailed t-test over "
-              "networks, self-produced vs externally produced context (the paper's baseline: posterior response "
-              "t(9) = −3.38, p = 0.0082; prior sigma t(9) = −3.32, p = 0.0089). Attenuation level: sensory "
-              "posterior response external − self on the training data at the last recorded epoch, mean ± sd over "
-              "networks (Idei et al. 2022, Fig. S4, S9).", "", _table_markdown(rows), "", "## Figures", ""]
+    parts += [
+        f"Sweep file: `{state.get('sweep_file', '')}`; settings: "
+        + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+        + ".",
+        "",
+        "Test phase: per network the mean over the sensory areas and trials; paired two-tailed t-test over "
+        "networks, self-produced vs externally produced context (the paper's baseline: posterior response "
+        "t(9) = −3.38, p = 0.0082; prior sigma t(9) = −3.32, p = 0.0089). Attenuation level: sensory "
+        "posterior response external − self on the training data at the last recorded epoch, mean ± sd over "
+        "networks (Idei et al. 2022, Fig. S4, S9).",
+        "",
+        _table_markdown(rows),
+        "",
+        "## Figures",
+        "",
+    ]
     parts += [f"![{n}](figures/{p.name})" for n, p in made.items()]
     return "\n".join(parts) + "\n"
 
@@ -302,13 +347,20 @@ def write_sweep_report(out: str | Path) -> Path:
     md = _markdown(out, state, rows, made)
     write_text(out / "sweep_report.md", md)
     intro = md.split("| setting |", 1)[0].split("\n", 2)[-1]
-    parts = [f"<h1>Sweep: {html.escape(state.get('title', out.name))}</h1>",
-             "<p>" + html.escape(intro.strip()).replace("\n\n", "</p><p>") + "</p>", _table_html(rows)]
+    parts = [
+        f"<h1>Sweep: {html.escape(state.get('title', out.name))}</h1>",
+        "<p>" + html.escape(intro.strip()).replace("\n\n", "</p><p>") + "</p>",
+        _table_html(rows),
+    ]
     for name, path in made.items():
         data = base64.b64encode(path.read_bytes()).decode()
-        parts.append(f"<h2>{html.escape(name)}</h2><img alt='{html.escape(name)}' src='data:image/png;base64,{data}' "
-                     "style='max-width:100%'>")
-    page = ("<!doctype html><html><head><meta charset='utf-8'><title>pvrnn sweep report</title><style>"
-            "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"
-            "td,th{border:1px solid #ccc;padding:3px 5px}</style></head><body>" + "\n".join(parts) + "</body></html>")
+        parts.append(
+            f"<h2>{html.escape(name)}</h2><img alt='{html.escape(name)}' src='data:image/png;base64,{data}' "
+            "style='max-width:100%'>"
+        )
+    page = (
+        "<!doctype html><html><head><meta charset='utf-8'><title>pvrnn sweep report</title><style>"
+        "body{font-family:sans-serif;max-width:1200px;margin:auto}table{border-collapse:collapse;font-size:12px}"
+        "td,th{border:1px solid #ccc;padding:3px 5px}</style></head><body>" + "\n".join(parts) + "</body></html>"
+    )
     return write_text(out / "sweep_report.html", page)

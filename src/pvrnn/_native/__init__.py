@@ -66,8 +66,15 @@ def _library_path(cxx: str, include: str) -> Path:
     import jaxlib
 
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=60).stdout
-    parts = (*(src.read_bytes() for src in _SOURCES), version.encode(), " ".join(_FLAGS).encode(), include.encode(),
-             jaxlib.__version__.encode(), platform.machine().encode(), _cpu_signature().encode())
+    parts = (
+        *(src.read_bytes() for src in _SOURCES),
+        version.encode(),
+        " ".join(_FLAGS).encode(),
+        include.encode(),
+        jaxlib.__version__.encode(),
+        platform.machine().encode(),
+        _cpu_signature().encode(),
+    )
     # each part ends in a NUL, so that no two lists of parts hash alike
     digest = bytes_digest(b"".join(part + b"\0" for part in parts), length=20)
     return cache_dir() / f"pvrnn_recurrence_{digest}.so"
@@ -119,8 +126,12 @@ def available() -> bool:
             except Exception as err:  # any failure: fall back, never break the package
                 _state["ok"] = False
                 _state["error"] = f"{type(err).__name__}: {err}"
-                warnings.warn(f"pvrnn: the native recurrence kernel is unavailable, using lax.scan and "
-                              f"jax.random (slower): {_state['error']}", RuntimeWarning, stacklevel=3)
+                warnings.warn(
+                    f"pvrnn: the native recurrence kernel is unavailable, using lax.scan and "
+                    f"jax.random (slower): {_state['error']}",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
         return _state["ok"]
 
 

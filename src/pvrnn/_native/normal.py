@@ -10,15 +10,21 @@ else ``jax.random.normal``) or ``jax``. Read at trace time.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from . import NORMAL, available
 
 NOISE = os.environ.get("PVRNN_NOISE", "auto").strip().lower() or "auto"
 NOISE_CHOICES = ("auto", "jax")
+
+
+def _jax_option(name: str) -> Any:
+    """The current value of a jax.config option (its options are attributes made at run
+    time, which type checkers cannot see)."""
+    return getattr(jax.config, name)
 
 
 def _raw_threefry(key: jax.Array) -> jax.Array | None:
@@ -27,7 +33,7 @@ def _raw_threefry(key: jax.Array) -> jax.Array | None:
         if "threefry" not in str(jax.random.key_impl(key)):
             return None
         return jax.random.key_data(key)
-    if key.dtype == jnp.uint32 and key.shape == (2,) and jax.config.jax_default_prng_impl == "threefry2x32":
+    if key.dtype == jnp.uint32 and key.shape == (2,) and _jax_option("jax_default_prng_impl") == "threefry2x32":
         return key
     return None
 
@@ -35,8 +41,9 @@ def _raw_threefry(key: jax.Array) -> jax.Array | None:
 def native_used(key: jax.Array) -> bool:
     if NOISE not in NOISE_CHOICES:
         raise ValueError(f"PVRNN_NOISE: expected one of {NOISE_CHOICES}, got {NOISE!r}")
-    return (NOISE == "auto" and jax.config.jax_threefry_partitionable and _raw_threefry(key) is not None
-            and available())
+    return (
+        NOISE == "auto" and _jax_option("jax_threefry_partitionable") and _raw_threefry(key) is not None and available()
+    )
 
 
 def standard_normal(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
@@ -46,6 +53,11 @@ def standard_normal(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     raw = _raw_threefry(key)
     call = jax.ffi.ffi_call(NORMAL, jax.ShapeDtypeStruct(tuple(shape), jnp.float32), vmap_method="broadcast_all")
     # Only the CPU has the kernel; other platforms lower jax.random.normal.
-    return jax.lax.platform_dependent(raw, cpu=call, default=lambda k: jax.random.normal(
-        jax.random.wrap_key_data(k, impl="threefry2x32") if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else k,
-        shape))
+    return jax.lax.platform_dependent(
+        raw,
+        cpu=call,
+        default=lambda k: jax.random.normal(
+            jax.random.wrap_key_data(k, impl="threefry2x32") if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else k,
+            shape,
+        ),
+    )
