@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, ModelConfig, TestConfig
-from .devices import AXIS, over_networks, parallel_devices
+from .devices import AXIS, over_networks, parallel_devices, place
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, pytree_dataclass
@@ -170,6 +170,8 @@ def run_trials(
     loops, env_states = _pad_networks(
         _start_all(starts, trial_keys(test, seeds), environment, model, test, trials), pad
     )
+    nets, loops, env_states = place((nets, loops, env_states), devices)
+    environment = place(environment, devices, split=False)
     env_records = []
     bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
     done = 0

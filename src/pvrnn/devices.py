@@ -16,7 +16,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["AXIS", "parallel_devices", "over_networks"]
+__all__ = ["AXIS", "parallel_devices", "over_networks", "place"]
 
 #: The mesh axis the networks are split along.
 AXIS = "networks"
@@ -34,15 +34,35 @@ def parallel_devices(networks: int, divides: bool = False) -> int:
     return devices
 
 
+def _mesh(devices: int) -> jax.sharding.Mesh:
+    return jax.sharding.Mesh(np.array(jax.devices()[:devices]), (AXIS,))
+
+
+def place(tree: Any, devices: int, split: bool = True) -> Any:
+    """``tree`` laid out as :func:`over_networks` takes it: its leading (network) axis
+    split over ``devices`` devices, or (``split=False``) a whole copy on each.
+
+    Placing the inputs before the first call keeps their layout the same from call to
+    call, so that a program is compiled once (an output comes back split, and a
+    different layout of the same shapes would compile the program again).
+    ``devices == 1`` returns ``tree`` itself.
+    """
+    if devices == 1:
+        return tree
+    spec = jax.sharding.PartitionSpec(AXIS) if split else jax.sharding.PartitionSpec()
+    return jax.device_put(tree, jax.sharding.NamedSharding(_mesh(devices), spec))
+
+
 def over_networks(fn: Callable, devices: int, in_specs: tuple, out_specs: Any) -> Callable:
     """``fn`` run on ``devices`` devices, each on its share of the networks.
 
     ``in_specs`` / ``out_specs`` say per argument / output which are split along the
     networks (``jax.sharding.PartitionSpec(AXIS)`` for a leading network axis) and
-    which are whole (``PartitionSpec()``). ``devices == 1`` returns ``fn`` itself.
+    which are whole (``PartitionSpec()``); lay the arguments out with :func:`place`.
+    ``devices == 1`` returns ``fn`` itself.
     """
     if devices == 1:
         return fn
-    mesh = jax.sharding.Mesh(np.array(jax.devices()[:devices]), (AXIS,))
+    mesh = _mesh(devices)
     # check_vma off: the native kernels' custom calls carry no replication types
     return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)

@@ -45,7 +45,7 @@ from .checkpoint import (
 )
 from .config import ExperimentConfig, ModelConfig, config_from_json, to_dict
 from .data import SequenceSet
-from .devices import AXIS, over_networks, parallel_devices
+from .devices import AXIS, over_networks, parallel_devices, place
 from .ensemble import NOISE_TAG, LearningState, init_learning, optimizer
 from .errors import CheckpointError, ConfigError, Interrupted, OutputError, TrainingDiverged
 from .files import ensure_writable, remove_temporaries, write_text
@@ -151,7 +151,8 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devi
                     out_specs=(split, split, per_epoch, per_epoch, per_epoch),
                 )
             )
-        return compiled[d](trainable, opt_state, keys, biases, epochs)
+        trainable, opt_state, keys, biases = place((trainable, opt_state, keys, biases), d)
+        return compiled[d](trainable, opt_state, keys, biases, place(epochs, d, split=False))
 
     return run
 

@@ -137,11 +137,14 @@ def _loop(impl: str, dtype) -> str:
 
 
 def _unroll(T: int) -> int:
-    """Short loops (the test phase's window) are unrolled: less loop overhead."""
+    """How far the portable loops of ``T`` steps are unrolled: fully up to
+    :data:`UNROLL_UP_TO` steps, otherwise not at all."""
     return T if T <= UNROLL_UP_TO else 1
 
 
-#: Loops of at most this many steps are fully unrolled.
+#: Portable loops of at most this many steps are fully unrolled; 0, the default,
+#: unrolls none (on a CPU the native kernel runs these loops). Raise it to try
+#: unrolling the test phase's 10-step window on another device.
 UNROLL_UP_TO = 0
 
 
