@@ -17,6 +17,25 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
+__all__ = [
+    "FORMULAS",
+    "step_response",
+    "posterior_response",
+    "prior_sigma",
+    "trailing_moving_average",
+    "executive_distance",
+    "executive_sign_changes",
+    "PairedTest",
+    "paired_t_test",
+    "ContextMeasures",
+    "context_spans",
+    "test_context_measures",
+    "per_network",
+    "free_energy_series",
+    "development_by_context",
+    "attenuation_level",
+]
+
 FORMULAS = ("paper", "published")
 
 

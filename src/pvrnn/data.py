@@ -20,6 +20,26 @@ from .config import DataConfig
 from .errors import ConfigError, DataError
 from .files import atomic_write
 
+__all__ = [
+    "BLOCK_SHUFFLE",
+    "CYCLE",
+    "TARGET_PATTERN",
+    "SequenceSet",
+    "context_shuffle",
+    "read_target_file",
+    "target_files",
+    "read_directory",
+    "load_sequences",
+    "load_test_objects",
+    "synthetic_joints",
+    "synthetic_sequences",
+    "write_sequences",
+    "write_synthetic",
+    "cycle_statistics",
+    "resolve_data_dirs",
+    "load_data",
+]
+
 #: Within each block of 8 sequences, externally produced sequence k sees the object
 #: trajectory of self-produced sequence BLOCK_SHUFFLE[k mod 8] of the same block.
 BLOCK_SHUFFLE = (2, 7, 4, 1, 6, 3, 0, 5)

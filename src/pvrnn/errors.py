@@ -12,6 +12,18 @@ from __future__ import annotations
 
 import errno as _errno
 
+__all__ = [
+    "PvrnnError",
+    "ConfigError",
+    "DataError",
+    "CheckpointError",
+    "OutputError",
+    "RunLocked",
+    "TrainingDiverged",
+    "Interrupted",
+    "os_error_line",
+]
+
 
 class PvrnnError(Exception):
     """Base of every error pvrnn raises on purpose; the message is one self-contained line."""

@@ -26,6 +26,16 @@ from .files import array_digest, file_digest
 from .learning import train
 from .results import save_results
 
+__all__ = [
+    "experiment_data",
+    "learn",
+    "EXECUTIVE_KL_WEIGHTINGS",
+    "executive_kl_label",
+    "executive_kl_variants",
+    "variant_results_path",
+    "test_phase",
+]
+
 
 def experiment_data(config: ExperimentConfig) -> tuple[SequenceSet, np.ndarray | None]:
     """Training sequences and test object trajectories of a config."""

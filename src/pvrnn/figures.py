@@ -19,6 +19,18 @@ import numpy as np  # noqa: E402
 from . import analysis  # noqa: E402
 from .files import atomic_path, atomic_write  # noqa: E402
 
+__all__ = [
+    "CONTEXT_COLOURS",
+    "save_figure",
+    "trial_figure",
+    "free_energy_figure",
+    "paired_boxplots",
+    "development_figure",
+    "executive_figure",
+    "learning_curves_figure",
+    "trial_animation",
+]
+
 SELF, EXTERNAL = "#1f77b4", "#ff7f0e"
 CONTEXT_COLOURS = {"self": SELF, "external": EXTERNAL}
 

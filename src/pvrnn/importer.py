@@ -23,6 +23,8 @@ from .ensemble import LearningState, optimizer
 from .errors import CheckpointError
 from .model import AreaWeights, Posterior, Weights, network_key
 
+__all__ = ["read_published", "published_config", "import_published", "import_to_checkpoint"]
+
 #: (prefix of the area in the state_dict, prefix of its results in generate_*.npy)
 _SENSORY_PREFIXES = (
     ("prop.layers.0", "prop", "prop_out.layer.0.weight"),

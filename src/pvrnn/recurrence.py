@@ -44,6 +44,16 @@ from jax.custom_derivatives import SymbolicZero
 
 from . import _native
 
+__all__ = [
+    "IMPLS",
+    "CPU_LOOPS",
+    "CPU_LOOP",
+    "leaky_recurrence",
+    "leaky_recurrence_lowrank",
+    "native_selected",
+    "UNROLL_UP_TO",
+]
+
 # Before any JAX computation of the package: XLA reads its CPU options when the
 # backend starts (see pvrnn._native.tune_xla; PVRNN_XLA_FLAGS=0 leaves them alone).
 _native.tune_xla()

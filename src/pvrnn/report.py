@@ -29,6 +29,34 @@ from .errors import CheckpointError
 from .files import atomic_write, write_text
 from .report_page import Table
 
+__all__ = [
+    "PAPER_TESTS",
+    "PUBLISHED_TRAINING",
+    "RunSummary",
+    "TEST_CAPTION",
+    "t_test_table",
+    "test_area_table",
+    "free_energy_sentence",
+    "executive_flips_sentence",
+    "learning_table",
+    "learning_sentences",
+    "stages_table",
+    "WEIGHTING_NAMES",
+    "WEIGHTINGS_HEADING",
+    "WEIGHTINGS_CAPTION",
+    "weightings_table",
+    "versions",
+    "test_summary",
+    "learning_summary",
+    "analyze_run",
+    "draw_figures",
+    "TEST_FIGURES",
+    "LEARNING_FIGURES",
+    "report_html",
+    "write_report",
+    "export_report",
+]
+
 #: The paper's statistics over 10 networks (docs/model.md#statistics).
 PAPER_TESTS = {"posterior response": (-3.38, 9, 0.0082), "prior sigma": (-3.32, 9, 0.0089)}
 #: The published network on its training data at epoch 200,000, published formulas

@@ -23,6 +23,24 @@ from pathlib import Path
 
 from .errors import PvrnnError
 
+__all__ = [
+    "Table",
+    "escape",
+    "table_html",
+    "FIGURE_TEXTS",
+    "MIME_TYPES",
+    "data_uri",
+    "figure_html",
+    "subheading",
+    "collapsible",
+    "paragraph",
+    "side_by_side",
+    "definition_list",
+    "section",
+    "STYLE",
+    "page",
+]
+
 
 @dataclass(frozen=True)
 class Table:

@@ -28,6 +28,8 @@ from pathlib import Path
 
 from ..files import bytes_digest
 
+__all__ = ["FORWARD", "BACKWARD", "NORMAL", "cache_dir", "available", "status", "cpu_devices", "tune_xla"]
+
 FORWARD = "pvrnn_leaky_forward"
 BACKWARD = "pvrnn_leaky_backward"
 NORMAL = "pvrnn_normal"

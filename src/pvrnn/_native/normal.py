@@ -17,6 +17,8 @@ import jax.numpy as jnp
 
 from . import NORMAL, available
 
+__all__ = ["NOISE", "NOISE_CHOICES", "native_used", "standard_normal"]
+
 NOISE = os.environ.get("PVRNN_NOISE", "auto").strip().lower() or "auto"
 NOISE_CHOICES = ("auto", "jax")
 
