@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, ModelConfig, TestConfig
-from .devices import AXIS, over_networks, parallel_devices, place
+from .devices import AXIS, chosen_devices, over_networks, place
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, pytree_dataclass
@@ -83,9 +83,7 @@ def _advance(
     (N a multiple of ``devices``), each device running its share in parallel."""
     split, whole = jax.sharding.PartitionSpec(AXIS), jax.sharding.PartitionSpec()
     local = partial(_advance_local, model=model, test=test, steps=steps)
-    sharded = over_networks(
-        lambda n, l, e, env_: local(n, l, e, env_), devices, in_specs=(split, split, split, whole), out_specs=split
-    )
+    sharded = over_networks(local, devices, in_specs=(split, split, split, whole), out_specs=split)
     return sharded(nets, loops, env_states, env)
 
 
@@ -145,7 +143,7 @@ def run_trials(
       seeds: per network, seeds of the latent noise (with ``test.seed``).
       trials: K; default ``environment.trials``.
       devices: over how many devices to spread the networks (default
-        :func:`pvrnn.devices.parallel_devices`); the numbers depend on it only at
+        :func:`pvrnn.devices.chosen_devices`); the numbers depend on it only at
         float32 rounding.
     Returns :class:`TestResults` with arrays (N, T, K, ...).
     """
@@ -161,9 +159,7 @@ def run_trials(
     if len(seeds) != posterior.executive.shape[0]:
         raise ConfigError(f"{len(seeds)} seeds for {posterior.executive.shape[0]} networks")
     N = len(seeds)
-    devices = parallel_devices(N) if devices is None else devices
-    if not 1 <= devices <= jax.local_device_count():
-        raise ConfigError(f"devices = {devices}: expected 1 ... {jax.local_device_count()} (the devices JAX has)")
+    devices = chosen_devices(devices, N)
     pad = -N % devices
     starts = _starts(posterior, is_self, test.published_quirks)
     nets = _pad_networks(Network(weights, biases), pad)

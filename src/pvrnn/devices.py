@@ -16,7 +16,9 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["AXIS", "parallel_devices", "over_networks", "place"]
+from .errors import ConfigError
+
+__all__ = ["AXIS", "parallel_devices", "chosen_devices", "over_networks", "place"]
 
 #: The mesh axis the networks are split along.
 AXIS = "networks"
@@ -32,6 +34,19 @@ def parallel_devices(networks: int, divides: bool = False) -> int:
     while divides and networks % devices:
         devices -= 1
     return devices
+
+
+def chosen_devices(requested: int | None, networks: int, divides: bool = False) -> int:
+    """The device count to use: ``requested``, checked (at least 1, at most the devices
+    JAX has, with ``divides`` a divisor of ``networks``), or :func:`parallel_devices`
+    when None."""
+    if requested is None:
+        return parallel_devices(networks, divides)
+    have = jax.local_device_count()
+    if requested < 1 or requested > have or (divides and networks % requested):
+        need = f"a divisor of the {networks} networks that is at most {have}" if divides else f"1 ... {have}"
+        raise ConfigError(f"devices = {requested}: expected {need} (the devices JAX has)")
+    return requested
 
 
 def _mesh(devices: int) -> jax.sharding.Mesh:

@@ -45,7 +45,7 @@ from .checkpoint import (
 )
 from .config import ExperimentConfig, ModelConfig, config_from_json, to_dict
 from .data import SequenceSet
-from .devices import AXIS, over_networks, parallel_devices, place
+from .devices import AXIS, chosen_devices, over_networks, place
 from .ensemble import NOISE_TAG, LearningState, init_learning, optimizer
 from .errors import CheckpointError, ConfigError, Interrupted, OutputError, TrainingDiverged
 from .files import ensure_writable, remove_temporaries, write_text
@@ -135,13 +135,7 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devi
     compiled: dict[int, Callable] = {}
 
     def run(trainable, opt_state, keys, biases, epochs):
-        N = keys.shape[0]
-        d = parallel_devices(N, divides=True) if devices is None else devices
-        if d < 1 or N % d or d > jax.local_device_count():
-            raise ConfigError(
-                f"devices = {d}: expected a divisor of the {N} networks that is at most "
-                f"{jax.local_device_count()} (the devices JAX has)"
-            )
+        d = chosen_devices(devices, keys.shape[0], divides=True)
         if d not in compiled:
             compiled[d] = jax.jit(
                 over_networks(
