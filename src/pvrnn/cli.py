@@ -534,19 +534,18 @@ def sweep(
         raise click.UsageError("--local runs without Ray; leave out --address")
     spec = sw.load_sweep(sweep_file, full=full, data=data_dir)
     out = Path(out_dir) if out_dir else Path("results") / Path(sweep_file).stem
+    options = sw.SweepOptions(
+        cli=sw.parse_sets(overrides),
+        local=local,
+        address=address,
+        cpus_per_setting=cpus_per_setting,
+        gpus_per_setting=gpus_per_setting,
+        only=only,
+        animation=not no_animation,
+        echo=lambda m: click.echo(m, err=True),
+    )
     try:
-        outcome = sw.run_sweep(
-            spec,
-            out,
-            sw.parse_sets(overrides),
-            local=local,
-            address=address,
-            cpus_per_setting=cpus_per_setting,
-            gpus_per_setting=gpus_per_setting,
-            only=only,
-            animation=not no_animation,
-            echo=lambda m: click.echo(m, err=True),
-        )
+        outcome = sw.run_sweep(spec, out, options)
     except ConnectionError as err:
         raise click.ClickException(str(err)) from None
     click.echo(sw.sweep_summary(outcome))
@@ -559,7 +558,7 @@ def sweep(
 @_friendly
 def sweep_report(out_dir) -> None:
     """Redraw the figures and report of a sweep directory (also while it runs)."""
-    from .sweep_report import write_sweep_report
+    from .sweep import write_sweep_report
 
     click.echo(f"sweep report: {write_sweep_report(out_dir)}")
 

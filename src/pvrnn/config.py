@@ -20,12 +20,13 @@ import functools
 import json
 import math
 import numbers
+import re
 import tomllib
 import typing
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NoReturn
 
 import numpy as np
 
@@ -44,7 +45,10 @@ __all__ = [
     "config_to_json",
     "from_dict",
     "load_config",
+    "parse_key",
     "parse_override",
+    "set_key",
+    "split_override",
     "to_dict",
     "with_overrides",
 ]
@@ -599,26 +603,133 @@ def _merge(base: dict, override: dict) -> dict:
     return out
 
 
-def parse_override(text: str) -> dict:
-    """``"train.epochs=100"`` → ``{"train": {"epochs": 100}}`` (values in TOML syntax;
-    a bare word is taken as a string)."""
+def split_override(text: str) -> tuple[str, Any]:
+    """``"train.epochs=100"`` → ``("train.epochs", 100)``: the key and its value in TOML
+    syntax (a bare word is taken as a string)."""
     if "=" not in text:
         raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. train.epochs=100")
     key, raw = text.split("=", 1)
     key, raw = key.strip(), raw.strip()
-    parts = [p.strip() for p in key.split(".")]
-    if not all(parts):
+    if not all(p.strip() for p in key.split(".")):
         raise ConfigError(f"override {text!r}: expected a dotted KEY before '=', e.g. train.epochs=100")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    return ".".join(p.strip() for p in key.split(".")), value
+
+
+def parse_override(text: str) -> dict:
+    """``"train.epochs=100"`` → ``{"train": {"epochs": 100}}`` (see :func:`split_override`;
+    an indexed key such as ``model.sensory[0].d_units`` stays one part, ``sensory[0]``)."""
+    key, value = split_override(text)
     out: dict = {}
     node = out
+    parts = key.split(".")
     for p in parts[:-1]:
         node = node.setdefault(p, {})
     node[parts[-1]] = value
     return out
+
+
+# One part of a key: a field name, optionally indexed by [*], [number] or [area name].
+_KEY_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\*|\d+|[A-Za-z_][A-Za-z0-9_]*)\])?")
+
+
+def parse_key(key: str, where: str = "") -> list[tuple[str, str | None]]:
+    """``model.sensory[*].d_units`` → ``[("model", None), ("sensory", "*"), ("d_units", None)]``.
+
+    Raises :class:`ConfigError` (prefixed by ``where``) for a part that is not a name
+    with an optional ``[*]``, ``[index]`` or ``[name]``.
+    """
+    parts = []
+    for part in key.split("."):
+        m = _KEY_PART.fullmatch(part)
+        if m is None:
+            raise ConfigError(
+                f"{where + ': ' if where else ''}bad key {key!r}: expected dotted names, "
+                "a list field with [*], [index] or [name]"
+            )
+        parts.append((m.group(1), m.group(2)))
+    return parts
+
+
+def _merge_into(target: dict, value: dict) -> None:
+    """Lay ``value`` over ``target`` in place: tables merge, anything else replaces."""
+    for k, v in value.items():
+        if isinstance(v, dict) and isinstance(target.get(k), dict):
+            _merge_into(target[k], v)
+        else:
+            target[k] = v
+
+
+def _place(container: Any, slot: Any, value: Any) -> None:
+    """``container[slot] = value``, except that a table merges into the table there."""
+    current = container.get(slot) if isinstance(container, dict) else container[slot]
+    if isinstance(value, dict) and isinstance(current, dict):
+        _merge_into(current, value)
+    else:
+        container[slot] = value
+
+
+def _selected(node: dict, name: str, index: str, fail: Callable[[str], NoReturn], areas: bool) -> list:
+    """The list elements ``name[index]`` selects in ``node``, as ``(list, position)`` pairs.
+
+    ``areas``: ``model.areas`` stands for the association area and every sensory area.
+    """
+    items: Any
+    if areas:
+        items = [node.get("association"), *node.get("sensory", [])]
+        slots = [(node, "association")] + [(node["sensory"], i) for i in range(len(items) - 1)]
+    else:
+        items = node.get(name)
+        if not isinstance(items, list):
+            fail(f"{name} is not a list field; [{index}] selects list elements")
+        slots = [(items, i) for i in range(len(items))]
+    if index == "*":
+        return slots
+    if index.isdigit():
+        if int(index) >= len(items):
+            fail(f"index {index} of a list of {len(items)}")
+        return [slots[int(index)]]
+    chosen = [slot for slot, it in zip(slots, items) if isinstance(it, dict) and it.get("name") == index]
+    if not chosen:
+        fail(f"no element named {index!r}; have {[it.get('name') for it in items if isinstance(it, dict)]}")
+    return chosen
+
+
+def set_key(data: dict, key: str, value: Any, where: str = "") -> None:
+    """Set ``key`` to ``value`` in a nested config dict (the form of :func:`to_dict`), in place.
+
+    Plain dotted keys: a table merges into the table there, anything else replaces it
+    (so a list, e.g. ``model.sensory``, replaces the whole list). ``name[*]``,
+    ``name[i]`` and ``name[area]`` select elements of a list field:
+    ``model.sensory[*].meta_prior`` (every sensory area), ``model.sensory[0].d_units``,
+    ``model.sensory[exteroception].d_units``; ``model.areas[*].d_units`` stands for the
+    association area and every sensory area. Unknown names are left for
+    :func:`from_dict` to report.
+    """
+    parts = parse_key(key, where)
+
+    def fail(message: str) -> NoReturn:
+        raise ConfigError(f"{where + ': ' if where else ''}{key}: {message}")
+
+    slots: list = [(None, data)]  # (container, slot) pairs; the root is data itself
+    for depth, (name, index) in enumerate(parts):
+        nodes = [data if c is None else (c.get(s) if isinstance(c, dict) else c[s]) for c, s in slots]
+        slots = []
+        for node in nodes:
+            if not isinstance(node, dict):
+                fail(f"{'.'.join(p for p, _ in parts[:depth])} is not a table")
+            if index is None:
+                if depth < len(parts) - 1:
+                    node.setdefault(name, {})  # an unknown name is left for from_dict to report
+                slots.append((node, name))
+            else:
+                areas = name == "areas" and depth == 1 and parts[0][0] == "model"
+                slots.extend(_selected(node, name, index, fail, areas))
+    for container, slot in slots:
+        _place(container, slot, value)
 
 
 def _read_config_file(path: Path) -> dict:
@@ -665,14 +776,16 @@ def load_config(
 
 
 def with_overrides(config: ExperimentConfig, overrides: Iterable[str]) -> ExperimentConfig:
-    """``config`` with ``KEY=VALUE`` overrides (see :func:`parse_override`) applied.
+    """``config`` with ``KEY=VALUE`` overrides (see :func:`split_override` and, for the
+    indexed keys such as ``model.sensory[*].z_units``, :func:`set_key`) applied.
 
     All overrides are applied before the result is checked, so that values that must
     agree (e.g. ``test.length`` and ``test.switch_step``) can change together.
     """
     data = to_dict(config)
-    for o in overrides:
-        data = _merge(data, parse_override(o))
+    for text in overrides:
+        key, value = split_override(text)
+        set_key(data, key, value, f"override {text!r}")
     return from_dict(ExperimentConfig, data)
 
 
