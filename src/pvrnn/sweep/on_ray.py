@@ -93,7 +93,7 @@ def connect(ray, address: str | None) -> bool:
             raise ConnectionError(f"--address auto: no Ray cluster runs on this machine; {_NO_CLUSTER}")
         check_ray_address(current, "--address auto")
     elif address is not None:
-        check_ray_address(address, address)
+        check_ray_address(address, "--address")
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
     if address is None:
         kwargs["num_cpus"] = os.cpu_count() or 1

@@ -236,7 +236,7 @@ def contrast_test(values: Sequence[np.ndarray], seeds: Sequence[tuple[int, ...]]
         return ContrastTest("–", estimate, math.nan, math.nan, math.nan, 0)
     if all(tuple(s) == tuple(seeds[0]) for s in seeds):
         c = np.sum([w * v for w, v in zip(weights, values)], axis=0)
-        if np.std(c) == 0:  # identical networks: no spread to test against
+        if np.std(c) <= 1e-12 * max(1.0, abs(float(c.mean()))):  # no spread to test against
             return ContrastTest("paired", float(c.mean()), math.nan, c.size - 1, math.nan, c.size)
         res = stats.ttest_1samp(c, 0.0)
         return ContrastTest("paired", float(c.mean()), float(res.statistic), c.size - 1, float(res.pvalue), c.size)
