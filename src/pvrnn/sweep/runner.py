@@ -105,8 +105,8 @@ def _signals_stop() -> Iterator[None]:
 
 def _stopped(signum: int, out: Path) -> Interrupted:
     return Interrupted(
-        f"sweep stopped by {signal.Signals(signum).name}; the setting that ran is marked interrupted in "
-        f"{out / STATE_FILE}; run the same command again to continue",
+        f"sweep stopped by {signal.Signals(signum).name}; a setting that was running is marked interrupted "
+        f"in {out / STATE_FILE}, none further started; run the same command again to continue",
         signum,
     )
 
