@@ -198,13 +198,14 @@ def test_sigterm_stops_the_sweep_and_marks_the_setting_interrupted(sweep_file, t
     calls: list = []
     monkeypatch.setattr(pipeline, "reproduce", _stand_in(calls, behaviour))
     out = tmp_path / "out"
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     res = invoke(["sweep", sweep_file, "--out", out, "--local"])
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before  # handlers restored
     assert res.exit_code == 128 + signal.SIGTERM, res.output
     assert [c[0] for c in calls] == ["a"]
     settings = json.loads((out / "sweep.json").read_text())["settings"]
     assert settings["a"]["status"] == "interrupted" and settings["b"]["status"] == "pending"
     assert "sweep stopped by SIGTERM" in res.output and "FAILED" not in res.output
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL or callable(signal.getsignal(signal.SIGTERM))
 
 
 def test_indexed_keys_work_in_every_set():
