@@ -186,7 +186,8 @@ def test_a_bad_choice_lists_the_choices():
             lambda c: dataclasses.replace(
                 c, data=dataclasses.replace(c.data, test_count=2), test=dataclasses.replace(c.test, trials=3)
             ),
-            r"^test.trials: 3 trials per network, but data.test_count = 2$",
+            r"^test.trials: 3 trials per network, but data.test_count = 2; "
+            r"set test.trials=-1 \(one trial per test trajectory\) or raise data.test_count$",
         ),
         (
             lambda c: dataclasses.replace(c, data=dataclasses.replace(c.data, length=100)),

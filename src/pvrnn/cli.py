@@ -19,7 +19,7 @@ from pathlib import Path
 import click
 
 from .analysis import FORMULAS
-from .config import DataConfig, ExperimentConfig, load_config
+from .config import PROFILES, DataConfig, ExperimentConfig, load_config
 from .data import SequenceSet
 from .errors import ConfigError, Interrupted, PvrnnError, os_error_line
 from .learning import PASS_MODES
@@ -73,9 +73,12 @@ def _writing_into_run(out: Path, command: str):
 
 
 def _config(
-    config_path: str | None, overrides: tuple[str, ...], base: ExperimentConfig | None = None
+    config_path: str | None,
+    overrides: tuple[str, ...],
+    base: ExperimentConfig | None = None,
+    profile: str | None = None,
 ) -> ExperimentConfig:
-    return load_config(config_path, overrides, base=base)
+    return load_config(config_path, overrides, base=base, profile=profile)
 
 
 def _option_overrides(options: dict[str, object]) -> tuple[str, ...]:
@@ -114,18 +117,43 @@ config_option = click.option(
     "config_path",
     type=click.Path(dir_okay=False),
     default=None,
-    help="TOML or JSON config file (defaults: the paper's values).",
+    help="TOML or JSON config file; the keys it leaves out keep the --profile's values (default: none).",
 )
 set_option = click.option(
     "--set",
     "overrides",
     multiple=True,
     metavar="KEY=VALUE",
-    help="Override one config value, e.g. --set train.epochs=1000 (repeatable).",
+    help="Override one config value after --profile and --config, e.g. --set train.epochs=1000 (repeatable).",
 )
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+def profile_option(default: str):
+    """``--profile`` of a command whose config starts from the profile ``default``."""
+    return click.option(
+        "--profile",
+        type=click.Choice(PROFILES),
+        default=default,
+        show_default=True,
+        help="The scale the config starts from: quick (the embedded default: synthetic 8 + 8 sequences, "
+        "10 networks × 12,000 epochs at 0.01), fast (configs/fast.toml: 20,000 epochs at 0.005) or "
+        "paper (200,000 epochs at 0.001).",
+    )
+
+
+def _examples(*lines: str) -> str:
+    """A command's help epilog: example invocations, kept on their own lines by click."""
+    return "\b\nExamples:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+@click.group(
+    context_settings={"help_option_names": ["-h", "--help"], "show_default": True},
+    epilog=_examples(
+        "pvrnn reproduce                                    # the embedded default, minutes",
+        "pvrnn reproduce --profile fast --data ../shared/data/pvrnn_sa --out results/fast",
+        "pvrnn COMMAND --help                               # each command's options",
+    ),
+)
 @click.version_option(package_name="pvrnn")
 def main() -> None:
     """PV-RNN and the sensory-attenuation experiment of Idei et al. (Sci. Rep. 2022)."""
@@ -141,15 +169,29 @@ def main() -> None:
 # ---------------------------------------------------------------------- data
 
 
-@main.group()
+@main.group(epilog=_examples("pvrnn data synth data/synthetic", "pvrnn data synth --help"))
 def data() -> None:
     """Data sets: write the synthetic default in the authors' layout."""
 
 
-@data.command("synth")
+@data.command(
+    "synth",
+    epilog=_examples(
+        "pvrnn data synth data/synthetic",
+        "pvrnn data synth data/small --self-count 4 --length 100 --test-count 2",
+        "pvrnn data synth data/other --set data.seed=3",
+    ),
+)
 @click.argument("out", type=click.Path(file_okay=False))
+@profile_option("paper")
 @config_option
-@set_option
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override one data.* value, e.g. --set data.seed=3 (repeatable).",
+)
 @click.option(
     "--self-count",
     type=int,
@@ -160,14 +202,14 @@ def data() -> None:
 @click.option("--test-count", type=int, default=None, help="Test object trajectories (default: data.test_count).")
 @click.option("--seed", type=int, default=None, help="Seed of the synthetic data (default: data.seed).")
 @_friendly
-def data_synth(out: str, config_path, overrides, self_count, length, test_count, seed) -> None:
+def data_synth(out: str, profile, config_path, overrides, self_count, length, test_count, seed) -> None:
     """Write synthetic sequences to OUT/training_targets and OUT/test_targets."""
     from .data import write_synthetic
 
     options = _option_overrides(
         {"data.self_count": self_count, "data.length": length, "data.test_count": test_count, "data.seed": seed}
     )
-    cfg = _data_config(config_path, overrides + options)
+    cfg = _data_config(config_path, overrides + options, profile)
     train_files, test_files = write_synthetic(cfg, out)
     click.echo(
         f"wrote {len(train_files)} training sequences ({cfg.self_count} self-produced, then {cfg.self_count} "
@@ -175,7 +217,7 @@ def data_synth(out: str, config_path, overrides, self_count, length, test_count,
     )
 
 
-def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataConfig:
+def _data_config(config_path: str | None, overrides: tuple[str, ...], profile: str = "paper") -> DataConfig:
     """The ``data`` section of a config file (checked whole) with ``data.*`` overrides.
 
     Only the data section is built from the overrides, so that the other sections'
@@ -184,11 +226,11 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataCon
     """
     from .config import from_dict, parse_override, to_dict
 
-    section = to_dict(_config(config_path, ()).data)
+    section = to_dict(_config(config_path, (), profile=profile).data)
     for text in overrides:
         parsed = parse_override(text)
         if set(parsed) != {"data"} or not isinstance(parsed["data"], dict):
-            raise ConfigError(f"--set {text}: this command takes data.* keys only")
+            raise ConfigError(f"--set {text}: this command takes data.* keys only, e.g. --set data.seed=3")
         section.update(parsed["data"])
     return from_dict(DataConfig, section, "data")
 
@@ -196,7 +238,14 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataCon
 # --------------------------------------------------------------------- learn
 
 
-@main.command()
+@main.command(
+    epilog=_examples(
+        "pvrnn train --out runs/a --networks 2 --epochs 1000",
+        "pvrnn train --profile fast --data ../shared/data/pvrnn_sa --out runs/fast",
+        "pvrnn train --out runs/a --epochs 2000 --resume        # continue to epoch 2,000",
+    )
+)
+@profile_option("paper")
 @config_option
 @set_option
 @click.option(
@@ -212,14 +261,16 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...]) -> DataCon
     default=None,
     help="Number of leading self-produced files (default: the authors' layout, first half).",
 )
-@click.option("--networks", type=int, default=None, help="Networks (seeds) learned at once.")
-@click.option("--epochs", type=int, default=None)
-@click.option("--seed", type=int, default=None, help="Seed of the first network.")
+@click.option("--networks", type=int, default=None, help="Networks (seeds) learned at once (default: train.networks).")
+@click.option("--epochs", type=int, default=None, help="Epochs of learning (default: train.epochs).")
+@click.option("--seed", type=int, default=None, help="Seed of the first network (default: train.seed).")
 @click.option("--out", "run_dir", type=click.Path(file_okay=False), required=True, help="Run directory.")
-@click.option("--resume", is_flag=True, help="Continue from the newest checkpoint in --out.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option("--resume", is_flag=True, help="Continue from the newest checkpoint in --out (default: off).")
+@click.option("--quiet", is_flag=True, help="No progress bar (default: off).")
 @_friendly
-def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, quiet) -> None:
+def train(
+    profile, config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, quiet
+) -> None:
     """Learn an ensemble of networks (docs/model.md#learning), checkpointing into --out."""
     from .experiment import experiment_data, learn
 
@@ -231,7 +282,7 @@ def train(config_path, overrides, data_dir, self_count, networks, epochs, seed, 
             "data.self_count": self_count if self_count is not None else -1,
         }
     extra.update({"train.networks": networks, "train.epochs": epochs, "train.seed": seed})
-    config = _config(config_path, overrides + _option_overrides(extra))
+    config = _config(config_path, overrides + _option_overrides(extra), profile=profile)
     if config.data.source != "synthetic":
         from .data import resolve_data_dirs
 
@@ -273,7 +324,13 @@ def _toml_str(s: str) -> str:
 # --------------------------------------------------------------------- import
 
 
-@main.command("import")
+@main.command(
+    "import",
+    epilog=_examples(
+        "pvrnn import ../shared/data/pvrnn_sa/trained_model/model_00200000.pth "
+        "../shared/data/pvrnn_sa/trained_model/generate_00200000.npy --out runs/published.npz",
+    ),
+)
 @click.argument("model_pth", type=click.Path(dir_okay=False))
 @click.argument("generate_npy", type=click.Path(dir_okay=False))
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Checkpoint file to write (.npz).")
@@ -291,10 +348,21 @@ def import_(model_pth, generate_npy, out) -> None:
 # --------------------------------------------------------------------- forward
 
 
-@main.command()
+@main.command(
+    epilog=_examples(
+        "pvrnn forward runs/a --out runs/a/mean_pass.npz",
+        "pvrnn forward runs/a --mode prior --seed 1 --out runs/a/prior_pass.npz",
+    )
+)
 @click.argument("checkpoint", type=click.Path())
-@click.option("--mode", type=click.Choice(PASS_MODES), default=PASS_MODES[0], show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option(
+    "--mode",
+    type=click.Choice(PASS_MODES),
+    default=PASS_MODES[0],
+    show_default=True,
+    help="mean: noise-free; posterior or prior: latents sampled from it; prior_mean: the prior's means.",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sampled latents.")
 @click.option(
     "--out",
     type=click.Path(dir_okay=False),
@@ -325,19 +393,34 @@ def forward(checkpoint, mode, seed, out) -> None:
 # ----------------------------------------------------------------------- test
 
 
-@main.command()
+@main.command(
+    epilog=_examples(
+        "pvrnn test runs/a --out runs/a/test_results.npz",
+        "pvrnn test runs/a --set test.executive_kl=every_step --out runs/a/every_step.npz",
+        "pvrnn test runs/published.npz --objects ../shared/data/pvrnn_sa/test_targets --published-quirks "
+        "--out runs/published_test.npz",
+    )
+)
 @click.argument("checkpoint", type=click.Path())
-@config_option
+@click.option(
+    "--config",
+    "config_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="TOML or JSON config file; the keys it leaves out keep the checkpoint's values (default: none).",
+)
 @set_option
 @click.option(
     "--objects",
     type=click.Path(file_okay=False),
     default=None,
-    help="Directory of test target_*.txt files (object = last two columns).",
+    help="Directory of test target_*.txt files (object = last two columns) (default: the checkpoint's data).",
 )
 @click.option("--out", type=click.Path(dir_okay=False), required=True, help="Results file (.npz).")
-@click.option("--published-quirks", is_flag=True, help="Reproduce the published code's test-phase quirks.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@click.option(
+    "--published-quirks", is_flag=True, help="Reproduce the published code's test-phase quirks (default: off)."
+)
+@click.option("--quiet", is_flag=True, help="No progress bar (default: off).")
 @_friendly
 def test(checkpoint, config_path, overrides, objects, out, published_quirks, quiet) -> None:
     """Closed-loop test phase (docs/model.md#test-phase) of every network of CHECKPOINT (file or run directory)."""
@@ -386,9 +469,20 @@ def _results_bytes(config: ExperimentConfig, networks: int, objects) -> int:
 # -------------------------------------------------------------- analysis etc.
 
 
-@main.command()
+@main.command(
+    epilog=_examples(
+        "pvrnn analyze results/reproduce",
+        "pvrnn analyze results/reproduce --formula published",
+    )
+)
 @click.argument("run_dir", type=click.Path(file_okay=False))
-@click.option("--formula", type=click.Choice(FORMULAS), default=FORMULAS[0], show_default=True)
+@click.option(
+    "--formula",
+    type=click.Choice(FORMULAS),
+    default=FORMULAS[0],
+    show_default=True,
+    help="The metrics as the paper writes them, or as the published code computes them (docs/semantics.md).",
+)
 @_friendly
 def analyze(run_dir, formula) -> None:
     """Metrics and paired t-tests of a run directory (learning history and test results)."""
@@ -398,17 +492,25 @@ def analyze(run_dir, formula) -> None:
     click.echo(summary.to_markdown())
 
 
-@main.command()
+@main.command(
+    epilog=_examples(
+        "pvrnn report results/reproduce",
+        "pvrnn report results/fast --export docs/results/fast-mine --command 'pvrnn reproduce --profile fast'",
+    )
+)
 @click.argument("run_dir", type=click.Path(file_okay=False))
 @click.option(
     "--export",
     "export_dir",
     type=click.Path(file_okay=False),
     default=None,
-    help="Also copy report.md, summary.json and the PNG figures here (e.g. docs/results/NAME).",
+    help="Also copy report.md, summary.json and the PNG figures here, e.g. docs/results/NAME (default: no copy).",
 )
 @click.option(
-    "--command", "run_command", default="", help="With --export: the command that made the run, for its README."
+    "--command",
+    "run_command",
+    default="",
+    help="With --export: the command that made the run, for its README (default: none).",
 )
 @_friendly
 def report(run_dir, export_dir, run_command) -> None:
@@ -429,29 +531,48 @@ def report(run_dir, export_dir, run_command) -> None:
         click.echo(f"exported: {export_report(run_dir, export_dir, run_command)}")
 
 
-@main.command()
+@main.command(
+    epilog=_examples(
+        "pvrnn reproduce                                    # the quick profile on synthetic data",
+        "pvrnn reproduce --networks 2 --epochs 2000 --out results/small",
+        "pvrnn reproduce --profile fast --data ../shared/data/pvrnn_sa --out results/fast",
+    )
+)
+@profile_option("quick")
 @config_option
 @set_option
-@click.option("--full", is_flag=True, help="The paper's scale: 10 networks, 200,000 epochs, 8 test trials each.")
+@click.option("--full", is_flag=True, help="The same as --profile paper (default: off).")
 @click.option(
     "--data",
     "data_dir",
     type=click.Path(),
     default=None,
-    help="Use recordings (a directory with training_targets/ and test_targets/).",
+    help="Use recordings (a directory with training_targets/ and test_targets/) (default: synthetic data).",
 )
-@click.option("--out", "run_dir", type=click.Path(file_okay=False), default="results/reproduce", show_default=True)
-@click.option("--quiet", is_flag=True, help="No stage lines, no progress bars.")
+@click.option("--networks", type=int, default=None, help="Networks (seeds) learned at once (default: train.networks).")
+@click.option("--epochs", type=int, default=None, help="Epochs of learning (default: train.epochs).")
+@click.option(
+    "--out",
+    "run_dir",
+    type=click.Path(file_okay=False),
+    default="results/reproduce",
+    show_default=True,
+    help="Run directory.",
+)
+@click.option("--quiet", is_flag=True, help="No stage lines, no progress bars (default: off).")
 @_friendly
-def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
+def reproduce(profile, config_path, overrides, full, data_dir, networks, epochs, run_dir, quiet) -> None:
     """data → learning → test → analysis → report, each stage resumable."""
     from .pipeline import default_config
     from .pipeline import reproduce as run
     from .runlock import locked
 
     _report_stages(quiet)
-    base = default_config(full=full, data_dir=data_dir)
-    config = _config(config_path, overrides, base=base)
+    if full and profile not in ("quick", "paper"):
+        raise click.UsageError(f"--full is --profile paper; leave out one of --full and --profile {profile}")
+    base = default_config(data_dir=data_dir, profile="paper" if full else profile)
+    extra = _option_overrides({"train.networks": networks, "train.epochs": epochs})
+    config = _config(config_path, overrides + extra, base=base)
     with locked(run_dir, "pvrnn reproduce"):
         from .files import ensure_writable
 
@@ -463,7 +584,13 @@ def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
 # --------------------------------------------------------------------- sweeps
 
 
-@main.command()
+@main.command(
+    epilog=_examples(
+        "pvrnn sweep configs/sweeps/s4.toml --out results/s4",
+        "pvrnn sweep configs/sweeps/s4.toml --local --only baseline --set train.epochs=2000",
+        "pvrnn sweep configs/sweeps/all.toml --data ../shared/data/pvrnn_sa",
+    )
+)
 @click.argument("sweep_file", type=click.Path(dir_okay=False))
 @set_option
 @click.option(
@@ -480,21 +607,23 @@ def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
     help="Join a Ray cluster: 'auto' (this machine is a node) or 'ray://HOST:10001'. "
     "Default: a local Ray sized to this machine.",
 )
-@click.option("--local", is_flag=True, help="Run the settings one after another in this process, without Ray.")
+@click.option(
+    "--local", is_flag=True, help="Run the settings one after another in this process, without Ray (default: off)."
+)
 @click.option(
     "--full",
     is_flag=True,
     help="The paper's scale (10 networks × 200,000 epochs at learning rate 0.001): "
-    "the base's profile (e.g. configs/fast.toml) is left out.",
+    "the base's profile (e.g. configs/fast.toml) is left out (default: the sweep file's base).",
 )
 @click.option(
     "--data",
     "data_dir",
     type=click.Path(file_okay=False),
     default=None,
-    help="Directory of recordings for every setting (replaces the sweep file's base.data).",
+    help="Directory of recordings for every setting, replacing the sweep file's base.data (default: base.data).",
 )
-@click.option("--only", multiple=True, metavar="NAME", help="Run only this setting (repeatable).")
+@click.option("--only", multiple=True, metavar="NAME", help="Run only this setting (repeatable; default: all).")
 @click.option(
     "--cpus-per-setting",
     type=float,
@@ -508,7 +637,7 @@ def reproduce(config_path, overrides, full, data_dir, run_dir, quiet) -> None:
     default=None,
     help="GPUs each Ray task declares (default: 1 when the cluster has GPUs, else 0).",
 )
-@click.option("--no-animation", is_flag=True, help="Leave out each setting's video_s1.gif.")
+@click.option("--no-animation", is_flag=True, help="Leave out each setting's video_s1.gif (default: off).")
 @_friendly
 def sweep(
     sweep_file,
@@ -554,7 +683,10 @@ def sweep(
         sys.exit(1)
 
 
-@main.command("sweep-report")
+@main.command(
+    "sweep-report",
+    epilog=_examples("pvrnn sweep-report results/s4", "pvrnn sweep-report docs/results/supplement"),
+)
 @click.argument("out_dir", type=click.Path(file_okay=False, exists=True))
 @_friendly
 def sweep_report(out_dir) -> None:

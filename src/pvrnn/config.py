@@ -37,6 +37,7 @@ __all__ = [
     "DataConfig",
     "ExperimentConfig",
     "ModelConfig",
+    "PROFILES",
     "TestConfig",
     "TrainConfig",
     "choices",
@@ -45,6 +46,7 @@ __all__ = [
     "from_dict",
     "load_config",
     "parse_override",
+    "profile_config",
     "to_dict",
     "with_overrides",
 ]
@@ -520,7 +522,8 @@ class ExperimentConfig:
             require(
                 test.trials <= data.test_count,
                 "test.trials",
-                f"{test.trials} trials per network, but data.test_count = {data.test_count}",
+                f"{test.trials} trials per network, but data.test_count = {data.test_count}; "
+                "set test.trials=-1 (one trial per test trajectory) or raise data.test_count",
             )
             require(
                 test.length <= data.length,
@@ -644,16 +647,31 @@ def _read_config_file(path: Path) -> dict:
 
 
 def load_config(
-    path: str | Path | None = None, overrides: Iterable[str] = (), base: ExperimentConfig | None = None
+    path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    base: ExperimentConfig | None = None,
+    profile: str | None = None,
 ) -> ExperimentConfig:
     """Read a TOML or JSON config file (optional), then apply ``KEY=VALUE`` overrides
     with :func:`with_overrides`.
 
-    Keys the file leaves out keep their values in ``base`` (the defaults when None); a
-    list the file gives (e.g. ``[[model.sensory]]``) replaces the whole list. Errors in
-    the file name it: ``c.toml: train.networks: expected an integer, got 'ten'``.
+    Keys the file leaves out keep their values in ``base``, or in the named ``profile``
+    (one of [`PROFILES`][pvrnn.config.PROFILES]: ``"quick"``, ``"fast"``, ``"paper"``;
+    see [`profile_config`][pvrnn.config.profile_config]); with neither, the paper's
+    values (``"paper"``). A list the file gives (e.g. ``[[model.sensory]]``) replaces
+    the whole list. Errors in the file name it: ``c.toml: train.networks: expected an
+    integer, got 'ten'``.
+
+    Args:
+      path: a ``.toml`` or ``.json`` file of sections (``model``, ``data``, ``train``,
+        ``test``), every key optional; None reads none.
+      overrides: ``KEY=VALUE`` strings (e.g. ``"train.epochs=100"``), applied last.
+      base: the config the file and overrides change; not together with ``profile``.
+      profile: the name of the profile the file and overrides change.
     """
-    config = base if base is not None else ExperimentConfig()
+    if base is not None and profile is not None:
+        raise ConfigError(f"load_config: give base= or profile={profile!r}, not both")
+    config = base if base is not None else profile_config(profile or "paper")
     if path is not None:
         path = Path(path)
         loaded = _read_config_file(path)
@@ -699,3 +717,51 @@ def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
 def config_to_json(config: ExperimentConfig) -> str:
     """``config`` as indented JSON with sorted keys (stable, so it can be hashed)."""
     return json.dumps(to_dict(config), indent=2, sort_keys=True)
+
+
+# ------------------------------------------------------------------ profiles
+
+#: The named scales of the experiment, shared by :func:`load_config` (``profile=``),
+#: every command that learns (``--profile``) and the sweep base: the same model, data
+#: layout and test phase, learned for longer or shorter.
+#:
+#: * ``"quick"``: the embedded default of ``pvrnn reproduce`` (minutes on 2 cores):
+#:   8 + 8 synthetic sequences of 200 steps, 10 networks × 12,000 epochs at learning
+#:   rate 0.01, 4 test trials per network (docs/semantics.md#the-embedded-default).
+#: * ``"fast"``: ``configs/fast.toml``: 10 networks × 20,000 epochs at 0.005, one
+#:   test trial per test trajectory (docs/semantics.md#the-fast-learning-profile).
+#: * ``"paper"``: the paper's values (the dataclasses' defaults): 10 networks ×
+#:   200,000 epochs at 0.001, 24 + 24 sequences, 8 test trials per network.
+PROFILES: tuple[str, ...] = ("quick", "fast", "paper")
+
+
+def _quick_profile() -> ExperimentConfig:
+    # The paper's model, sequence length and test phase; what costs time is shrunk. At
+    # 0.005 for 8,000-16,000 epochs the prior precision had separated in only some
+    # networks (test-phase prior-sigma t-test p = 0.087-0.39); at 0.01 both measures
+    # of sensory attenuation differ between the contexts.
+    return ExperimentConfig(
+        data=DataConfig(self_count=8, length=200, test_count=4),
+        train=TrainConfig(networks=10, epochs=12_000, learning_rate=0.01, checkpoint_every=1000, chunk=100),
+        test=TestConfig(trials=4),
+    )
+
+
+def _fast_profile() -> ExperimentConfig:
+    # configs/fast.toml writes the same values out (a test holds the two equal)
+    return ExperimentConfig(
+        train=TrainConfig(networks=10, epochs=20_000, learning_rate=0.005, checkpoint_every=1000, chunk=100),
+        test=TestConfig(trials=-1),
+    )
+
+
+def profile_config(name: str) -> ExperimentConfig:
+    """The config of the profile ``name`` (one of :data:`PROFILES`).
+
+    Raises:
+      ConfigError: ``name`` is not a profile; the message lists them.
+    """
+    makers = {"quick": _quick_profile, "fast": _fast_profile, "paper": ExperimentConfig}
+    if name not in makers:
+        raise ConfigError(f"profile {name!r}: expected one of {', '.join(PROFILES)}")
+    return makers[name]()

@@ -3,8 +3,9 @@
 Each stage records what it did in ``stages.json`` (the config it ran with, its
 outputs' identities, its duration). A stage whose result exists and whose inputs
 match is skipped; learning resumes from its newest checkpoint. The embedded default
-(:func:`default_config`) is a small synthetic setting that runs in minutes; ``--full``
-is the paper's scale.
+(:func:`default_config`, the ``quick`` profile of :data:`pvrnn.config.PROFILES`) is a
+small synthetic setting that runs in minutes; ``--full`` (``--profile paper``) is the
+paper's scale.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import logging
 import time
 from pathlib import Path
 
-from .config import DataConfig, ExperimentConfig, TestConfig, TrainConfig, to_dict
+from .config import ExperimentConfig, profile_config, to_dict
+from .errors import ConfigError
 from .files import json_digest, write_text
 
 __all__ = ["default_config", "reproduce"]
@@ -33,25 +35,18 @@ _SECONDS_PER_SEQUENCE_STEP = 4.3e-7
 _SECONDS_PER_TEST_ITERATION = 3.8e-6
 
 
-def default_config(full: bool = False, data_dir: str | None = None) -> ExperimentConfig:
-    """The embedded default (minutes on 2 cores) or the paper's scale (``full``).
+def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:
+    """The config ``pvrnn reproduce`` starts from: a profile of :data:`pvrnn.config.PROFILES`.
 
-    The embedded default keeps the paper's model, sequence length and test phase and
-    shrinks what costs time: 8 + 8 synthetic sequences (instead of 24 + 24), 4 test
-    trials per network, and 12,000 epochs at a learning rate of 0.01 (instead of
-    200,000 at 0.001), for the paper's 10 networks. At 0.005 for 8,000–16,000 epochs
-    the prior precision had separated in only some networks (test-phase prior-sigma
-    t-test p = 0.087–0.39); at 0.01 both measures of sensory attenuation differ between
-    the contexts (docs/semantics.md#the-embedded-default).
+    ``profile`` names it; without one, ``"paper"`` if ``full`` (the paper's scale),
+    else ``"quick"``, the embedded default (minutes on 2 cores; see
+    :func:`pvrnn.config.profile_config`). ``data_dir`` replaces the synthetic data by
+    recordings in the authors' layout (the first half of the training files
+    self-produced).
     """
-    if full:
-        config = ExperimentConfig()
-    else:
-        config = ExperimentConfig(
-            data=DataConfig(self_count=8, length=200, test_count=4),
-            train=TrainConfig(networks=10, epochs=12_000, learning_rate=0.01, checkpoint_every=1000, chunk=100),
-            test=TestConfig(trials=4),
-        )
+    if full and profile not in (None, "paper"):
+        raise ConfigError(f"full=True is the 'paper' profile; leave it out to use profile={profile!r}")
+    config = profile_config(profile or ("paper" if full else "quick"))
     if data_dir is not None:
         config = dataclasses.replace(config, data=dataclasses.replace(config.data, source=str(data_dir), self_count=-1))
     return config
