@@ -1,32 +1,96 @@
 site_name: pvrnn
 site_description: PV-RNN and the sensory-attenuation experiment of Idei et al. (Scientific Reports 2022), in JAX
+repo_url: https://github.com/h-idei/pvrnn_sa
+repo_name: the authors' code (h-idei/pvrnn_sa)
 docs_dir: docs
+exclude_docs: |
+  _hooks/
 theme:
-  name: readthedocs
-  highlightjs: false
+  name: material
+  # no Google Fonts: every page reads offline with the system's fonts
+  font: false
+  features:
+    - content.code.copy
+    - navigation.sections
+    - navigation.top
+    - search.highlight
+  palette:
+    - scheme: default
+      toggle:
+        icon: material/weather-night
+        name: Dark mode
+    - scheme: slate
+      toggle:
+        icon: material/weather-sunny
+        name: Light mode
 strict: true
 validation:
   omitted_files: warn
   absolute_links: warn
   unrecognized_links: warn
   anchors: warn
+hooks:
+  - docs/_hooks/offline_math.py
 nav:
   - Home: index.md
+  - Getting started: getting-started.ipynb
   - The model: model.md
   - Semantics and switches: semantics.md
   - Sweeps: sweeps.md
   - Reliability: reliability.md
+  - Examples:
+      - "A new modality: interoception": examples.md
   - Results:
+      - "Every result beside the paper": results.md
       - "Published recordings, fast profile": results/fast-published/README.md
       - "Its report": results/fast-published/report.md
-  - API reference: api.md
+  - Getting the data: data.md
+  - API reference:
+      - api.md
+      - config: api/config.md
+      - model: api/model.md
+      - recurrence: api/recurrence.md
+      - devices: api/devices.md
+      - free_energy: api/free_energy.md
+      - ensemble: api/ensemble.md
+      - learning: api/learning.md
+      - history: api/history.md
+      - checkpoint: api/checkpoint.md
+      - environment: api/environment.md
+      - arm: api/arm.md
+      - inference: api/inference.md
+      - closed_loop: api/closed_loop.md
+      - results: api/results.md
+      - data: api/data.md
+      - analysis: api/analysis.md
+      - figures: api/figures.md
+      - report: api/report.md
+      - report_page: api/report_page.md
+      - experiment: api/experiment.md
+      - pipeline: api/pipeline.md
+      - files: api/files.md
+      - importer: api/importer.md
+      - sweep: api/sweep.md
+      - sweep_report: api/sweep_report.md
+      - errors: api/errors.md
+      - runlock: api/runlock.md
 plugins:
   - search
+  - mkdocs-jupyter:
+      execute: true
+      include: ["*.ipynb"]
+      # the notebook's own first heading is its title
+      ignore_h1_titles: false
+      include_source: true
+      allow_errors: false
+      # executed at every build: a cached output could hide a change of pvrnn itself
+      cache: false
   - mkdocstrings:
       default_handler: python
       handlers:
         python:
           paths: [src]
+          inventories: []
           options:
             docstring_style: google
             docstring_options:
@@ -37,13 +101,34 @@ plugins:
             show_root_full_path: true
             members_order: source
             filters: ["!^_"]
-            heading_level: 2
+            heading_level: 1
+            show_signature_annotations: true
+            separate_signature: true
+            signature_crossrefs: true
+            scoped_crossrefs: true
+            relative_crossrefs: true
+            show_symbol_type_heading: true
+            summary: true
 markdown_extensions:
   - admonition
+  - attr_list
+  - md_in_html
+  - tables
   - toc:
       permalink: true
+  - pymdownx.details
+  - pymdownx.highlight:
+      anchor_linenums: true
+  - pymdownx.inlinehilite
+  - pymdownx.superfences
   - pymdownx.arithmatex:
       generic: true
+  # the examples page shows the example's files as they are
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+extra_css:
+  - stylesheets/extra.css
 extra_javascript:
   - javascripts/mathjax-config.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - assets/mathjax/MathJax.js?config=TeX-AMS-MML_HTMLorMML-full

@@ -1,14 +1,17 @@
-// MathJax 3 settings for pymdownx.arithmatex (generic mode): the extension wraps
-// every formula in \( \) or \[ \] inside an element of class "arithmatex".
+// MathJax 2.7 settings (loaded before MathJax itself, which the site carries in
+// assets/mathjax: see docs/_hooks/offline_math.py). pymdownx.arithmatex (generic mode)
+// wraps every formula in \( \) or \[ \] inside an element of class "arithmatex";
+// only those elements are typeset.
 window.MathJax = {
-  tex: {
+  tex2jax: {
     inlineMath: [["\\(", "\\)"]],
     displayMath: [["\\[", "\\]"]],
     processEscapes: true,
-    processEnvironments: true
+    processEnvironments: true,
+    ignoreClass: ".*",
+    processClass: "arithmatex"
   },
-  options: {
-    ignoreHtmlClass: ".*|",
-    processHtmlClass: "arithmatex"
-  }
+  "HTML-CSS": { availableFonts: [], webFont: "STIX-Web", imageFont: null, linebreaks: { automatic: false } },
+  messageStyle: "none",
+  showMathMenu: false
 };

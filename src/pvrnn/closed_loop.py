@@ -25,7 +25,7 @@ from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, pytree_dataclass
 
-__all__ = ["TestResults", "closed_loop_step", "step", "run_trials", "trial_keys"]
+__all__ = ["TestResults", "closed_loop_step", "network_start", "step", "run_trials", "trial_keys"]
 
 Array = jax.Array
 
@@ -186,3 +186,49 @@ def run_trials(
 #: :func:`closed_loop_step` compiled, for driving one network step by step
 #: (``step(net, model, test, env, loop, env_state)``).
 step = jax.jit(closed_loop_step, static_argnums=(1, 2))
+"""One closed-loop step compiled: ``step(net, model, test, env, loop, env_state)`` →
+``(loop, env_state, env_record)``, as :func:`closed_loop_step` (``model`` and ``test``
+static; compiled once per environment type and sizes).
+
+Call it, not :func:`closed_loop_step`, :func:`pvrnn.inference.propose` or
+:func:`pvrnn.inference.observe`, from a Python loop: un-jitted, each of those runs
+eagerly, operation by operation (seconds per step instead of milliseconds).
+"""
+
+
+def network_start(
+    state: Any,
+    n: int,
+    is_self: np.ndarray,
+    model: ModelConfig,
+    test: TestConfig,
+    trials: int,
+    key: Array | None = None,
+) -> tuple[Network, LoopState]:
+    """Network ``n`` of a learning state, and its loop state before step 0: what driving
+    one network step by step (:data:`step`) starts from.
+
+    Args:
+      state: a :class:`pvrnn.ensemble.LearningState` (leading axis N), e.g. from
+        :func:`pvrnn.experiment.learn` or :func:`pvrnn.checkpoint.load_checkpoint`.
+      n: which network, 0 ≤ n < N.
+      is_self: (S,) bool, the training sequences' contexts: the start posterior is the
+        median of the self-produced sequences' learned values at t = 0
+        (:func:`pvrnn.inference.start_posterior`).
+      model, test: the config's sections.
+      trials: K, the trials run side by side.
+      key: the latent noise's PRNG key; default that of :func:`run_trials` for this
+        network (its seed and ``test.seed``), so that the steps repeat its trials.
+    Returns (the network, its :class:`pvrnn.inference.LoopState` with arrays (K, ...)).
+    """
+    N = state.posterior.executive.shape[0]
+    if not 0 <= n < N:
+        raise ConfigError(f"network {n}: the learning state holds networks 0 to {N - 1}")
+    pick = lambda x: x[n]
+    net = Network(jax.tree_util.tree_map(pick, state.weights), tuple(pick(b) for b in state.biases))
+    areas, executive = start_posterior(
+        tuple(a[n, 0] for a in state.posterior.areas), state.posterior.executive[n], is_self, test.published_quirks
+    )
+    if key is None:
+        key = trial_keys(test, (state.seeds[n],))[0]
+    return net, start(model, test, areas, executive, trials, key)

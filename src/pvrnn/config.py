@@ -721,18 +721,19 @@ def config_to_json(config: ExperimentConfig) -> str:
 
 # ------------------------------------------------------------------ profiles
 
-#: The named scales of the experiment, shared by :func:`load_config` (``profile=``),
-#: every command that learns (``--profile``) and the sweep base: the same model, data
-#: layout and test phase, learned for longer or shorter.
-#:
-#: * ``"quick"``: the embedded default of ``pvrnn reproduce`` (minutes on 2 cores):
-#:   8 + 8 synthetic sequences of 200 steps, 10 networks × 12,000 epochs at learning
-#:   rate 0.01, 4 test trials per network (docs/semantics.md#the-embedded-default).
-#: * ``"fast"``: ``configs/fast.toml``: 10 networks × 20,000 epochs at 0.005, one
-#:   test trial per test trajectory (docs/semantics.md#the-fast-learning-profile).
-#: * ``"paper"``: the paper's values (the dataclasses' defaults): 10 networks ×
-#:   200,000 epochs at 0.001, 24 + 24 sequences, 8 test trials per network.
 PROFILES: tuple[str, ...] = ("quick", "fast", "paper")
+"""The named scales of the experiment, shared by :func:`load_config` (``profile=``),
+every command that learns (``--profile``) and the sweep base: the same model, data
+layout and test phase, learned for longer or shorter.
+
+* ``"quick"``: the embedded default of ``pvrnn reproduce`` (minutes on 2 cores):
+  8 + 8 synthetic sequences of 200 steps, 10 networks × 12,000 epochs at learning
+  rate 0.01, 4 test trials per network (docs/semantics.md#the-embedded-default).
+* ``"fast"``: ``configs/fast.toml``: 10 networks × 20,000 epochs at 0.005, one
+  test trial per test trajectory (docs/semantics.md#the-fast-learning-profile).
+* ``"paper"``: the paper's values (the dataclasses' defaults): 10 networks ×
+  200,000 epochs at 0.001, 24 + 24 sequences, 8 test trials per network.
+"""
 
 
 def _quick_profile() -> ExperimentConfig:
