@@ -1,7 +1,5 @@
 site_name: pvrnn
 site_description: PV-RNN and the sensory-attenuation experiment of Idei et al. (Scientific Reports 2022), in JAX
-repo_url: https://github.com/h-idei/pvrnn_sa
-repo_name: the authors' code (h-idei/pvrnn_sa)
 docs_dir: docs
 exclude_docs: |
   _hooks/

@@ -159,3 +159,17 @@ def test_profiles_are_the_documented_ones():
 def test_trials_mismatch_suggests_the_fix():
     with pytest.raises(Exception, match=r"test\.trials=-1"):
         load_config(overrides=["test.trials=4", "data.test_count=2"])
+
+
+def test_python_errors_name_python_arguments(tmp_path):
+    """experiment.learn into a used directory says resume=True, not only the CLI's --resume."""
+    from helpers import tiny_config
+    from pvrnn import experiment
+    from pvrnn.errors import CheckpointError
+
+    config = tiny_config(networks=1, epochs=0)
+    experiment.learn(config, tmp_path / "run", progress=False)
+    with pytest.raises(CheckpointError, match=r"resume=True"):
+        experiment.learn(config, tmp_path / "run", progress=False)
+    with pytest.raises(CheckpointError, match=r"Leave out resume=True"):
+        experiment.learn(config, tmp_path / "elsewhere", resume=True, progress=False)

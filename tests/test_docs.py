@@ -8,7 +8,16 @@
   ``test.…``) is a field of :class:`pvrnn.config.ExperimentConfig`, and every
   ``KEY = VALUE`` written there is a value the config accepts;
 * the docs never point at a file outside the repository ("SPEC");
-* ``mkdocs build --strict`` succeeds (skipped when the ``docs`` extra is not installed).
+* ``mkdocs build --strict`` succeeds (skipped when the ``docs`` extra is not installed),
+  with the getting-started notebook executed and its outputs on its page, one API page
+  per module with typed, linked signatures, and no page loading anything from the
+  network.
+
+The built site is also opened in headless Chromium (driven as tests/test_report_html.py
+does), served over HTTP from 127.0.0.1 with nothing else reachable that it asks for:
+the model page's formulas are typeset (MathJax's output in place of the LaTeX) and a
+wide one scrolls inside its box rather than widening the page, and the search box
+finds a page.
 """
 
 from __future__ import annotations
@@ -16,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import importlib.util
+import json
 import re
 import subprocess
 import sys
@@ -205,21 +215,186 @@ def test_docs_are_self_contained():
         assert "SPEC" not in _text(p), f"{p.relative_to(ROOT)} points at SPEC, a file outside the repository"
 
 
-def test_mkdocs_build_strict(tmp_path):
+#: The site's pages that the build must have written: one per docs page and per module.
+API_MODULES = sorted(p.stem for p in (DOCS / "api").glob("*.md"))
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Path:
+    """The site, built once by ``mkdocs build --strict`` (the notebook executed)."""
     missing = [
         m
-        for m in ("mkdocs", "mkdocstrings", "mkdocstrings_handlers.python", "pymdownx")
+        for m in ("mkdocs", "mkdocstrings", "mkdocstrings_handlers.python", "pymdownx", "material", "mkdocs_jupyter")
         if importlib.util.find_spec(m.split(".")[0]) is None
         or (m == "mkdocstrings_handlers.python" and importlib.util.find_spec(m) is None)
     ]
     if missing:
         pytest.skip(f"documentation build not checked: {', '.join(missing)} not installed (pip install -e '.[docs]')")
+    out = tmp_path_factory.mktemp("docs") / "site"
     run = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(out)],
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=900,  # the notebook learns and tests: about a minute on 2 cores, more on a busy machine
     )
     assert run.returncode == 0, f"mkdocs build --strict failed:\n{run.stdout}\n{run.stderr}"
-    assert (tmp_path / "site" / "model" / "index.html").is_file()
+    return out
+
+
+def test_mkdocs_build_strict(site):
+    assert (site / "model" / "index.html").is_file()
+    for module in API_MODULES:
+        page = (site / "api" / module / "index.html").read_text(encoding="utf-8")
+        assert f"pvrnn.{module}" in page, f"api/{module}: no reference of pvrnn.{module}"
+    assert len(API_MODULES) >= 25, "one API page per module"
+
+
+def test_api_pages_link_and_show_types(site):
+    page = (site / "api" / "config" / "index.html").read_text(encoding="utf-8")
+    # the signature of load_config shows its types, and a type name links to its own entry
+    assert "ExperimentConfig" in page and 'href="#pvrnn.config.ExperimentConfig"' in page
+    assert "autorefs-internal" in page or 'class="autorefs' in page
+    closed_loop = (site / "api" / "closed_loop" / "index.html").read_text(encoding="utf-8")
+    assert 'id="pvrnn.closed_loop.step"' in closed_loop and 'id="pvrnn.closed_loop.network_start"' in closed_loop
+    assert re.search(r"runs\s+eagerly", closed_loop), "the compiled step's entry warns of an eager loop"
+
+
+def test_notebook_executed_with_its_outputs(site):
+    page = (site / "getting-started" / "index.html").read_text(encoding="utf-8")
+    assert "networks at epoch 300" in page, "the notebook's learning output is on the page"
+    assert "data:image/png;base64," in page, "the notebook's figure is on the page"
+    assert "Traceback" not in page
+
+
+def test_site_needs_no_network(site):
+    """No page loads a script, a style sheet or a font from elsewhere; MathJax is in the site."""
+    external = re.compile(r"""<(?:script|link|img)\b[^>]*\b(?:src|href)=["'](?:https?:)?//[^"']+""")
+    for page in site.rglob("*.html"):
+        found = external.findall(page.read_text(encoding="utf-8"))
+        assert not found, f"{page.relative_to(site)} loads {found[:3]}"
+    assert (site / "assets" / "mathjax" / "MathJax.js").is_file()
+    assert (site / "assets" / "mathjax" / "config" / "TeX-AMS-MML_HTMLorMML-full.js").is_file()
+
+
+@pytest.fixture(scope="module")
+def served(site):
+    """The site over HTTP on 127.0.0.1 (the search index is fetched, which file:// forbids)."""
+    import functools
+    import http.server
+    import threading
+
+    handler = functools.partial(_QuietHandler, directory=str(site))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+class _QuietHandler(__import__("http.server").server.SimpleHTTPRequestHandler):
+    def log_message(self, format, *args):  # noqa: A002 - the base class's name
+        pass
+
+
+#: Waits (up to 30 s) until MathJax has typeset the page; then its facts.
+MATH_FACTS = r"""new Promise(resolve => {
+  const started = Date.now();
+  const facts = () => ({
+    formulas: document.querySelectorAll('.arithmatex').length,
+    typeset: document.querySelectorAll('.arithmatex .MathJax, .arithmatex .MathJax_Display').length,
+    rawLeft: [...document.querySelectorAll('.arithmatex')].filter(e => /\\\(|\\\[/.test(e.textContent)).length,
+    pageWidth: document.documentElement.scrollWidth,
+    viewportWidth: window.innerWidth,
+    wideScrolls: [...document.querySelectorAll('div.arithmatex')].some(e => e.scrollWidth > e.clientWidth
+      && getComputedStyle(e).overflowX === 'auto'),
+  });
+  const poll = () => {
+    const f = facts();
+    const done = window.MathJax && MathJax.Hub && MathJax.Hub.queue && MathJax.Hub.queue.pending === 0
+      && f.typeset > 0 && f.rawLeft === 0;
+    if (done || Date.now() - started > 30000) resolve(f); else setTimeout(poll, 200);
+  };
+  poll();
+})"""
+
+#: Types a query into the search box and waits (up to 30 s) for results; their titles.
+SEARCH = """(query => new Promise(resolve => {
+  const input = document.querySelector('input[data-md-component=search-query]');
+  const started = Date.now();
+  const poll = () => {
+    const items = [...document.querySelectorAll('.md-search-result__item')];
+    if (items.length || Date.now() - started > 30000) {
+      resolve(items.map(i => i.textContent.replace(/\\s+/g, ' ').trim().slice(0, 80)));
+      return;
+    }
+    input.value = query;
+    input.dispatchEvent(new Event('input', {bubbles: true}));
+    input.dispatchEvent(new KeyboardEvent('keyup', {bubbles: true}));
+    setTimeout(poll, 300);
+  };
+  input.focus();
+  poll();
+}))(%s)"""
+
+
+def _evaluate(browser, session: str, expression: str):
+    result = browser.call(
+        "Runtime.evaluate", {"expression": expression, "awaitPromise": True, "returnByValue": True}, session, timeout=60
+    )
+    assert "exceptionDetails" not in result, result
+    return result["result"]["value"]
+
+
+def _open(browser, url: str, width: int) -> tuple[str, str, int]:
+    since = len(browser.events)
+    target = browser.call("Target.createTarget", {"url": "about:blank"})["targetId"]
+    session = browser.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
+    for domain in ("Page", "Runtime", "Log", "Network"):
+        browser.call(f"{domain}.enable", session=session)
+    browser.call(
+        "Emulation.setDeviceMetricsOverride",
+        {"width": width, "height": 900, "deviceScaleFactor": 1, "mobile": False},
+        session=session,
+    )
+    navigated = browser.call("Page.navigate", {"url": url}, session=session)
+    assert "errorText" not in navigated, navigated
+    browser.wait_for("Page.loadEventFired", session, since)
+    return target, session, since
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    from test_report_html import INSTALL, DevToolsPipe, chromium_binary
+
+    binary = chromium_binary()
+    if binary is None:
+        pytest.skip(f"chromium not found on PATH; to check the site in a real browser install it ({INSTALL})")
+    root = tmp_path_factory.mktemp("chromium-docs")
+    pipe = DevToolsPipe(binary, root / "profile", root / "chromium.log")
+    try:
+        yield pipe
+    finally:
+        pipe.close()
+
+
+def test_docs_page_in_chromium_math_and_search(browser, served):
+    from test_report_html import page_errors, requested_urls
+
+    target, session, since = _open(browser, f"{served}/model/", width=1280)
+    math = _evaluate(browser, session, MATH_FACTS)
+    assert math["formulas"] > 20, math
+    assert math["typeset"] >= math["formulas"] and math["rawLeft"] == 0, f"formulas left as LaTeX: {math}"
+    assert math["pageWidth"] <= math["viewportWidth"], f"something widens the page: {math}"
+    found = _evaluate(browser, session, SEARCH % json.dumps("free energy"))
+    assert found, "the search box found nothing for 'free energy'"
+    events = [e for e in browser.events[since:] if e.get("sessionId") == session]
+    browser.call("Target.closeTarget", {"targetId": target})
+    errors = page_errors(events)
+    assert not errors, errors
+    elsewhere = [u for u in requested_urls(events) if not u.startswith((served, "data:", "blob:"))]
+    assert not elsewhere, f"the page asked the network for {elsewhere}"
+    assert any("/assets/mathjax/" in u for u in requested_urls(events)), "MathJax came from the site"

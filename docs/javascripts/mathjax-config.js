@@ -11,7 +11,10 @@ window.MathJax = {
     ignoreClass: ".*",
     processClass: "arithmatex"
   },
-  "HTML-CSS": { availableFonts: [], webFont: "STIX-Web", imageFont: null, linebreaks: { automatic: false } },
+  // HTML-CSS output with the STIX-Web fonts the site carries, in every browser (the
+  // combined configuration would pick native MathML in Chrome, with fonts it lacks)
+  MMLorHTML: { prefer: "HTML" },
+  "HTML-CSS": { availableFonts: [], preferredFont: null, webFont: "STIX-Web", imageFont: null },
   messageStyle: "none",
   showMathMenu: false
 };

@@ -388,7 +388,7 @@ def train(
         # before the lock, which would create the directory
         raise CheckpointError(
             f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
-            "directory? Leave out --resume to start a new run there"
+            "directory? Leave out resume=True (pvrnn train: --resume) to start a new run there"
         )
     with runlock.locked(run_dir, "pvrnn train"):
         return _train(config, data, targets, run_dir, resume, progress, keep_checkpoints)
@@ -415,11 +415,14 @@ def _train(
     fingerprint = data_fingerprint(data.targets, data.is_self)
     files = list_checkpoints(run_dir)
     if files and not resume:
-        raise CheckpointError(f"{run_dir}: holds checkpoints already; resume with --resume or choose another directory")
+        raise CheckpointError(
+            f"{run_dir}: holds checkpoints already; resume with resume=True "
+            "(pvrnn train: --resume) or choose another directory"
+        )
     if resume and not files and not config_path.is_file():
         raise CheckpointError(
             f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
-            "directory? Leave out --resume to start a new run there"
+            "directory? Leave out resume=True (pvrnn train: --resume) to start a new run there"
         )
     changes: list[dict] = []
     last_good: Path | None = None  # the newest checkpoint known to load: for the divergence message
@@ -495,7 +498,7 @@ def _train(
             newest = latest_checkpoint(run_dir)
             raise OutputError(
                 f"{err}; learning stopped at epoch {state.epoch}, newest checkpoint "
-                f"{newest or 'none'}; make room and continue with --resume"
+                f"{newest or 'none'}; make room and continue with resume=True (pvrnn train: --resume)"
             ) from None
         prune_checkpoints(run_dir, keep_checkpoints)
         return path
@@ -511,8 +514,8 @@ def _train(
                 n = min(tc.chunk, next_ckpt - state.epoch, tc.epochs - state.epoch)
                 new, (F, pe, kl) = train_epochs(state, chunk_fn, n)
                 advice = (
-                    f"last good checkpoint: {last_good}; resume from it with a lower learning rate "
-                    "(--resume --set train.learning_rate=...) or check the data"
+                    f"last good checkpoint: {last_good}; resume from it (resume=True; pvrnn train: --resume) "
+                    "with a lower train.learning_rate, or check the data"
                     if last_good
                     else "no checkpoint written yet; start again with a lower train.learning_rate or check the data"
                 )
