@@ -398,3 +398,10 @@ def test_docs_page_in_chromium_math_and_search(browser, served):
     elsewhere = [u for u in requested_urls(events) if not u.startswith((served, "data:", "blob:"))]
     assert not elsewhere, f"the page asked the network for {elsewhere}"
     assert any("/assets/mathjax/" in u for u in requested_urls(events)), "MathJax came from the site"
+
+    # on a phone, wide formulas scroll in their own box and nothing widens the page
+    target, session, since = _open(browser, f"{served}/model/", width=390)
+    phone = _evaluate(browser, session, MATH_FACTS)
+    browser.call("Target.closeTarget", {"targetId": target})
+    assert phone["typeset"] >= phone["formulas"] and phone["rawLeft"] == 0, phone
+    assert phone["wideScrolls"] and phone["pageWidth"] <= phone["viewportWidth"], phone

@@ -11,10 +11,18 @@ window.MathJax = {
     ignoreClass: ".*",
     processClass: "arithmatex"
   },
-  // HTML-CSS output with the STIX-Web fonts the site carries, in every browser (the
-  // combined configuration would pick native MathML in Chrome, with fonts it lacks)
+  // HTML-CSS output with the STIX-Web fonts the site carries, in every browser. MathJax
+  // measures fonts against an empty one, declared with src url('about:blank'), which a
+  // served page may not load (a CORS error); a local() font that does not exist is as
+  // empty and asks nothing of the network.
   MMLorHTML: { prefer: "HTML" },
-  "HTML-CSS": { availableFonts: [], preferredFont: null, webFont: "STIX-Web", imageFont: null },
+  "HTML-CSS": {
+    availableFonts: [],
+    preferredFont: null,
+    webFont: "STIX-Web",
+    imageFont: null,
+    styles: { "@font-face": { "font-family": "MathJax_Blank", src: "local('MathJax_Blank')" } }
+  },
   messageStyle: "none",
   showMathMenu: false
 };
