@@ -208,6 +208,35 @@ def test_config_keys_resolve(page, key, value):
             pytest.fail(f"docs/{page}: {key} = {value} is not accepted: {err}")
 
 
+SPHINX_ROLE = re.compile(r":(?:func|class|mod|meth|data|attr|exc|obj):`")
+
+
+def _docstrings(path: Path):
+    import ast
+
+    for node in ast.walk(ast.parse(_text(path))):
+        body = getattr(node, "body", None)
+        for stmt in body if isinstance(body, list) else ():
+            if (
+                isinstance(stmt, ast.Expr)
+                and isinstance(stmt.value, ast.Constant)
+                and isinstance(stmt.value.value, str)
+            ):
+                yield stmt.lineno, stmt.value.value
+
+
+def test_docstrings_use_links_not_sphinx_roles():
+    """The API reference renders Markdown: a Sphinx role (``:func:`x```) shows as literal
+    text. Cross-references are written ``[`x`][pvrnn.module.x]`` (mkdocstrings/autorefs)."""
+    found = [
+        f"{path.relative_to(ROOT)}:{line}: {SPHINX_ROLE.search(text).group(0)}"  # type: ignore[union-attr]
+        for path in sorted((ROOT / "src").rglob("*.py"))
+        for line, text in _docstrings(path)
+        if SPHINX_ROLE.search(text)
+    ]
+    assert not found, "\n".join(found)
+
+
 def test_docs_are_self_contained():
     """Code, help, configs, tests and pages cite the paper and docs/, never a file
     outside the repository."""

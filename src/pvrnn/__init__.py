@@ -1,13 +1,13 @@
 """pvrnn: PV-RNN and the sensory-attenuation experiment of Idei et al. (Sci. Rep. 2022).
 
-The modules follow the paper: :mod:`~pvrnn.model` (generative model),
-:mod:`~pvrnn.free_energy`, :mod:`~pvrnn.ensemble`, :mod:`~pvrnn.learning`,
-:mod:`~pvrnn.history`, :mod:`~pvrnn.checkpoint`, :mod:`~pvrnn.arm`,
-:mod:`~pvrnn.environment`, :mod:`~pvrnn.inference` (the network's side of the test
-phase), :mod:`~pvrnn.closed_loop` (network and environment), :mod:`~pvrnn.results`,
-:mod:`~pvrnn.data`, :mod:`~pvrnn.analysis`,
-:mod:`~pvrnn.figures`, :mod:`~pvrnn.report`, :mod:`~pvrnn.experiment`,
-:mod:`~pvrnn.pipeline`, :mod:`~pvrnn.importer` (optional torch), :mod:`~pvrnn.files`.
+The modules follow the paper: [`model`][pvrnn.model] (generative model),
+[`free_energy`][pvrnn.free_energy], [`ensemble`][pvrnn.ensemble], [`learning`][pvrnn.learning],
+[`history`][pvrnn.history], [`checkpoint`][pvrnn.checkpoint], [`arm`][pvrnn.arm],
+[`environment`][pvrnn.environment], [`inference`][pvrnn.inference] (the network's side of the test
+phase), [`closed_loop`][pvrnn.closed_loop] (network and environment), [`results`][pvrnn.results],
+[`data`][pvrnn.data], [`analysis`][pvrnn.analysis],
+[`figures`][pvrnn.figures], [`report`][pvrnn.report], [`experiment`][pvrnn.experiment],
+[`pipeline`][pvrnn.pipeline], [`importer`][pvrnn.importer] (optional torch), [`files`][pvrnn.files].
 """
 
 from importlib.metadata import PackageNotFoundError, version

@@ -1,4 +1,5 @@
-"""The measures of sensory attenuation and their statistics (docs/model.md#analyses), in NumPy/SciPy.
+"""The measures of sensory attenuation and their statistics ([docs/model.md#analyses](../model.md#analyses)), in
+NumPy/SciPy.
 
 Time is the second-to-last axis of a latent array (..., T, z). Two formulas exist
 for the development measures:
@@ -7,7 +8,8 @@ for the development measures:
   |μ_t − μ_{t−1}|; the prior sigma averages steps 1…T−1 (the prior at t = 0 is
   N(0, 1) by construction and says nothing about learning).
 * ``"published"``: the authors' code divides the T−1 differences by T and includes
-  σ^p ≡ 1 at t = 0 in the mean. Use it to compare with their numbers (docs/semantics.md#the-analysis-formulas).
+  σ^p ≡ 1 at t = 0 in the mean. Use it to compare with their numbers
+  ([docs/semantics.md#the-analysis-formulas](../semantics.md#the-analysis-formulas)).
 """
 
 from __future__ import annotations
@@ -225,6 +227,7 @@ def development_by_context(values: np.ndarray, is_self: np.ndarray) -> dict[str,
 
 
 def attenuation_level(response_self: np.ndarray, response_external: np.ndarray) -> np.ndarray:
-    """Attenuation level (docs/model.md#attenuation-level; Idei et al. 2022, Fig. S4/S9):
+    """Attenuation level
+    ([docs/model.md#attenuation-level](../model.md#attenuation-level); Idei et al. 2022, Fig. S4/S9):
     external − self sensory posterior response."""
     return np.asarray(response_external) - np.asarray(response_self)

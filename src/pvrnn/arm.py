@@ -1,10 +1,10 @@
 """The simulated 3-joint arm, its PID controller, and the arm as the test phase's
-environment (docs/model.md#the-arm).
+environment ([docs/model.md#the-arm](../model.md#the-arm)).
 
 The kinematics are pure functions usable from NumPy and JAX alike (``xp`` is
 inferred from the input). Joint angles are in the network's normalised units
-m ∈ [-0.8, 0.8]. :class:`ArmEnvironment` is the paper's environment in the sense of
-:mod:`pvrnn.environment`.
+m ∈ [-0.8, 0.8]. [`ArmEnvironment`][pvrnn.arm.ArmEnvironment] is the paper's environment in the sense of
+[`pvrnn.environment`][pvrnn.environment].
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ class ArmRecord:
 class ArmEnvironment:
     """The paper's environment: the PID moves the arm towards the network's
     proprioceptive prediction; the object is the hand in the self-produced context
-    and a recorded trajectory in the externally produced one (docs/model.md#the-arm).
+    and a recorded trajectory in the externally produced one ([docs/model.md#the-arm](../model.md#the-arm)).
 
     Attributes:
       objects: (T, K, 2) the externally produced object trajectories.
@@ -135,7 +135,7 @@ class ArmEnvironment:
       switch_step: first step of the second context.
       self_first: whether the self-produced context comes first (the paper).
       rest_start: each step's PID starts from angle 0 instead of the reached angles
-        (the published code; docs/semantics.md).
+        (the published code; [docs/semantics.md](../semantics.md)).
       motor_area, object_area: the sensory areas sensing the joints and the object.
     """
 
@@ -150,7 +150,7 @@ class ArmEnvironment:
 
     @classmethod
     def from_test_config(cls, test, objects, joints0=SET_POSTURE) -> ArmEnvironment:
-        """The arm of a :class:`~pvrnn.config.TestConfig`.
+        """The arm of a [`TestConfig`][pvrnn.config.TestConfig].
 
         Args:
           objects: (K', T', 2) recorded object trajectories, T' ≥ ``test.length``;

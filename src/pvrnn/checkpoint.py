@@ -1,18 +1,18 @@
 """The checkpoint format: a learning state on disk, and the checkpoints of a run directory.
 
-A checkpoint is an ``.npz`` file of :func:`pvrnn.files.save_arrays` (written
+A checkpoint is an ``.npz`` file of [`pvrnn.files.save_arrays`][pvrnn.files.save_arrays] (written
 atomically, read without pickle). Its arrays are the state's pytrees flattened
 under the prefixes ``weights``, ``biases``, ``posterior`` and ``opt_state``, the
 root PRNG ``keys``, and, since learning writes the two as one unit, the
-learning-history record of its epoch under ``history.`` (:data:`HISTORY_PREFIX`).
-Its metadata (JSON) holds ``format`` = :data:`FORMAT`, ``version`` =
-:data:`VERSION`, ``epoch``, ``seeds``, ``config`` (the whole experiment config),
+learning-history record of its epoch under ``history.`` (`HISTORY_PREFIX`).
+Its metadata (JSON) holds ``format`` = `FORMAT`, ``version`` =
+`VERSION`, ``epoch``, ``seeds``, ``config`` (the whole experiment config),
 ``history_record`` when the record is present, and what learning adds (``data``:
 the data fingerprint, ``data_source``, ``sequence_names``, ``is_self``,
 ``changes`` on resume).
 
 A run directory keeps its checkpoints as ``checkpoints/epoch_XXXXXXXX.npz``
-(:func:`checkpoint_path`); the newest is the one to resume from or test.
+([`checkpoint_path`][pvrnn.checkpoint.checkpoint_path]); the newest is the one to resume from or test.
 """
 
 from __future__ import annotations
@@ -88,7 +88,7 @@ def save_checkpoint(
 
     ``extra``: more metadata (learning's data fingerprint, sequence names, ...).
     ``record``: the learning-history record at this epoch, stored in the same file.
-    Refuses (:class:`TrainingDiverged`) to write a state with any non-finite array.
+    Refuses ([`TrainingDiverged`][pvrnn.errors.TrainingDiverged]) to write a state with any non-finite array.
     """
     meta = {
         "format": FORMAT,
@@ -184,7 +184,7 @@ def load_checkpoint(
 def load_checkpoint_record(
     path: str | Path, config: ExperimentConfig | None = None, suggest: bool = True
 ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray]]:
-    """:func:`load_checkpoint` plus the history record the checkpoint carries (``{}`` in
+    """[`load_checkpoint`][pvrnn.checkpoint.load_checkpoint] plus the history record the checkpoint carries (``{}`` in
     checkpoints without one). ``suggest``: name an intact older checkpoint in the error."""
     path = Path(path)
     if path.is_dir():
@@ -228,7 +228,7 @@ def newest_usable_checkpoint(
     """The newest of ``files`` (sorted oldest first) that loads.
 
     Returns (state, its config, meta, history record, path, the errors of the damaged
-    newer files skipped). Raises :class:`CheckpointError` listing every error when none loads.
+    newer files skipped). Raises [`CheckpointError`][pvrnn.errors.CheckpointError] listing every error when none loads.
     """
     problems = []
     for path in reversed(files):

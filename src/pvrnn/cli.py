@@ -1,11 +1,11 @@
-"""The ``pvrnn`` command: a thin layer over :mod:`pvrnn.experiment`, :mod:`pvrnn.pipeline`
-and friends.
+"""The ``pvrnn`` command: a thin layer over [`pvrnn.experiment`][pvrnn.experiment],
+[`pvrnn.pipeline`][pvrnn.pipeline] and friends.
 
 ``data synth``, ``train``, ``test`` and ``reproduce`` take ``--config FILE`` (TOML or
 JSON) and repeated ``--set KEY=VALUE`` overrides (e.g. ``--set model.association.z_units=5``);
 ``sweep`` takes ``--set`` (its settings come from the sweep file); ``forward``,
 ``analyze`` and ``report`` work from what a checkpoint or run directory records. The
-library reports its stages through :mod:`logging` (logger ``pvrnn``); the commands
+library reports its stages through `logging` (logger ``pvrnn``); the commands
 print those lines to stderr unless ``--quiet``.
 """
 

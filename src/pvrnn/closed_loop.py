@@ -1,11 +1,12 @@
 """The closed loop of the test phase: a network and an environment, every network
-and trial in one compiled program (docs/model.md#test-phase).
+and trial in one compiled program ([docs/model.md#test-phase](../model.md#test-phase)).
 
-:func:`closed_loop_step` is one step — the network proposes, the environment acts on
+[`closed_loop_step`][pvrnn.closed_loop.closed_loop_step] is one step — the network proposes, the environment acts on
 its action area's prediction and senses, the network observes
-(:mod:`pvrnn.inference`, :mod:`pvrnn.environment`). :func:`run_trials` scans it over
+([`pvrnn.inference`][pvrnn.inference], [`pvrnn.environment`][pvrnn.environment]).
+[`run_trials`][pvrnn.closed_loop.run_trials] scans it over
 the steps and ``vmap``s it over the networks; on a CPU the networks are spread over
-the CPU devices, which run their shares in parallel (:mod:`pvrnn.devices`).
+the CPU devices, which run their shares in parallel ([`pvrnn.devices`][pvrnn.devices]).
 
 Shapes: N networks, K trials per network, T steps.
 """
@@ -35,8 +36,8 @@ class TestResults:
     """The test phase of every network and trial.
 
     Attributes:
-      records: the network's :class:`~pvrnn.inference.Records`, arrays (N, T, K, ...).
-      environment: the environment's per-step record (e.g. :class:`pvrnn.arm.ArmRecord`),
+      records: the network's [`Records`][pvrnn.inference.Records], arrays (N, T, K, ...).
+      environment: the environment's per-step record (e.g. [`pvrnn.arm.ArmRecord`][pvrnn.arm.ArmRecord]),
         arrays (N, T, K, ...).
     """
 
@@ -79,7 +80,7 @@ def _advance_local(nets: Network, loops: LoopState, env_states, env, model: Mode
 def _advance(
     nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig, steps: int, devices: int
 ):
-    """:func:`_advance_local` with the networks split evenly over ``devices`` devices
+    """`_advance_local` with the networks split evenly over ``devices`` devices
     (N a multiple of ``devices``), each device running its share in parallel."""
     split, whole = jax.sharding.PartitionSpec(AXIS), jax.sharding.PartitionSpec()
     local = partial(_advance_local, model=model, test=test, steps=steps)
@@ -138,14 +139,14 @@ def run_trials(
     Args:
       posterior: learned adaptive variables (N, ...) — their t = 0 values over the
         self-produced sequences (``is_self``) give the start posterior.
-      environment: see :mod:`pvrnn.environment`; the paper's is
-        :meth:`pvrnn.arm.ArmEnvironment.from_test_config`.
+      environment: see [`pvrnn.environment`][pvrnn.environment]; the paper's is
+        [`pvrnn.arm.ArmEnvironment.from_test_config`][pvrnn.arm.ArmEnvironment.from_test_config].
       seeds: per network, seeds of the latent noise (with ``test.seed``).
       trials: K; default ``environment.trials``.
       devices: over how many devices to spread the networks (default
-        :func:`pvrnn.devices.chosen_devices`); the numbers depend on it only at
+        [`pvrnn.devices.chosen_devices`][pvrnn.devices.chosen_devices]); the numbers depend on it only at
         float32 rounding.
-    Returns :class:`TestResults` with arrays (N, T, K, ...).
+    Returns [`TestResults`][pvrnn.closed_loop.TestResults] with arrays (N, T, K, ...).
     """
     from tqdm.auto import tqdm
 
@@ -187,11 +188,12 @@ def run_trials(
 #: (``step(net, model, test, env, loop, env_state)``).
 step = jax.jit(closed_loop_step, static_argnums=(1, 2))
 """One closed-loop step compiled: ``step(net, model, test, env, loop, env_state)`` →
-``(loop, env_state, env_record)``, as :func:`closed_loop_step` (``model`` and ``test``
+``(loop, env_state, env_record)``, as [`closed_loop_step`][pvrnn.closed_loop.closed_loop_step] (``model`` and ``test``
 static; compiled once per environment type and sizes).
 
-Call it, not :func:`closed_loop_step`, :func:`pvrnn.inference.propose` or
-:func:`pvrnn.inference.observe`, from a Python loop: un-jitted, each of those runs
+Call it, not [`closed_loop_step`][pvrnn.closed_loop.closed_loop_step],
+[`pvrnn.inference.propose`][pvrnn.inference.propose] or
+[`pvrnn.inference.observe`][pvrnn.inference.observe], from a Python loop: un-jitted, each of those runs
 eagerly, operation by operation (seconds per step instead of milliseconds).
 """
 
@@ -206,20 +208,21 @@ def network_start(
     key: Array | None = None,
 ) -> tuple[Network, LoopState]:
     """Network ``n`` of a learning state, and its loop state before step 0: what driving
-    one network step by step (:data:`step`) starts from.
+    one network step by step ([`step`][pvrnn.closed_loop.step]) starts from.
 
     Args:
-      state: a :class:`pvrnn.ensemble.LearningState` (leading axis N), e.g. from
-        :func:`pvrnn.experiment.learn` or :func:`pvrnn.checkpoint.load_checkpoint`.
+      state: a [`pvrnn.ensemble.LearningState`][pvrnn.ensemble.LearningState] (leading axis N), e.g. from
+        [`pvrnn.experiment.learn`][pvrnn.experiment.learn] or
+        [`pvrnn.checkpoint.load_checkpoint`][pvrnn.checkpoint.load_checkpoint].
       n: which network, 0 ≤ n < N.
       is_self: (S,) bool, the training sequences' contexts: the start posterior is the
         median of the self-produced sequences' learned values at t = 0
-        (:func:`pvrnn.inference.start_posterior`).
+        ([`pvrnn.inference.start_posterior`][pvrnn.inference.start_posterior]).
       model, test: the config's sections.
       trials: K, the trials run side by side.
-      key: the latent noise's PRNG key; default that of :func:`run_trials` for this
+      key: the latent noise's PRNG key; default that of [`run_trials`][pvrnn.closed_loop.run_trials] for this
         network (its seed and ``test.seed``), so that the steps repeat its trials.
-    Returns (the network, its :class:`pvrnn.inference.LoopState` with arrays (K, ...)).
+    Returns (the network, its [`pvrnn.inference.LoopState`][pvrnn.inference.LoopState] with arrays (K, ...)).
     """
     N = state.posterior.executive.shape[0]
     if not 0 <= n < N:

@@ -1,15 +1,16 @@
 """Typed, frozen configuration of the model, the data, learning and the test phase.
 
-Every architectural and protocol value of docs/model.md lives here, with the paper's
+Every architectural and protocol value of [docs/model.md](../model.md) lives here, with the paper's
 values as defaults. A configuration cannot exist in an invalid state: every dataclass
 checks itself in ``__post_init__``, so direct construction, ``dataclasses.replace``,
-:func:`from_dict`, :func:`load_config` (TOML/JSON files) and :func:`with_overrides`
-(``--set KEY=VALUE``) all raise :class:`ConfigError` on an unknown key, a value of the
+[`from_dict`][pvrnn.config.from_dict], [`load_config`][pvrnn.config.load_config] (TOML/JSON files) and
+[`with_overrides`][pvrnn.config.with_overrides]
+(``--set KEY=VALUE``) all raise [`ConfigError`][pvrnn.errors.ConfigError] on an unknown key, a value of the
 wrong type, a choice outside its ``Literal`` or a value out of range. The message names
 the field by its dotted path, e.g. ``model.association.d_units: expected >= 1, got -4``
 or ``test.window: the window (12) is longer than the trial (test.length = 10)``.
 
-A string choice is written once, as a ``typing.Literal`` annotation; :func:`choices`
+A string choice is written once, as a ``typing.Literal`` annotation; [`choices`][pvrnn.config.choices]
 reads it back (e.g. for the command line's ``click.Choice``).
 """
 
@@ -65,9 +66,9 @@ def _join(prefix: str, name: str) -> str:
 class _FieldError(ConfigError):
     """A failed check of one field, named relative to the dataclass that checked it.
 
-    ``section`` is where that dataclass usually sits (``"test"``); :func:`from_dict`,
+    ``section`` is where that dataclass usually sits (``"test"``); [`from_dict`][pvrnn.config.from_dict],
     which knows the path the values were read from (``"model.sensory[1]"``), names the
-    field by that path instead (:meth:`at`).
+    field by that path instead (`at`).
     """
 
     def __init__(self, section: str, field_name: str, detail: str):
@@ -76,7 +77,7 @@ class _FieldError(ConfigError):
         self.detail = detail
 
     def at(self, where: str) -> ConfigError:
-        """The same failure as a plain :class:`ConfigError`, the field named below ``where``."""
+        """The same failure as a plain [`ConfigError`][pvrnn.errors.ConfigError], the field named below ``where``."""
         return ConfigError(f"{_join(where, self.field_name)}: {self.detail}")
 
     def __reduce__(self):
@@ -85,7 +86,7 @@ class _FieldError(ConfigError):
 
 
 def _checker(section: str) -> Callable[[bool, str, str], None]:
-    """``require(condition, field_name, detail)``, raising :class:`_FieldError` in ``section``."""
+    """``require(condition, field_name, detail)``, raising `_FieldError` in ``section``."""
 
     def require(condition: bool, field_name: str, detail: str) -> None:
         if not condition:
@@ -111,7 +112,7 @@ def _canonical(tp: Any, value: Any, require: Callable[[bool, str, str], None], n
 
     Integers become ``int`` (so that numpy integers serialise to JSON), numbers of a
     float field become ``float``, a list of a tuple field becomes a tuple (the configs
-    are hashable). Raises :class:`_FieldError` through ``require`` for field ``name``.
+    are hashable). Raises `_FieldError` through ``require`` for field ``name``.
     """
     origin = typing.get_origin(tp)
     if origin is Literal:
@@ -159,7 +160,7 @@ def _canonical(tp: Any, value: Any, require: Callable[[bool, str, str], None], n
 
 def _check_types(obj: Any, section: str) -> None:
     """Check every field of dataclass ``obj`` against its annotation and store its
-    canonical form (see :func:`_canonical`); the one place types and choices are checked."""
+    canonical form (see `_canonical`); the one place types and choices are checked."""
     require = _checker(section)
     # classes are hashable; mypy does not match type[...] to functools.cache's Hashable
     for name, tp in _field_types(type(obj)).items():  # type: ignore[arg-type]
@@ -173,7 +174,7 @@ def choices(cls: type, field_name: str) -> tuple[str, ...]:
     """The allowed values of a choice field, read from its ``Literal`` annotation.
 
     Example: ``choices(TestConfig, "executive_kl") == ("once", "every_step")``.
-    Raises :class:`ConfigError` when ``cls`` has no such field or it is not a choice.
+    Raises [`ConfigError`][pvrnn.errors.ConfigError] when ``cls`` has no such field or it is not a choice.
     """
     if not dataclasses.is_dataclass(cls):
         raise ConfigError(f"choices: {cls!r} is not a config dataclass")
@@ -192,7 +193,7 @@ def choices(cls: type, field_name: str) -> tuple[str, ...]:
 def _area_section(name: Any) -> str:
     """Where an area is named when it is checked on its own: ``model.areas[exteroception]``
     (the key syntax of sweep files; an area does not know whether it is the association
-    or which sensory area it is, :class:`ModelConfig` checks that)."""
+    or which sensory area it is, [`ModelConfig`][pvrnn.config.ModelConfig] checks that)."""
     label = name if isinstance(name, str) and name.isidentifier() else repr(name)
     return f"model.areas[{label}]"
 
@@ -210,7 +211,7 @@ class AreaConfig:
         (15 units with ``(4, 2)`` gives 7 units of tau 4, then 8 of tau 2).
       meta_prior: weight W of this area's KL term.
       dim: sensory dimension predicted by this area (0 for the association area;
-        :class:`ModelConfig` checks each area's dim against its role).
+        [`ModelConfig`][pvrnn.config.ModelConfig] checks each area's dim against its role).
     """
 
     name: str
@@ -260,7 +261,8 @@ _EXECUTIVE = "executive"
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The PV-RNN hierarchy: executive → association → sensory areas (docs/model.md#the-hierarchy).
+    """The PV-RNN hierarchy: executive → association → sensory areas
+    ([docs/model.md#the-hierarchy](../model.md#the-hierarchy)).
 
     Attributes:
       executive_z_units: latent units of the executive area; 0 removes the area.
@@ -268,7 +270,8 @@ class ModelConfig:
       association: the association area.
       sensory: the sensory areas, in the column order of the data files.
       pe_factor: factor before the squared prediction error. 1.0 is the published
-        code; 0.5 is the paper's equation (and the C++ port), see docs/semantics.md#the-prediction-error-factor.
+        code; 0.5 is the paper's equation (and the C++ port), see
+        [docs/semantics.md#the-prediction-error-factor](../semantics.md#the-prediction-error-factor).
     """
 
     executive_z_units: int = 1
@@ -324,7 +327,7 @@ class ModelConfig:
         return tuple(out)
 
     def sensory_index(self, name: str) -> int:
-        """Position of the sensory area ``name`` in :attr:`sensory`; ConfigError if absent."""
+        """Position of the sensory area ``name`` in `sensory`; ConfigError if absent."""
         for i, s in enumerate(self.sensory):
             if s.name == name:
                 return i
@@ -337,7 +340,8 @@ class DataConfig:
 
     Attributes:
       source: ``"synthetic"`` (the embedded default) or a directory of
-        ``target_*.txt`` files in the authors' layout (docs/model.md#the-published-recordings).
+        ``target_*.txt`` files in the authors' layout
+        ([docs/model.md#the-published-recordings](../model.md#the-published-recordings)).
       test_source: directory of test ``target_*.txt`` files (object columns used);
         empty means synthetic test trajectories.
       self_count: number of self-produced sequences; for a directory, the first
@@ -374,7 +378,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Learning (docs/model.md#learning): one Adam step per epoch over all sequences.
+    """Learning ([docs/model.md#learning](../model.md#learning)): one Adam step per epoch over all sequences.
 
     Attributes:
       networks: number of networks (seeds ``seed .. seed+networks-1``) learned at once.
@@ -412,7 +416,8 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class TestConfig:
-    """The closed-loop test phase (docs/model.md#the-arm, docs/model.md#test-phase).
+    """The closed-loop test phase
+    ([docs/model.md#the-arm](../model.md#the-arm), [docs/model.md#test-phase](../model.md#test-phase)).
 
     Attributes:
       window: length H of the sliding inference window.
@@ -429,7 +434,8 @@ class TestConfig:
       executive_kl: where the executive KL counts in the window: ``"once"`` (the
         paper: once per window, like once per sequence in learning) or
         ``"every_step"`` (at every step of the window).
-      published_quirks: reproduce the published code's test-phase quirks (docs/semantics.md#summary):
+      published_quirks: reproduce the published code's test-phase quirks
+        ([docs/semantics.md#summary](../semantics.md#summary)):
         executive KL at steps 0,2,4,6,8 of the first window and every step later
         (overrides ``executive_kl``), PID restart from angle 0, lower median.
         Default: the paper's semantics.
@@ -439,7 +445,7 @@ class TestConfig:
         as the published code): the motor prediction of the first inference
         iteration's forward pass of that step, which samples the latents and sets the
         new step's posterior to its prior along that same pass. ``"mean"``: a
-        noise-free pass. The paper is silent; see docs/semantics.md.
+        noise-free pass. The paper is silent; see [docs/semantics.md](../semantics.md).
       compare_executive_kl: ``pvrnn reproduce`` also runs the test phase under the
         other executive-KL weightings (``once``, ``every_step``, without the published
         quirks) and reports them side by side: whether the executive infers the
@@ -553,11 +559,11 @@ def _structure(tp: Any, value: Any, where: str) -> Any:
 
 
 def from_dict(cls: type, data: dict, where: str = "") -> Any:
-    """Build config dataclass ``cls`` from a nested dict (the form of :func:`to_dict`).
+    """Build config dataclass ``cls`` from a nested dict (the form of [`to_dict`][pvrnn.config.to_dict]).
 
     ``where`` is the dotted path of ``data`` in the whole config (``"model.sensory[1]"``);
     errors name fields by it. Unknown keys, missing required keys and invalid values
-    raise :class:`ConfigError`; missing optional keys keep their defaults.
+    raise [`ConfigError`][pvrnn.errors.ConfigError]; missing optional keys keep their defaults.
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{where or cls.__name__}: expected a table, got {type(data).__name__}")
@@ -653,7 +659,7 @@ def load_config(
     profile: str | None = None,
 ) -> ExperimentConfig:
     """Read a TOML or JSON config file (optional), then apply ``KEY=VALUE`` overrides
-    with :func:`with_overrides`.
+    with [`with_overrides`][pvrnn.config.with_overrides].
 
     Keys the file leaves out keep their values in ``base``, or in the named ``profile``
     (one of [`PROFILES`][pvrnn.config.PROFILES]: ``"quick"``, ``"fast"``, ``"paper"``;
@@ -683,7 +689,7 @@ def load_config(
 
 
 def with_overrides(config: ExperimentConfig, overrides: Iterable[str]) -> ExperimentConfig:
-    """``config`` with ``KEY=VALUE`` overrides (see :func:`parse_override`) applied.
+    """``config`` with ``KEY=VALUE`` overrides (see [`parse_override`][pvrnn.config.parse_override]) applied.
 
     All overrides are applied before the result is checked, so that values that must
     agree (e.g. ``test.length`` and ``test.switch_step``) can change together.
@@ -722,15 +728,16 @@ def config_to_json(config: ExperimentConfig) -> str:
 # ------------------------------------------------------------------ profiles
 
 PROFILES: tuple[str, ...] = ("quick", "fast", "paper")
-"""The named scales of the experiment, shared by :func:`load_config` (``profile=``),
+"""The named scales of the experiment, shared by [`load_config`][pvrnn.config.load_config] (``profile=``),
 every command that learns (``--profile``) and the sweep base: the same model, data
 layout and test phase, learned for longer or shorter.
 
 * ``"quick"``: the embedded default of ``pvrnn reproduce`` (minutes on 2 cores):
   8 + 8 synthetic sequences of 200 steps, 10 networks × 12,000 epochs at learning
-  rate 0.01, 4 test trials per network (docs/semantics.md#the-embedded-default).
+  rate 0.01, 4 test trials per network ([docs/semantics.md#the-embedded-default](../semantics.md#the-embedded-default)).
 * ``"fast"``: ``configs/fast.toml``: 10 networks × 20,000 epochs at 0.005, one
-  test trial per test trajectory (docs/semantics.md#the-fast-learning-profile).
+  test trial per test trajectory
+  ([docs/semantics.md#the-fast-learning-profile](../semantics.md#the-fast-learning-profile)).
 * ``"paper"``: the paper's values (the dataclasses' defaults): 10 networks ×
   200,000 epochs at 0.001, 24 + 24 sequences, 8 test trials per network.
 """
@@ -757,7 +764,7 @@ def _fast_profile() -> ExperimentConfig:
 
 
 def profile_config(name: str) -> ExperimentConfig:
-    """The config of the profile ``name`` (one of :data:`PROFILES`).
+    """The config of the profile ``name`` (one of [`PROFILES`][pvrnn.config.PROFILES]).
 
     Raises:
       ConfigError: ``name`` is not a profile; the message lists them.

@@ -1,4 +1,5 @@
-"""Sensorimotor sequences: the published recordings and the synthetic default (docs/model.md#the-data).
+"""Sensorimotor sequences: the published recordings and the synthetic default
+([docs/model.md#the-data](../model.md#the-data)).
 
 A data row holds the sensations of every sensory area, concatenated in the order of
 ``ModelConfig.sensory`` (baseline: 3 joint angles, then the object's x, y).
@@ -72,7 +73,7 @@ class SequenceSet:
 def context_shuffle(n: int) -> np.ndarray:
     """The derangement π used to pair joints with another sequence's object.
 
-    Blocks of 8 use :data:`BLOCK_SHUFFLE` (as in the published data); a shorter last
+    Blocks of 8 use `BLOCK_SHUFFLE` (as in the published data); a shorter last
     block of r ≥ 2 sequences is rotated by one. Shape: (n,) int.
     """
     perm = np.empty(n, dtype=int)
@@ -96,7 +97,7 @@ def context_shuffle(n: int) -> np.ndarray:
 def read_target_file(path: str | Path, columns: int) -> np.ndarray:
     """Read one ``target_*.txt`` file: rows of ``columns`` whitespace-separated floats.
 
-    Returns (T, columns) float32. Raises :class:`DataError` naming the file and line
+    Returns (T, columns) float32. Raises [`DataError`][pvrnn.errors.DataError] naming the file and line
     for a wrong column count, a non-number, a non-finite value or a value outside [-1, 1].
     """
     path = Path(path)
@@ -320,8 +321,8 @@ def write_synthetic(config: DataConfig, directory: str | Path) -> tuple[list[Pat
     the joint columns zeros, since the test phase reads only the object (the
     authors' test files have the same 5 columns). ``config.source`` is ignored.
 
-    Returns the training and the test files written. Raises :class:`ConfigError` for a
-    ``self_count`` below 1 and :class:`OutputError` when ``training_targets/`` exists
+    Returns the training and the test files written. Raises [`ConfigError`][pvrnn.errors.ConfigError] for a
+    ``self_count`` below 1 and `OutputError` when ``training_targets/`` exists
     already (files of another data set would mix with these).
     """
     from .errors import OutputError
@@ -379,7 +380,7 @@ def resolve_data_dirs(path: str | Path) -> tuple[Path, Path | None]:
 
 
 def load_data(config: DataConfig, columns: int, object_columns: slice) -> tuple[SequenceSet, np.ndarray | None]:
-    """The training set and test objects a :class:`DataConfig` describes.
+    """The training set and test objects a [`DataConfig`][pvrnn.config.DataConfig] describes.
 
     The test objects are None for a data directory without ``test_source``.
     """

@@ -2,8 +2,8 @@
 
 The networks of an ensemble are independent, and on a CPU their programs consist of
 many small operations that XLA runs on about one core. JAX's CPU backend is asked
-for one device per core (:func:`pvrnn._native.cpu_devices`, ``PVRNN_CPU_DEVICES``);
-learning (:mod:`pvrnn.learning`) and the test phase (:mod:`pvrnn.closed_loop`) give
+for one device per core (`pvrnn._native.cpu_devices`, ``PVRNN_CPU_DEVICES``);
+learning ([`pvrnn.learning`][pvrnn.learning]) and the test phase ([`pvrnn.closed_loop`][pvrnn.closed_loop]) give
 each device an equal share of the networks, which the devices run in parallel. On an
 accelerator everything stays on the one device.
 """
@@ -38,7 +38,7 @@ def parallel_devices(networks: int, divides: bool = False) -> int:
 
 def chosen_devices(requested: int | None, networks: int, divides: bool = False) -> int:
     """The device count to use: ``requested``, checked (at least 1, at most the devices
-    JAX has, with ``divides`` a divisor of ``networks``), or :func:`parallel_devices`
+    JAX has, with ``divides`` a divisor of ``networks``), or [`parallel_devices`][pvrnn.devices.parallel_devices]
     when None."""
     if requested is None:
         return parallel_devices(networks, divides)
@@ -54,7 +54,7 @@ def _mesh(devices: int) -> jax.sharding.Mesh:
 
 
 def place(tree: Any, devices: int, split: bool = True) -> Any:
-    """``tree`` laid out as :func:`over_networks` takes it: its leading (network) axis
+    """``tree`` laid out as [`over_networks`][pvrnn.devices.over_networks] takes it: its leading (network) axis
     split over ``devices`` devices, or (``split=False``) a whole copy on each.
 
     Placing the inputs before the first call keeps their layout the same from call to
@@ -73,7 +73,7 @@ def over_networks(fn: Callable, devices: int, in_specs: tuple, out_specs: Any) -
 
     ``in_specs`` / ``out_specs`` say per argument / output which are split along the
     networks (``jax.sharding.PartitionSpec(AXIS)`` for a leading network axis) and
-    which are whole (``PartitionSpec()``); lay the arguments out with :func:`place`.
+    which are whole (``PartitionSpec()``); lay the arguments out with [`place`][pvrnn.devices.place].
     ``devices == 1`` returns ``fn`` itself.
     """
     if devices == 1:

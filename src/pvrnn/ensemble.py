@@ -1,13 +1,14 @@
-"""An ensemble of networks in learning (docs/model.md#learning): its state, its optimiser, its birth.
+"""An ensemble of networks in learning ([docs/model.md#learning](../model.md#learning)): its state, its optimiser, its
+birth.
 
-Every array of a :class:`LearningState` has a leading network axis N; networks are
+Every array of a [`LearningState`][pvrnn.ensemble.LearningState] has a leading network axis N; networks are
 independent, so the network of seed ``s`` inside an ensemble holds what it holds
 alone. Randomness is a pure function of (seed, use, epoch): every use draws from
 ``fold_in(PRNGKey(s), TAG)`` with a tag of its own (the ``*_TAG`` constants here,
 the one list of them, so that no two uses share a stream).
 
-:mod:`pvrnn.learning` advances the state, :mod:`pvrnn.checkpoint` stores it,
-:mod:`pvrnn.history` measures it.
+[`pvrnn.learning`][pvrnn.learning] advances the state, [`pvrnn.checkpoint`][pvrnn.checkpoint] stores it,
+[`pvrnn.history`][pvrnn.history] measures it.
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def init_learning(
     """The ensemble at epoch 0. Seeds default to ``train.seed + range(train.networks)``.
 
     Network ``s``: weights from ``fold_in(PRNGKey(s), ·)``, biases from a NumPy
-    generator seeded with ``s`` (:func:`pvrnn.model.init_biases`), adaptive
+    generator seeded with ``s`` ([`pvrnn.model.init_biases`][pvrnn.model.init_biases]), adaptive
     variables = the prior's pre-activations along a pass sampled from the prior,
     for ``sequences`` sequences of ``steps`` steps.
     """

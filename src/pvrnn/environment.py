@@ -1,10 +1,10 @@
-"""Environments of the closed-loop test phase (docs/model.md#test-phase).
+"""Environments of the closed-loop test phase ([docs/model.md#test-phase](../model.md#test-phase)).
 
 In the test phase the network acts on an environment and senses it. At every step t
 the network *proposes* its prediction of every sensory area for step t; the
 environment takes the prediction of its ``action_area`` as the action (for the arm:
 the joint angles the PID drives towards), moves, and returns what each sensory area
-senses. The network then *observes* that sensation (:mod:`pvrnn.inference`).
+senses. The network then *observes* that sensation ([`pvrnn.inference`][pvrnn.inference]).
 
 The interface follows pymdp's ``Env.reset`` / ``Env.step``, written functionally so
 that one compiled program runs every network and trial: an environment is an
@@ -21,10 +21,10 @@ is passed explicitly.
 ``Sensation`` maps each sensory area's name to its (K, dim) values; ``Record`` is a
 pytree of (K, ...) arrays the environment wants kept per step (the arm: joint
 angles, hand and object positions). The network's own quantities are recorded by
-:mod:`pvrnn.inference`; the environment records only its own.
+[`pvrnn.inference`][pvrnn.inference]; the environment records only its own.
 
 The built-in environment is the PID-driven 3-joint arm of the paper,
-:class:`pvrnn.arm.ArmEnvironment`; ``examples/interoception.py`` adds a third,
+[`pvrnn.arm.ArmEnvironment`][pvrnn.arm.ArmEnvironment]; ``examples/interoception.py`` adds a third,
 interoceptive sense with an environment of its own.
 """
 
@@ -65,7 +65,7 @@ class Environment(Protocol):
 
 
 def check_environment(env: Any, model: ModelConfig) -> None:
-    """Raise :class:`~pvrnn.config.ConfigError` unless ``env`` can drive ``model``'s test phase.
+    """Raise [`ConfigError`][pvrnn.errors.ConfigError] unless ``env`` can drive ``model``'s test phase.
 
     Checked before anything is compiled: the interface, and that the action area is
     one of the model's sensory areas.

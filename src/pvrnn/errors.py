@@ -1,6 +1,6 @@
 """The project's error types and the one-line description of operating-system errors.
 
-Every error the project raises on purpose derives from :class:`PvrnnError`, so the
+Every error the project raises on purpose derives from [`PvrnnError`][pvrnn.errors.PvrnnError], so the
 command line catches one thing and prints its message as one line. The subclasses
 keep the built-in bases they always had (``ValueError`` for bad input,
 ``RuntimeError`` for a run that cannot go on), so code written against those keeps

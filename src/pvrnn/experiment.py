@@ -52,7 +52,8 @@ def learn(
     keep_checkpoints: int = 2,
     data: SequenceSet | None = None,
 ) -> LearningState:
-    """Learn the networks of ``config`` on its data into ``run_dir`` (see :func:`pvrnn.learning.train`).
+    """Learn the networks of ``config`` on its data into ``run_dir``
+    (see [`pvrnn.learning.train`][pvrnn.learning.train]).
 
     ``data``: the training sequences of ``config`` when already read
     (``experiment_data(config)[0]``); read here when None.
@@ -98,8 +99,8 @@ def test_phase(
     loaded: tuple[LearningState, ExperimentConfig, dict] | None = None,
 ) -> tuple[TestResults, ExperimentConfig, dict]:
     """Run the closed-loop test phase of every network of a checkpoint with the arm
-    (:class:`pvrnn.arm.ArmEnvironment`; for another environment, call
-    :func:`pvrnn.closed_loop.run_trials`).
+    ([`pvrnn.arm.ArmEnvironment`][pvrnn.arm.ArmEnvironment]; for another environment, call
+    [`pvrnn.closed_loop.run_trials`][pvrnn.closed_loop.run_trials]).
 
     Args:
       checkpoint: a checkpoint file or a run directory (its newest checkpoint).
@@ -107,7 +108,7 @@ def test_phase(
         checkpoint (default: the checkpoint's own config).
       objects: (K, T, 2) test object trajectories; default: those of the config's data.
       out: where to write the results file (atomically); None writes nothing.
-      loaded: what :func:`pvrnn.checkpoint.load_checkpoint` returned for this
+      loaded: what [`pvrnn.checkpoint.load_checkpoint`][pvrnn.checkpoint.load_checkpoint] returned for this
         checkpoint file, when the caller has read it already (it is not read again).
     Returns (results with arrays (N, T, K, ...), the config used, the provenance metadata).
     """

@@ -1,7 +1,7 @@
-"""The paper's figures (docs/model.md#figures) from learning histories and test results.
+"""The paper's figures ([docs/model.md#figures](../model.md#figures)) from learning histories and test results.
 
 Each function takes plain NumPy data and returns a matplotlib ``Figure``;
-:func:`save_figure` writes it as PNG and SVG. Colours: self-produced context blue,
+[`save_figure`][pvrnn.figures.save_figure] writes it as PNG and SVG. Colours: self-produced context blue,
 externally produced orange, as in the paper.
 """
 

@@ -1,16 +1,17 @@
 """Files that are never half-written, arrays without pickle, and digests.
 
-Every file pvrnn writes goes through :func:`atomic_write` (or :func:`atomic_path`
+Every file pvrnn writes goes through [`atomic_write`][pvrnn.files.atomic_write]
+(or [`atomic_path`][pvrnn.files.atomic_path]
 for tools that want a file name): the bytes go to a hidden temporary in the target's
 directory (``.NAME.XXXX.tmp``), are flushed and fsynced, renamed over the target
 with ``os.replace``, and the directory is fsynced so that the rename itself
 survives a power cut. A killed process can leave only such a temporary, which
-:func:`remove_temporaries` clears. Files get the mode the process's umask allows,
+[`remove_temporaries`][pvrnn.files.remove_temporaries] clears. Files get the mode the process's umask allows,
 like any file the user creates.
 
-An ``.npz`` file of :func:`save_arrays` holds named arrays (pytree paths such as
-``weights.areas[0].recurrent``, see :func:`flatten`) and one JSON document under
-the key :data:`META_KEY`; it is read back without unpickling.
+An ``.npz`` file of [`save_arrays`][pvrnn.files.save_arrays] holds named arrays (pytree paths such as
+``weights.areas[0].recurrent``, see [`flatten`][pvrnn.files.flatten]) and one JSON document under
+the key `META_KEY`; it is read back without unpickling.
 
 Digests are sha256, cut to 16 hex characters unless said otherwise; the ones
 stored in results files (checkpoint, data and config digests) must stay the same
@@ -106,7 +107,7 @@ def atomic_path(path: str | Path, suffix: str = "") -> Iterator[Path]:
     ``suffix`` (e.g. ``".gif"`` for a writer that infers the format from the name).
     On a normal exit it is fsynced, renamed over ``target`` and the directory
     fsynced; on an exception it is removed and ``target`` is untouched. An OS error
-    (disk full, read-only directory, no permission) becomes an :class:`OutputError`
+    (disk full, read-only directory, no permission) becomes an [`OutputError`][pvrnn.errors.OutputError]
     with one line naming ``target``.
     """
     path = Path(path)
@@ -131,7 +132,8 @@ def atomic_path(path: str | Path, suffix: str = "") -> Iterator[Path]:
 
 
 def atomic_write(path: str | Path, write: Callable[[IO[bytes]], Any], suffix: str = "") -> Path:
-    """Call ``write(fileobj)`` on a binary temporary, then make it ``path`` (see :func:`atomic_path`)."""
+    """Call ``write(fileobj)`` on a binary temporary, then make it ``path``
+    (see [`atomic_path`][pvrnn.files.atomic_path])."""
     with atomic_path(path, suffix) as tmp, open(tmp, "wb") as f:
         write(f)
     return Path(path)
@@ -154,7 +156,7 @@ def save_arrays(path: str | Path, arrays: dict[str, np.ndarray], meta: dict) -> 
 
 
 def load_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Read an ``.npz`` file written by :func:`save_arrays` (never unpickles): (arrays, meta)."""
+    """Read an ``.npz`` file written by [`save_arrays`][pvrnn.files.save_arrays] (never unpickles): (arrays, meta)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such file")
@@ -183,9 +185,10 @@ def flatten(tree: Any, prefix: str) -> dict[str, np.ndarray]:
 
 
 def unflatten(template: Any, arrays: dict[str, np.ndarray], prefix: str, source: str) -> Any:
-    """Fill ``template``'s structure from the named arrays of :func:`flatten`, checking names and shapes.
+    """Fill ``template``'s structure from the named arrays of [`flatten`][pvrnn.files.flatten], checking names and
+    shapes.
 
-    ``source`` names the file in the :class:`CheckpointError` raised for a missing
+    ``source`` names the file in the [`CheckpointError`][pvrnn.errors.CheckpointError] raised for a missing
     array or a shape other than the template's.
     """
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
@@ -229,9 +232,9 @@ def first_non_finite(arrays: dict[str, np.ndarray]) -> tuple[str, int, list[int]
 
 
 def remove_temporaries(directories: Iterable[str | Path]) -> list[Path]:
-    """Delete the temporaries a killed :func:`atomic_path` left in ``directories``.
+    """Delete the temporaries a killed [`atomic_path`][pvrnn.files.atomic_path] left in ``directories``.
 
-    Only call this while holding the directory's lock (:mod:`pvrnn.runlock`): a
+    Only call this while holding the directory's lock ([`pvrnn.runlock`][pvrnn.runlock]): a
     live writer's temporary looks the same. Returns what was removed.
     """
     removed = []
@@ -251,7 +254,7 @@ def ensure_writable(directory: str | Path, nbytes: int = 1 << 16, what: str = "t
 
     Writes and deletes a temporary of that size (capped at 256 MiB), so a full disk,
     a read-only directory or missing permission are found in a second, not after a
-    test phase of an hour. Raises :class:`OutputError` with one line.
+    test phase of an hour. Raises [`OutputError`][pvrnn.errors.OutputError] with one line.
     """
     directory = Path(directory)
     nbytes = int(min(max(nbytes, 4096), 256 << 20))
@@ -297,7 +300,7 @@ def refuse_overwriting(out: str | Path, inputs: Iterable[str | Path] = (), what:
     Protected: every path in ``inputs`` (and, for an input that is a run directory,
     its files), and in any run directory the output lies in: ``config.json``,
     ``history.npz``, ``stages.json`` and everything under ``checkpoints/``.
-    Returns ``out`` as a Path; raises :class:`OutputError` naming ``what``.
+    Returns ``out`` as a Path; raises [`OutputError`][pvrnn.errors.OutputError] naming ``what``.
     """
     out = Path(out)
     target = out.resolve()

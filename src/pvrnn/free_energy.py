@@ -1,13 +1,14 @@
-"""Variational free energy (docs/model.md#free-energy): prediction error (accuracy) and the KL
+"""Variational free energy ([docs/model.md#free-energy](../model.md#free-energy)): prediction error (accuracy) and the
+KL
 (complexity) of every area, weighted by the meta-priors.
 
 F = Σ_s Σ_t [ pe_factor · Σ_k ‖x_k − x̂_k‖²/dim_k + Σ_areas W · KL_t/z + W_C · KL_C/z_C · e_t ]
 
 The one home of F for both phases: learning sums it over whole sequences, the test
-phase over its sliding window (docs/model.md#test-phase). The phases differ only in
-e_t, where the executive KL counts: :func:`executive_weight_once` in learning (at
-t = 0, once per sequence), :func:`window_executive_weight` in the test phase (per
-``test.executive_kl`` and the published code's variant, docs/semantics.md).
+phase over its sliding window ([docs/model.md#test-phase](../model.md#test-phase)). The phases differ only in
+e_t, where the executive KL counts: [`executive_weight_once`][pvrnn.free_energy.executive_weight_once] in learning (at
+t = 0, once per sequence), [`window_executive_weight`][pvrnn.free_energy.window_executive_weight] in the test phase (per
+``test.executive_kl`` and the published code's variant, [docs/semantics.md](../semantics.md)).
 """
 
 from __future__ import annotations
@@ -103,7 +104,7 @@ def window_executive_weight(test: TestConfig, window_start: Array, window: int) 
     ``test.executive_kl = "once"``: position 0 only, as once per sequence in
     learning; ``"every_step"``: every position. Under ``test.published_quirks`` the
     published code's weighting: positions 0, 2, 4, … of the first window
-    (``window_start == 0``), every position later (docs/semantics.md).
+    (``window_start == 0``), every position later ([docs/semantics.md](../semantics.md)).
     """
     if not test.published_quirks:
         if test.executive_kl == "every_step":
@@ -117,7 +118,7 @@ def free_energy_per_step(terms: FreeEnergyTerms, config: ModelConfig, executive_
     """Free energy of each step and sequence (T, S).
 
     ``executive_weight`` (T,) is e_t, where the executive KL counts (default
-    :func:`executive_weight_once`); zeros leave the executive out.
+    [`executive_weight_once`][pvrnn.free_energy.executive_weight_once]); zeros leave the executive out.
     """
     pe = functools.reduce(operator.add, terms.prediction_error)
     T = pe.shape[0]

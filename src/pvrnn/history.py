@@ -1,9 +1,9 @@
 """The history of learning: development records of an ensemble, and ``history.npz``.
 
-A record (:func:`development`) holds the development measures of
-docs/model.md#analyses for every network and training sequence at one epoch;
+A record ([`development`][pvrnn.history.development]) holds the development measures of
+[docs/model.md#analyses](../model.md#analyses) for every network and training sequence at one epoch;
 learning takes one at epoch 0 and one at every checkpoint, stores each inside its
-checkpoint (:data:`pvrnn.checkpoint.HISTORY_PREFIX`) and all of them in the run's
+checkpoint (`pvrnn.checkpoint.HISTORY_PREFIX`) and all of them in the run's
 ``history.npz``: arrays ``epochs`` (R,), ``is_self`` (S,) and ``value.<name>``
 (R, N, S[, z]), plus the learning metadata.
 """
@@ -36,7 +36,8 @@ _VALUE_PREFIX = "value."
 def development(
     state: LearningState, config: ExperimentConfig, targets: np.ndarray, formula: str = "paper"
 ) -> dict[str, np.ndarray]:
-    """The development measures of docs/model.md#analyses on the training sequences, per network and
+    """The development measures of [docs/model.md#analyses](../model.md#analyses) on the training sequences, per network
+    and
     sequence (N, S), from a pass sampled with a noise stream of its own (fixed per epoch).
 
     ``targets``: (T, S, D). Keys: ``posterior_response.<area>``, ``prior_sigma.<area>``,
@@ -93,7 +94,8 @@ class History:
     is_self: np.ndarray
 
     def append(self, epoch: int, record: dict[str, np.ndarray]) -> History:
-        """The history with ``record`` (arrays (N, S[, z]) of :func:`development`) as its newest entry."""
+        """The history with ``record`` (arrays (N, S[, z]) of [`development`][pvrnn.history.development]) as its newest
+        entry."""
         if not self.values:
             values = {k: v[None] for k, v in record.items()}
         else:

@@ -1,4 +1,5 @@
-"""Import the authors' trained network (``model_*.pth`` + ``generate_*.npy``, docs/semantics.md#the-authors-files).
+"""Import the authors' trained network
+(``model_*.pth`` + ``generate_*.npy``, [docs/semantics.md#the-authors-files](../semantics.md#the-authors-files)).
 
 Needs PyTorch, only to unpickle the authors' files (the optional extra
 ``pip install 'pvrnn[torch]'``). The core package never imports torch.
@@ -6,7 +7,7 @@ Needs PyTorch, only to unpickle the authors' files (the optional extra
 The published model has the baseline architecture (executive 1 latent; association
 15 units / 3 latents; proprioception and exteroception 15 units / 1 latent each;
 τ = 4 for units 0–6 and τ = 2 for units 7–14), which maps one-to-one onto
-:class:`pvrnn.model.Weights`.
+[`pvrnn.model.Weights`][pvrnn.model.Weights].
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ def _get(state: dict, key: str, shape: tuple[int, ...], source: Path) -> np.ndar
 def import_published(
     model_path: str | Path, generate_path: str | Path, epoch: int = 200_000
 ) -> tuple[LearningState, ExperimentConfig]:
-    """The published network as a one-network :class:`LearningState` (fresh Adam state)."""
+    """The published network as a one-network [`LearningState`][pvrnn.ensemble.LearningState] (fresh Adam state)."""
     model_path = Path(model_path)
     state, result = read_published(model_path, generate_path)
     config = published_config()

@@ -1,30 +1,32 @@
-"""Online inference: the network's side of the closed-loop test phase (docs/model.md#test-phase).
+"""Online inference: the network's side of the closed-loop test phase
+([docs/model.md#test-phase](../model.md#test-phase)).
 
 The weights are fixed. At every step t the network
 
-1. *proposes* (:func:`propose`): it regenerates its window and predicts every
+1. *proposes* ([`propose`][pvrnn.inference.propose]): it regenerates its window and predicts every
    sensory area at step t; the environment acts on one of these predictions (the
    arm: the proprioceptive one, the PID's goal). By default (``test.goal =
    "sampled"``, as the published code) the pass is that of the step's first
    inference iteration, which samples the latents and starts the new step's
    posterior at its prior along that pass;
-2. the environment acts and senses (:mod:`pvrnn.environment`; the paper's arm in
-   :mod:`pvrnn.arm`);
-3. *observes* (:func:`observe`): the sensation enters the window, the window's (and
+2. the environment acts and senses ([`pvrnn.environment`][pvrnn.environment]; the paper's arm in
+   [`pvrnn.arm`][pvrnn.arm]);
+3. *observes* ([`observe`][pvrnn.inference.observe]): the sensation enters the window, the window's (and
    the executive's) adaptive variables are optimised by Adam for ``iterations``
-   steps on the free energy of the window (:func:`window_free_energy`, from
-   :mod:`pvrnn.free_energy`; optimiser state reset), the window's final
+   steps on the free energy of the window ([`window_free_energy`][pvrnn.inference.window_free_energy], from
+   [`pvrnn.free_energy`][pvrnn.free_energy]; optimiser state reset), the window's final
    (postdicted) values are recorded, and the next step's posterior is initialised
    from its prior; once the window is full it slides by one, the state before it
    becoming its old first step.
 
-:mod:`pvrnn.closed_loop` runs this loop for every network and trial in one compiled
-program; :func:`start`, :func:`propose` and :func:`observe` drive it step by step
+[`pvrnn.closed_loop`][pvrnn.closed_loop] runs this loop for every network and trial in one compiled
+program; [`start`][pvrnn.inference.start], [`propose`][pvrnn.inference.propose] and [`observe`][pvrnn.inference.observe]
+drive it step by step
 from a notebook.
 
 Shapes: K trials, T steps, H window, D sensations. Recorded arrays are (T, K, ...).
 Postdicted values come from a posterior-mean (noise-free) pass over the window, or
-from a sampled pass under ``test.published_quirks`` (docs/semantics.md).
+from a sampled pass under ``test.published_quirks`` ([docs/semantics.md](../semantics.md)).
 """
 
 from __future__ import annotations
@@ -95,7 +97,7 @@ class Network:
 class Records:
     """What the network does at every step and trial, (T, K, ...).
 
-    The environment records its own quantities (the arm: :class:`pvrnn.arm.ArmRecord`).
+    The environment records its own quantities (the arm: [`pvrnn.arm.ArmRecord`][pvrnn.arm.ArmRecord]).
 
     Attributes:
       posterior_mu, posterior_sigma, prior_mu, prior_sigma: per area (T, K, z),
@@ -103,7 +105,7 @@ class Records:
       executive_mu, executive_sigma: (T, K, z_C) executive posterior after step t's inference.
       prediction: per sensory area (T, K, dim), postdicted.
       proposal: per sensory area (T, K, dim), the prediction of step t before it was
-        sensed (:func:`propose`); the environment acted on its action area's (the
+        sensed ([`propose`][pvrnn.inference.propose]); the environment acted on its action area's (the
         arm: the PID's goal).
       sensation: (T, K, D) what the network sensed.
       prediction_error: per sensory area (T, K), pe_factor·‖x − x̂‖²/dim.
@@ -139,7 +141,7 @@ class LoopState:
       executive: executive adaptive variables (K, 2, z_C).
       targets: sensations of the window (H, K, D).
       key: PRNG key of the latent noise.
-      records: :class:`Records` of the whole trial.
+      records: [`Records`][pvrnn.inference.Records] of the whole trial.
     """
 
     t: Array
@@ -212,7 +214,7 @@ def start(
     key: Array,
 ) -> LoopState:
     """The loop before step 0: window position 0 holds the start posterior of every
-    area (``start_areas`` per area (2, z), :func:`start_posterior`), the executive
+    area (``start_areas`` per area (2, z), [`start_posterior`][pvrnn.inference.start_posterior]), the executive
     ``start_executive`` (2, z_C); ``trials`` K."""
     H, K = test.window, trials
     window = []
@@ -292,7 +294,7 @@ def propose(
     pass, which the returned state keeps as the start of step t's inference);
     ``"mean"``: a noise-free pass over the window as it stands (state unchanged).
 
-    Returns (the predictions, the state to give :func:`observe`).
+    Returns (the predictions, the state to give [`observe`][pvrnn.inference.observe]).
     """
     H, K = test.window, _trials(state)
     if test.goal == "mean":
@@ -318,8 +320,9 @@ def _valid_steps(test: TestConfig, state: LoopState) -> Array:
 def window_free_energy(
     net: Network, model: ModelConfig, test: TestConfig, state: LoopState, window, executive, noise: Noise
 ) -> Array:
-    """F (:func:`pvrnn.free_energy.free_energy`) over the window's valid steps (steps ≤ t),
-    the executive KL weighted by :func:`pvrnn.free_energy.window_executive_weight`."""
+    """F ([`pvrnn.free_energy.free_energy`][pvrnn.free_energy.free_energy]) over the window's valid steps (steps ≤ t),
+    the executive KL weighted by
+    [`pvrnn.free_energy.window_executive_weight`][pvrnn.free_energy.window_executive_weight]."""
     traj = _window_pass(net, model, state, window, executive, noise)
     terms = free_energy_terms(traj, state.targets, model)
     valid = _valid_steps(test, state).astype(jnp.float32)
@@ -400,7 +403,7 @@ def observe(
 ) -> LoopState:
     """Take in step t's sensation (K, D), infer, record, and prepare step t + 1.
 
-    ``state`` is the one :func:`propose` returned for step t, ``proposal`` its
+    ``state`` is the one [`propose`][pvrnn.inference.propose] returned for step t, ``proposal`` its
     predictions (recorded when given).
     """
     H, K = test.window, sensation.shape[0]

@@ -1,15 +1,16 @@
-"""The learning phase (docs/model.md#learning): free-energy minimisation over weights and adaptive
+"""The learning phase ([docs/model.md#learning](../model.md#learning)): free-energy minimisation over weights and
+adaptive
 variables for an ensemble of networks at once, and the training loop of a run directory.
 
-One epoch is one Adam step of every network of a :class:`~pvrnn.ensemble.LearningState`
+One epoch is one Adam step of every network of a [`LearningState`][pvrnn.ensemble.LearningState]
 on all sequences (full BPTT). Networks are independent: ``vmap`` runs them in one
 program, and network ``seed`` inside an ensemble computes what it computes alone.
 
 Randomness is a pure function of (seed, epoch): the noise of epoch e for the network
 of seed s is drawn from ``fold_in(fold_in(PRNGKey(s), NOISE_TAG), e)``
-(:mod:`pvrnn.ensemble`), so resuming needs no RNG state beyond the epoch (the root
-keys are stored anyway). The state is stored by :mod:`pvrnn.checkpoint`, measured
-by :mod:`pvrnn.history`.
+([`pvrnn.ensemble`][pvrnn.ensemble]), so resuming needs no RNG state beyond the epoch (the root
+keys are stored anyway). The state is stored by [`pvrnn.checkpoint`][pvrnn.checkpoint], measured
+by [`pvrnn.history`][pvrnn.history].
 """
 
 from __future__ import annotations
@@ -154,7 +155,8 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devi
 def train_epochs(
     state: LearningState, chunk_fn: Callable, epochs: int
 ) -> tuple[LearningState, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Advance every network by ``epochs`` epochs with a function of :func:`make_train_chunk`.
+    """Advance every network by ``epochs`` epochs with a function of
+    [`make_train_chunk`][pvrnn.learning.make_train_chunk].
 
     Returns the new state and (F, PE, KL) per epoch and network, each (epochs, N).
     """
@@ -197,7 +199,7 @@ def ensemble_pass(state: LearningState, model: ModelConfig, mode: str = "mean", 
     sampled from the posterior; ``"prior"`` — every area's latent sampled from its
     prior p(z_t | d_{t−1}) (the executive from its learned posterior per sequence),
     i.e. free generation; ``"prior_mean"`` — the same with z = prior mean.
-    Returns a :class:`Trajectory` with a leading network axis.
+    Returns a [`Trajectory`][pvrnn.model.Trajectory] with a leading network axis.
     """
     if mode not in PASS_MODES:
         raise ValueError(f"mode: expected one of {PASS_MODES}, got {mode!r}")
@@ -366,12 +368,12 @@ def train(
     at every checkpoint; each checkpoint carries its own record too, so a kill
     between the two files loses nothing). With ``resume``, learning continues from
     the newest usable checkpoint and reaches the same numbers as an uninterrupted
-    run; :data:`RESUMABLE_KEYS` may change on resume (recorded as ``changes`` in the
+    run; `RESUMABLE_KEYS` may change on resume (recorded as ``changes`` in the
     checkpoints' and the history's metadata), nothing else.
 
-    The run directory is locked (:mod:`pvrnn.runlock`) while learning runs. On
+    The run directory is locked ([`pvrnn.runlock`][pvrnn.runlock]) while learning runs. On
     SIGINT/SIGTERM the current chunk is finished, a checkpoint written and
-    :class:`~pvrnn.errors.Interrupted` raised. Raises :class:`TrainingDiverged`
+    [`Interrupted`][pvrnn.errors.Interrupted] raised. Raises [`TrainingDiverged`][pvrnn.errors.TrainingDiverged]
     when the free energy or any array of the state stops being finite; every
     checkpoint written is finite.
     """

@@ -1,9 +1,10 @@
-"""The PV-RNN generative model (docs/model.md#one-time-step): parameters, latents, the multiple-timescale
+"""The PV-RNN generative model ([docs/model.md#one-time-step](../model.md#one-time-step)): parameters, latents, the
+multiple-timescale
 recurrence, priors and predictions.
 
 Arrays are time-major, as ``lax.scan`` runs: (T, S, ...) with T time steps and S
 sequences (or trials); d/z are an area's deterministic/latent units. Areas are data:
-the association area and every sensory area share :class:`AreaWeights` and one update
+the association area and every sensory area share [`AreaWeights`][pvrnn.model.AreaWeights] and one update
 rule; they differ only in sizes and in what comes from above (the executive's latent
 for the association area, the association's deterministic state for a sensory area).
 
@@ -107,7 +108,8 @@ class Weights:
 
 @pytree_dataclass
 class Posterior:
-    """Adaptive variables a of the approximate posterior (docs/model.md#posterior-and-prior).
+    """Adaptive variables a of the approximate posterior
+    ([docs/model.md#posterior-and-prior](../model.md#posterior-and-prior)).
 
     Attributes:
       executive: (S, 2, z_C) — [0] pre-activation of μ (μ = tanh a), [1] log σ.
@@ -170,7 +172,7 @@ def trajectory_arrays(traj: Trajectory, config: ModelConfig) -> dict[str, np.nda
     ``prediction.<sensory area>`` for every sensory area, and ``executive_mu``,
     ``executive_sigma``. Shapes are the trajectory's own, leading axes included: e.g.
     (N, T, S, z) for ``posterior_mu.<area>`` of an ensemble pass, (N, S, z_C) for
-    ``executive_mu``. Raises :class:`~pvrnn.errors.ConfigError` when the trajectory
+    ``executive_mu``. Raises [`ConfigError`][pvrnn.errors.ConfigError] when the trajectory
     has another number of areas than ``config``.
     """
     areas = [a.name for a in config.areas]
@@ -205,7 +207,9 @@ def _uniform(key: Array, shape: tuple[int, int]) -> Array:
 
 
 def init_weights(key: Array, config: ModelConfig) -> Weights:
-    """Random weights of a network (docs/model.md#parameters-and-initialisation: U(±1/√fan_in), no bias terms)."""
+    """Random weights of a network
+    ([docs/model.md#parameters-and-initialisation](../model.md#parameters-and-initialisation):
+    U(±1/√fan_in), no bias terms)."""
     areas, readouts = [], []
     above = config.executive_z_units
     for area in config.areas:
@@ -253,7 +257,7 @@ def network_key(seed: int) -> Array:
 def draw_noise(key: Array, config: ModelConfig, steps: int, sequences: int) -> Noise:
     """Fresh ε for every step, sequence and latent unit (one draw for all areas):
     ``jax.random.normal(key, (steps, sequences, Σz))``, on the CPU built natively to
-    the same numbers (:mod:`pvrnn._native.normal`), split per area."""
+    the same numbers (`pvrnn._native.normal`), split per area."""
     sizes = [config.executive_z_units] + [a.z_units for a in config.areas]
     eps = standard_normal(key, (steps, sequences, sum(sizes)))
     parts = jnp.split(eps, np.cumsum(sizes)[:-1], axis=-1)
@@ -354,12 +358,12 @@ def recurrence(
     h_t = (1 − 1/τ) h_{t−1} + (1/τ)(W_dd d_{t−1} + drive_t + W_top · above_t),
     d_t = tanh(h_t), where a sensory area's ``above_t`` is the association's d_t of
     the same step. Sensory areas run one iteration behind the association area, so
-    that all areas advance through one block matrix (see :mod:`pvrnn.recurrence`).
+    that all areas advance through one block matrix (see [`pvrnn.recurrence`][pvrnn.recurrence]).
 
     Args:
-      drives: per area (T, S, d), from :func:`latent_drive`.
+      drives: per area (T, S, d), from [`latent_drive`][pvrnn.model.latent_drive].
       start: the state before the first step.
-      impl: ``"custom"`` or ``"autodiff"`` (see :mod:`pvrnn.recurrence`).
+      impl: ``"custom"`` or ``"autodiff"`` (see [`pvrnn.recurrence`][pvrnn.recurrence]).
     Returns:
       per-area d and h, each (T, S, d).
     """
@@ -395,13 +399,14 @@ def _recurrence_from_latents(
     start: State,
     impl: str = "custom",
 ) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
-    """:func:`recurrence` of :func:`latent_drive`'s drives, with the drives formed
-    inside the loop (:func:`pvrnn.recurrence.leaky_recurrence_lowrank`).
+    """[`recurrence`][pvrnn.model.recurrence] of [`latent_drive`][pvrnn.model.latent_drive]'s drives, with the drives
+    formed
+    inside the loop ([`pvrnn.recurrence.leaky_recurrence_lowrank`][pvrnn.recurrence.leaky_recurrence_lowrank]).
 
     All areas' latents enter as one (T, S, z_C + Σz) array through one (D, z_C + Σz)
     block matrix (the association rows hold W_dC and W_dz^A, every sensory area's
     rows its W_dz), the biases as a constant input. The association latents are
-    taken one step ahead, as in :func:`recurrence`. Same arguments and results,
+    taken one step ahead, as in [`recurrence`][pvrnn.model.recurrence]. Same arguments and results,
     besides ``z_exe`` (T, S, z_C) and ``zs`` (per area (T, S, z)) in place of drives.
     """
     keep, gain = _leak(config)
@@ -529,7 +534,7 @@ def initial_posterior(
 ) -> Posterior:
     """Adaptive variables at the start of learning: the prior's pre-activations along a
     pass sampled from the prior, so that posterior = prior; executive a = 0
-    (docs/model.md#parameters-and-initialisation)."""
+    ([docs/model.md#parameters-and-initialisation](../model.md#parameters-and-initialisation))."""
     zc = config.executive_z_units
     exe = jnp.zeros((sequences, 2, zc))
     noise = draw_noise(key, config, steps, sequences)

@@ -3,7 +3,8 @@
 Each stage records what it did in ``stages.json`` (the config it ran with, its
 outputs' identities, its duration). A stage whose result exists and whose inputs
 match is skipped; learning resumes from its newest checkpoint. The embedded default
-(:func:`default_config`, the ``quick`` profile of :data:`pvrnn.config.PROFILES`) is a
+([`default_config`][pvrnn.pipeline.default_config], the ``quick`` profile of
+[`pvrnn.config.PROFILES`][pvrnn.config.PROFILES]) is a
 small synthetic setting that runs in minutes; ``--full`` (``--profile paper``) is the
 paper's scale.
 """
@@ -36,11 +37,11 @@ _SECONDS_PER_TEST_ITERATION = 3.8e-6
 
 
 def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:
-    """The config ``pvrnn reproduce`` starts from: a profile of :data:`pvrnn.config.PROFILES`.
+    """The config ``pvrnn reproduce`` starts from: a profile of [`pvrnn.config.PROFILES`][pvrnn.config.PROFILES].
 
     ``profile`` names it; without one, ``"paper"`` if ``full`` (the paper's scale),
     else ``"quick"``, the embedded default (minutes on 2 cores; see
-    :func:`pvrnn.config.profile_config`). ``data_dir`` replaces the synthetic data by
+    [`pvrnn.config.profile_config`][pvrnn.config.profile_config]). ``data_dir`` replaces the synthetic data by
     recordings in the authors' layout (the first half of the training files
     self-produced).
     """

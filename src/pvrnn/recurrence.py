@@ -13,7 +13,7 @@ steps afterwards: two small products per step instead of three. ``impl="autodiff
 keeps JAX's own derivative, as a reference for tests.
 
 On the CPU both loops (forward and reverse) run by default in a native kernel
-(:mod:`pvrnn._native`, an XLA FFI custom call built with the system's C++ compiler
+(`pvrnn._native`, an XLA FFI custom call built with the system's C++ compiler
 on first use): the whole T-step loop in one call, batched over networks. A step is
 a (S, D) × (D, D) product and an elementwise pass, microseconds of arithmetic, and
 as a ``lax.scan`` every step pays XLA's per-operation overhead several times over.
@@ -23,11 +23,12 @@ to float32 rounding (the kernel sums the product in another order and has its ow
 tanh, within a few ulp of XLA's); each is deterministic.
 
 Which loop runs: ``impl="native"`` or ``impl="scan"`` per call; for the default
-``impl="custom"`` the module switch :data:`CPU_LOOP`, set from the environment
+``impl="custom"`` the module switch `CPU_LOOP`, set from the environment
 variable ``PVRNN_RECURRENCE`` (``auto``, the default: native when it builds;
 ``native``; ``scan``).
 
-:func:`leaky_recurrence_lowrank` takes the input as ``L z_t + c`` with latents z of
+[`leaky_recurrence_lowrank`][pvrnn.recurrence.leaky_recurrence_lowrank] takes the input as ``L z_t + c`` with latents z
+of
 a few units: the native kernel then forms the input inside the loop, and no
 (T, S, D) input array (nor its cotangent) is ever written — at these sizes
 moving such arrays costs as much as the loop itself.
@@ -78,7 +79,7 @@ def leaky_recurrence(
       u: (T, S, D) inputs.
       h0, d0: (S, D) state before the first step.
       keep, gain: (D,) per-unit leak factors (not differentiated).
-      impl: ``"custom"`` (lean reverse pass, loops per :data:`CPU_LOOP`), ``"native"``
+      impl: ``"custom"`` (lean reverse pass, loops per `CPU_LOOP`), ``"native"``
         or ``"scan"`` (the same with the native kernel / ``lax.scan`` loops), or
         ``"autodiff"`` (a plain scan differentiated by JAX).
     Returns:
@@ -105,11 +106,11 @@ def leaky_recurrence_lowrank(
     Args:
       W: (D, D) recurrent matrix (out, in).
       L: (D, Z) input matrix (out, in); z: (T, S, Z) inputs; c: (D,) constant input.
-      h0, d0, keep, gain, impl: as for :func:`leaky_recurrence`.
+      h0, d0, keep, gain, impl: as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
     Returns:
       hs, ds: (T, S, D).
 
-    The ``lax.scan`` paths compute u = z Lᵀ + c first and run :func:`leaky_recurrence`.
+    The ``lax.scan`` paths compute u = z Lᵀ + c first and run [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
     """
     _check_impl(impl)
     if impl == "autodiff" or _loop(impl, z.dtype) == "scan":
@@ -148,7 +149,7 @@ def _loop(impl: str, dtype) -> str:
 
 def _unroll(T: int) -> int:
     """How far the portable loops of ``T`` steps are unrolled: fully up to
-    :data:`UNROLL_UP_TO` steps, otherwise not at all."""
+    [`UNROLL_UP_TO`][pvrnn.recurrence.UNROLL_UP_TO] steps, otherwise not at all."""
     return T if T <= UNROLL_UP_TO else 1
 
 

@@ -1,13 +1,15 @@
-"""Analysis of a run directory and its report (docs/model.md#analyses, docs/model.md#figures).
+"""Analysis of a run directory and its report
+([docs/model.md#analyses](../model.md#analyses), [docs/model.md#figures](../model.md#figures)).
 
 A run directory may hold ``config.json``, ``history.npz`` (learning), ``test_results.npz``
-(test phase) and ``stages.json`` (timings written by :mod:`pvrnn.pipeline`).
-:func:`analyze_run` computes the statistics; :func:`write_report` draws every figure
+(test phase) and ``stages.json`` (timings written by [`pvrnn.pipeline`][pvrnn.pipeline]).
+[`analyze_run`][pvrnn.report.analyze_run] computes the statistics; [`write_report`][pvrnn.report.write_report] draws
+every figure
 into ``figures/`` and writes ``report.md`` and ``report.html``, a self-contained page
-(:func:`report_html`: tables, each figure embedded beside the table it illustrates,
+([`report_html`][pvrnn.report.report_html]: tables, each figure embedded beside the table it illustrates,
 the config). Both write the same tables and sentences (``*_table``, ``*_sentence``),
 built once from the summary, so they state the same numbers in the same format;
-:mod:`pvrnn.report_page` renders them.
+[`pvrnn.report_page`][pvrnn.report_page] renders them.
 """
 
 from __future__ import annotations
@@ -195,7 +197,7 @@ def executive_flips_sentence(test: dict) -> str:
 
 def learning_table(learning: dict) -> Table:
     """Posterior response and prior sigma per area on the training data at the last
-    epoch, beside the published network's (:data:`PUBLISHED_TRAINING`)."""
+    epoch, beside the published network's (`PUBLISHED_TRAINING`)."""
     rows = []
     for a, v in learning["areas"].items():
         ref = PUBLISHED_TRAINING["posterior response"].get(a)
@@ -272,7 +274,7 @@ def _weighting_row(test: dict) -> dict:
 
 
 def weightings_table(weightings: dict) -> Table:
-    """One row per executive-KL weighting (:func:`_weighting_row` values)."""
+    """One row per executive-KL weighting (`_weighting_row` values)."""
     rows = []
     for label, w in weightings.items():
         cells = [WEIGHTING_NAMES.get(label, label)]
@@ -379,7 +381,7 @@ def test_summary(records, config: ExperimentConfig, formula: str = "paper") -> t
 
 
 def learning_summary(history, config: ExperimentConfig) -> dict:
-    """Development measures at the last recorded epoch (history from :mod:`pvrnn.learning`)."""
+    """Development measures at the last recorded epoch (history from [`pvrnn.learning`][pvrnn.learning])."""
     v, is_self = history.values, history.is_self
     last = {k: x[-1:] for k, x in v.items()}
     ctx = lambda key: {c: float(a.mean()) for c, a in analysis.development_by_context(last[key], is_self).items()}
@@ -598,7 +600,7 @@ def _learning_parts(learning: dict, formula: str, figure: Callable[[str], str]) 
 
 def report_html(summary: RunSummary, figure_files: dict[str, Path], run_dir: Path) -> str:
     """The self-contained ``report.html`` of ``summary``, with ``figure_files``
-    ({name: PNG or GIF}, as :func:`draw_figures` returns) embedded beside their tables."""
+    ({name: PNG or GIF}, as [`draw_figures`][pvrnn.report.draw_figures] returns) embedded beside their tables."""
 
     def figure(name: str) -> str:
         return page.figure_html(name, figure_files[name]) if name in figure_files else ""

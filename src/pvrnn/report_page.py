@@ -1,12 +1,13 @@
 """The building blocks of a run's report: tables, figures and the self-contained HTML page.
 
-``report.md`` and ``report.html`` state the same numbers: :mod:`pvrnn.report` builds
-each table once as a :class:`Table` of text cells, and this module writes it as
-Markdown (:meth:`Table.markdown`) or as an HTML ``<table>`` (:func:`table_html`).
+``report.md`` and ``report.html`` state the same numbers: [`pvrnn.report`][pvrnn.report] builds
+each table once as a [`Table`][pvrnn.report_page.Table] of text cells, and this module writes it as
+Markdown ([`Table.markdown`][pvrnn.report_page.Table.markdown]) or as an HTML ``<table>``
+([`table_html`][pvrnn.report_page.table_html]).
 
 The page needs nothing beside itself, so that it can be mailed or archived as one
-file: the figures are embedded as ``data:`` URIs (:func:`figure_html`), the style
-sheet is inline (:data:`STYLE`) and there is no script and no external resource.
+file: the figures are embedded as ``data:`` URIs ([`figure_html`][pvrnn.report_page.figure_html]), the style
+sheet is inline (`STYLE`) and there is no script and no external resource.
 Every text that comes from a run (names, paths, config values) is escaped. The
 layout follows the width of the window: a table and the figure that illustrates it
 stand side by side on a wide screen and one under the other on a narrow one, and a
@@ -270,7 +271,7 @@ def page(title: str, header: str, sections: Sequence[tuple[str, str, Sequence[st
 
     ``title`` is the page's title and ``<h1>``; ``header`` is HTML under it;
     ``sections`` are ``(anchor, heading, parts)`` in order, each written by
-    :func:`section`, and the table of contents links the same list, so that it
+    [`section`][pvrnn.report_page.section], and the table of contents links the same list, so that it
     names only the sections that are there.
     """
     nav = "".join(f'<li><a href="#{escape(anchor)}">{escape(heading)}</a></li>' for anchor, heading, _ in sections)

@@ -1,7 +1,7 @@
 """Test-results files: the network's and the environment's records of every
 network, step and trial, with the config and provenance beside them.
 
-One ``.npz`` written atomically (:mod:`pvrnn.files`). Arrays are (N, T, K, ...).
+One ``.npz`` written atomically ([`pvrnn.files`][pvrnn.files]). Arrays are (N, T, K, ...).
 The network's per-area fields are named by area, ``posterior_mu.<area>``; plain
 fields by their name (``executive_mu``, ``free_energy``); the environment's record
 fields ``environment.<field>`` (the arm: ``environment.joints``,
@@ -44,7 +44,7 @@ _RECORD_TYPES = {"ArmRecord": ArmRecord}
 
 
 def _field_areas(name: str, model: ModelConfig) -> list[str] | None:
-    """Area names of a per-area :class:`Records` field (None for a plain array)."""
+    """Area names of a per-area [`Records`][pvrnn.inference.Records] field (None for a plain array)."""
     if name in ("prediction", "proposal", "prediction_error"):
         return [a.name for a in model.sensory]
     if name in ("posterior_mu", "posterior_sigma", "prior_mu", "prior_sigma", "kl"):
@@ -53,7 +53,7 @@ def _field_areas(name: str, model: ModelConfig) -> list[str] | None:
 
 
 def records_to_arrays(records: Records, model: ModelConfig) -> dict[str, np.ndarray]:
-    """Named arrays of :class:`Records`: per-area fields as ``field.<area>``."""
+    """Named arrays of [`Records`][pvrnn.inference.Records]: per-area fields as ``field.<area>``."""
     out = {}
     for f in dataclasses.fields(Records):
         value, names = getattr(records, f.name), _field_areas(f.name, model)
@@ -65,7 +65,7 @@ def records_to_arrays(records: Records, model: ModelConfig) -> dict[str, np.ndar
 
 
 def arrays_to_records(arrays: dict[str, np.ndarray], model: ModelConfig, source: str) -> Records:
-    """The inverse of :func:`records_to_arrays`; a missing array is a clear error."""
+    """The inverse of [`records_to_arrays`][pvrnn.results.records_to_arrays]; a missing array is a clear error."""
     kw: dict[str, Any] = {}  # numpy arrays where the loop recorded jax arrays
     for f in dataclasses.fields(Records):
         names = _field_areas(f.name, model)

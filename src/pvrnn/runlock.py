@@ -11,7 +11,7 @@ calls learning and the test phase, which lock it again): flock locks belong to a
 open file, so a second ``open`` + ``flock`` in the same process would block itself.
 
 The lock file is the one file pvrnn writes in place rather than through
-:func:`pvrnn.files.atomic_write`: the lock belongs to its inode, so a renamed-over
+[`pvrnn.files.atomic_write`][pvrnn.files.atomic_write]: the lock belongs to its inode, so a renamed-over
 copy would be a second, unlocked file. Its PID line is only advice for messages;
 a half-written one reads as "another process".
 """
@@ -58,9 +58,9 @@ def _alive(pid: int) -> bool:
 
 
 def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
-    """Lock ``run_dir`` (created if missing) for this process; returns the key for :func:`release`.
+    """Lock ``run_dir`` (created if missing) for this process; returns the key for [`release`][pvrnn.runlock.release].
 
-    Raises :class:`RunLocked` naming the holder's PID when another process holds it.
+    Raises [`RunLocked`][pvrnn.errors.RunLocked] naming the holder's PID when another process holds it.
     """
     run_dir = Path(run_dir)
     try:
@@ -120,7 +120,7 @@ def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
 
 
 def release(key: Path) -> None:
-    """Undo one :func:`acquire`; the last one removes the lock file and unlocks."""
+    """Undo one [`acquire`][pvrnn.runlock.acquire]; the last one removes the lock file and unlocks."""
     with _guard:
         entry = _held.get(key)
         if entry is None:

@@ -5,7 +5,7 @@ the baseline — the latent units of the association area, the executive area, o
 level's meta-prior, the deterministic units, the timescales — and repeat the whole
 experiment (10 networks learned, the test phase, the analysis) for each value. A
 *sweep file* (TOML) names a base configuration and the settings; every setting
-becomes one run directory ``OUT/<name>/`` made by :func:`pvrnn.pipeline.reproduce`,
+becomes one run directory ``OUT/<name>/`` made by [`pvrnn.pipeline.reproduce`][pvrnn.pipeline.reproduce],
 exactly as ``pvrnn reproduce`` makes it, its networks learned at once (vectorised).
 
 A sweep file::
@@ -168,7 +168,7 @@ class SweepSpec:
     Attributes:
       path: the sweep file (absolute).
       title, description: free text for the report.
-      full: start from the paper's scale (:func:`pvrnn.pipeline.default_config`).
+      full: start from the paper's scale ([`pvrnn.pipeline.default_config`][pvrnn.pipeline.default_config]).
       profile: config file giving the scale (absolute path), left out by ``--full``.
       config: config file always applied (absolute path).
       data: directory of recordings (absolute path), or None for synthetic data.
@@ -410,7 +410,7 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
 
     ``full`` (the command line's ``--full``) starts from the paper's scale and leaves
     out the base's ``profile``; ``data`` (``--data``, relative to the working
-    directory) replaces the base's ``data``. Raises :class:`ConfigError` naming the
+    directory) replaces the base's ``data``. Raises [`ConfigError`][pvrnn.errors.ConfigError] naming the
     file, key and value of the first problem.
     """
     path = Path(path).resolve()
@@ -819,7 +819,7 @@ def run_sweep(
     """Run every setting not finished yet into ``out/<name>/``, then the sweep report.
 
     Args:
-      spec: the sweep (:func:`load_sweep`); cli: ``--set`` pairs for every setting.
+      spec: the sweep ([`load_sweep`][pvrnn.sweep.load_sweep]); cli: ``--set`` pairs for every setting.
       local: one setting after another in this process, without Ray.
       address: None starts a local Ray sized to this machine (or uses the Ray this
         process has already started); ``"auto"`` or ``"ray://host:port"`` joins a cluster.

@@ -1,6 +1,6 @@
 """Figures and report of a sweep directory (Idei et al. 2022, Fig. S4–S9).
 
-A sweep directory ``OUT`` holds ``sweep.json`` (see :mod:`pvrnn.sweep`) and one run
+A sweep directory ``OUT`` holds ``sweep.json`` (see [`pvrnn.sweep`][pvrnn.sweep]) and one run
 directory per setting. Everything here is read from those files, so
 ``pvrnn sweep-report OUT`` redraws it at any time, also while settings still run:
 
@@ -269,7 +269,7 @@ _HEADER = (
 
 
 def _table_cells(rows: list[dict]) -> list[list[str]]:
-    """The table's text cells per setting, in :data:`_HEADER` order (the report link apart)."""
+    """The table's text cells per setting, in `_HEADER` order (the report link apart)."""
     out = []
     for r in rows:
         s = r["summary"]

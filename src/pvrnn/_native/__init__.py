@@ -10,8 +10,8 @@ for the machine it runs on (``-march=native``); the cache name encodes the sourc
 the compiler, jaxlib and the CPU, so a change of any of them builds anew.
 
 Nothing here may break the package: without a compiler, or when the build or the
-loading fails, :func:`available` returns False (once, with a warning naming the
-reason) and :mod:`pvrnn.recurrence` runs its ``lax.scan`` loops instead.
+loading fails, `available` returns False (once, with a warning naming the
+reason) and [`pvrnn.recurrence`][pvrnn.recurrence] runs its ``lax.scan`` loops instead.
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ def cpu_devices() -> int:
 
     XLA runs one program on few threads when its operations are as small as the
     test phase's; with several devices the closed loop runs a share of the networks
-    on each (:mod:`pvrnn.closed_loop`), in parallel.
+    on each ([`pvrnn.closed_loop`][pvrnn.closed_loop]), in parallel.
     """
     text = os.environ.get("PVRNN_CPU_DEVICES", "").strip()
     if text:
@@ -168,7 +168,7 @@ def cpu_devices() -> int:
 
 
 def tune_xla() -> list[str]:
-    """Add :data:`_XLA_FLAGS` and the CPU device count (:func:`cpu_devices`) to
+    """Add `_XLA_FLAGS` and the CPU device count (`cpu_devices`) to
     ``XLA_FLAGS`` if the CPU backend has not started yet, the user has not set these
     flags and ``PVRNN_XLA_FLAGS`` is not ``0``. Returns the flags added."""
     import jaxlib

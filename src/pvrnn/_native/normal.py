@@ -2,7 +2,7 @@
 that builds the same numbers (``normal.cc``: the same threefry bits and uniforms,
 erfinv to a few float32 ulp of XLA's) at a fraction of the cost.
 
-:data:`NOISE` (environment variable ``PVRNN_NOISE``): ``auto`` (the kernel when it
+`NOISE` (environment variable ``PVRNN_NOISE``): ``auto`` (the kernel when it
 builds and the key is a plain threefry2x32 key with JAX's partitionable counters,
 else ``jax.random.normal``) or ``jax``. Read at trace time.
 """
