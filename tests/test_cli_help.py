@@ -68,7 +68,8 @@ def test_examples_parse(path, command):
             continue
         # the command the example names, found through the groups, parses its arguments
         ctx = main.make_context("pvrnn", list(argv), resilient_parsing=False)
-        group, sub = main, argv
+        group: click.Command = main
+        sub = argv
         while isinstance(group, click.Group):
             name, cmd, rest = group.resolve_command(ctx, list(sub))
             assert cmd is not None, f"example {argv}: no command {name}"

@@ -23,6 +23,7 @@ finds a page.
 from __future__ import annotations
 
 import dataclasses
+import http.server
 import importlib
 import importlib.util
 import json
@@ -310,7 +311,6 @@ def test_site_needs_no_network(site):
 def served(site):
     """The site over HTTP on 127.0.0.1 (the search index is fetched, which file:// forbids)."""
     import functools
-    import http.server
     import threading
 
     handler = functools.partial(_QuietHandler, directory=str(site))
@@ -324,7 +324,7 @@ def served(site):
         server.server_close()
 
 
-class _QuietHandler(__import__("http.server").server.SimpleHTTPRequestHandler):
+class _QuietHandler(http.server.SimpleHTTPRequestHandler):
     def log_message(self, format, *args):  # noqa: A002 - the base class's name
         pass
 

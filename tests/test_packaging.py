@@ -58,11 +58,11 @@ def test_wheel_metadata_and_files(dist):
         metadata_name = next(n for n in names if n.endswith(".dist-info/METADATA"))
         meta = Parser().parsestr(z.read(metadata_name).decode())
     assert meta["Name"] == "pvrnn" and meta["License-Expression"] == "Apache-2.0"
-    urls = meta.get_all("Project-URL")
+    urls = meta.get_all("Project-URL") or []
     assert any("10.1038/s41598-022-18207-7" in u for u in urls) and any("h-idei/pvrnn_sa" in u for u in urls)
     assert any("arxiv.org/abs/2111.02666" in u for u in urls)
     assert meta.get_all("Author") or meta.get_all("Author-email") or meta.get_all("Maintainer")
-    classifiers = meta.get_all("Classifier")
+    classifiers = meta.get_all("Classifier") or []
     assert "Intended Audience :: Science/Research" in classifiers and "Typing :: Typed" in classifiers
     assert meta["Keywords"] and "sensory attenuation" in meta["Keywords"]
     assert meta["Description-Content-Type"] == "text/markdown"

@@ -16,6 +16,7 @@ def test_network_start_and_step_repeat_run_trials(tmp_path):
     config = tiny_config(networks=2, epochs=10)
     state = experiment.learn(config, tmp_path / "run", progress=False)
     data, objects = experiment.experiment_data(config)
+    assert objects is not None
     env = ArmEnvironment.from_test_config(config.test, objects)
     together = closed_loop.run_trials(
         state.weights, state.biases, state.posterior, data.is_self, config.model, config.test, env, state.seeds
