@@ -192,7 +192,7 @@ def load_checkpoint_record(
         if found is None:
             raise CheckpointError(
                 f"{path}: no checkpoints (checkpoints/epoch_*.npz) in this directory; "
-                f"learn first with pvrnn train --out {path}"
+                f"learn first (experiment.learn(config, {str(path)!r}); pvrnn train --out {path})"
             )
         path = found
     try:

@@ -90,7 +90,9 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         _log.info(f"[2/4] learning: done already ({ckpt.name}), skipped")
     else:
         if ckpt is not None and done.get("key") not in (None, learn_key):
-            raise FileExistsError(f"{run_dir}: holds a learning run of another config; use another --out")
+            raise FileExistsError(
+                f"{run_dir}: holds a learning run of another config; use another run directory (pvrnn reproduce: --out)"
+            )
         n, E = config.train.networks, config.train.epochs
         # the epoch from the name: a damaged newest checkpoint is left to train's fallback to an older one
         already = int(ckpt.stem.split("_")[-1]) if ckpt is not None else 0
