@@ -1,15 +1,16 @@
 """Typed, frozen configuration of the model, the data, learning and the test phase.
 
-Every architectural and protocol value of docs/model.md lives here, with the paper's
+Every architectural and protocol value of [docs/model.md](../model.md) lives here, with the paper's
 values as defaults. A configuration cannot exist in an invalid state: every dataclass
 checks itself in ``__post_init__``, so direct construction, ``dataclasses.replace``,
-:func:`from_dict`, :func:`load_config` (TOML/JSON files) and :func:`with_overrides`
-(``--set KEY=VALUE``) all raise :class:`ConfigError` on an unknown key, a value of the
+[`from_dict`][pvrnn.config.from_dict], [`load_config`][pvrnn.config.load_config] (TOML/JSON files) and
+[`with_overrides`][pvrnn.config.with_overrides]
+(``--set KEY=VALUE``) all raise [`ConfigError`][pvrnn.errors.ConfigError] on an unknown key, a value of the
 wrong type, a choice outside its ``Literal`` or a value out of range. The message names
 the field by its dotted path, e.g. ``model.association.d_units: expected >= 1, got -4``
 or ``test.window: the window (12) is longer than the trial (test.length = 10)``.
 
-A string choice is written once, as a ``typing.Literal`` annotation; :func:`choices`
+A string choice is written once, as a ``typing.Literal`` annotation; [`choices`][pvrnn.config.choices]
 reads it back (e.g. for the command line's ``click.Choice``).
 """
 
@@ -38,6 +39,7 @@ __all__ = [
     "DataConfig",
     "ExperimentConfig",
     "ModelConfig",
+    "PROFILES",
     "TestConfig",
     "TrainConfig",
     "choices",
@@ -47,6 +49,7 @@ __all__ = [
     "load_config",
     "parse_key",
     "parse_override",
+    "profile_config",
     "set_key",
     "split_override",
     "to_dict",
@@ -67,9 +70,9 @@ def _join(prefix: str, name: str) -> str:
 class _FieldError(ConfigError):
     """A failed check of one field, named relative to the dataclass that checked it.
 
-    ``section`` is where that dataclass usually sits (``"test"``); :func:`from_dict`,
+    ``section`` is where that dataclass usually sits (``"test"``); [`from_dict`][pvrnn.config.from_dict],
     which knows the path the values were read from (``"model.sensory[1]"``), names the
-    field by that path instead (:meth:`at`).
+    field by that path instead (`at`).
     """
 
     def __init__(self, section: str, field_name: str, detail: str):
@@ -78,7 +81,7 @@ class _FieldError(ConfigError):
         self.detail = detail
 
     def at(self, where: str) -> ConfigError:
-        """The same failure as a plain :class:`ConfigError`, the field named below ``where``."""
+        """The same failure as a plain [`ConfigError`][pvrnn.errors.ConfigError], the field named below ``where``."""
         return ConfigError(f"{_join(where, self.field_name)}: {self.detail}")
 
     def __reduce__(self):
@@ -87,7 +90,7 @@ class _FieldError(ConfigError):
 
 
 def _checker(section: str) -> Callable[[bool, str, str], None]:
-    """``require(condition, field_name, detail)``, raising :class:`_FieldError` in ``section``."""
+    """``require(condition, field_name, detail)``, raising `_FieldError` in ``section``."""
 
     def require(condition: bool, field_name: str, detail: str) -> None:
         if not condition:
@@ -113,7 +116,7 @@ def _canonical(tp: Any, value: Any, require: Callable[[bool, str, str], None], n
 
     Integers become ``int`` (so that numpy integers serialise to JSON), numbers of a
     float field become ``float``, a list of a tuple field becomes a tuple (the configs
-    are hashable). Raises :class:`_FieldError` through ``require`` for field ``name``.
+    are hashable). Raises `_FieldError` through ``require`` for field ``name``.
     """
     origin = typing.get_origin(tp)
     if origin is Literal:
@@ -161,7 +164,7 @@ def _canonical(tp: Any, value: Any, require: Callable[[bool, str, str], None], n
 
 def _check_types(obj: Any, section: str) -> None:
     """Check every field of dataclass ``obj`` against its annotation and store its
-    canonical form (see :func:`_canonical`); the one place types and choices are checked."""
+    canonical form (see `_canonical`); the one place types and choices are checked."""
     require = _checker(section)
     # classes are hashable; mypy does not match type[...] to functools.cache's Hashable
     for name, tp in _field_types(type(obj)).items():  # type: ignore[arg-type]
@@ -175,7 +178,7 @@ def choices(cls: type, field_name: str) -> tuple[str, ...]:
     """The allowed values of a choice field, read from its ``Literal`` annotation.
 
     Example: ``choices(TestConfig, "executive_kl") == ("once", "every_step")``.
-    Raises :class:`ConfigError` when ``cls`` has no such field or it is not a choice.
+    Raises [`ConfigError`][pvrnn.errors.ConfigError] when ``cls`` has no such field or it is not a choice.
     """
     if not dataclasses.is_dataclass(cls):
         raise ConfigError(f"choices: {cls!r} is not a config dataclass")
@@ -194,7 +197,7 @@ def choices(cls: type, field_name: str) -> tuple[str, ...]:
 def _area_section(name: Any) -> str:
     """Where an area is named when it is checked on its own: ``model.areas[exteroception]``
     (the key syntax of sweep files; an area does not know whether it is the association
-    or which sensory area it is, :class:`ModelConfig` checks that)."""
+    or which sensory area it is, [`ModelConfig`][pvrnn.config.ModelConfig] checks that)."""
     label = name if isinstance(name, str) and name.isidentifier() else repr(name)
     return f"model.areas[{label}]"
 
@@ -212,7 +215,7 @@ class AreaConfig:
         (15 units with ``(4, 2)`` gives 7 units of tau 4, then 8 of tau 2).
       meta_prior: weight W of this area's KL term.
       dim: sensory dimension predicted by this area (0 for the association area;
-        :class:`ModelConfig` checks each area's dim against its role).
+        [`ModelConfig`][pvrnn.config.ModelConfig] checks each area's dim against its role).
     """
 
     name: str
@@ -262,7 +265,8 @@ _EXECUTIVE = "executive"
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The PV-RNN hierarchy: executive → association → sensory areas (docs/model.md#the-hierarchy).
+    """The PV-RNN hierarchy: executive → association → sensory areas
+    ([docs/model.md#the-hierarchy](../model.md#the-hierarchy)).
 
     Attributes:
       executive_z_units: latent units of the executive area; 0 removes the area.
@@ -270,7 +274,8 @@ class ModelConfig:
       association: the association area.
       sensory: the sensory areas, in the column order of the data files.
       pe_factor: factor before the squared prediction error. 1.0 is the published
-        code; 0.5 is the paper's equation (and the C++ port), see docs/semantics.md#the-prediction-error-factor.
+        code; 0.5 is the paper's equation (and the C++ port), see
+        [docs/semantics.md#the-prediction-error-factor](../semantics.md#the-prediction-error-factor).
     """
 
     executive_z_units: int = 1
@@ -326,7 +331,7 @@ class ModelConfig:
         return tuple(out)
 
     def sensory_index(self, name: str) -> int:
-        """Position of the sensory area ``name`` in :attr:`sensory`; ConfigError if absent."""
+        """Position of the sensory area ``name`` in `sensory`; ConfigError if absent."""
         for i, s in enumerate(self.sensory):
             if s.name == name:
                 return i
@@ -339,7 +344,8 @@ class DataConfig:
 
     Attributes:
       source: ``"synthetic"`` (the embedded default) or a directory of
-        ``target_*.txt`` files in the authors' layout (docs/model.md#the-published-recordings).
+        ``target_*.txt`` files in the authors' layout
+        ([docs/model.md#the-published-recordings](../model.md#the-published-recordings)).
       test_source: directory of test ``target_*.txt`` files (object columns used);
         empty means synthetic test trajectories.
       self_count: number of self-produced sequences; for a directory, the first
@@ -376,7 +382,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Learning (docs/model.md#learning): one Adam step per epoch over all sequences.
+    """Learning ([docs/model.md#learning](../model.md#learning)): one Adam step per epoch over all sequences.
 
     Attributes:
       networks: number of networks (seeds ``seed .. seed+networks-1``) learned at once.
@@ -414,7 +420,8 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class TestConfig:
-    """The closed-loop test phase (docs/model.md#the-arm, docs/model.md#test-phase).
+    """The closed-loop test phase
+    ([docs/model.md#the-arm](../model.md#the-arm), [docs/model.md#test-phase](../model.md#test-phase)).
 
     Attributes:
       window: length H of the sliding inference window.
@@ -431,7 +438,8 @@ class TestConfig:
       executive_kl: where the executive KL counts in the window: ``"once"`` (the
         paper: once per window, like once per sequence in learning) or
         ``"every_step"`` (at every step of the window).
-      published_quirks: reproduce the published code's test-phase quirks (docs/semantics.md#summary):
+      published_quirks: reproduce the published code's test-phase quirks
+        ([docs/semantics.md#summary](../semantics.md#summary)):
         executive KL at steps 0,2,4,6,8 of the first window and every step later
         (overrides ``executive_kl``), PID restart from angle 0, lower median.
         Default: the paper's semantics.
@@ -441,7 +449,7 @@ class TestConfig:
         as the published code): the motor prediction of the first inference
         iteration's forward pass of that step, which samples the latents and sets the
         new step's posterior to its prior along that same pass. ``"mean"``: a
-        noise-free pass. The paper is silent; see docs/semantics.md.
+        noise-free pass. The paper is silent; see [docs/semantics.md](../semantics.md).
       compare_executive_kl: ``pvrnn reproduce`` also runs the test phase under the
         other executive-KL weightings (``once``, ``every_step``, without the published
         quirks) and reports them side by side: whether the executive infers the
@@ -524,7 +532,8 @@ class ExperimentConfig:
             require(
                 test.trials <= data.test_count,
                 "test.trials",
-                f"{test.trials} trials per network, but data.test_count = {data.test_count}",
+                f"{test.trials} trials per network, but data.test_count = {data.test_count}; "
+                "set test.trials=-1 (one trial per test trajectory) or raise data.test_count",
             )
             require(
                 test.length <= data.length,
@@ -554,11 +563,11 @@ def _structure(tp: Any, value: Any, where: str) -> Any:
 
 
 def from_dict(cls: type, data: dict, where: str = "") -> Any:
-    """Build config dataclass ``cls`` from a nested dict (the form of :func:`to_dict`).
+    """Build config dataclass ``cls`` from a nested dict (the form of [`to_dict`][pvrnn.config.to_dict]).
 
     ``where`` is the dotted path of ``data`` in the whole config (``"model.sensory[1]"``);
     errors name fields by it. Unknown keys, missing required keys and invalid values
-    raise :class:`ConfigError`; missing optional keys keep their defaults.
+    raise [`ConfigError`][pvrnn.errors.ConfigError]; missing optional keys keep their defaults.
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{where or cls.__name__}: expected a table, got {type(data).__name__}")
@@ -620,7 +629,7 @@ def split_override(text: str) -> tuple[str, Any]:
 
 
 def parse_override(text: str) -> dict:
-    """``"train.epochs=100"`` → ``{"train": {"epochs": 100}}`` (see :func:`split_override`;
+    """``"train.epochs=100"`` → ``{"train": {"epochs": 100}}`` (see [`split_override`][pvrnn.config.split_override];
     an indexed key such as ``model.sensory[0].d_units`` stays one part, ``sensory[0]``)."""
     key, value = split_override(text)
     out: dict = {}
@@ -639,7 +648,7 @@ _KEY_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\*|\d+|[A-Za-z_][A-Za-z0-
 def parse_key(key: str, where: str = "") -> list[tuple[str, str | None]]:
     """``model.sensory[*].d_units`` → ``[("model", None), ("sensory", "*"), ("d_units", None)]``.
 
-    Raises :class:`ConfigError` (prefixed by ``where``) for a part that is not a name
+    Raises [`ConfigError`][pvrnn.errors.ConfigError] (prefixed by ``where``) for a part that is not a name
     with an optional ``[*]``, ``[index]`` or ``[name]``.
     """
     parts = []
@@ -699,7 +708,7 @@ def _selected(node: dict, name: str, index: str, fail: Callable[[str], NoReturn]
 
 
 def set_key(data: dict, key: str, value: Any, where: str = "") -> None:
-    """Set ``key`` to ``value`` in a nested config dict (the form of :func:`to_dict`), in place.
+    """Set ``key`` to ``value`` in a nested config dict (the form of [`to_dict`][pvrnn.config.to_dict]), in place.
 
     Plain dotted keys: a table merges into the table there, anything else replaces it
     (so a list, e.g. ``model.sensory``, replaces the whole list). ``name[*]``,
@@ -707,7 +716,7 @@ def set_key(data: dict, key: str, value: Any, where: str = "") -> None:
     ``model.sensory[*].meta_prior`` (every sensory area), ``model.sensory[0].d_units``,
     ``model.sensory[exteroception].d_units``; ``model.areas[*].d_units`` stands for the
     association area and every sensory area. Unknown names are left for
-    :func:`from_dict` to report.
+    [`from_dict`][pvrnn.config.from_dict] to report.
     """
     parts = parse_key(key, where)
 
@@ -755,16 +764,31 @@ def _read_config_file(path: Path) -> dict:
 
 
 def load_config(
-    path: str | Path | None = None, overrides: Iterable[str] = (), base: ExperimentConfig | None = None
+    path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    base: ExperimentConfig | None = None,
+    profile: str | None = None,
 ) -> ExperimentConfig:
     """Read a TOML or JSON config file (optional), then apply ``KEY=VALUE`` overrides
-    with :func:`with_overrides`.
+    with [`with_overrides`][pvrnn.config.with_overrides].
 
-    Keys the file leaves out keep their values in ``base`` (the defaults when None); a
-    list the file gives (e.g. ``[[model.sensory]]``) replaces the whole list. Errors in
-    the file name it: ``c.toml: train.networks: expected an integer, got 'ten'``.
+    Keys the file leaves out keep their values in ``base``, or in the named ``profile``
+    (one of [`PROFILES`][pvrnn.config.PROFILES]: ``"quick"``, ``"fast"``, ``"paper"``;
+    see [`profile_config`][pvrnn.config.profile_config]); with neither, the paper's
+    values (``"paper"``). A list the file gives (e.g. ``[[model.sensory]]``) replaces
+    the whole list. Errors in the file name it: ``c.toml: train.networks: expected an
+    integer, got 'ten'``.
+
+    Args:
+      path: a ``.toml`` or ``.json`` file of sections (``model``, ``data``, ``train``,
+        ``test``), every key optional; None reads none.
+      overrides: ``KEY=VALUE`` strings (e.g. ``"train.epochs=100"``), applied last.
+      base: the config the file and overrides change; not together with ``profile``.
+      profile: the name of the profile the file and overrides change.
     """
-    config = base if base is not None else ExperimentConfig()
+    if base is not None and profile is not None:
+        raise ConfigError(f"load_config: give base= or profile={profile!r}, not both")
+    config = base if base is not None else profile_config(profile or "paper")
     if path is not None:
         path = Path(path)
         loaded = _read_config_file(path)
@@ -776,8 +800,8 @@ def load_config(
 
 
 def with_overrides(config: ExperimentConfig, overrides: Iterable[str]) -> ExperimentConfig:
-    """``config`` with ``KEY=VALUE`` overrides (see :func:`split_override` and, for the
-    indexed keys such as ``model.sensory[*].z_units``, :func:`set_key`) applied.
+    """``config`` with ``KEY=VALUE`` overrides (see [`split_override`][pvrnn.config.split_override] and, for
+    the indexed keys such as ``model.sensory[*].z_units``, [`set_key`][pvrnn.config.set_key]) applied.
 
     All overrides are applied before the result is checked, so that values that must
     agree (e.g. ``test.length`` and ``test.switch_step``) can change together.
@@ -812,3 +836,53 @@ def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
 def config_to_json(config: ExperimentConfig) -> str:
     """``config`` as indented JSON with sorted keys (stable, so it can be hashed)."""
     return json.dumps(to_dict(config), indent=2, sort_keys=True)
+
+
+# ------------------------------------------------------------------ profiles
+
+PROFILES: tuple[str, ...] = ("quick", "fast", "paper")
+"""The named scales of the experiment, shared by [`load_config`][pvrnn.config.load_config] (``profile=``),
+every command that learns (``--profile``) and the sweep base: the same model, data
+layout and test phase, learned for longer or shorter.
+
+* ``"quick"``: the embedded default of ``pvrnn reproduce`` (minutes on 2 cores):
+  8 + 8 synthetic sequences of 200 steps, 10 networks × 12,000 epochs at learning
+  rate 0.01, 4 test trials per network ([docs/semantics.md#the-embedded-default](../semantics.md#the-embedded-default)).
+* ``"fast"``: ``configs/fast.toml``: 10 networks × 20,000 epochs at 0.005, one
+  test trial per test trajectory
+  ([docs/semantics.md#the-fast-learning-profile](../semantics.md#the-fast-learning-profile)).
+* ``"paper"``: the paper's values (the dataclasses' defaults): 10 networks ×
+  200,000 epochs at 0.001, 24 + 24 sequences, 8 test trials per network.
+"""
+
+
+def _quick_profile() -> ExperimentConfig:
+    # The paper's model, sequence length and test phase; what costs time is shrunk. At
+    # 0.005 for 8,000-16,000 epochs the prior precision had separated in only some
+    # networks (test-phase prior-sigma t-test p = 0.087-0.39); at 0.01 both measures
+    # of sensory attenuation differ between the contexts.
+    return ExperimentConfig(
+        data=DataConfig(self_count=8, length=200, test_count=4),
+        train=TrainConfig(networks=10, epochs=12_000, learning_rate=0.01, checkpoint_every=1000, chunk=100),
+        test=TestConfig(trials=4),
+    )
+
+
+def _fast_profile() -> ExperimentConfig:
+    # configs/fast.toml writes the same values out (a test holds the two equal)
+    return ExperimentConfig(
+        train=TrainConfig(networks=10, epochs=20_000, learning_rate=0.005, checkpoint_every=1000, chunk=100),
+        test=TestConfig(trials=-1),
+    )
+
+
+def profile_config(name: str) -> ExperimentConfig:
+    """The config of the profile ``name`` (one of [`PROFILES`][pvrnn.config.PROFILES]).
+
+    Raises:
+      ConfigError: ``name`` is not a profile; the message lists them.
+    """
+    makers = {"quick": _quick_profile, "fast": _fast_profile, "paper": ExperimentConfig}
+    if name not in makers:
+        raise ConfigError(f"profile {name!r}: expected one of {', '.join(PROFILES)}")
+    return makers[name]()

@@ -1,15 +1,16 @@
-"""The learning phase (docs/model.md#learning): free-energy minimisation over weights and adaptive
+"""The learning phase ([docs/model.md#learning](../model.md#learning)): free-energy minimisation over weights and
+adaptive
 variables for an ensemble of networks at once, and the training loop of a run directory.
 
-One epoch is one Adam step of every network of a :class:`~pvrnn.ensemble.LearningState`
+One epoch is one Adam step of every network of a [`LearningState`][pvrnn.ensemble.LearningState]
 on all sequences (full BPTT). Networks are independent: ``vmap`` runs them in one
 program, and network ``seed`` inside an ensemble computes what it computes alone.
 
 Randomness is a pure function of (seed, epoch): the noise of epoch e for the network
 of seed s is drawn from ``fold_in(fold_in(PRNGKey(s), NOISE_TAG), e)``
-(:mod:`pvrnn.ensemble`), so resuming needs no RNG state beyond the epoch (the root
-keys are stored anyway). The state is stored by :mod:`pvrnn.checkpoint`, measured
-by :mod:`pvrnn.history`.
+([`pvrnn.ensemble`][pvrnn.ensemble]), so resuming needs no RNG state beyond the epoch (the root
+keys are stored anyway). The state is stored by [`pvrnn.checkpoint`][pvrnn.checkpoint], measured
+by [`pvrnn.history`][pvrnn.history].
 """
 
 from __future__ import annotations
@@ -154,7 +155,8 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devi
 def train_epochs(
     state: LearningState, chunk_fn: Callable, epochs: int
 ) -> tuple[LearningState, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Advance every network by ``epochs`` epochs with a function of :func:`make_train_chunk`.
+    """Advance every network by ``epochs`` epochs with a function of
+    [`make_train_chunk`][pvrnn.learning.make_train_chunk].
 
     Returns the new state and (F, PE, KL) per epoch and network, each (epochs, N).
     """
@@ -197,7 +199,7 @@ def ensemble_pass(state: LearningState, model: ModelConfig, mode: str = "mean", 
     sampled from the posterior; ``"prior"`` — every area's latent sampled from its
     prior p(z_t | d_{t−1}) (the executive from its learned posterior per sequence),
     i.e. free generation; ``"prior_mean"`` — the same with z = prior mean.
-    Returns a :class:`Trajectory` with a leading network axis.
+    Returns a [`Trajectory`][pvrnn.model.Trajectory] with a leading network axis.
     """
     if mode not in PASS_MODES:
         raise ValueError(f"mode: expected one of {PASS_MODES}, got {mode!r}")
@@ -366,12 +368,12 @@ def train(
     at every checkpoint; each checkpoint carries its own record too, so a kill
     between the two files loses nothing). With ``resume``, learning continues from
     the newest usable checkpoint and reaches the same numbers as an uninterrupted
-    run; :data:`RESUMABLE_KEYS` may change on resume (recorded as ``changes`` in the
+    run; `RESUMABLE_KEYS` may change on resume (recorded as ``changes`` in the
     checkpoints' and the history's metadata), nothing else.
 
-    The run directory is locked (:mod:`pvrnn.runlock`) while learning runs. On
+    The run directory is locked ([`pvrnn.runlock`][pvrnn.runlock]) while learning runs. On
     SIGINT/SIGTERM the current chunk is finished, a checkpoint written and
-    :class:`~pvrnn.errors.Interrupted` raised. Raises :class:`TrainingDiverged`
+    [`Interrupted`][pvrnn.errors.Interrupted] raised. Raises [`TrainingDiverged`][pvrnn.errors.TrainingDiverged]
     when the free energy or any array of the state stops being finite; every
     checkpoint written is finite.
     """
@@ -388,7 +390,7 @@ def train(
         # before the lock, which would create the directory
         raise CheckpointError(
             f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
-            "directory? Leave out --resume to start a new run there"
+            "directory? Leave out resume=True (pvrnn train: --resume) to start a new run there"
         )
     with runlock.locked(run_dir, "pvrnn train"):
         return _train(config, data, targets, run_dir, resume, progress, keep_checkpoints)
@@ -415,11 +417,14 @@ def _train(
     fingerprint = data_fingerprint(data.targets, data.is_self)
     files = list_checkpoints(run_dir)
     if files and not resume:
-        raise CheckpointError(f"{run_dir}: holds checkpoints already; resume with --resume or choose another directory")
+        raise CheckpointError(
+            f"{run_dir}: holds checkpoints already; resume with resume=True "
+            "(pvrnn train: --resume) or choose another directory"
+        )
     if resume and not files and not config_path.is_file():
         raise CheckpointError(
             f"{run_dir}: nothing to resume (no config.json, no checkpoints/); a mistyped "
-            "directory? Leave out --resume to start a new run there"
+            "directory? Leave out resume=True (pvrnn train: --resume) to start a new run there"
         )
     changes: list[dict] = []
     last_good: Path | None = None  # the newest checkpoint known to load: for the divergence message
@@ -495,7 +500,7 @@ def _train(
             newest = latest_checkpoint(run_dir)
             raise OutputError(
                 f"{err}; learning stopped at epoch {state.epoch}, newest checkpoint "
-                f"{newest or 'none'}; make room and continue with --resume"
+                f"{newest or 'none'}; make room and continue with resume=True (pvrnn train: --resume)"
             ) from None
         prune_checkpoints(run_dir, keep_checkpoints)
         return path
@@ -511,8 +516,8 @@ def _train(
                 n = min(tc.chunk, next_ckpt - state.epoch, tc.epochs - state.epoch)
                 new, (F, pe, kl) = train_epochs(state, chunk_fn, n)
                 advice = (
-                    f"last good checkpoint: {last_good}; resume from it with a lower learning rate "
-                    "(--resume --set train.learning_rate=...) or check the data"
+                    f"last good checkpoint: {last_good}; resume from it (resume=True; pvrnn train: --resume) "
+                    "with a lower train.learning_rate, or check the data"
                     if last_good
                     else "no checkpoint written yet; start again with a lower train.learning_rate or check the data"
                 )

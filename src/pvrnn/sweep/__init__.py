@@ -4,22 +4,22 @@ The supplementary experiments of Idei et al. 2022 (Fig. S4–S9) change one thin
 the baseline — the latent units of the association area, the executive area, one
 level's meta-prior, the deterministic units, the timescales — and repeat the whole
 experiment (10 networks learned, the test phase, the analysis) for each value. A
-*sweep file* (TOML, docs/sweeps.md) names a base configuration and the settings;
+*sweep file* (TOML, [docs/sweeps.md](../sweeps.md)) names a base configuration and the settings;
 every setting becomes one run directory ``OUT/<name>/`` made by
-:func:`pvrnn.pipeline.reproduce`, exactly as ``pvrnn reproduce`` makes it.
+[`pvrnn.pipeline.reproduce`][pvrnn.pipeline.reproduce], exactly as ``pvrnn reproduce`` makes it.
 
 The package, one module per concept:
 
-* :mod:`~pvrnn.sweep.spec`: the sweep file (settings, grid, includes, figures, findings);
-* :mod:`~pvrnn.sweep.names`: setting names, each one safe path component inside ``OUT``;
-* :mod:`~pvrnn.sweep.configs`: each setting's config, all checked before a run;
-* :mod:`~pvrnn.sweep.figures`: the one registry of figure kinds and their drawings;
-* :mod:`~pvrnn.sweep.measures`: what is read of a run directory, per sensory area;
-* :mod:`~pvrnn.sweep.verdict`: the paper's findings as data, their tests and verdicts;
-* :mod:`~pvrnn.sweep.state`: ``OUT/sweep.json``; :mod:`~pvrnn.sweep.progress`: the progress lines;
-* :mod:`~pvrnn.sweep.task`: one setting (the Ray task); :mod:`~pvrnn.sweep.runner`: the
-  driver and :class:`SweepOptions`; :mod:`~pvrnn.sweep.on_ray`: the Ray runner;
-* :mod:`~pvrnn.sweep.report`: the sweep report.
+* [`spec`][pvrnn.sweep.spec]: the sweep file (settings, grid, includes, figures, findings);
+* [`names`][pvrnn.sweep.names]: setting names, each one safe path component inside ``OUT``;
+* [`configs`][pvrnn.sweep.configs]: each setting's config, all checked before a run;
+* [`figures`][pvrnn.sweep.figures]: the one registry of figure kinds and their drawings;
+* [`measures`][pvrnn.sweep.measures]: what is read of a run directory, per sensory area;
+* [`verdict`][pvrnn.sweep.verdict]: the paper's findings as data, their tests and verdicts;
+* [`state`][pvrnn.sweep.state]: ``OUT/sweep.json``; [`progress`][pvrnn.sweep.progress]: the progress lines;
+* [`task`][pvrnn.sweep.task]: one setting (the Ray task); [`runner`][pvrnn.sweep.runner]: the
+  driver and [`SweepOptions`][pvrnn.sweep.runner.SweepOptions]; [`on_ray`][pvrnn.sweep.on_ray]: the Ray runner;
+* [`report`][pvrnn.sweep.report]: the sweep report.
 
 Storage rule: every setting writes its run directory straight into ``OUT/<name>/``,
 so ``OUT`` must be on storage that every node of a Ray cluster sees under the same

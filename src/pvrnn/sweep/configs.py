@@ -2,7 +2,7 @@
 
 ``pipeline.default_config(full, data)``, then the profile file, then the config
 file, then ``base.set``, the setting's ``set``, and last the command line's
-``--set``; the overrides go through the one grammar of :func:`pvrnn.config.set_key`.
+``--set``; the overrides go through the one grammar of [`pvrnn.config.set_key`][pvrnn.config.set_key].
 """
 
 from __future__ import annotations

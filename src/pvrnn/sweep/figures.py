@@ -1,6 +1,7 @@
 """The sweep figures: the one registry of figure kinds (title, drawing, data they need).
 
-A kind is a :class:`FigureKind`; :data:`KINDS` maps its name (the ``kind`` of a
+A kind is a [`FigureKind`][pvrnn.sweep.figures.FigureKind]; [`KINDS`][pvrnn.sweep.figures.KINDS] maps its name
+(the ``kind`` of a
 sweep file's ``[[figure]]``) to it. The sweep file is checked against this registry,
 the default figures take their titles from it, and the report draws with it, so
 adding a kind is one entry here and its drawing function.
@@ -13,7 +14,7 @@ adding a kind is one entry here and its drawing function.
 * ``learning`` (Fig. S8): prediction error and free energy per training sequence.
 
 Every drawing function takes ``(data, labels, title, missing)``: per setting its
-:class:`~pvrnn.sweep.measures.SettingData` or None, its axis label, the figure's
+[`SettingData`][pvrnn.sweep.measures.SettingData] or None, its axis label, the figure's
 title, and what to say where a setting has no data; it returns the figure.
 """
 

@@ -4,7 +4,7 @@ A setting's name is its run directory ``OUT/<name>/``, so it must be one path
 component that cannot climb out of ``OUT`` or stand for one of the sweep's own
 files: letters, digits and ``. _ + = -``, beginning with a letter or digit, without
 ``..`` and without a line break (the whole name is matched, not its first line).
-Grid settings are named from their keys and values (:func:`grid_name`); those names
+Grid settings are named from their keys and values ([`grid_name`][pvrnn.sweep.names.grid_name]); those names
 obey the same rule, a value that is not a safe name part becoming a short digest.
 """
 
@@ -33,7 +33,7 @@ def _safe(text: str, pattern: re.Pattern) -> bool:
 
 
 def check_name(name: Any, where: str) -> str:
-    """``name`` if it is a safe run-directory name (see the module), else :class:`ConfigError`."""
+    """``name`` if it is a safe run-directory name (see the module), else [`ConfigError`][pvrnn.errors.ConfigError]."""
     if not isinstance(name, str) or not _safe(name, _NAME) or name.lower() in RESERVED:
         raise ConfigError(
             f"{where}: expected a directory name of letters, digits and . _ + = - (not beginning with . _ + = -, "

@@ -1,8 +1,8 @@
 """The Ray runner: start or join Ray, one task per setting, follow them to the end.
 
-Before ``ray.init`` the address is probed (:func:`check_ray_address`): a TCP connect
+Before ``ray.init`` the address is probed ([`check_ray_address`][pvrnn.sweep.on_ray.check_ray_address]): a TCP connect
 and the HTTP/2 handshake every Ray server (the GCS, the Ray client server) speaks,
-each within :data:`PROBE_SECONDS`. So a port where nothing listens, or where
+each within [`PROBE_SECONDS`][pvrnn.sweep.on_ray.PROBE_SECONDS]. So a port where nothing listens, or where
 something else does (a web server), fails within seconds with one line instead of
 ``ray.init`` waiting for a cluster that will not answer.
 """
@@ -61,7 +61,7 @@ def _handshake(host: str, port: int, timeout: float) -> bytes:
 
 
 def check_ray_address(address: str, what: str, timeout: float = PROBE_SECONDS) -> None:
-    """Raise :class:`ConnectionError` (one line) unless a Ray server answers at ``HOST:PORT``."""
+    """Raise `ConnectionError` (one line) unless a Ray server answers at ``HOST:PORT``."""
     host, _, port = address.removeprefix("ray://").rpartition(":")
     try:
         head = _handshake(host or "127.0.0.1", int(port), timeout)
@@ -144,7 +144,7 @@ def _mark_started(out: Path, names, token: str, state: SweepState, progress: Pro
 def run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, record, options) -> None:
     """Submit one task per setting (``todo``: (setting, config JSON) pairs) and follow
     them until every one has ended; ``options`` is the sweep's
-    :class:`~pvrnn.sweep.runner.SweepOptions`. A stop cancels the unfinished tasks."""
+    [`SweepOptions`][pvrnn.sweep.runner.SweepOptions]. A stop cancels the unfinished tasks."""
     refs: dict = {}
     try:
         cpus, gpus = _resources(ray, options.cpus_per_setting, options.gpus_per_setting, len(todo), options.echo)

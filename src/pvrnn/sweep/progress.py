@@ -43,7 +43,7 @@ def duration(seconds: float) -> str:
 
 
 class Progress:
-    """Counts and the ETA of the settings ``todo`` (see the module); :meth:`show` prints a line."""
+    """Counts and the ETA of the settings ``todo`` (see the module); `show` prints a line."""
 
     def __init__(
         self, out: Path, todo: list[tuple[Setting, ExperimentConfig]], skipped: int, echo: Callable[[str], None]

@@ -1,13 +1,13 @@
 """The sweep report: figures, tables and verdicts of a sweep directory (Idei et al. 2022, Fig. S4–S9).
 
-Everything is read from ``OUT/sweep.json`` (:mod:`pvrnn.sweep.state`) and the run
+Everything is read from ``OUT/sweep.json`` ([`pvrnn.sweep.state`][pvrnn.sweep.state]) and the run
 directories, so ``pvrnn sweep-report OUT`` redraws it at any time, also while
-settings still run. :func:`write_sweep_report` writes
+settings still run. [`write_sweep_report`][pvrnn.sweep.report.write_sweep_report] writes
 
 * ``OUT/figures/<name>.png`` (and ``.svg``): every figure of the sweep file, drawn by
-  its kind in :data:`pvrnn.sweep.figures.KINDS`;
+  its kind in [`pvrnn.sweep.figures.KINDS`][pvrnn.sweep.figures.KINDS];
 * ``OUT/sweep_report.md`` and ``OUT/sweep_report.html`` (self-contained, rendered
-  through :mod:`pvrnn.report_page`): the verdict table (:mod:`pvrnn.sweep.verdict`),
+  through [`pvrnn.report_page`][pvrnn.report_page]): the verdict table ([`pvrnn.sweep.verdict`][pvrnn.sweep.verdict]),
   every setting's test-phase statistics (the paired t-tests of its ``summary.json``)
   with a link to its own report, and the figures;
 * ``OUT/sweep_summary.json``: the verdicts and the settings' rows as data.
@@ -61,7 +61,7 @@ class SettingStatus:
 
 
 def setting_statuses(out: Path, state: dict, names) -> dict[str, SettingStatus]:
-    """A :class:`SettingStatus` per name (the learning histories read once)."""
+    """A [`SettingStatus`][pvrnn.sweep.report.SettingStatus] per name (the learning histories read once)."""
     settings = state.get("settings", {})
     return {n: SettingStatus(out, n, settings.get(n)) for n in dict.fromkeys(names)}
 
@@ -147,7 +147,7 @@ _SETTING_HEADERS = (
 
 
 def _setting_cells(status: SettingStatus, summary: dict) -> list[str]:
-    """One setting's text cells, in :data:`_SETTING_HEADERS` order."""
+    """One setting's text cells, in `_SETTING_HEADERS` order."""
     s = summary
     cfg = s.get("config", {}).get("train", {})
     size = f"{cfg.get('networks', '–')} × {s.get('learning', {}).get('epoch', '–')}" if s else "–"

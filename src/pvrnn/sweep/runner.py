@@ -1,7 +1,7 @@
 """Running a sweep: every setting not finished yet into ``OUT/<name>/``, then the sweep report.
 
 One driver per sweep directory: the driver holds ``OUT``'s lock
-(:mod:`pvrnn.runlock`) while it runs, so a second ``pvrnn sweep`` into the same
+([`pvrnn.runlock`][pvrnn.runlock]) while it runs, so a second ``pvrnn sweep`` into the same
 ``OUT`` stops at once with one line. SIGINT and SIGTERM stop the driver promptly:
 the setting that runs is recorded as ``interrupted`` (learning first finishes its
 chunk and writes a checkpoint; a second signal stops at once), no further setting
@@ -36,7 +36,7 @@ class SweepOptions:
     """How a sweep runs.
 
     Attributes:
-      cli: ``--set`` pairs for every setting (:func:`pvrnn.sweep.parse_sets`).
+      cli: ``--set`` pairs for every setting ([`pvrnn.sweep.parse_sets`][pvrnn.sweep.spec.parse_sets]).
       local: one setting after another in this process, without Ray.
       address: None starts a local Ray sized to this machine (or uses the Ray this
         process has already started); ``"auto"`` or ``"ray://host:port"`` joins a cluster.
@@ -86,7 +86,7 @@ class _Stop(KeyboardInterrupt):
 
 @contextlib.contextmanager
 def _signals_stop() -> Iterator[None]:
-    """SIGINT and SIGTERM raise :class:`_Stop` in the driver (main thread only). Learning
+    """SIGINT and SIGTERM raise `_Stop` in the driver (main thread only). Learning
     installs its own handler while it runs and restores this one afterwards."""
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -115,7 +115,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions = SweepOpt
     """Run every setting of ``spec`` not finished yet into ``out/<name>/``, then the sweep report.
 
     Every config is built and checked, and Ray reached, before anything is written.
-    Raises :class:`~pvrnn.errors.Interrupted` when stopped by SIGINT/SIGTERM.
+    Raises [`Interrupted`][pvrnn.errors.Interrupted] when stopped by SIGINT/SIGTERM.
     """
     chosen = plan(spec, options.cli, options.only)
     out = Path(out).resolve()

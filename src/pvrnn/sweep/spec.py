@@ -1,11 +1,12 @@
 """The sweep file: its settings (explicit and a grid), included files, figures and findings.
 
-:func:`load_sweep` reads and checks a sweep file (TOML, the format of docs/sweeps.md)
-into a frozen :class:`SweepSpec`; nothing is written. Every problem is one
-:class:`~pvrnn.config.ConfigError` naming the file, the key and the value. Override
-keys are checked by the one grammar of :func:`pvrnn.config.parse_key`; figure kinds
-by the registry :data:`pvrnn.sweep.figures.KINDS`; findings by
-:func:`pvrnn.sweep.verdict.finding_from_table`.
+[`load_sweep`][pvrnn.sweep.spec.load_sweep] reads and checks a sweep file
+(TOML, the format of [docs/sweeps.md](../sweeps.md))
+into a frozen [`SweepSpec`][pvrnn.sweep.spec.SweepSpec]; nothing is written. Every problem is one
+[`ConfigError`][pvrnn.errors.ConfigError] naming the file, the key and the value. Override
+keys are checked by the one grammar of [`pvrnn.config.parse_key`][pvrnn.config.parse_key]; figure kinds
+by the registry [`pvrnn.sweep.figures.KINDS`][pvrnn.sweep.figures.KINDS]; findings by
+[`pvrnn.sweep.verdict.finding_from_table`][pvrnn.sweep.verdict.finding_from_table].
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ class Setting:
 
 @dataclass(frozen=True)
 class FigureSpec:
-    """One sweep figure: its file stem, kind (a key of :data:`~pvrnn.sweep.figures.KINDS`),
+    """One sweep figure: its file stem, kind (a key of [`KINDS`][pvrnn.sweep.figures.KINDS]),
     title, settings and their axis labels."""
 
     name: str
@@ -72,7 +73,7 @@ class SweepSpec:
     Attributes:
       path: the sweep file (absolute).
       title, description: free text for the report.
-      full: start from the paper's scale (:func:`pvrnn.pipeline.default_config`).
+      full: start from the paper's scale ([`pvrnn.pipeline.default_config`][pvrnn.pipeline.default_config]).
       profile: config file giving the scale (absolute path), left out by ``--full``.
       config: config file always applied (absolute path).
       data: directory of recordings (absolute path), or None for synthetic data.
@@ -332,7 +333,7 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
 
     ``full`` (the command line's ``--full``) starts from the paper's scale and leaves
     out the base's ``profile``; ``data`` (``--data``, relative to the working
-    directory) replaces the base's ``data``. Raises :class:`ConfigError` naming the
+    directory) replaces the base's ``data``. Raises [`ConfigError`][pvrnn.errors.ConfigError] naming the
     file, key and value of the first problem.
     """
     path = _path(str(path), "sweep file", Path.cwd(), "")

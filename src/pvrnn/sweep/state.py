@@ -3,7 +3,7 @@
 ``settings[name]`` holds ``label``, ``overrides`` (text), ``digest`` (of its config),
 ``status`` (pending, running, done, failed, interrupted), ``error``, ``seconds``,
 ``host``, ``finished`` (Unix time). The file is written atomically
-(:func:`pvrnn.files.write_text`); one that is not a JSON object of that shape — a
+([`pvrnn.files.write_text`][pvrnn.files.write_text]); one that is not a JSON object of that shape — a
 truncated file, ``[]``, bytes that are not UTF-8 — is refused with one line.
 """
 
@@ -27,7 +27,8 @@ STATE_FILE = "sweep.json"
 
 
 def read_state(out: Path) -> dict:
-    """The contents of ``out/sweep.json``, checked to be a sweep state (:class:`CheckpointError` if not)."""
+    """The contents of ``out/sweep.json``, checked to be a sweep state
+    ([`CheckpointError`][pvrnn.errors.CheckpointError] if not)."""
     path = out / STATE_FILE
     if not path.is_file():
         raise CheckpointError(f"{out}: no {STATE_FILE}; not a sweep directory (run pvrnn sweep first)")
@@ -54,7 +55,7 @@ def read_state(out: Path) -> dict:
 
 @dataclass
 class SweepState:
-    """The sweep state of ``OUT`` in memory; :meth:`save` writes it back."""
+    """The sweep state of ``OUT`` in memory; `save` writes it back."""
 
     path: Path
     doc: dict = field(default_factory=dict)

@@ -1,10 +1,10 @@
 """One setting run to its report: the task a Ray worker runs (or the ``--local`` loop calls).
 
-The task holds the setting's run lock (:mod:`pvrnn.runlock`) for the whole setting —
+The task holds the setting's run lock ([`pvrnn.runlock`][pvrnn.runlock]) for the whole setting —
 data, learning, test phase and report — so that no other writer enters it between
 stages. It never raises for the setting's own errors: it returns a result dict, so
 that one failing setting does not stop the others; a stop by SIGINT/SIGTERM
-(:class:`~pvrnn.errors.Interrupted`, raised by learning after its checkpoint) comes
+([`Interrupted`][pvrnn.errors.Interrupted], raised by learning after its checkpoint) comes
 back as ``interrupted``, not ``failed``, for the driver to stop the sweep.
 """
 
