@@ -7,10 +7,16 @@ tiny_config``); the fixtures live in conftest.py.
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 from pathlib import Path
 from typing import Any
 
 from pvrnn.config import AreaConfig, DataConfig, ExperimentConfig, ModelConfig, TestConfig, TrainConfig
+
+#: In CI (``CI`` set) with a C++ compiler present the native kernel must build: tests that
+#: need it fail there instead of skipping.
+NATIVE_REQUIRED = bool(os.environ.get("CI")) and shutil.which(os.environ.get("CXX") or "g++") is not None
 
 #: The authors' recordings and trained network, beside the repository (never copied in).
 PUBLISHED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pvrnn_sa"

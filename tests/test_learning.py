@@ -9,7 +9,7 @@ from pvrnn import learning
 from pvrnn.checkpoint import load_checkpoint
 from pvrnn.data import load_sequences, synthetic_sequences
 from pvrnn.ensemble import init_learning
-from pvrnn.errors import CheckpointError, ConfigError, TrainingDiverged
+from pvrnn.errors import CheckpointError, TrainingDiverged
 from pvrnn.history import load_history
 
 
@@ -164,22 +164,3 @@ def test_forward_passes(tiny_data):
     assert np.isfinite(np.asarray(prior_mean.predictions[1])).all()
     with pytest.raises(ValueError, match="mode"):
         learning.ensemble_pass(state, cfg.model, "bogus")
-
-
-def test_networks_spread_over_devices_learn_the_same():
-    """Learning with the networks split over 2 CPU devices matches one device to
-    float32 rounding (the sharded program is compiled a little differently)."""
-    import jax as _jax
-
-    if _jax.local_device_count() < 2:
-        pytest.skip("needs 2 CPU devices (PVRNN_CPU_DEVICES)")
-    cfg = tiny_config(networks=2)
-    train, _ = synthetic_sequences(cfg.data)
-    state = init_learning(cfg, cfg.data.length, train.targets.shape[0])
-    runs = [learning.train_epochs(state, learning.make_train_chunk(cfg, _targets(train), devices=d), 5) for d in (1, 2)]
-    (one, f_one), (two, f_two) = runs
-    np.testing.assert_allclose(f_one[0], f_two[0], rtol=1e-5)
-    for a, b in zip(_jax.tree_util.tree_leaves(one.weights), _jax.tree_util.tree_leaves(two.weights)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    with pytest.raises(ConfigError, match="devices = 3: expected a divisor of the 2 networks"):
-        learning.train_epochs(state, learning.make_train_chunk(cfg, _targets(train), devices=3), 1)

@@ -1,18 +1,23 @@
 """The native recurrence kernel against the lax.scan loops (float32 rounding), its
 fallback, and the model's two paths."""
 
+import dataclasses
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from helpers import tiny_config
+from helpers import NATIVE_REQUIRED, tiny_config
 from pvrnn import _native, recurrence
 from pvrnn import model as M
+from pvrnn.errors import ConfigError
 from pvrnn.free_energy import free_energy, free_energy_terms
 from pvrnn.recurrence import leaky_recurrence, leaky_recurrence_lowrank
 
-needs_native = pytest.mark.skipif(not _native.available(), reason=f"{_native.status()}")
+# In CI, where a compiler is present, the kernel must build: these tests then fail instead of skipping.
+needs_native = pytest.mark.skipif(not _native.available() and not NATIVE_REQUIRED, reason=f"{_native.status()}")
 
 
 def _problem(rng, N, T, S, D, Z=0):
@@ -120,12 +125,10 @@ def test_model_paths_agree():
         _close(a, b_, rtol=2e-5)
 
 
-def test_scan_switch_and_bad_values(monkeypatch):
-    monkeypatch.setattr(recurrence, "CPU_LOOP", "scan")
-    assert not recurrence.native_selected("custom")
-    monkeypatch.setattr(recurrence, "CPU_LOOP", "bogus")
-    with pytest.raises(ValueError, match="PVRNN_RECURRENCE"):
-        recurrence.native_selected("custom")
+def test_scan_choice_and_bad_values():
+    assert not recurrence.native_selected("scan")
+    with pytest.raises(ConfigError, match="model.recurrence"):
+        dataclasses.replace(tiny_config().model, recurrence="fast")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="recurrence implementation"):
         leaky_recurrence(
             jnp.zeros((2, 2)),
@@ -138,8 +141,16 @@ def test_scan_switch_and_bad_values(monkeypatch):
         )
 
 
-def test_float64_uses_scan():
+def test_float64_uses_scan_with_one_warning(monkeypatch):
     assert not recurrence.native_selected("custom", jnp.float64)
+    monkeypatch.setattr(recurrence, "_warned", set())
+    with jax.enable_x64(True):
+        args = [jnp.zeros((2, 2), jnp.float64), jnp.ones((3, 1, 2), jnp.float64), jnp.zeros((1, 2), jnp.float64)]
+        with pytest.warns(RuntimeWarning, match="computes in float32, these arrays are float64"):
+            leaky_recurrence(*args, args[2], jnp.full(2, 0.5), jnp.full(2, 0.5))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # the second time: no warning
+            leaky_recurrence(*args, args[2], jnp.full(2, 0.5), jnp.full(2, 0.5))
 
 
 def test_missing_compiler_falls_back_with_a_warning(monkeypatch, tmp_path):
@@ -173,21 +184,14 @@ def test_native_normal_draws_are_jax_random_normal(shape):
     assert np.mean(a == b) > 0.8
 
 
-def test_noise_switch_uses_jax_random(monkeypatch):
+def test_noise_choice_uses_jax_random():
     from pvrnn._native import normal
 
-    monkeypatch.setattr(normal, "NOISE", "jax")
     key = jax.random.PRNGKey(4)
-    np.testing.assert_array_equal(normal.standard_normal(key, (5, 3)), jax.random.normal(key, (5, 3)))
-    monkeypatch.setattr(normal, "NOISE", "bogus")
-    with pytest.raises(ValueError, match="PVRNN_NOISE"):
-        normal.standard_normal(key, (2,))
-
-
-def test_xla_flags_are_left_alone_once_the_backend_runs(monkeypatch):
-    jnp.zeros(1).block_until_ready()  # the backend has started
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
-    assert _native.tune_xla() == []
-    import os
-
-    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
+    np.testing.assert_array_equal(normal.standard_normal(key, (5, 3), "jax"), jax.random.normal(key, (5, 3)))
+    cfg = dataclasses.replace(tiny_config().model, noise="jax")
+    drawn = M.draw_noise(key, cfg, 5, 3)
+    sizes = [cfg.executive_z_units] + [a.z_units for a in cfg.areas]
+    np.testing.assert_array_equal(drawn.executive, jax.random.normal(key, (5, 3, sum(sizes)))[..., : sizes[0]])
+    with pytest.raises(ValueError, match="noise: expected one of"):
+        normal.standard_normal(key, (2,), "bogus")

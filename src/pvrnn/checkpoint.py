@@ -199,8 +199,8 @@ def load_checkpoint_record(
         arrays, meta, epoch, seeds, saved = _read_checkpoint(path)
     except CheckpointError as err:
         raise (_with_alternative(path, err) if suggest else err) from None
-    if config is not None and to_dict(config.model) != to_dict(saved.model):
-        diffs = config_differences(to_dict(saved.model), to_dict(config.model), "model")
+    if config is not None and _architecture(config) != _architecture(saved):
+        diffs = config_differences(_architecture(saved), _architecture(config), "model")
         raise CheckpointError(f"{path}: the checkpoint's architecture does not match the config: {'; '.join(diffs)}")
     config = config or saved
     N = len(seeds)
@@ -239,6 +239,14 @@ def newest_usable_checkpoint(
             continue
         return state, saved, meta, record, path, problems
     raise CheckpointError(f"{files[-1].parent}: no usable checkpoint to resume from: " + " | ".join(problems))
+
+
+#: ModelConfig fields that say how the model is computed, not what it is.
+_COMPUTATION_KEYS = ("recurrence", "noise")
+
+
+def _architecture(config: ExperimentConfig) -> dict:
+    return {k: v for k, v in to_dict(config.model).items() if k not in _COMPUTATION_KEYS}
 
 
 def config_differences(a: dict, b: dict, where: str) -> list[str]:

@@ -5,7 +5,7 @@ and trial in one compiled program (docs/model.md#test-phase).
 its action area's prediction and senses, the network observes
 (:mod:`pvrnn.inference`, :mod:`pvrnn.environment`). :func:`run_trials` scans it over
 the steps and ``vmap``s it over the networks; on a CPU the networks are spread over
-the CPU devices, which run their shares in parallel (:mod:`pvrnn.devices`).
+the native kernels' threads (:mod:`pvrnn.parallel`).
 
 Shapes: N networks, K trials per network, T steps.
 """
@@ -20,10 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import ConfigError, ModelConfig, TestConfig
-from .devices import AXIS, chosen_devices, over_networks, place
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, pytree_dataclass
+from .parallel import set_threads
 
 __all__ = ["TestResults", "closed_loop_step", "step", "run_trials", "trial_keys"]
 
@@ -75,23 +75,9 @@ def _advance_local(nets: Network, loops: LoopState, env_states, env, model: Mode
     return jax.vmap(one)(nets, loops, env_states)
 
 
-@partial(jax.jit, static_argnums=(4, 5, 6, 7))
-def _advance(
-    nets: Network, loops: LoopState, env_states, env, model: ModelConfig, test: TestConfig, steps: int, devices: int
-):
-    """:func:`_advance_local` with the networks split evenly over ``devices`` devices
-    (N a multiple of ``devices``), each device running its share in parallel."""
-    split, whole = jax.sharding.PartitionSpec(AXIS), jax.sharding.PartitionSpec()
-    local = partial(_advance_local, model=model, test=test, steps=steps)
-    sharded = over_networks(local, devices, in_specs=(split, split, split, whole), out_specs=split)
-    return sharded(nets, loops, env_states, env)
-
-
-def _pad_networks(tree, pad: int):
-    """Repeat the last network ``pad`` times (leading axis), so that N divides evenly."""
-    if pad == 0:
-        return tree
-    return jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]), tree)
+#: ``steps`` closed-loop steps of every network, compiled (one program whatever the
+#: machine: the native kernels spread the networks over their threads).
+_advance = partial(jax.jit, static_argnums=(4, 5, 6))(_advance_local)
 
 
 @partial(jax.jit, static_argnums=(3, 4, 5))
@@ -129,7 +115,7 @@ def run_trials(
     trials: int | None = None,
     progress: bool = False,
     chunk: int = 20,
-    devices: int | None = None,
+    threads: int | None = None,
 ) -> TestResults:
     """The test phase of every network (leading axis N of the parameters) in
     ``environment``, all in one compiled program (advanced ``chunk`` steps per call
@@ -142,9 +128,8 @@ def run_trials(
         :meth:`pvrnn.arm.ArmEnvironment.from_test_config`.
       seeds: per network, seeds of the latent noise (with ``test.seed``).
       trials: K; default ``environment.trials``.
-      devices: over how many devices to spread the networks (default
-        :func:`pvrnn.devices.chosen_devices`); the numbers depend on it only at
-        float32 rounding.
+      threads: how many threads the native kernels run the networks on (default: one
+        per available core, :mod:`pvrnn.parallel`); the numbers do not depend on it.
     Returns :class:`TestResults` with arrays (N, T, K, ...).
     """
     from tqdm.auto import tqdm
@@ -158,29 +143,23 @@ def run_trials(
         raise ConfigError(f"test.window ({test.window}) is longer than the trial (test.length = {test.length})")
     if len(seeds) != posterior.executive.shape[0]:
         raise ConfigError(f"{len(seeds)} seeds for {posterior.executive.shape[0]} networks")
-    N = len(seeds)
-    devices = chosen_devices(devices, N)
-    pad = -N % devices
+    set_threads(threads)
     starts = _starts(posterior, is_self, test.published_quirks)
-    nets = _pad_networks(Network(weights, biases), pad)
-    loops, env_states = _pad_networks(
-        _start_all(starts, trial_keys(test, seeds), environment, model, test, trials), pad
-    )
-    nets, loops, env_states = place((nets, loops, env_states), devices)
-    environment = place(environment, devices, split=False)
+    nets = Network(weights, biases)
+    loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
     env_records = []
     bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
     done = 0
     while done < test.length:
         n = min(chunk, test.length - done)
-        loops, env_states, recs = _advance(nets, loops, env_states, environment, model, test, n, devices)
+        loops, env_states, recs = _advance(nets, loops, env_states, environment, model, test, n)
         jax.block_until_ready(loops.t)
         env_records.append(recs)
         done += n
         bar.update(n)
     bar.close()
-    environment_record = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1)[:N], *env_records)
-    return TestResults(jax.tree_util.tree_map(lambda x: x[:N], loops.records), environment_record)
+    environment_record = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *env_records)
+    return TestResults(loops.records, environment_record)
 
 
 #: :func:`closed_loop_step` compiled, for driving one network step by step

@@ -271,6 +271,14 @@ class ModelConfig:
       sensory: the sensory areas, in the column order of the data files.
       pe_factor: factor before the squared prediction error. 1.0 is the published
         code; 0.5 is the paper's equation (and the C++ port), see docs/semantics.md#the-prediction-error-factor.
+      recurrence: which code runs the recurrence on a CPU: ``"auto"`` (the native kernel
+        when it builds, else ``lax.scan``), ``"native"`` (an error when it cannot be
+        built) or ``"scan"`` (the portable JAX loops; what accelerators always run).
+        The paths agree to float32 rounding, not bit for bit (docs/model.md#the-native-kernel).
+      noise: ``"auto"`` (the latent noise drawn natively, the same numbers as
+        ``jax.random.normal`` to a few ulp) or ``"jax"`` (``jax.random.normal``).
+    Neither of the last two is part of the architecture: a checkpoint may be tested
+    with either.
     """
 
     executive_z_units: int = 1
@@ -278,6 +286,8 @@ class ModelConfig:
     association: AreaConfig = AreaConfig("association", d_units=15, z_units=3)
     sensory: tuple[AreaConfig, ...] = field(default_factory=_default_sensory)
     pe_factor: float = 1.0
+    recurrence: Literal["auto", "native", "scan"] = "auto"
+    noise: Literal["auto", "jax"] = "auto"
 
     def __post_init__(self) -> None:
         _check_types(self, "model")

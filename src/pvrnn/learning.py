@@ -29,7 +29,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import PartitionSpec
 
 from . import runlock
 from .checkpoint import (
@@ -45,7 +44,6 @@ from .checkpoint import (
 )
 from .config import ExperimentConfig, ModelConfig, config_from_json, to_dict
 from .data import SequenceSet
-from .devices import AXIS, chosen_devices, over_networks, place
 from .ensemble import NOISE_TAG, LearningState, init_learning, optimizer
 from .errors import CheckpointError, ConfigError, Interrupted, OutputError, TrainingDiverged
 from .files import ensure_writable, remove_temporaries, write_text
@@ -62,6 +60,7 @@ from .model import (
     generate_from_prior,
     zero_noise,
 )
+from .parallel import set_threads
 
 __all__ = [
     "network_free_energy",
@@ -99,14 +98,13 @@ def epoch_noise(key: Array, epoch: Array, model: ModelConfig, steps: int, sequen
     return draw_noise(jax.random.fold_in(jax.random.fold_in(key, NOISE_TAG), epoch), model, steps, sequences)
 
 
-def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devices: int | None = None) -> Callable:
+def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, threads: int | None = None) -> Callable:
     """A compiled ``(trainable, opt_state, keys, biases, epochs) → (trainable, opt_state, F, PE, KL)``
     that runs the epochs listed in ``epochs`` (n,) for every network.
 
     ``targets``: (T, S, D), shared by all networks. F, PE, KL come back as (n, N).
-    ``devices``: over how many devices the networks are spread, each running its
-    share (default ``pvrnn.devices.parallel_devices(N, divides=True)``); the numbers
-    depend on it only at float32 rounding.
+    ``threads``: how many threads the native kernels run the networks on (default:
+    one per available core, :mod:`pvrnn.parallel`); the numbers do not depend on it.
     """
     model = config.model
     opt = optimizer(config.train)
@@ -122,6 +120,7 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devi
 
     batched = jax.vmap(one_network, in_axes=(0, 0, 0, 0, None))
 
+    @jax.jit
     def chunk(trainable, opt_state, keys, biases, epochs):
         def body(carry, epoch):
             trainable, opt_state = carry
@@ -131,22 +130,9 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, devi
         (trainable, opt_state), (F, pe, kl) = jax.lax.scan(body, (trainable, opt_state), epochs)
         return trainable, opt_state, F, pe, kl
 
-    split, whole, per_epoch = PartitionSpec(AXIS), PartitionSpec(), PartitionSpec(None, AXIS)
-    compiled: dict[int, Callable] = {}
-
     def run(trainable, opt_state, keys, biases, epochs):
-        d = chosen_devices(devices, keys.shape[0], divides=True)
-        if d not in compiled:
-            compiled[d] = jax.jit(
-                over_networks(
-                    chunk,
-                    d,
-                    in_specs=(split, split, split, split, whole),
-                    out_specs=(split, split, per_epoch, per_epoch, per_epoch),
-                )
-            )
-        trainable, opt_state, keys, biases = place((trainable, opt_state, keys, biases), d)
-        return compiled[d](trainable, opt_state, keys, biases, place(epochs, d, split=False))
+        set_threads(threads)
+        return chunk(trainable, opt_state, keys, biases, epochs)
 
     return run
 

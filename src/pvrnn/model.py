@@ -255,7 +255,7 @@ def draw_noise(key: Array, config: ModelConfig, steps: int, sequences: int) -> N
     ``jax.random.normal(key, (steps, sequences, Σz))``, on the CPU built natively to
     the same numbers (:mod:`pvrnn._native.normal`), split per area."""
     sizes = [config.executive_z_units] + [a.z_units for a in config.areas]
-    eps = standard_normal(key, (steps, sequences, sum(sizes)))
+    eps = standard_normal(key, (steps, sequences, sum(sizes)), config.noise)
     parts = jnp.split(eps, np.cumsum(sizes)[:-1], axis=-1)
     return Noise(parts[0], tuple(parts[1:]))
 
@@ -438,6 +438,10 @@ def _recurrence_from_latents(
     return tuple(d_out), tuple(h_out)
 
 
+#: ``ModelConfig.recurrence`` → the ``impl`` of :mod:`pvrnn.recurrence`.
+_IMPL_OF = {"auto": "custom", "native": "native", "scan": "scan"}
+
+
 def _shift_previous(d: Array, d_before: Array) -> Array:
     """d_{t−1} for every t: (T, S, d) with ``d_before`` (S, d) at t = 0."""
     return jnp.concatenate([d_before[None], d[:-1]], axis=0)
@@ -455,12 +459,14 @@ def generate(
     posterior: Posterior,
     noise: Noise,
     start: State | None = None,
-    impl: str = "custom",
+    impl: str | None = None,
 ) -> Trajectory:
     """One pass with latents drawn from the posterior (learning and inference).
 
-    ``noise`` of zeros gives the noise-free (posterior-mean) pass.
+    ``noise`` of zeros gives the noise-free (posterior-mean) pass. ``impl`` (see
+    :mod:`pvrnn.recurrence`) defaults to what ``config.recurrence`` chooses.
     """
+    impl = _IMPL_OF[config.recurrence] if impl is None else impl
     S = posterior.areas[0].shape[1]
     start = initial_state(config, S) if start is None else start
     z_exe, zs, exe_q, qs = posterior_samples(posterior, noise)

@@ -22,10 +22,11 @@ dtypes than float32, when the kernel cannot be built, or when chosen. The two ag
 to float32 rounding (the kernel sums the product in another order and has its own
 tanh, within a few ulp of XLA's); each is deterministic.
 
-Which loop runs: ``impl="native"`` or ``impl="scan"`` per call; for the default
-``impl="custom"`` the module switch :data:`CPU_LOOP`, set from the environment
-variable ``PVRNN_RECURRENCE`` (``auto``, the default: native when it builds;
-``native``; ``scan``).
+Which loop runs: ``impl="native"`` or ``impl="scan"`` per call; the default
+``impl="custom"`` runs the native kernel when it builds and the arrays are float32,
+else the ``lax.scan`` loops (with one warning naming why). Models choose through
+``ModelConfig.recurrence`` (:func:`pvrnn.model.generate`). The kernel's thread count
+(:func:`pvrnn.parallel.set_threads`) changes its speed, never its numbers.
 
 :func:`leaky_recurrence_lowrank` takes the input as ``L z_t + c`` with latents z of
 a few units: the native kernel then forms the input inside the loop, and no
@@ -35,7 +36,7 @@ moving such arrays costs as much as the loop itself.
 
 from __future__ import annotations
 
-import os
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -46,26 +47,15 @@ from . import _native
 
 __all__ = [
     "IMPLS",
-    "CPU_LOOPS",
-    "CPU_LOOP",
     "leaky_recurrence",
     "leaky_recurrence_lowrank",
     "native_selected",
     "UNROLL_UP_TO",
 ]
 
-# Before any JAX computation of the package: XLA reads its CPU options when the
-# backend starts (see pvrnn._native.tune_xla; PVRNN_XLA_FLAGS=0 leaves them alone).
-_native.tune_xla()
-
 Array = jax.Array
 IMPLS = ("custom", "autodiff", "native", "scan")
-CPU_LOOPS = ("auto", "native", "scan")
-
-#: The loop behind ``impl="custom"`` on the CPU: "auto" (the native kernel when it
-#: builds, else lax.scan), "native" (the same; warns when it cannot be built) or
-#: "scan". Read at trace time: change it before a function is first compiled.
-CPU_LOOP = os.environ.get("PVRNN_RECURRENCE", "auto").strip().lower() or "auto"
+_warned: set[str] = set()
 
 
 def leaky_recurrence(
@@ -78,7 +68,7 @@ def leaky_recurrence(
       u: (T, S, D) inputs.
       h0, d0: (S, D) state before the first step.
       keep, gain: (D,) per-unit leak factors (not differentiated).
-      impl: ``"custom"`` (lean reverse pass, loops per :data:`CPU_LOOP`), ``"native"``
+      impl: ``"custom"`` (lean reverse pass, the native loops where they apply), ``"native"``
         or ``"scan"`` (the same with the native kernel / ``lax.scan`` loops), or
         ``"autodiff"`` (a plain scan differentiated by JAX).
     Returns:
@@ -134,9 +124,8 @@ def _loop(impl: str, dtype) -> str:
     if impl == "scan":
         return "scan"
     if impl == "custom":
-        if CPU_LOOP not in CPU_LOOPS:
-            raise ValueError(f"PVRNN_RECURRENCE: expected one of {CPU_LOOPS}, got {CPU_LOOP!r}")
-        if CPU_LOOP == "scan" or dtype != jnp.float32:
+        if dtype != jnp.float32:
+            _fall_back(f"the native kernel computes in float32, these arrays are {jnp.dtype(dtype).name}")
             return "scan"
         return "native" if _native.available() else "scan"
     if dtype != jnp.float32:
@@ -144,6 +133,13 @@ def _loop(impl: str, dtype) -> str:
     if not _native.available():
         raise RuntimeError(f"impl='native': {_native.status()}")
     return "native"
+
+
+def _fall_back(reason: str) -> None:
+    """One warning per reason that the lax.scan loops run instead of the kernel."""
+    if reason not in _warned:
+        _warned.add(reason)
+        warnings.warn(f"pvrnn: {reason}; using the lax.scan loops", RuntimeWarning, stacklevel=4)
 
 
 def _unroll(T: int) -> int:

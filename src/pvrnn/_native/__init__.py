@@ -6,41 +6,73 @@ optional.
 jaxlib, into a cache directory (``$PVRNN_NATIVE_CACHE``, else
 ``$XDG_CACHE_HOME/pvrnn``, else ``~/.cache/pvrnn``), and registered with JAX as
 the custom calls ``pvrnn_leaky_forward`` / ``pvrnn_leaky_backward`` / ``pvrnn_normal``. It is built
-for the machine it runs on (``-march=native``); the cache name encodes the source,
-the compiler, jaxlib and the CPU, so a change of any of them builds anew.
+for the machine it runs on (``-march=native``).
+
+The cache:
+
+- a library's name encodes the sources, the compiler, the flags, jaxlib, the FFI
+  headers' contents and the CPU — not where jaxlib is installed, so a new virtual
+  environment with the same jaxlib reuses it;
+- a build writes the library and a digest of its bytes beside it; a library whose
+  digest does not match (zero bytes, truncated, garbage, another machine's) is built
+  again, never loaded;
+- concurrent processes build once: the build holds a file lock;
+- libraries that have not been used for :data:`PRUNE_AFTER_DAYS` days are removed
+  after a build.
 
 Nothing here may break the package: without a compiler, or when the build or the
 loading fails, :func:`available` returns False (once, with a warning naming the
-reason) and :mod:`pvrnn.recurrence` runs its ``lax.scan`` loops instead.
+reason) and :mod:`pvrnn.recurrence` runs its ``lax.scan`` loops instead. Loading
+changes nothing process-wide beyond registering the custom calls.
 """
 
 from __future__ import annotations
 
 import ctypes
+import fcntl
 import os
 import platform
 import shutil
 import subprocess
 import tempfile
 import threading
+import time
 import warnings
 from pathlib import Path
 
 from ..files import bytes_digest
 
-__all__ = ["FORWARD", "BACKWARD", "NORMAL", "cache_dir", "available", "status", "cpu_devices", "tune_xla"]
+__all__ = [
+    "FORWARD",
+    "BACKWARD",
+    "NORMAL",
+    "PRUNE_AFTER_DAYS",
+    "cache_dir",
+    "available",
+    "status",
+    "library_path",
+    "set_threads",
+    "threads",
+    "parallel_calls",
+]
 
 FORWARD = "pvrnn_leaky_forward"
 BACKWARD = "pvrnn_leaky_backward"
 NORMAL = "pvrnn_normal"
+#: Cached libraries unused for this many days are removed after a new build.
+PRUNE_AFTER_DAYS = 30
 
 _SOURCES = [Path(__file__).with_name(name) for name in ("recurrence.cc", "normal.cc")]
-_FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-w"]  # -w: the FFI headers warn
+# -w: the FFI headers warn
+_FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-pthread", "-w"]
+_PREFIX = "pvrnn_recurrence_"
+_ELF = b"\x7fELF"
 _lock = threading.Lock()
 _state: dict = {}
 
 
 def cache_dir() -> Path:
+    """Where built libraries are kept: ``$PVRNN_NATIVE_CACHE``, ``$XDG_CACHE_HOME/pvrnn`` or ``~/.cache/pvrnn``."""
     if os.environ.get("PVRNN_NATIVE_CACHE"):
         return Path(os.environ["PVRNN_NATIVE_CACHE"])
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
@@ -64,7 +96,14 @@ def _cpu_signature() -> str:
         return platform.processor() or platform.machine()
 
 
-def _library_path(cxx: str, include: str) -> Path:
+def _header_bytes(include: str) -> bytes:
+    """The FFI headers' contents (what the build reads from jaxlib), in a fixed order."""
+    api = Path(include) / "xla" / "ffi" / "api"
+    return b"".join(p.name.encode() + b"\0" + p.read_bytes() for p in sorted(api.glob("*.h")))
+
+
+def library_path(cxx: str, include: str) -> Path:
+    """The cache file of the library built by ``cxx`` against the FFI headers in ``include``."""
     import jaxlib
 
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=60).stdout
@@ -72,50 +111,109 @@ def _library_path(cxx: str, include: str) -> Path:
         *(src.read_bytes() for src in _SOURCES),
         version.encode(),
         " ".join(_FLAGS).encode(),
-        include.encode(),
+        _header_bytes(include),
         jaxlib.__version__.encode(),
         platform.machine().encode(),
         _cpu_signature().encode(),
     )
     # each part ends in a NUL, so that no two lists of parts hash alike
     digest = bytes_digest(b"".join(part + b"\0" for part in parts), length=20)
-    return cache_dir() / f"pvrnn_recurrence_{digest}.so"
+    return cache_dir() / f"{_PREFIX}{digest}.so"
+
+
+def _digest_file(target: Path) -> Path:
+    return target.with_suffix(".sha256")
+
+
+def _intact(target: Path) -> bool:
+    """Whether ``target`` is the library a build wrote: an ELF file whose bytes match the
+    digest recorded beside it."""
+    try:
+        data = target.read_bytes()
+        recorded = _digest_file(target).read_text().strip()
+    except OSError:
+        return False
+    return data[:4] == _ELF and bytes_digest(data, length=64) == recorded
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def _build(cxx: str, include: str, target: Path) -> None:
-    target.parent.mkdir(parents=True, exist_ok=True)
-    # Compile into a temporary name and rename: concurrent processes never load a
-    # half-written library.
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    """Compile into a temporary file, then write the library and its digest (each
+    fsynced and renamed into place): no process ever sees a half-written library."""
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent, prefix=".build-")
     os.close(fd)
     try:
         cmd = [cxx, *_FLAGS, f"-I{include}", *map(str, _SOURCES), "-o", tmp]
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if out.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
-        os.replace(tmp, target)
+        data = Path(tmp).read_bytes()
+        _write_synced(target, data)
+        _write_synced(_digest_file(target), bytes_digest(data, length=64).encode())
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
 
 
+def _prune(keep: Path) -> None:
+    """Remove cached libraries (and their digests) unused for PRUNE_AFTER_DAYS days."""
+    cutoff = time.time() - PRUNE_AFTER_DAYS * 86400
+    for old in keep.parent.glob(f"{_PREFIX}*.so"):
+        try:
+            if old != keep and old.stat().st_mtime < cutoff:
+                old.unlink()
+                _digest_file(old).unlink(missing_ok=True)
+        except OSError:
+            pass
+
+
+def _ensure_built(cxx: str, include: str) -> Path:
+    """The intact cached library, built first (under a file lock) when missing or damaged."""
+    target = library_path(cxx, include)
+    if _intact(target):
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with open(target.parent / ".build.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be building the same library
+        if not _intact(target):
+            _build(cxx, include, target)
+            _prune(target)
+    return target
+
+
 def _load() -> None:
     import jax
 
-    if os.environ.get("PVRNN_NATIVE", "1") == "0":
-        raise RuntimeError("disabled by PVRNN_NATIVE=0")
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler found ($CXX, g++, c++)")
     include = jax.ffi.include_dir()
-    target = _library_path(cxx, include)
-    if not target.exists():
-        _build(cxx, include, target)
+    target = _ensure_built(cxx, include)
+    try:
+        os.utime(target)  # the last use, for pruning
+    except OSError:
+        pass
     lib = ctypes.CDLL(str(target))
     jax.ffi.register_ffi_target(FORWARD, jax.ffi.pycapsule(lib.PvrnnLeakyForward), platform="cpu")
     jax.ffi.register_ffi_target(BACKWARD, jax.ffi.pycapsule(lib.PvrnnLeakyBackward), platform="cpu")
     jax.ffi.register_ffi_target(NORMAL, jax.ffi.pycapsule(lib.PvrnnNormal), platform="cpu")
+    lib.PvrnnSetThreads.argtypes = [ctypes.c_int]
+    lib.PvrnnThreads.restype = ctypes.c_int
+    lib.PvrnnParallelCalls.restype = ctypes.c_int64
     _state["library"] = target
+    _state["lib"] = lib
 
 
 def available() -> bool:
@@ -130,7 +228,9 @@ def available() -> bool:
                 _state["error"] = f"{type(err).__name__}: {err}"
                 warnings.warn(
                     f"pvrnn: the native recurrence kernel is unavailable, using lax.scan and "
-                    f"jax.random (slower): {_state['error']}",
+                    f"jax.random (slower): {_state['error']}. Install a C++ compiler (g++), or "
+                    f"remove {cache_dir()} if it is damaged; model.recurrence = 'scan' and "
+                    f"model.noise = 'jax' choose the portable path without trying",
                     RuntimeWarning,
                     stacklevel=3,
                 )
@@ -144,48 +244,21 @@ def status() -> str:
     return f"native kernel {_state['library']}"
 
 
-#: XLA CPU options this package sets before JAX starts its CPU backend (only for the
-#: jaxlib releases they were measured with; unknown flags abort XLA). Not fusing the
-#: many tiny matrix products of a pass into YNNPACK calls saves about 15 % of a
-#: learning epoch's work at the paper's sizes; results agree to float32 rounding.
-_XLA_FLAGS = {"0.10": ("--xla_cpu_experimental_ynn_fusion_type=",)}
+def set_threads(count: int | None) -> None:
+    """Run the kernels' later calls on ``count`` threads (None or 0: one per core this
+    process may run on). Any count gives the same numbers; only the speed changes.
+    Without the kernel this does nothing."""
+    if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 0):
+        raise ValueError(f"threads: expected a whole number >= 1 (or None for every core), got {count!r}")
+    if available():
+        _state["lib"].PvrnnSetThreads(int(count or 0))
 
 
-def cpu_devices() -> int:
-    """How many CPU devices JAX's CPU backend is asked for: ``PVRNN_CPU_DEVICES``, by
-    default one per core (at least 2, at most 8).
-
-    XLA runs one program on few threads when its operations are as small as the
-    test phase's; with several devices the closed loop runs a share of the networks
-    on each (:mod:`pvrnn.closed_loop`), in parallel.
-    """
-    text = os.environ.get("PVRNN_CPU_DEVICES", "").strip()
-    if text:
-        if not text.isdigit() or int(text) < 1:
-            raise ValueError(f"PVRNN_CPU_DEVICES: expected a whole number >= 1, got {text!r}")
-        return int(text)
-    return max(2, min(os.cpu_count() or 1, 8))
+def threads() -> int:
+    """How many threads the kernels' calls use now (1 without the kernel)."""
+    return int(_state["lib"].PvrnnThreads()) if available() else 1
 
 
-def tune_xla() -> list[str]:
-    """Add :data:`_XLA_FLAGS` and the CPU device count (:func:`cpu_devices`) to
-    ``XLA_FLAGS`` if the CPU backend has not started yet, the user has not set these
-    flags and ``PVRNN_XLA_FLAGS`` is not ``0``. Returns the flags added."""
-    import jaxlib
-
-    if os.environ.get("PVRNN_XLA_FLAGS", "1") == "0":
-        return []
-    try:
-        from jax._src import xla_bridge
-
-        if getattr(xla_bridge, "_backends", None):
-            return []  # too late: the backend has read its flags
-    except ImportError:
-        return []
-    flags = _XLA_FLAGS.get(".".join(jaxlib.__version__.split(".")[:2]), ())
-    flags = (*flags, f"--xla_force_host_platform_device_count={cpu_devices()}")
-    current = os.environ.get("XLA_FLAGS", "")
-    added = [f for f in flags if f.split("=")[0] not in current]
-    if added:
-        os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
-    return added
+def parallel_calls() -> int:
+    """How many kernel calls of this process have run on more than one thread."""
+    return int(_state["lib"].PvrnnParallelCalls()) if available() else 0

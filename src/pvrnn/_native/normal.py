@@ -2,14 +2,17 @@
 that builds the same numbers (``normal.cc``: the same threefry bits and uniforms,
 erfinv to a few float32 ulp of XLA's) at a fraction of the cost.
 
-:data:`NOISE` (environment variable ``PVRNN_NOISE``): ``auto`` (the kernel when it
-builds and the key is a plain threefry2x32 key with JAX's partitionable counters,
-else ``jax.random.normal``) or ``jax``. Read at trace time.
+``method`` (``ModelConfig.noise``): ``"auto"`` (the kernel when it builds and the key
+is a plain threefry2x32 key with JAX's partitionable counters, else
+``jax.random.normal``) or ``"jax"``.
+
+The kernel's equality with ``jax.random.normal`` rests on JAX's threefry counters and
+XLA's erfinv, which a JAX release may change: the package pins the tested JAX range
+(pyproject.toml), and ``tests/test_recurrence.py`` checks the equality.
 """
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import jax
@@ -17,9 +20,8 @@ import jax.numpy as jnp
 
 from . import NORMAL, available
 
-__all__ = ["NOISE", "NOISE_CHOICES", "native_used", "standard_normal"]
+__all__ = ["NOISE_CHOICES", "native_used", "standard_normal"]
 
-NOISE = os.environ.get("PVRNN_NOISE", "auto").strip().lower() or "auto"
 NOISE_CHOICES = ("auto", "jax")
 
 
@@ -40,17 +42,18 @@ def _raw_threefry(key: jax.Array) -> jax.Array | None:
     return None
 
 
-def native_used(key: jax.Array) -> bool:
-    if NOISE not in NOISE_CHOICES:
-        raise ValueError(f"PVRNN_NOISE: expected one of {NOISE_CHOICES}, got {NOISE!r}")
-    return (
-        NOISE == "auto" and _jax_option("jax_threefry_partitionable") and _raw_threefry(key) is not None and available()
-    )
+def native_used(key: jax.Array, method: str = "auto") -> bool:
+    """Whether :func:`standard_normal` with ``method`` draws with the native kernel for ``key``."""
+    if method not in NOISE_CHOICES:
+        raise ValueError(f"noise: expected one of {NOISE_CHOICES}, got {method!r}")
+    if method != "auto" or not _jax_option("jax_threefry_partitionable"):
+        return False
+    return _raw_threefry(key) is not None and available()
 
 
-def standard_normal(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-    """float32 N(0, 1) draws of ``shape``, as ``jax.random.normal(key, shape)``."""
-    if not native_used(key):
+def standard_normal(key: jax.Array, shape: tuple[int, ...], method: str = "auto") -> jax.Array:
+    """float32 N(0, 1) draws of ``shape``, as ``jax.random.normal(key, shape)`` (``method``: see above)."""
+    if not native_used(key, method):
         return jax.random.normal(key, shape)
     raw = _raw_threefry(key)
     call = jax.ffi.ffi_call(NORMAL, jax.ShapeDtypeStruct(tuple(shape), jnp.float32), vmap_method="broadcast_all")

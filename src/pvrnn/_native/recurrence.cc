@@ -26,7 +26,9 @@
 //   where gh, gd are the cotangents of hs, ds. A flag of 0 says that an operand is
 //   zero or unused (a placeholder of any shape is passed then): in learning nothing
 //   depends on hs, and reading a zero array costs as much as a real one.
-// Deterministic: the result does not depend on threads or on the batch size.
+// Deterministic: the result does not depend on threads or on the batch size. The
+// batch elements (networks) run in parallel on the kernel's own threads
+// (PvrnnSetThreads), each element on one thread from start to end.
 
 #include <atomic>
 #include <cmath>
@@ -37,9 +39,18 @@
 #include <mutex>
 #include <string>
 #include <algorithm>
+#include <chrono>
+#include <functional>
+#include <thread>
+
+#include <sched.h>
 #include <vector>
 
 #include "xla/ffi/api/ffi.h"
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 namespace ffi = xla::ffi;
 
@@ -71,6 +82,17 @@ inline vf load_part(const float* p, int n) {
 inline void store_part(float* p, vf v, int n) { std::memcpy(p, &v, n * sizeof(float)); }
 
 inline vf select(vi mask, vf a, vf b) { return mask ? a : b; }
+
+// The first m (1 ≤ m ≤ kLanes) floats at p, the other lanes zero; never reads past
+// p + m (AVX-512's masked load, else a byte copy).
+inline vf load_mask(const float* p, int m) {
+#if defined(__AVX512F__)
+  if (m == kLanes) return load(p);
+  return reinterpret_cast<vf>(_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << m) - 1u), p));
+#else
+  return m == kLanes ? load(p) : load_part(p, m);
+#endif
+}
 
 // e^y for 0 ≤ y ≤ 20 (or NaN): y = n ln2 + r, |r| ≤ ln2/2, e^r by its Taylor
 // polynomial to r^7 (truncation ≈ 5e-9 relative), 2^n through the exponent bits.
@@ -225,26 +247,6 @@ void pad_scaled_transpose(const float* m, const float* scale, int D, int K, int 
     }
 }
 
-// S rows of width W (ld apart) as S rows of nv vectors, of which the first W lanes
-// count. Rows whose last vector ends inside the S·ld floats are read whole (their
-// extra lanes hold the next row's values: callers ignore lanes ≥ W); the last rows
-// are read lane by lane and zero-filled, never past the array. (A byte copy of
-// variable length per row cost more than the arithmetic it feeds.)
-void pad_rows_of(const float* x, int S, int W, int ld, int nv, vf* out) {
-  const int64_t avail = static_cast<int64_t>(S) * ld;
-  for (int s = 0; s < S; ++s) {
-    const float* row = x + static_cast<int64_t>(s) * ld;
-    if (static_cast<int64_t>(s) * ld + static_cast<int64_t>(nv) * kLanes <= avail) {
-      for (int v = 0; v < nv; ++v) out[s * nv + v] = load(row + v * kLanes);
-    } else {
-      for (int v = 0; v < nv; ++v) {
-        const int m = W - v * kLanes;
-        out[s * nv + v] = m >= kLanes ? load(row + v * kLanes) : load_part(row + v * kLanes, m);
-      }
-    }
-  }
-}
-
 int vectors(int64_t width) { return static_cast<int>((width + kLanes - 1) / kLanes); }
 
 // Per-unit rows tiled S times: (S, D) copies of a (D,) vector, for flat passes.
@@ -296,18 +298,18 @@ void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, co
   }
 }
 
-// Rows i .. i+R−1 of G (rows of NV vectors) += g (S, D)ᵀ × x (S rows of NV
-// vectors): a weight gradient's share of one step, an outer-product sum over the
+// Rows i .. i+R−1 of G (rows of NV vectors) += g (S rows, ldg apart)ᵀ × x (S rows of
+// NV vectors): a weight gradient's share of one step, an outer-product sum over the
 // S rows, with the R × NV block of G in registers while the rows stream past.
 template <int R, int NV>
-inline void rows_add_outer(const float* g, const vf* x, int S, int D, int i, vf* G) {
+inline void rows_add_outer(const float* g, int ldg, const vf* x, int S, int i, vf* G) {
   vf acc[R][NV];
   for (int r = 0; r < R; ++r)
     for (int v = 0; v < NV; ++v) acc[r][v] = G[(i + r) * NV + v];
   for (int s = 0; s < S; ++s) {
     const vf* xs = x + s * NV;
     for (int r = 0; r < R; ++r) {
-      const vf gr = splat(g[static_cast<int64_t>(s) * D + i + r]);
+      const vf gr = splat(g[static_cast<int64_t>(s) * ldg + i + r]);
       for (int v = 0; v < NV; ++v) acc[r][v] += gr * xs[v];
     }
   }
@@ -316,30 +318,31 @@ inline void rows_add_outer(const float* g, const vf* x, int S, int D, int i, vf*
 }
 
 template <int NV>
-void add_outer(const float* g, const vf* x, int S, int D, vf* G) {
+void add_outer(const float* g, int ldg, const vf* x, int S, int D, vf* G) {
   constexpr int R = big_block<NV>();
   int i = 0;
-  for (; i + R <= D; i += R) rows_add_outer<R, NV>(g, x, S, D, i, G);
-  for (; i + 4 <= D; i += 4) rows_add_outer<4, NV>(g, x, S, D, i, G);
-  for (; i < D; ++i) rows_add_outer<1, NV>(g, x, S, D, i, G);
+  for (; i + R <= D; i += R) rows_add_outer<R, NV>(g, ldg, x, S, i, G);
+  for (; i + 4 <= D; i += 4) rows_add_outer<4, NV>(g, ldg, x, S, i, G);
+  for (; i < D; ++i) rows_add_outer<1, NV>(g, ldg, x, S, i, G);
 }
 
-void add_outer_any(const float* g, const vf* x, int S, int D, int nv, vf* G) {
+void add_outer_any(const float* g, int ldg, const vf* x, int S, int D, int nv, vf* G) {
   for (int i = 0; i < D; ++i)
     for (int s = 0; s < S; ++s) {
-      const vf gr = splat(g[static_cast<int64_t>(s) * D + i]);
+      const vf gr = splat(g[static_cast<int64_t>(s) * ldg + i]);
       for (int v = 0; v < nv; ++v) G[i * nv + v] += gr * x[s * nv + v];
     }
 }
 
-void outer(const float* g, const vf* x, int S, int D, int nv, vf* G) {
+// G (D rows of nv vectors) += g (S × D, rows ldg apart)ᵀ × x (S rows of nv vectors).
+void outer(const float* g, int ldg, const vf* x, int S, int D, int nv, vf* G) {
   switch (nv) {
     case 0: return;
-    case 1: return add_outer<1>(g, x, S, D, G);
-    case 2: return add_outer<2>(g, x, S, D, G);
-    case 3: return add_outer<3>(g, x, S, D, G);
-    case 4: return add_outer<4>(g, x, S, D, G);
-    default: return add_outer_any(g, x, S, D, nv, G);
+    case 1: return add_outer<1>(g, ldg, x, S, D, G);
+    case 2: return add_outer<2>(g, ldg, x, S, D, G);
+    case 3: return add_outer<3>(g, ldg, x, S, D, G);
+    case 4: return add_outer<4>(g, ldg, x, S, D, G);
+    default: return add_outer_any(g, ldg, x, S, D, nv, G);
   }
 }
 
@@ -352,123 +355,226 @@ struct StepSum {
   void end() { for (size_t i = 0; i < total.size(); ++i) total[i] += step[i]; }
 };
 
-// (rows, width) out of rows of nv padded vectors.
-void unpad(const std::vector<vf>& G, int rows, int width, int nv, float* out) {
-  for (int i = 0; i < rows; ++i)
-    for (int v = 0; v < nv; ++v) {
-      const int m = width - v * kLanes;
-      float* p = out + static_cast<int64_t>(i) * width + v * kLanes;
-      if (m >= kLanes) store(p, G[i * nv + v]); else store_part(p, G[i * nv + v], m);
-    }
+// Columns [first, first + width) of rows of nv padded vectors, as a (rows, width) matrix.
+void unpad_columns(const std::vector<vf>& G, int rows, int nv, int first, int width, float* out) {
+  for (int i = 0; i < rows; ++i) {
+    const float* row = reinterpret_cast<const float*>(&G[static_cast<size_t>(i) * nv]);
+    std::memcpy(out + static_cast<int64_t>(i) * width, row + first, width * sizeof(float));
+  }
 }
 
+// The reverse pass's per-element state of one batch element. Rows are padded to
+// whole vectors (P floats for D units, PC for the D + Z columns of the combined
+// products); padded lanes hold zeros.
+struct Reverse {
+  int S, D, Z, nv, nvc, P, PC;
+  std::vector<vf> M;            // D rows of nvc vectors: [Wb_j | gain_j L_j], the step back and the latents' share
+  std::vector<float> keep, gain;  // (P,) with zero padding
+  std::vector<float> total;     // δ_t (S × P)
+  std::vector<float> gu;        // gain ⊙ δ_t (S × P)
+  std::vector<float> back;      // δ_t [Wb | gain L] (S × PC, + slack): from_next and gz
+  std::vector<vf> x;            // [d_{t−1} | z_t] (S rows of nvc vectors, + slack)
+  StepSum G;                    // Σ_t gu_tᵀ [d_{t−1} | z_t] (D rows of nvc vectors)
+  std::vector<vf> gc_step;
+  std::vector<double> gc;
+
+  Reverse(const Sizes& z, const float* wb, const float* lat, const float* k, const float* g)
+      : S(z.S), D(z.D), Z(z.Z), nv(vectors(z.D)), nvc(vectors(z.D + z.Z)), P(nv * kLanes), PC(nvc * kLanes),
+        M(static_cast<size_t>(D) * nvc), keep(P, 0.0f), gain(P, 0.0f), total(static_cast<size_t>(S) * P, 0.0f),
+        gu(static_cast<size_t>(S) * P, 0.0f), back(static_cast<size_t>(S) * PC + kLanes, 0.0f),
+        x(static_cast<size_t>(S) * nvc + 1), G(static_cast<size_t>(D) * nvc), gc_step(nv), gc(D, 0.0) {
+    for (int j = 0; j < D; ++j) {
+      std::vector<float> row(PC, 0.0f);
+      for (int i = 0; i < D; ++i) row[i] = wb[static_cast<int64_t>(j) * D + i];
+      for (int q = 0; q < Z; ++q) row[D + q] = g[j] * lat[static_cast<int64_t>(j) * Z + q];
+      for (int v = 0; v < nvc; ++v) M[static_cast<size_t>(j) * nvc + v] = load(&row[v * kLanes]);
+    }
+    std::memcpy(keep.data(), k, D * sizeof(float));
+    std::memcpy(gain.data(), g, D * sizeof(float));
+  }
+
+  // δ_t = keep ⊙ δ_{t+1} + gh_t + (gd_t + δ_{t+1} Wb) ⊙ (1 − d_t²), gu_t = gain ⊙ δ_t, and
+  // the step's share of gc. gh, gd, d: rows of D floats (gh, gd may be null).
+  void state_step(const float* gh, const float* gd, const float* d) {
+    for (auto& v : gc_step) v = vf{};
+    const int tail = D - (nv - 1) * kLanes;
+    for (int s = 0; s < S; ++s) {
+      const int64_t row = static_cast<int64_t>(s) * D;
+      for (int v = 0; v < nv; ++v) {
+        const int m = v + 1 < nv ? kLanes : tail;
+        const int at = s * P + v * kLanes;
+        const vf dk = load_mask(d + row + v * kLanes, m);
+        vf rest = load_mask(&back[static_cast<size_t>(s) * PC + v * kLanes], m);
+        if (gd) rest += load_mask(gd + row + v * kLanes, m);
+        vf next = load(&keep[v * kLanes]) * load(&total[at]);
+        if (gh) next += load_mask(gh + row + v * kLanes, m);
+        next += rest * (1.0f - dk * dk);
+        const vf scaled = next * load(&gain[v * kLanes]);
+        store(&total[at], next);
+        store(&gu[at], scaled);
+        gc_step[v] += scaled;
+      }
+    }
+    for (int i = 0; i < D; ++i) gc[i] += gc_step[i / kLanes][i % kLanes];
+  }
+
+  // x = [d_{t−1} | z_t] row by row (d_prev rows of D floats, z rows of Z floats).
+  void gather_inputs(const float* d_prev, const float* z_t) {
+    float* xf = reinterpret_cast<float*>(x.data());
+    const int tail = D - (nv - 1) * kLanes;
+    for (int s = 0; s < S; ++s) {
+      float* row = xf + static_cast<int64_t>(s) * PC;
+      for (int v = 0; v < nv; ++v)
+        store(row + v * kLanes, load_mask(d_prev + static_cast<int64_t>(s) * D + v * kLanes, v + 1 < nv ? kLanes : tail));
+      // the latents' vector may reach into the next row, which its own stores then overwrite
+      if (Z > 0) {
+        for (int q = 0; q < Z; q += kLanes)
+          store(row + D + q, load_mask(z_t + static_cast<int64_t>(s) * Z + q, std::min(kLanes, Z - q)));
+      }
+    }
+  }
+};
+
 // One batch element of the reverse loop. Per step t (from the last): the state
-// cotangent δ_t, the drive cotangent gu_t = gain ⊙ δ_t, the weight gradients' shares
-// gu_tᵀ d_{t−1} and gu_tᵀ z_t, the latents' cotangent gu_t L, and δ_t Wb, the
-// cotangent passed to step t − 1.
+// cotangent δ_t, the drive cotangent gu_t = gain ⊙ δ_t, the weight gradients' share
+// gu_tᵀ [d_{t−1} | z_t], and one product δ_t [Wb | gain L] that gives both the
+// cotangent passed to step t − 1 and the latents' cotangent gu_t L.
 void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, const float* zs,
                   const float* keep, const float* gain, const float* gh, const float* gd, const float* ds,
                   const float* d0, float* gu_out, float* gw, float* glat, float* gz, float* gc, float* gh0,
                   float* gd0) {
-  const int S = z.S, D = z.D, Z = z.Z, nv = vectors(D), nz = vectors(Z);
+  const int S = z.S, D = z.D, Z = z.Z;
   const int64_t n = static_cast<int64_t>(S) * D;
-  std::vector<vf> M(static_cast<size_t>(D) * nv), ML(static_cast<size_t>(D) * nz);
-  pad_rows_of(wb + b * D * D, D, D, D, nv, M.data());
-  pad_rows_of(lat + b * D * Z, D, Z, Z, nz, ML.data());
-  StepSum G(static_cast<size_t>(D) * nv), GL(static_cast<size_t>(D) * nz);
-  std::vector<vf> d_pad(static_cast<size_t>(S) * nv), z_pad(static_cast<size_t>(S) * nz);
-  const std::vector<float> keep_t = tiled(keep + b * D, S, D), gain_t = tiled(gain + b * D, S, D);
-  std::vector<float> from_next(n + kLanes, 0.0f), total(n, 0.0f), gu(n), gz_step(static_cast<size_t>(S) * Z + kLanes);
-  std::vector<double> gc_sum(D, 0.0);
-  std::vector<float> gc_step(D);
+  Reverse r(z, wb + b * D * D, lat + b * D * Z, keep + b * D, gain + b * D);
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t at = (b * z.T + t) * n;
-    const float* d = ds + at;
-    for (int64_t k = 0; k < n; k += kLanes) {
-      const int r = static_cast<int>(std::min<int64_t>(kLanes, n - k));
-      auto ld = [r](const float* p) { return r == kLanes ? load(p) : load_part(p, r); };
-      const vf dk = ld(d + k);
-      vf rest = ld(&from_next[k]);
-      if (gd) rest += ld(gd + at + k);
-      vf v = ld(&keep_t[k]) * ld(&total[k]);
-      if (gh) v += ld(gh + at + k);
-      v += rest * (1.0f - dk * dk);
-      const vf g = v * ld(&gain_t[k]);
-      if (r == kLanes) {
-        store(&total[k], v);
-        store(&gu[k], g);
-      } else {
-        store_part(&total[k], v, r);
-        store_part(&gu[k], g, r);
-      }
-    }
-    if (gu_out) std::memcpy(gu_out + at, gu.data(), n * sizeof(float));
-    const float* d_prev = t > 0 ? ds + at - n : d0 + b * n;
-    pad_rows_of(d_prev, S, D, D, nv, d_pad.data());
-    G.begin();
-    outer(gu.data(), d_pad.data(), S, D, nv, G.step.data());
-    G.end();
-    if (Z > 0) {
-      const float* z_t = zs + (b * z.T + t) * S * Z;
-      pad_rows_of(z_t, S, Z, Z, nz, z_pad.data());
-      GL.begin();
-      outer(gu.data(), z_pad.data(), S, D, nz, GL.step.data());
-      GL.end();
-      product2(gu.data(), S, D, D, ML.data(), nullptr, 0, 0, nullptr, gz_step.data(), Z, nz);
-      std::memcpy(gz + (b * z.T + t) * S * Z, gz_step.data(), static_cast<size_t>(S) * Z * sizeof(float));
-    }
-    std::fill(gc_step.begin(), gc_step.end(), 0.0f);
-    for (int s = 0; s < S; ++s)
-      for (int i = 0; i < D; ++i) gc_step[i] += gu[static_cast<size_t>(s) * D + i];
-    for (int i = 0; i < D; ++i) gc_sum[i] += gc_step[i];
-    product(total.data(), S, D, nv, M.data(), from_next.data());
+    r.state_step(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at);
+    if (gu_out)
+      for (int s = 0; s < S; ++s)
+        std::memcpy(gu_out + at + static_cast<int64_t>(s) * D, &r.gu[static_cast<size_t>(s) * r.P], D * sizeof(float));
+    const float* z_t = zs + (b * z.T + t) * S * Z;
+    r.gather_inputs(t > 0 ? ds + at - n : d0 + b * n, z_t);
+    r.G.begin();
+    outer(r.gu.data(), r.P, r.x.data(), S, D, r.nvc, r.G.step.data());
+    r.G.end();
+    product2(r.total.data(), S, D, r.P, r.M.data(), nullptr, 0, 0, nullptr, r.back.data(), r.PC, r.nvc);
+    if (Z > 0)
+      for (int s = 0; s < S; ++s)
+        std::memcpy(gz + (b * z.T + t) * S * Z + static_cast<int64_t>(s) * Z, &r.back[static_cast<size_t>(s) * r.PC + D],
+                    Z * sizeof(float));
   }
-  unpad(G.total, D, D, nv, gw + b * D * D);
-  if (Z > 0) unpad(GL.total, D, Z, nz, glat + b * D * Z);
-  for (int i = 0; i < D; ++i) gc[b * D + i] = static_cast<float>(gc_sum[i]);
-  for (int64_t k = 0; k < n; ++k) gh0[b * n + k] = keep_t[k] * total[k];
-  std::memcpy(gd0 + b * n, from_next.data(), n * sizeof(float));
+  unpad_columns(r.G.total, D, r.nvc, 0, D, gw + b * D * D);
+  if (Z > 0) unpad_columns(r.G.total, D, r.nvc, D, Z, glat + b * D * Z);
+  for (int i = 0; i < D; ++i) gc[b * D + i] = static_cast<float>(r.gc[i]);
+  for (int s = 0; s < S; ++s)
+    for (int i = 0; i < D; ++i) {
+      gh0[b * n + s * D + i] = r.keep[i] * r.total[static_cast<size_t>(s) * r.P + i];
+      gd0[b * n + s * D + i] = r.back[static_cast<size_t>(s) * r.PC + i];
+    }
 }
 
-// Runs fn(b) for b in [0, B) on the calling thread and on XLA's intra-op pool.
-// Batch elements are independent, so the split does not change any result. The
-// caller takes work too, and waits only for elements a helper has started, so a
-// busy pool delays nothing; the shared state outlives late helpers.
-// Below this many multiply-adds a call runs on the calling thread alone: handing
-// work to a pool thread (waking it, waiting for it) costs tens of microseconds, more
-// than it saves for the test phase's short windows.
-constexpr double kParallelWork = 4e6;
+// The kernels' own worker threads. fn(b) runs for b in [0, B) on the calling thread
+// and on up to threads − 1 workers. Batch elements are independent and each is
+// computed by one thread from start to end, so the split changes no result: the
+// numbers are the same for any thread count. Workers spin briefly after a job (calls
+// of the test phase follow each other within microseconds) and then sleep.
+class Workers {
+ public:
+  static Workers& instance() {
+    static Workers* pool = new Workers();  // never destroyed: workers may outlive static destructors
+    return *pool;
+  }
+
+  template <typename F>
+  void run(int threads, int64_t B, double work, F fn) {
+    const int64_t wanted = work < kParallelWork ? 0 : std::min<int64_t>({threads - 1, B - 1, kMaxWorkers});
+    const int helpers = static_cast<int>(std::max<int64_t>(wanted, 0));
+    std::unique_lock<std::mutex> busy(run_mu_, std::try_to_lock);
+    if (helpers == 0 || !busy.owns_lock()) {  // a concurrent call runs on its own thread
+      for (int64_t b = 0; b < B; ++b) fn(b);
+      return;
+    }
+    grow(helpers);
+    parallel_calls_.fetch_add(1, std::memory_order_relaxed);
+    std::function<void(int64_t)> job = fn;
+    job_ = &job;
+    size_ = B;
+    next_.store(0);
+    left_.store(helpers);
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      for (int i = 0; i < helpers; ++i) todo_[i].store(1, std::memory_order_release);
+    }
+    cv_.notify_all();
+    drain();
+    while (left_.load(std::memory_order_acquire) > 0) pause();
+    job_ = nullptr;
+  }
+
+  int64_t parallel_calls() const { return parallel_calls_.load(); }
+
+ private:
+  static constexpr double kParallelWork = 2e5;  // multiply-adds below which one thread is quicker
+  static constexpr int64_t kMaxWorkers = 255;
+
+  static void pause() {
+#if defined(__x86_64__) || defined(__i386__)
+    __builtin_ia32_pause();
+#endif
+  }
+
+  void drain() {
+    for (int64_t b; (b = next_.fetch_add(1)) < size_;) (*job_)(b);
+  }
+
+  void grow(int helpers) {
+    while (started_ < helpers) {
+      const int id = started_++;
+      std::thread([this, id] { work(id); }).detach();
+    }
+  }
+
+  void work(int id) {
+    for (;;) {
+      const auto until = std::chrono::steady_clock::now() + std::chrono::microseconds(200);
+      while (todo_[id].load(std::memory_order_acquire) == 0) {
+        for (int i = 0; i < 64; ++i) pause();
+        if (std::chrono::steady_clock::now() > until) {
+          std::unique_lock<std::mutex> lock(mu_);
+          cv_.wait(lock, [&] { return todo_[id].load() != 0; });
+        }
+      }
+      drain();
+      todo_[id].store(0, std::memory_order_relaxed);
+      left_.fetch_sub(1, std::memory_order_acq_rel);
+    }
+  }
+
+  std::mutex run_mu_, mu_;
+  std::condition_variable cv_;
+  std::atomic<int> todo_[kMaxWorkers] = {};
+  std::atomic<int64_t> next_{0};
+  std::atomic<int> left_{0};
+  std::atomic<int64_t> parallel_calls_{0};
+  int64_t size_ = 0;
+  int started_ = 0;
+  std::function<void(int64_t)>* job_ = nullptr;
+};
+
+// How many threads a call may use (PvrnnSetThreads; 0 = one per core this process may run on).
+std::atomic<int> g_threads{0};
+
+int thread_count() {
+  const int n = g_threads.load(std::memory_order_relaxed);
+  if (n > 0) return n;
+  cpu_set_t set;
+  if (sched_getaffinity(0, sizeof set, &set) == 0) return std::max(1, CPU_COUNT(&set));
+  return std::max(1u, std::thread::hardware_concurrency());
+}
 
 template <typename F>
-void parallel_for(ffi::ThreadPool& pool, int64_t B, double work, F fn) {
-  struct Shared {
-    std::atomic<int64_t> next{0};
-    std::atomic<int64_t> done{0};
-    std::mutex mu;
-    std::condition_variable cv;
-  };
-  const int64_t helpers = work < kParallelWork ? 0 : std::min<int64_t>(pool.num_threads(), B - 1);
-  if (helpers <= 0) {
-    for (int64_t b = 0; b < B; ++b) fn(b);
-    return;
-  }
-  auto shared = std::make_shared<Shared>();
-  auto drain = [shared, B, fn]() {
-    for (int64_t b; (b = shared->next.fetch_add(1)) < B;) {
-      fn(b);
-      if (shared->done.fetch_add(1) + 1 == B) {
-        std::lock_guard<std::mutex> lock(shared->mu);
-        shared->cv.notify_all();
-      }
-    }
-  };
-  for (int64_t i = 0; i < helpers; ++i) {
-    auto task = drain;
-    pool.Schedule(std::move(task));
-  }
-  drain();
-  std::unique_lock<std::mutex> lock(shared->mu);
-  shared->cv.wait(lock, [&] { return shared->done.load() == B; });
+void parallel_for(int64_t B, double work, F fn) {
+  Workers::instance().run(thread_count(), B, work, fn);
 }
 
 int64_t leading(ffi::Span<const int64_t> dims, size_t trailing) {
@@ -502,7 +608,7 @@ ffi::Error expect(bool ok, const char* what) {
 using F32 = ffi::Buffer<ffi::F32>;
 using R32 = ffi::ResultBuffer<ffi::F32>;
 
-ffi::Error Forward(ffi::ThreadPool pool, F32 w, F32 lat, F32 zs, F32 c, F32 u, F32 h0, F32 d0, F32 keep, F32 gain,
+ffi::Error Forward(F32 w, F32 lat, F32 zs, F32 c, F32 u, F32 h0, F32 d0, F32 keep, F32 gain,
                    R32 hs, R32 ds, int32_t with_u) {
   Sizes z;
   ffi::Error err = sizes_of(hs->dimensions(), zs.dimensions(), &z);
@@ -520,11 +626,11 @@ ffi::Error Forward(ffi::ThreadPool pool, F32 w, F32 lat, F32 zs, F32 c, F32 u, F
               *k = keep.typed_data(), *g = gain.typed_data();
   float *ho = hs->typed_data(), *dout = ds->typed_data();
   const double work = static_cast<double>(B) * T * S * D * (D + Z);
-  parallel_for(pool, z.B, work, [=](int64_t b) { forward_one(z, b, wp, lp, zp, cp, up, h, d, k, g, ho, dout); });
+  parallel_for(z.B, work, [=](int64_t b) { forward_one(z, b, wp, lp, zp, cp, up, h, d, k, g, ho, dout); });
   return ffi::Error::Success();
 }
 
-ffi::Error Backward(ffi::ThreadPool pool, F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd, F32 ds,
+ffi::Error Backward(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd, F32 ds,
                     F32 d0, R32 gu, R32 gw, R32 glat, R32 gz, R32 gc, R32 gh0, R32 gd0, int32_t with_gh,
                     int32_t with_gd, int32_t with_gu) {
   Sizes z;
@@ -546,7 +652,7 @@ ffi::Error Backward(ffi::ThreadPool pool, F32 wb, F32 lat, F32 zs, F32 keep, F32
   float *g_u = with_gu ? gu->typed_data() : nullptr, *g_w = gw->typed_data(), *g_l = glat->typed_data(),
         *g_z = gz->typed_data(), *g_c = gc->typed_data(), *g_h0 = gh0->typed_data(), *g_d0 = gd0->typed_data();
   const double work = 2.0 * B * T * S * D * (D + Z);
-  parallel_for(pool, z.B, work, [=](int64_t b) {
+  parallel_for(z.B, work, [=](int64_t b) {
     backward_one(z, b, w, l, zp, k, g, g_h, g_d, d, dz, g_u, g_w, g_l, g_z, g_c, g_h0, g_d0);
   });
   return ffi::Error::Success();
@@ -554,9 +660,15 @@ ffi::Error Backward(ffi::ThreadPool pool, F32 wb, F32 lat, F32 zs, F32 keep, F32
 
 }  // namespace
 
+// The thread count of later calls: n ≥ 1, or 0 for one per available core. Any count
+// gives the same numbers; it only changes the speed.
+extern "C" void PvrnnSetThreads(int n) { g_threads.store(n < 0 ? 0 : n); }
+extern "C" int PvrnnThreads() { return thread_count(); }
+// How many calls so far ran on more than one thread (for tests).
+extern "C" int64_t PvrnnParallelCalls() { return Workers::instance().parallel_calls(); }
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLeakyForward, Forward,
                               ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
                                   .Arg<F32>()   // w (B,D,D)
                                   .Arg<F32>()   // lat (B,D,Z)
                                   .Arg<F32>()   // zs (B,T,S,Z)
@@ -572,7 +684,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLeakyForward, Forward,
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLeakyBackward, Backward,
                               ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
                                   .Arg<F32>()   // wb (B,D,D) = diag(gain) W
                                   .Arg<F32>()   // lat (B,D,Z)
                                   .Arg<F32>()   // zs (B,T,S,Z)

@@ -1,0 +1,235 @@
+"""Parallelism changes the speed, never the numbers; importing pvrnn changes nothing
+process-wide; the native build cache repairs itself."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from helpers import NATIVE_REQUIRED
+from pvrnn import _native, learning, parallel
+from pvrnn.arm import ArmEnvironment
+from pvrnn.closed_loop import run_trials
+from pvrnn.config import DataConfig, ExperimentConfig, TrainConfig
+from pvrnn.config import TestConfig as Protocol
+from pvrnn.data import synthetic_sequences
+from pvrnn.ensemble import init_learning
+from pvrnn.errors import ConfigError
+
+needs_native = pytest.mark.skipif(not _native.available() and not NATIVE_REQUIRED, reason=_native.status())
+SRC = Path(__file__).resolve().parents[1] / "src"
+
+
+def _config() -> ExperimentConfig:
+    """The paper's model on small data: its kernel calls are large enough to run on
+    several threads (learning and the test phase)."""
+    return ExperimentConfig(
+        data=DataConfig(self_count=4, length=40, test_count=4),
+        train=TrainConfig(networks=3, epochs=4, chunk=2),
+        test=Protocol(length=24, switch_step=12, window=10, iterations=3, trials=4),
+    )
+
+
+def _digest(tree) -> str:
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(tree):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()
+
+
+def _learn_and_test(threads: int | None) -> tuple[str, str]:
+    """Digests of every array after learning, and of every test-phase record."""
+    config = _config()
+    train, objects = synthetic_sequences(config.data)
+    targets = np.swapaxes(train.targets, 0, 1)
+    state = init_learning(config, *targets.shape[:2])
+    state, _ = learning.train_epochs(state, learning.make_train_chunk(config, targets, threads=threads), 4)
+    env = ArmEnvironment.from_test_config(config.test, objects)
+    results = run_trials(
+        state.weights,
+        state.biases,
+        state.posterior,
+        train.is_self,
+        config.model,
+        config.test,
+        env,
+        state.seeds,
+        threads=threads,
+    )
+    return _digest((state.weights, state.posterior, state.opt_state)), _digest(results)
+
+
+@needs_native
+def test_any_thread_count_gives_bit_identical_learning_and_test_phase():
+    before = _native.parallel_calls()
+    runs = {threads: _learn_and_test(threads) for threads in (1, 2, 4)}
+    assert _native.parallel_calls() > before  # the 2- and 4-thread runs did split their calls
+    assert runs[1] == runs[2] == runs[4]
+
+
+_CHILD = """
+import json, os, sys
+sys.path.insert(0, sys.argv[1])
+os.sched_setaffinity(0, {0})
+import test_parallel as t
+print(json.dumps(t._learn_and_test(None)))
+"""
+
+
+@needs_native
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or parallel.available_cores() < 2, reason="needs 2 cores")
+def test_one_core_gives_the_numbers_of_every_core():
+    """XLA's own thread pool follows the cores a process may use: a process held to one
+    core computes exactly what this one computes on all of them."""
+    here = Path(__file__).resolve().parent
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(SRC), str(here), os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-c", _CHILD, str(here)]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert tuple(json.loads(out.stdout.strip().splitlines()[-1])) == _learn_and_test(None)
+
+
+_IMPORT_CHECK = """
+import json, os
+import jax
+before = {"flags": os.environ.get("XLA_FLAGS"), "x64": jax.config.jax_enable_x64,
+          "partitionable": jax.config.jax_threefry_partitionable}
+import pvrnn, pvrnn.cli, pvrnn.learning, pvrnn.closed_loop, pvrnn.recurrence, pvrnn.parallel
+from pvrnn import _native
+_native.available()
+after = {"flags": os.environ.get("XLA_FLAGS"), "x64": jax.config.jax_enable_x64,
+         "partitionable": jax.config.jax_threefry_partitionable}
+print(json.dumps({"before": before, "after": after, "devices": len(jax.devices())}))
+"""
+
+
+def test_importing_pvrnn_changes_nothing_process_wide():
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = os.pathsep.join([str(SRC), os.environ.get("PYTHONPATH", "")])
+    for flags in (None, "--xla_cpu_enable_fast_math=false"):
+        if flags:
+            env["XLA_FLAGS"] = flags
+        cmd = [sys.executable, "-c", _IMPORT_CHECK]
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        seen = json.loads(out.stdout.strip().splitlines()[-1])
+        assert seen["after"] == seen["before"] and seen["after"]["flags"] == flags
+        assert seen["devices"] == 1  # JAX's own default: one CPU device
+
+
+def test_bad_thread_counts_are_refused():
+    for bad in (0, -1, 1.5, "2", True):
+        with pytest.raises(ConfigError, match="threads: expected a whole number >= 1"):
+            parallel.set_threads(bad)  # type: ignore[arg-type]
+    assert parallel.set_threads(None) == parallel.available_cores()
+
+
+# ------------------------------------------------------------------ the build cache
+
+
+@pytest.fixture
+def fake_build(monkeypatch, tmp_path):
+    """The cache in tmp_path and a stand-in compiler step that writes a small ELF file
+    (counting its calls), so that the cache's checks run without compiling."""
+    monkeypatch.setenv("PVRNN_NATIVE_CACHE", str(tmp_path))
+    calls = []
+
+    def build(cxx, include, target):
+        calls.append(target)
+        data = b"\x7fELF" + b"library" * 100
+        _native._write_synced(target, data)
+        _native._write_synced(_native._digest_file(target), _native.bytes_digest(data, length=64).encode())
+
+    monkeypatch.setattr(_native, "_build", build)
+    return calls
+
+
+@pytest.mark.skipif(_native._compiler() is None, reason="no C++ compiler")
+@pytest.mark.parametrize("damage", ["empty", "garbage", "truncated", "no digest"])
+def test_a_damaged_cached_library_is_built_again(fake_build, damage):
+    import jax.ffi
+
+    cxx, include = _native._compiler(), jax.ffi.include_dir()
+    target = _native._ensure_built(cxx, include)
+    assert len(fake_build) == 1 and _native._intact(target)
+    assert _native._ensure_built(cxx, include) == target and len(fake_build) == 1  # intact: reused
+    if damage == "empty":
+        target.write_bytes(b"")
+    elif damage == "garbage":
+        target.write_bytes(b"not a library at all" * 10)
+    elif damage == "truncated":
+        target.write_bytes(target.read_bytes()[:50])
+    else:
+        _native._digest_file(target).unlink()
+    assert not _native._intact(target)
+    assert _native._ensure_built(cxx, include) == target
+    assert len(fake_build) == 2 and _native._intact(target)
+
+
+@pytest.mark.skipif(_native._compiler() is None, reason="no C++ compiler")
+def test_concurrent_first_uses_build_once(fake_build, monkeypatch):
+    import jax.ffi
+
+    slow = fake_build.copy()
+    real = _native._build
+
+    def slow_build(*args):
+        threading.Event().wait(0.3)  # long enough for the other thread to reach the lock
+        real(*args)
+        slow.append(1)
+
+    monkeypatch.setattr(_native, "_build", slow_build)
+    cxx, include = _native._compiler(), jax.ffi.include_dir()
+    threads = [threading.Thread(target=_native._ensure_built, args=(cxx, include)) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(slow) == 1
+
+
+@pytest.mark.skipif(_native._compiler() is None, reason="no C++ compiler")
+def test_the_cache_key_does_not_depend_on_where_jaxlib_lives(tmp_path):
+    import shutil
+
+    import jax.ffi
+
+    include = Path(jax.ffi.include_dir())
+    elsewhere = tmp_path / "another-venv" / "include"
+    shutil.copytree(include / "xla" / "ffi" / "api", elsewhere / "xla" / "ffi" / "api")
+    cxx = _native._compiler()
+    assert cxx is not None
+    assert _native.library_path(cxx, str(elsewhere)) == _native.library_path(cxx, str(include))
+    (elsewhere / "xla" / "ffi" / "api" / "ffi.h").write_text("// another header\n")
+    assert _native.library_path(cxx, str(elsewhere)) != _native.library_path(cxx, str(include))
+
+
+def test_old_builds_are_pruned(tmp_path, monkeypatch):
+    monkeypatch.setenv("PVRNN_NATIVE_CACHE", str(tmp_path))
+    old, recent, keep = (tmp_path / f"pvrnn_recurrence_{n}.so" for n in ("old", "recent", "keep"))
+    for p in (old, recent, keep):
+        p.write_bytes(b"\x7fELF")
+        _native._digest_file(p).write_text("x")
+    stale = 1e9  # 2001
+    os.utime(old, (stale, stale))
+    os.utime(keep, (stale, stale))
+    _native._prune(keep)
+    assert not old.exists() and not _native._digest_file(old).exists()
+    assert recent.exists() and keep.exists()
+
+
+def test_ci_uses_the_native_kernel_where_a_compiler_exists():
+    """In CI with a compiler, the kernel must have built: a build failure fails here
+    instead of turning the kernel's tests into skips."""
+    if not NATIVE_REQUIRED:
+        pytest.skip("not CI, or no C++ compiler")
+    assert _native.available(), _native.status()
