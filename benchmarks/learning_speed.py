@@ -10,10 +10,11 @@ sensitive to other load on a shared machine); the machine's large float32
 matrix-product rate measured in the same run (NumPy/BLAS and XLA), before and
 after; and the process's peak resident memory.
 
-``--compare`` also times the portable path — the ``lax.scan`` loops and
-``jax.random.normal``, as before the native kernels — in the same process, its
-chunks interleaved with the default path's, so that both see the same load.
-(The XLA options of :func:`pvrnn._native.tune_xla` apply to both.)
+``--compare`` also times the plain-JAX yardstick — the same model with
+``model.recurrence = "scan"`` and ``model.noise = "jax"`` (``lax.scan`` loops and
+``jax.random.normal``, what an accelerator runs) — in the same process, its chunks
+interleaved with the default path's, so that both see the same load. ``--threads``
+sets the native kernels' thread count (default: one per available core).
 The published implementations need 40.5 ms (C++) and 570 ms (PyTorch) per
 network-epoch on a 2-core machine (the paper's authors' code, see docs/).
 """
@@ -21,6 +22,7 @@ network-epoch on a 2-core machine (the paper's authors' code, see docs/).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import resource
 import statistics
@@ -30,8 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pvrnn import _native, recurrence
-from pvrnn._native import normal
+from pvrnn import _native, parallel
 from pvrnn.config import ExperimentConfig, TrainConfig
 from pvrnn.data import synthetic_sequences
 from pvrnn.ensemble import init_learning
@@ -56,14 +57,11 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-_DEFAULT = (recurrence.CPU_LOOP, normal.NOISE)  # as set by the environment
-
-
 def _paths(compare: bool):
-    """(name, recurrence loop, noise) of the paths to time."""
-    paths = [("default", *_DEFAULT)]
+    """(name, model.recurrence, model.noise) of the paths to time."""
+    paths = [("default", "auto", "auto")]
     if compare:
-        paths.append(("portable (lax.scan, jax.random)", "scan", "jax"))
+        paths.append(("plain JAX (lax.scan, jax.random)", "scan", "jax"))
     return paths
 
 
@@ -72,27 +70,28 @@ def main() -> None:
     parser.add_argument("--networks", type=int, nargs="+", default=[1, 10, 20])
     parser.add_argument("--epochs", type=int, default=20, help="epochs per timed chunk")
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--compare", action="store_true", help="also time the portable path, interleaved")
+    parser.add_argument("--compare", action="store_true", help="also time the plain-JAX yardstick, interleaved")
+    parser.add_argument("--threads", type=int, default=None, help="native kernel threads (default: every core)")
     args = parser.parse_args()
 
     print(
         f"jax {jax.__version__} on {jax.default_backend()} ({jax.devices()[0].device_kind}), "
         f"{jax.local_device_count()} device(s); {_native.status()}; "
-        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+        f"{parallel.set_threads(args.threads)} kernel thread(s) on {parallel.available_cores()} core(s); "
+        f"load average {os.getloadavg()[0]:.2f}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
     )
     rate_np, rate_xla = matmul_rate()
     print(f"large float32 matmul (2048²): NumPy/BLAS {rate_np:.1f} GFLOP/s, XLA {rate_xla:.1f} GFLOP/s")
     for n in args.networks:
-        config = ExperimentConfig(train=TrainConfig(networks=n))
-        train_set, _ = synthetic_sequences(config.data)
+        base = ExperimentConfig(train=TrainConfig(networks=n))
+        train_set, _ = synthetic_sequences(base.data)
         targets = np.swapaxes(train_set.targets, 0, 1)
         runs = []
         for name, loop, noise in _paths(args.compare):
-            # both switches are read when a function is traced: a new chunk function each
-            recurrence.CPU_LOOP, normal.NOISE = loop, noise
+            config = dataclasses.replace(base, model=dataclasses.replace(base.model, recurrence=loop, noise=noise))
             t0 = time.perf_counter()
             state = init_learning(config, *targets.shape[:2])
-            chunk = make_train_chunk(config, targets)
+            chunk = make_train_chunk(config, targets, threads=args.threads)
             state, _ = train_epochs(state, chunk, args.epochs)
             runs.append(
                 {"name": name, "state": state, "chunk": chunk, "first": time.perf_counter() - t0, "wall": [], "cpu": []}
@@ -113,7 +112,7 @@ def main() -> None:
                 f"per network-epoch min {best / n * 1e3:.2f} ms, median {med / n * 1e3:.2f} ms, "
                 f"CPU time {cpu / n * 1e3:.2f} ms (F of network 0 now {run['F']:.1f})"
             )
-    recurrence.CPU_LOOP, normal.NOISE = _DEFAULT
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
     rate_np, rate_xla = matmul_rate()
     print(f"large float32 matmul (2048²) after: NumPy/BLAS {rate_np:.1f} GFLOP/s, XLA {rate_xla:.1f} GFLOP/s")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -6,8 +6,8 @@ Usage: python benchmarks/test_phase_speed.py [--networks 10] [--trials 8] [--rep
 Uses freshly initialised baseline networks (the speed does not depend on the weights)
 and synthetic test trajectories. Reports wall-clock and process CPU time (all threads).
 ``--compare`` runs the measurement in fresh processes, alternately with the default
-path and with the portable one (``PVRNN_RECURRENCE=scan PVRNN_NOISE=jax``: the
-``lax.scan`` loops and ``jax.random.normal``), twice each — the test phase is one
+path and with the plain-JAX one (``--path scan``: ``model.recurrence = "scan"``,
+``model.noise = "jax"``, the ``lax.scan`` loops and ``jax.random.normal``), twice each — the test phase is one
 compiled program, so the two cannot share a process. The published implementations
 need 0.34 s (C++, one core, open loop) and 304 s (PyTorch) per trial on a 2-core
 machine (the paper's authors' code, see docs/).
@@ -24,11 +24,10 @@ import time
 
 import jax
 
-from pvrnn import _native, recurrence
-from pvrnn._native import normal
+from pvrnn import _native, parallel
 from pvrnn.arm import ArmEnvironment
 from pvrnn.closed_loop import run_trials
-from pvrnn.config import ExperimentConfig, TestConfig, TrainConfig
+from pvrnn.config import ExperimentConfig, ModelConfig, TestConfig, TrainConfig
 from pvrnn.data import synthetic_sequences
 from pvrnn.ensemble import init_learning
 
@@ -38,7 +37,9 @@ def main() -> None:
     parser.add_argument("--networks", type=int, default=10)
     parser.add_argument("--trials", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--compare", action="store_true", help="default vs portable path, in fresh processes")
+    parser.add_argument("--compare", action="store_true", help="default vs plain-JAX path, in fresh processes")
+    parser.add_argument("--path", choices=["auto", "scan"], default="auto", help="model.recurrence (scan: noise jax)")
+    parser.add_argument("--threads", type=int, default=None, help="native kernel threads (default: every core)")
     args = parser.parse_args()
     if args.compare:
         base = [
@@ -51,18 +52,22 @@ def main() -> None:
             "--repeats",
             str(args.repeats),
         ]
-        portable = dict(os.environ, PVRNN_RECURRENCE="scan", PVRNN_NOISE="jax")
         for _ in range(2):
-            for name, env in (("default", dict(os.environ)), ("portable (lax.scan, jax.random)", portable)):
+            for name, path in (("default", "auto"), ("plain JAX (lax.scan, jax.random)", "scan")):
                 print(f"--- {name}", flush=True)
-                subprocess.run(base, env=env, check=True)
+                subprocess.run([*base, "--path", path], check=True)
         return
-    config = ExperimentConfig(train=TrainConfig(networks=args.networks), test=TestConfig(trials=args.trials))
+    noise = "jax" if args.path == "scan" else "auto"
+    model = ModelConfig(recurrence=args.path, noise=noise)
+    config = ExperimentConfig(
+        model=model, train=TrainConfig(networks=args.networks), test=TestConfig(trials=args.trials)
+    )
     train, objects = synthetic_sequences(config.data)
     state = init_learning(config, train.targets.shape[1], train.targets.shape[0])
     print(
         f"jax {jax.__version__} on {jax.default_backend()}; {_native.status()}; "
-        f"recurrence {recurrence.CPU_LOOP}, noise {normal.NOISE}; {args.networks} networks × {args.trials} trials × "
+        f"{parallel.set_threads(args.threads)} kernel thread(s), load average {os.getloadavg()[0]:.2f}; "
+        f"recurrence {args.path}, noise {noise}; {args.networks} networks × {args.trials} trials × "
         f"{config.test.length} steps, window {config.test.window}, {config.test.iterations} iterations"
     )
 
@@ -78,6 +83,7 @@ def main() -> None:
             config.test,
             environment,
             state.seeds,
+            threads=args.threads,
         )
         jax.block_until_ready(rec)
         return rec
