@@ -346,6 +346,44 @@ def latent_drive(weights: Weights, biases: tuple[Array, ...], z_exe: Array, zs: 
     return tuple(drives)
 
 
+def _stagger_start(config: ModelConfig, start: State, recurrent: Array, drive0: Array) -> tuple[Array, Array, Array]:
+    """The association area's step 0, taken before the loop so that the loop's first
+    iteration has the association state that sensory step 0 needs.
+
+    Returns hA0 (S, d_A) and the loop's start state h0, d0 (S, D): the association
+    at step 0, every sensory area before its step 0.
+    """
+    keep, gain = _leak(config)
+    nA = config.association.d_units
+    hA0 = keep[:nA] * start.h[0] + gain[:nA] * (start.d[0] @ recurrent.T + drive0)
+    h0 = jnp.concatenate([hA0, *start.h[1:]], axis=-1)
+    d0 = jnp.concatenate([jnp.tanh(hA0), *start.d[1:]], axis=-1)
+    return hA0, h0, d0
+
+
+def _one_ahead(x: Array) -> Array:
+    """x_{t+1} at t (T, S, ·): the association's inputs in the staggered loop, where
+    iteration k advances the association area to step k+1 and the sensory areas to k
+    (the last iteration's association input is never used)."""
+    return jnp.concatenate([x[1:], jnp.zeros_like(x[:1])], axis=0)
+
+
+def _unstagger(
+    config: ModelConfig, hs: Array, ds: Array, hA0: Array, d0: Array
+) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
+    """Per-area d and h (T, S, d) of every step from the staggered loop's (T, S, D)."""
+    nA = config.association.d_units
+    d_out = [jnp.concatenate([d0[None, :, :nA], ds[:-1, :, :nA]], axis=0)]
+    h_out = [jnp.concatenate([hA0[None], hs[:-1, :, :nA]], axis=0)]
+    offset = nA
+    for area in config.sensory:
+        sl = slice(offset, offset + area.d_units)
+        d_out.append(ds[:, :, sl])
+        h_out.append(hs[:, :, sl])
+        offset += area.d_units
+    return tuple(d_out), tuple(h_out)
+
+
 def recurrence(
     weights: Weights, config: ModelConfig, drives: tuple[Array, ...], start: State, impl: str = "custom"
 ) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
@@ -365,25 +403,25 @@ def recurrence(
     """
     keep, gain = _leak(config)
     W = _block_matrix(weights, config)
-    nA = config.association.d_units
-    # Association step 0 happens before the loop, so that the loop's first iteration
-    # has the association state that sensory step 0 needs.
-    hA0 = keep[:nA] * start.h[0] + gain[:nA] * (start.d[0] @ weights.areas[0].recurrent.T + drives[0][0])
-    h0 = jnp.concatenate([hA0, *start.h[1:]], axis=-1)
-    d0 = jnp.concatenate([jnp.tanh(hA0), *start.d[1:]], axis=-1)
-    # Iteration k advances the association area to step k+1 and the sensory areas to k.
-    assoc_in = jnp.concatenate([drives[0][1:], jnp.zeros_like(drives[0][:1])], axis=0)
-    inputs = jnp.concatenate([assoc_in, *drives[1:]], axis=-1)  # (T, S, D)
+    hA0, h0, d0 = _stagger_start(config, start, weights.areas[0].recurrent, drives[0][0])
+    inputs = jnp.concatenate([_one_ahead(drives[0]), *drives[1:]], axis=-1)  # (T, S, D)
     hs, ds = leaky_recurrence(W, inputs, h0, d0, keep, gain, impl)
-    d_out = [jnp.concatenate([d0[None, :, :nA], ds[:-1, :, :nA]], axis=0)]
-    h_out = [jnp.concatenate([hA0[None], hs[:-1, :, :nA]], axis=0)]
-    offset = nA
-    for area in config.sensory:
-        sl = slice(offset, offset + area.d_units)
-        d_out.append(ds[:, :, sl])
-        h_out.append(hs[:, :, sl])
-        offset += area.d_units
-    return tuple(d_out), tuple(h_out)
+    return _unstagger(config, hs, ds, hA0, d0)
+
+
+def _latent_matrix(weights: Weights, config: ModelConfig, zc: int) -> Array:
+    """(D, z_C + Σz) block matrix of the latents' weights: the association rows hold
+    W_dC and W_dz^A, every sensory area's rows its W_dz."""
+    sizes_d = [a.d_units for a in config.areas]
+    sizes_z = [zc] + [a.z_units for a in config.areas]
+    d_off = np.concatenate([[0], np.cumsum(sizes_d)])
+    z_off = np.concatenate([[0], np.cumsum(sizes_z)])
+    assoc = weights.areas[0]
+    L = jnp.zeros((int(d_off[-1]), int(z_off[-1])), assoc.latent.dtype)
+    L = L.at[: config.association.d_units, :zc].set(assoc.top_down)
+    for i, aw in enumerate(weights.areas):
+        L = L.at[d_off[i] : d_off[i + 1], z_off[i + 1] : z_off[i + 2]].set(aw.latent)
+    return L
 
 
 def _recurrence_from_latents(
@@ -399,43 +437,23 @@ def _recurrence_from_latents(
     inside the loop (:func:`pvrnn.recurrence.leaky_recurrence_lowrank`).
 
     All areas' latents enter as one (T, S, z_C + Σz) array through one (D, z_C + Σz)
-    block matrix (the association rows hold W_dC and W_dz^A, every sensory area's
-    rows its W_dz), the biases as a constant input. The association latents are
-    taken one step ahead, as in :func:`recurrence`. Same arguments and results,
-    besides ``z_exe`` (T, S, z_C) and ``zs`` (per area (T, S, z)) in place of drives.
+    block matrix (:func:`_latent_matrix`), the biases as a constant input. The
+    association latents are taken one step ahead, as in :func:`recurrence`. Same
+    arguments and results, besides ``z_exe`` (T, S, z_C) and ``zs`` (per area
+    (T, S, z)) in place of drives.
     """
     keep, gain = _leak(config)
     W = _block_matrix(weights, config)
-    nA = config.association.d_units
     assoc = weights.areas[0]
     zc = z_exe.shape[-1]
     drive0 = zs[0][0] @ assoc.latent.T + biases[0]
     if zc > 0:
         drive0 = drive0 + z_exe[0] @ assoc.top_down.T
-    hA0 = keep[:nA] * start.h[0] + gain[:nA] * (start.d[0] @ assoc.recurrent.T + drive0)
-    h0 = jnp.concatenate([hA0, *start.h[1:]], axis=-1)
-    d0 = jnp.concatenate([jnp.tanh(hA0), *start.d[1:]], axis=-1)
-    # Iteration k advances the association area to step k+1 and the sensory areas to k;
-    # the association's input of the last iteration is never used.
-    ahead = lambda x: jnp.concatenate([x[1:], jnp.zeros_like(x[:1])], axis=0)
-    z_in = jnp.concatenate([ahead(z_exe), ahead(zs[0]), *zs[1:]], axis=-1)  # (T, S, Zall)
-    sizes_d = [a.d_units for a in config.areas]
-    sizes_z = [zc] + [a.z_units for a in config.areas]
-    d_off = np.concatenate([[0], np.cumsum(sizes_d)])
-    z_off = np.concatenate([[0], np.cumsum(sizes_z)])
-    L = jnp.zeros((int(d_off[-1]), int(z_off[-1])), assoc.latent.dtype)
-    L = L.at[:nA, :zc].set(assoc.top_down)
-    for i, aw in enumerate(weights.areas):
-        L = L.at[d_off[i] : d_off[i + 1], z_off[i + 1] : z_off[i + 2]].set(aw.latent)
+    hA0, h0, d0 = _stagger_start(config, start, assoc.recurrent, drive0)
+    z_in = jnp.concatenate([_one_ahead(z_exe), _one_ahead(zs[0]), *zs[1:]], axis=-1)  # (T, S, Zall)
     c = jnp.concatenate(biases, axis=-1)
-    hs, ds = leaky_recurrence_lowrank(W, L, z_in, c, h0, d0, keep, gain, impl)
-    d_out = [jnp.concatenate([d0[None, :, :nA], ds[:-1, :, :nA]], axis=0)]
-    h_out = [jnp.concatenate([hA0[None], hs[:-1, :, :nA]], axis=0)]
-    for i in range(1, len(config.areas)):
-        sl = slice(int(d_off[i]), int(d_off[i + 1]))
-        d_out.append(ds[:, :, sl])
-        h_out.append(hs[:, :, sl])
-    return tuple(d_out), tuple(h_out)
+    hs, ds = leaky_recurrence_lowrank(W, _latent_matrix(weights, config, zc), z_in, c, h0, d0, keep, gain, impl)
+    return _unstagger(config, hs, ds, hA0, d0)
 
 
 #: ``ModelConfig.recurrence`` → the ``impl`` of :mod:`pvrnn.recurrence`.
