@@ -21,6 +21,7 @@ import resource
 import subprocess
 import sys
 import time
+from typing import Literal
 
 import jax
 
@@ -57,7 +58,7 @@ def main() -> None:
                 print(f"--- {name}", flush=True)
                 subprocess.run([*base, "--path", path], check=True)
         return
-    noise = "jax" if args.path == "scan" else "auto"
+    noise: Literal["auto", "jax"] = "jax" if args.path == "scan" else "auto"
     model = ModelConfig(recurrence=args.path, noise=noise)
     config = ExperimentConfig(
         model=model, train=TrainConfig(networks=args.networks), test=TestConfig(trials=args.trials)

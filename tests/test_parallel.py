@@ -158,7 +158,7 @@ def fake_build(monkeypatch, tmp_path):
 def test_a_damaged_cached_library_is_built_again(fake_build, damage):
     import jax.ffi
 
-    cxx, include = _native._compiler(), jax.ffi.include_dir()
+    cxx, include = _native._compiler() or "g++", jax.ffi.include_dir()
     target = _native._ensure_built(cxx, include)
     assert len(fake_build) == 1 and _native._intact(target)
     assert _native._ensure_built(cxx, include) == target and len(fake_build) == 1  # intact: reused
@@ -188,7 +188,7 @@ def test_concurrent_first_uses_build_once(fake_build, monkeypatch):
         slow.append(1)
 
     monkeypatch.setattr(_native, "_build", slow_build)
-    cxx, include = _native._compiler(), jax.ffi.include_dir()
+    cxx, include = _native._compiler() or "g++", jax.ffi.include_dir()
     threads = [threading.Thread(target=_native._ensure_built, args=(cxx, include)) for _ in range(2)]
     for t in threads:
         t.start()

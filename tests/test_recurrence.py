@@ -94,7 +94,7 @@ def test_native_tanh_is_accurate_and_keeps_nan():
     )
     ref = np.tanh(np.asarray(x, np.float64))
     ulp = np.abs(np.asarray(ds).ravel() - ref) / np.spacing(np.abs(ref).astype(np.float32))
-    assert ulp.max() <= 2.0
+    assert np.max(ulp) <= 2.0
     special = jnp.array([np.nan, np.inf, -np.inf], jnp.float32).reshape(1, 3, 1)
     _, ds = leaky_recurrence(
         jnp.zeros((1, 1)), special, jnp.zeros((3, 1)), jnp.zeros((3, 1)), jnp.zeros(1), one, "native"
@@ -145,12 +145,13 @@ def test_float64_uses_scan_with_one_warning(monkeypatch):
     assert not recurrence.native_selected("custom", jnp.float64)
     monkeypatch.setattr(recurrence, "_warned", set())
     with jax.enable_x64(True):
-        args = [jnp.zeros((2, 2), jnp.float64), jnp.ones((3, 1, 2), jnp.float64), jnp.zeros((1, 2), jnp.float64)]
+        W, u, h0 = jnp.zeros((2, 2), jnp.float64), jnp.ones((3, 1, 2), jnp.float64), jnp.zeros((1, 2), jnp.float64)
+        half = jnp.full(2, 0.5)
         with pytest.warns(RuntimeWarning, match="computes in float32, these arrays are float64"):
-            leaky_recurrence(*args, args[2], jnp.full(2, 0.5), jnp.full(2, 0.5))
+            leaky_recurrence(W, u, h0, h0, half, half)
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # the second time: no warning
-            leaky_recurrence(*args, args[2], jnp.full(2, 0.5), jnp.full(2, 0.5))
+            leaky_recurrence(W, u, h0, h0, half, half)
 
 
 def test_missing_compiler_falls_back_with_a_warning(monkeypatch, tmp_path):
@@ -180,7 +181,7 @@ def test_native_normal_draws_are_jax_random_normal(shape):
     b = np.asarray(jax.jit(jax.vmap(lambda k: jax.random.normal(k, shape)))(keys))
     # the same threefry bits and uniforms; erfinv within a few ulp of XLA's
     ulp = np.abs(a - b) / np.spacing(np.abs(b))
-    assert ulp.max() <= 4
+    assert np.max(ulp) <= 4
     assert np.mean(a == b) > 0.8
 
 

@@ -338,7 +338,7 @@ def write_synthetic(config: DataConfig, directory: str | Path) -> tuple[list[Pat
     return write_sequences(train_dir, train.targets), write_sequences(test_dir, test_rows)
 
 
-def cycle_statistics(joints: np.ndarray) -> dict[str, float]:
+def cycle_statistics(joints: np.ndarray) -> dict[str, float | np.ndarray]:
     """Statistics that characterise the recordings (used to check synthetic data).
 
     ``joints``: (S, T, 3). Returns mean |Δm| in the movement phases (1–14) and in the
@@ -352,11 +352,11 @@ def cycle_statistics(joints: np.ndarray) -> dict[str, float]:
     per_seq_move = move.mean(axis=(1, 2))
     return {
         "move_mean_abs_step": float(move.mean()),
-        "move_per_sequence_min": float(per_seq_move.min()),
-        "move_per_sequence_max": float(per_seq_move.max()),
+        "move_per_sequence_min": float(np.min(per_seq_move)),
+        "move_per_sequence_max": float(np.max(per_seq_move)),
         "hold_mean_abs_step": float(hold.mean()),
         "hold_posture": hold_pos.mean(axis=(0, 1)),
-        "hold_spread": float(hold_pos.std(axis=(0, 1)).max()),
+        "hold_spread": float(np.max(hold_pos.std(axis=(0, 1)))),
         "min": float(joints.min()),
         "max": float(joints.max()),
         "move_std": joints[
