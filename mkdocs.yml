@@ -48,7 +48,7 @@ nav:
       - config: api/config.md
       - model: api/model.md
       - recurrence: api/recurrence.md
-      - devices: api/devices.md
+      - parallel: api/parallel.md
       - free_energy: api/free_energy.md
       - ensemble: api/ensemble.md
       - learning: api/learning.md
