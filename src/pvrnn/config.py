@@ -279,7 +279,8 @@ class ModelConfig:
       recurrence: which code runs the recurrence on a CPU: ``"auto"`` (the native kernel
         when it builds, else ``lax.scan``), ``"native"`` (an error when it cannot be
         built) or ``"scan"`` (the portable JAX loops; what accelerators always run).
-        The paths agree to float32 rounding, not bit for bit ([docs/model.md#the-native-kernel](../model.md#the-native-kernel)).
+        The paths agree to float32 rounding, not bit for bit
+        ([docs/model.md#the-native-kernel](../model.md#the-native-kernel)).
       noise: ``"auto"`` (the latent noise drawn natively, the same numbers as
         ``jax.random.normal`` to a few ulp) or ``"jax"`` (``jax.random.normal``).
     Neither of the last two is part of the architecture: a checkpoint may be tested

@@ -207,8 +207,8 @@ def _uniform(key: Array, shape: tuple[int, int]) -> Array:
 
 
 def init_weights(key: Array, config: ModelConfig) -> Weights:
-    """Random weights of a network
-    ([docs/model.md#parameters-and-initialisation](../model.md#parameters-and-initialisation): U(±1/√fan_in), no bias terms)."""
+    """Random weights of a network: U(±1/√fan_in), no bias terms
+    ([docs/model.md#parameters-and-initialisation](../model.md#parameters-and-initialisation))."""
     areas, readouts = [], []
     above = config.executive_z_units
     for area in config.areas:
