@@ -56,12 +56,15 @@ nav:
       - checkpoint: api/checkpoint.md
       - environment: api/environment.md
       - arm: api/arm.md
+      - arm_data: api/arm_data.md
       - inference: api/inference.md
       - closed_loop: api/closed_loop.md
       - results: api/results.md
       - data: api/data.md
       - analysis: api/analysis.md
       - figures: api/figures.md
+      - summary: api/summary.md
+      - paper: api/paper.md
       - report: api/report.md
       - report_page: api/report_page.md
       - experiment: api/experiment.md

@@ -2,18 +2,24 @@
 
 The paper's network senses the arm (proprioception) and the object (exteroception).
 This example adds a third sensory area, *interoception*: a felt effort that rises
-with the speed of one's own movement, e(t) = tanh(gain · ‖m_t − m_{t−1}‖). Two
-things are needed, and nothing in the library changes:
+with the speed of one's own movement, e(t) = tanh(gain · ‖m_t − m_{t−1}‖). Nothing in
+the library changes; this file and ``examples/interoception.toml`` are all of it:
 
-1. the model: a third ``[[model.sensory]]`` table (``examples/interoception.toml``)
-   and training sequences with one more column (:func:`with_effort`);
-2. the test phase: an environment that senses it (:class:`EffortfulArm`), here the
-   paper's arm (:class:`pvrnn.arm.ArmEnvironment`) plus the effort of the movement
-   the PID made, recorded per step beside the arm's own records.
+1. the model: a third ``[[model.sensory]]`` table in the config;
+2. the environment, named by the config's ``[environment] kind =
+   "interoception.py:EFFORTFUL_ARM"`` (:data:`EFFORTFUL_ARM`, an
+   :class:`pvrnn.environment.EnvironmentKind`): its parameters
+   (:class:`EffortfulArmConfig`), its synthetic training data (the arm's, with the
+   effort as a sixth column: :func:`with_effort`), the environment of the test phase
+   (:class:`EffortfulArm`: the paper's arm plus the effort of the movement the PID
+   made, recorded per step as :class:`EffortRecord`), and the effort's panel in the
+   report's one-trial figure.
 
-Run ``python examples/interoception.py --out runs/interoception`` (a few minutes on
-two cores); ``--help`` lists the options. It prints, per area, the posterior
-response in the self-produced and the externally produced context.
+Then the whole experiment runs as any other: ``pvrnn reproduce --config
+examples/interoception.toml --out runs/interoception`` (data, learning, test phase,
+analysis and report; a few minutes on two cores), or ``python examples/interoception.py
+--out runs/interoception``, which also prints, per area, the posterior response in
+the self-produced and the externally produced context.
 """
 
 from __future__ import annotations
@@ -26,13 +32,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pvrnn import analysis
-from pvrnn.arm import ArmEnvironment, ArmState
-from pvrnn.closed_loop import TestResults, run_trials
-from pvrnn.config import ExperimentConfig, load_config
-from pvrnn.data import SequenceSet, synthetic_sequences
-from pvrnn.learning import train
-from pvrnn.results import save_results
+from pvrnn import analysis, pipeline
+from pvrnn.arm import ARM, ArmConfig, ArmEnvironment, ArmState, arm_panels
+from pvrnn.closed_loop import TestResults
+from pvrnn.config import ExperimentConfig, check_field, load_config
+from pvrnn.data import SequenceSet
+from pvrnn.environment import EnvironmentKind
+from pvrnn.figures import Line, Panel
+from pvrnn.results import load_results
 
 CONFIG = Path(__file__).with_name("interoception.toml")
 #: How strongly the felt effort grows with joint speed (normalised units per step).
@@ -68,6 +75,27 @@ class EffortRecord:
     effort: jax.Array
 
 
+@dataclasses.dataclass(frozen=True)
+class EffortfulArmConfig(ArmConfig):
+    """The ``[environment]`` table: the arm's keys, plus the effort's gain and area."""
+
+    gain: float = EFFORT_GAIN
+    effort_area: str = "interoception"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_field(self.gain > 0, "gain", f"expected > 0, got {self.gain}")
+
+    def check_model(self, model) -> None:
+        super().check_model(model)
+        names = [s.name for s in model.sensory]
+        check_field(
+            self.effort_area in names, "effort_area", f"{self.effort_area!r} is not a sensory area; have {names}"
+        )
+        dim = model.sensory[names.index(self.effort_area)].dim
+        check_field(dim == 1, "effort_area", f"the effort is one number per step, but {self.effort_area} has dim {dim}")
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class EffortfulArm:
@@ -95,30 +123,45 @@ class EffortfulArm:
         return new_state, {**sensation, self.area: felt}, EffortRecord(rec.joints, rec.hand, rec.object, felt)
 
 
+def _build(config: EffortfulArmConfig, test, model, objects) -> EffortfulArm:
+    return EffortfulArm(ArmEnvironment.from_test_config(test, objects, arm=config), config.gain, config.effort_area)
+
+
+def _synthetic(data, config: EffortfulArmConfig) -> tuple[SequenceSet, np.ndarray]:
+    """The arm's synthetic sequences with the effort column, and the arm's test objects."""
+    assert ARM.synthetic is not None  # the arm has synthetic data
+    arm_data, objects = ARM.synthetic(data, config)
+    return with_effort(arm_data, config.gain), objects
+
+
+def _panels(record, config: EffortfulArmConfig, model) -> list[Panel]:
+    """The arm's positions, then the felt effort."""
+    effort_line = Line("felt effort", np.asarray(record["effort"])[:, 0], "purple")
+    return arm_panels(record, config, model) + [Panel("effort", (effort_line,))]
+
+
+#: The environment of this example, as the config names it (``kind = "interoception.py:EFFORTFUL_ARM"``).
+EFFORTFUL_ARM = EnvironmentKind(
+    name="effortful arm",
+    config=EffortfulArmConfig,
+    build=_build,
+    synthetic=_synthetic,
+    test_columns=ARM.test_columns,
+    trial_panels=_panels,
+    animation=ARM.animation,
+)
+
+
 def learn_and_test(
     run_dir: str | Path, overrides: tuple[str, ...] = (), progress: bool = True
 ) -> tuple[TestResults, ExperimentConfig]:
-    """Learn the three-sense networks of ``examples/interoception.toml`` (with
-    ``overrides``, e.g. ``("train.epochs=50",)``) into ``run_dir`` and run their test
-    phase with :class:`EffortfulArm`; the results go to ``run_dir/test_results.npz``."""
+    """Run ``examples/interoception.toml`` (with ``overrides``, e.g. ``("train.epochs=50",)``)
+    through ``pvrnn reproduce`` into ``run_dir``: data, learning, the test phase in
+    :class:`EffortfulArm`, analysis and report. Returns the test results as read back
+    from ``run_dir/test_results.npz``, and the config."""
     config = load_config(CONFIG, overrides)
-    arm_data, objects = synthetic_sequences(config.data)
-    state = train(config, with_effort(arm_data), run_dir, progress=progress)
-    env = EffortfulArm(ArmEnvironment.from_test_config(config.test, objects))
-    results = run_trials(
-        state.weights,
-        state.biases,
-        state.posterior,
-        arm_data.is_self,
-        config.model,
-        config.test,
-        env,
-        state.seeds,
-        progress=progress,
-    )
-    save_results(
-        Path(run_dir) / "test_results.npz", results, config, {"environment": "EffortfulArm", "seeds": list(state.seeds)}
-    )
+    pipeline.reproduce(config, run_dir, progress=progress)
+    results, _, _ = load_results(Path(run_dir) / "test_results.npz")
     return results, config
 
 

@@ -70,8 +70,24 @@ def test_paired_t_test_against_scipy_and_by_hand(rng):
     assert res.cohen_dz == pytest.approx(d.mean() / d.std(ddof=1))
     sd_av = (a.std(ddof=1) + b.std(ddof=1)) / 2
     assert res.hedges_gav == pytest.approx(d.mean() / sd_av * (1 - 3 / (4 * 9 - 1)))
+    # the 95 % confidence interval of the mean difference, as SciPy gives it
+    ci = ref.confidence_interval(0.95)
+    assert (res.ci_low, res.ci_high) == (pytest.approx(ci.low), pytest.approx(ci.high))
+    assert res.ci_low < res.mean_difference < res.ci_high < 0
     with pytest.raises(ValueError):
         analysis.paired_t_test(a, b[:5])
+
+
+def test_executive_switches_are_counted_per_network():
+    """A sign change within 30 steps after the switch counts; later, none, or NaN does not."""
+    exe = np.full((2, 60, 3), 0.5)  # (N, T, K)
+    exe[0, 25:, 0] = -0.5  # network 0, trial 0: changes at step 25 (switch 20)
+    exe[0, 55:, 1] = -0.5  # too late (after 20 + 30)
+    exe[1, 21:, 2] = -0.5  # network 1, trial 2
+    exe[1, 30, 0] = np.nan  # a NaN in the horizon is never counted
+    exe[1, 31:, 0] = -0.5
+    np.testing.assert_array_equal(analysis.executive_sign_changes_per_network(exe, 20), [1, 1])
+    assert analysis.executive_sign_changes(exe, 20) == 2
 
 
 def test_published_training_reference_numbers(published):

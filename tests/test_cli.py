@@ -83,7 +83,10 @@ def test_reproduce_end_to_end(tmp_path):
     assert summary["learning"]["epoch"] == 30
     # the test phase under the other executive-KL weighting, reported side by side
     assert (out / "test_results_every_step.npz").is_file()
-    assert set(summary["weightings"]) == {"once", "every_step"}
+    assert set(summary["weightings"]) == {"once", "every_step", "published"}
+    # what made the run, recorded when it was made
+    assert summary["command"].startswith("pvrnn ") and summary["command"] in md
+    assert summary["git_commit"] is None or len(summary["git_commit"]) == 40
     for w in summary["weightings"].values():
         assert set(w["response"]) >= {"self", "external", "t", "p"} and set(w["sigma"]) >= {
             "self",

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from pvrnn import config as C  # TestConfig through the module: pytest would try to collect the class
+from pvrnn.arm import ArmConfig
 from pvrnn.config import (
     AreaConfig,
     ConfigError,
@@ -154,8 +155,8 @@ def test_replace_with_a_bad_value_raises_naming_the_field():
         dataclasses.replace(config.model, sensory=(config.model.sensory[0], AreaConfig("touch")))
     with pytest.raises(ConfigError, match=r"^model.association.dim: the association area predicts no sensation"):
         ModelConfig(association=AreaConfig("association", dim=2))
-    with pytest.raises(ConfigError, match=r"^test.kd: expected a number, got '0.1'$"):
-        C.TestConfig(kd="0.1")  # type: ignore[arg-type]  # wrong on purpose
+    with pytest.raises(ConfigError, match=r"^environment.kd: expected a number, got '0.1'$"):
+        ArmConfig(kd="0.1")  # type: ignore[arg-type]  # wrong on purpose
     with pytest.raises(ConfigError, match=r"^model: expected a ModelConfig .* got dict$"):
         ExperimentConfig(model={})  # type: ignore[arg-type]  # wrong on purpose
 
@@ -179,8 +180,9 @@ def test_a_bad_choice_lists_the_choices():
             r"^test.window: the window \(30\) is longer than the trial \(test.length = 20\)$",
         ),
         (
-            lambda c: dataclasses.replace(c, test=dataclasses.replace(c.test, motor_area="association")),
-            r"^test.motor_area: 'association' is not a sensory area; have \['proprioception', 'exteroception'\]$",
+            lambda c: dataclasses.replace(c, environment=dataclasses.replace(c.environment, motor_area="association")),
+            r"^environment.motor_area: 'association' is not a sensory area; "
+            r"have \['proprioception', 'exteroception'\]$",
         ),
         (
             lambda c: dataclasses.replace(
@@ -221,8 +223,8 @@ def test_area_names_are_unique_and_not_the_executive():
 def test_values_are_stored_canonically():
     """numpy numbers, ints in float fields and lists in tuple fields are stored as the
     plain Python values a config file would give (hashable, JSON-ready)."""
-    t = C.TestConfig(window=np.int64(5), kp=1, infer_areas=["executive"], sample=np.bool_(False))  # type: ignore[arg-type]  # wrong on purpose
-    assert type(t.window) is int and type(t.kp) is float and t.infer_areas == ("executive",)
+    t = C.TestConfig(window=np.int64(5), infer_areas=["executive"], sample=np.bool_(False))  # type: ignore[arg-type]  # wrong on purpose
+    assert type(t.window) is int and type(ArmConfig(kp=1).kp) is float and t.infer_areas == ("executive",)
     assert type(t.sample) is bool
     hash(t)
     assert json.loads(json.dumps(to_dict(t)))["window"] == 5
@@ -253,7 +255,8 @@ def test_round_trip_is_unchanged():
 
 
 def test_old_config_json_still_loads():
-    """The JSON format of saved checkpoints and run directories is unchanged."""
+    """The JSON of checkpoints and run directories written before the environment had a
+    table of its own (the arm's keys in ``test``) loads as the same config."""
     old = json.dumps(
         {
             "model": {
@@ -332,7 +335,10 @@ def test_old_config_json_still_loads():
         sort_keys=True,
     )
     assert config_from_json(old) == ExperimentConfig()
-    assert json.loads(config_to_json(ExperimentConfig())) == json.loads(old)
+    # written today: the arm's keys in a table of their own, the rest as before
+    written, before = json.loads(config_to_json(ExperimentConfig())), json.loads(old)
+    arm = {k: before["test"].pop(k) for k in ("motor_area", "object_area", "kp", "ki", "kd", "pid_updates")}
+    assert written == {**before, "environment": {"kind": "arm", **arm}}
 
 
 def test_choices_come_from_the_annotation():
@@ -351,3 +357,24 @@ def test_field_errors_cross_process_boundaries():
         C.TestConfig(window=0)
     back = pickle.loads(pickle.dumps(err.value))
     assert isinstance(back, ConfigError) and str(back) == str(err.value)
+
+
+def test_the_arm_keys_of_an_older_test_table_move_into_the_environment(tmp_path):
+    """configs and --set of the old form keep their numbers; other environments refuse them."""
+    old = tmp_path / "old.toml"
+    old.write_text('[test]\nkp = 0.5\npid_updates = 20\nmotor_area = "proprioception"\nwindow = 8\n')
+    config = load_config(old)
+    assert isinstance(config.environment, ArmConfig)
+    assert (config.environment.kp, config.environment.pid_updates, config.test.window) == (0.5, 20, 8)
+    assert config.environment.ki == 0.3 and "kp" not in to_dict(config)["test"]
+    moved = load_config(overrides=["test.kd=0.04"]).environment
+    assert isinstance(moved, ArmConfig) and moved.kd == 0.04
+    assert load_config(overrides=["environment.kd=0.04"]) == load_config(overrides=["test.kd=0.04"])
+    with pytest.raises(ConfigError, match=r"^environment.kp: expected >= 0, got -1.0$"):
+        load_config(overrides=["test.kp=-1.0"])
+    with pytest.raises(ConfigError, match=r"test.kp: the arm's parameters belong in \[environment\]"):
+        from_dict(C.ExperimentConfig, {"test": {"kp": 0.1}, "environment": {"kind": "other"}})
+    with pytest.raises(ConfigError, match=r"environment.kind: unknown environment 'robot'; known: arm"):
+        load_config(overrides=["environment.kind=robot"])
+    with pytest.raises(ConfigError, match=r"^environment.gain: unknown key"):
+        load_config(overrides=["environment.gain=2"])

@@ -2,16 +2,15 @@ import numpy as np
 import pytest
 
 from pvrnn.arm import SET_POSTURE, forward_kinematics
+from pvrnn.arm_data import cycle_statistics, synthetic_sequences
 from pvrnn.config import ConfigError, DataConfig
 from pvrnn.data import (
     DataError,
     context_shuffle,
-    cycle_statistics,
     load_sequences,
     load_test_objects,
     read_directory,
     read_target_file,
-    synthetic_sequences,
     write_sequences,
 )
 

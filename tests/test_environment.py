@@ -9,11 +9,30 @@ import pytest
 
 from helpers import tiny_config, tiny_model
 from pvrnn import closed_loop as CL
-from pvrnn.arm import PID, ArmEnvironment, ArmRecord, forward_kinematics, pid_track
-from pvrnn.config import AreaConfig, ConfigError
-from pvrnn.data import synthetic_sequences
+from pvrnn.arm import PID, ArmConfig, ArmEnvironment, ArmRecord, forward_kinematics, pid_track
+from pvrnn.arm_data import synthetic_sequences
+from pvrnn.config import (
+    AreaConfig,
+    ConfigError,
+    check_field,
+    config_from_json,
+    config_to_json,
+    load_config,
+    with_overrides,
+)
+from pvrnn.data import load_data
 from pvrnn.ensemble import init_learning
-from pvrnn.environment import Environment, check_environment, sensation_vector
+from pvrnn.environment import (
+    Environment,
+    EnvironmentKind,
+    check_environment,
+    environment_kind,
+    register,
+    registered_kinds,
+    sensation_vector,
+)
+from pvrnn.experiment import build_environment
+from pvrnn.files import load_arrays, save_arrays
 from pvrnn.results import load_results, save_results
 
 
@@ -127,3 +146,102 @@ def test_networks_spread_over_devices_give_the_same_numbers(tiny):
         np.testing.assert_allclose(got[:, :H], alone[:, :H], rtol=1e-5, atol=1e-6)
     with pytest.raises(ConfigError, match="devices = 9"):
         run([0, 1], 9)
+
+
+# ------------------------------------------------------------------ the registry
+
+
+@dataclasses.dataclass(frozen=True)
+class _LoudArmConfig(ArmConfig):
+    """A user's environment config: the arm's keys plus one of its own, checked."""
+
+    loudness: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_field(self.loudness > 0, "loudness", f"expected > 0, got {self.loudness}")
+
+
+def _loud_synthetic(data, config):
+    """Two columns more than the arm's: a user's own synthetic data, of another width."""
+    train, objects = synthetic_sequences(data)
+    extra = np.full(train.targets.shape[:2] + (2,), config.loudness * 0.1, np.float32)
+    return dataclasses.replace(train, targets=np.concatenate([train.targets, extra], -1)), objects
+
+
+LOUD = EnvironmentKind(
+    "loud arm",
+    _LoudArmConfig,
+    lambda env, test, model, objects: ArmEnvironment.from_test_config(test, objects, arm=env),
+    synthetic=_loud_synthetic,
+)
+
+
+def test_a_registered_environment_is_built_from_the_config_with_its_own_keys(tiny):
+    cfg, _, objects, _ = tiny
+    register(LOUD, "loud_arm")
+    config = with_overrides(cfg, ["environment.kind=loud_arm", "environment.loudness=2.5", "environment.kp=0.1"])
+    assert isinstance(config.environment, _LoudArmConfig) and config.environment.loudness == 2.5
+    assert config_from_json(config_to_json(config)) == config  # a run directory's config.json reads back
+    env = build_environment(config, objects)
+    assert isinstance(env, ArmEnvironment) and env.pid.kp == 0.1
+    with pytest.raises(ConfigError, match=r"^environment.loudness: expected > 0, got -1.0$"):
+        with_overrides(config, ["environment.loudness=-1.0"])
+    with pytest.raises(ConfigError, match=r"environment.kind: unknown environment 'loud'; known: arm, loud_arm"):
+        with_overrides(config, ["environment.kind=loud"])
+    with pytest.raises(ConfigError, match="'arm' is built in"):
+        register(LOUD, "arm")
+    # its synthetic data are its own, whatever their width (a model's sensory areas must match it)
+    train, test = load_data(config.data, 7, slice(3, 5), config.environment)
+    assert train.targets.shape[-1] == 7 and np.allclose(train.targets[..., 5:], 0.25)
+    with pytest.raises(ConfigError, match="synthetic data of environment 'loud_arm' has 7 columns, but the model"):
+        load_data(config.data, 5, slice(3, 5), config.environment)
+
+
+def test_environments_from_entry_points_modules_and_files(tmp_path, monkeypatch):
+    """A package names its environment in the entry-point group; a config may name a module or a file."""
+    (tmp_path / "user_robot.py").write_text(
+        "from pvrnn.arm import ARM\nimport dataclasses\nROBOT = dataclasses.replace(ARM, name='robot')\n"
+    )
+    dist = tmp_path / "user_robot-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: user-robot\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[pvrnn.environments]\nrobot = user_robot:ROBOT\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert environment_kind("robot").name == "robot" and "robot" in registered_kinds()
+    assert load_config(overrides=["environment.kind=robot"]).environment.kind == "robot"
+    # another kind starts from its own defaults, not from the arm's keys of the base
+    (tmp_path / "bare.py").write_text(
+        "import dataclasses\nfrom pvrnn.arm import ARM\nfrom pvrnn.config import EnvironmentConfig\n"
+        "@dataclasses.dataclass(frozen=True)\nclass Bare(EnvironmentConfig):\n    size: int = 3\n"
+        "BARE = dataclasses.replace(ARM, name='bare', config=Bare)\n"
+    )
+    bare = load_config(overrides=[f"environment.kind={tmp_path / 'bare.py'}:BARE", "environment.size=4"])
+    assert type(bare.environment).__name__ == "Bare" and bare.environment.size == 4  # type: ignore[attr-defined]
+    assert environment_kind("user_robot:ROBOT").name == "robot"
+    (tmp_path / "conf").mkdir()
+    (tmp_path / "elsewhere.py").write_text("from pvrnn.arm import ARM as MINE\nNOT_A_KIND = 3\n")
+    (tmp_path / "conf" / "c.toml").write_text('[environment]\nkind = "../elsewhere.py:MINE"\n')
+    config = load_config(tmp_path / "conf" / "c.toml")  # the file is read relative to the config file
+    assert config.environment.kind == f"{(tmp_path / 'elsewhere.py').resolve()}:MINE"
+    with pytest.raises(ConfigError, match="expected a pvrnn.environment.EnvironmentKind, got int"):
+        environment_kind(f"{tmp_path / 'elsewhere.py'}:NOT_A_KIND")
+    with pytest.raises(ConfigError, match="cannot import 'no_such_module_here'"):
+        environment_kind("no_such_module_here:X")
+
+
+def test_a_record_type_loads_by_its_module_and_else_as_a_namespace(tiny, tmp_path):
+    cfg, train, objects, state = tiny
+    env = ArmEnvironment.from_test_config(cfg.test, objects)
+    results = CL.run_trials(
+        state.weights, state.biases, state.posterior, train.is_self, cfg.model, cfg.test, env, state.seeds
+    )
+    save_results(tmp_path / "r.npz", results, cfg, {})
+    arrays, meta = load_arrays(tmp_path / "r.npz")
+    assert meta["environment_record"]["type"] == "pvrnn.arm:ArmRecord"
+    for gone in ("ArmRecord", "no_such_module:Record", "pvrnn.arm:NoSuchRecord"):  # older files, vanished types
+        meta["environment_record"]["type"] = gone
+        save_arrays(tmp_path / "old.npz", arrays, meta)
+        loaded = load_results(tmp_path / "old.npz")[0].environment
+        assert not isinstance(loaded, ArmRecord)
+        np.testing.assert_array_equal(loaded.hand, results.environment.hand)

@@ -1,6 +1,7 @@
 """The shipped examples run end to end (at tiny sizes)."""
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -22,6 +23,7 @@ def _load(name: str):
 
 
 def test_interoception_example_learns_and_tests_a_third_sense(tmp_path):
+    """examples/interoception.toml through pvrnn reproduce: data, learning, test, analysis, report."""
     ex = _load("interoception")
     tiny = (
         "train.networks=2",
@@ -35,6 +37,7 @@ def test_interoception_example_learns_and_tests_a_third_sense(tmp_path):
         "test.window=4",
         "test.iterations=3",
         "test.trials=2",
+        "test.compare_executive_kl=false",
     )
     results, config = ex.learn_and_test(tmp_path / "run", tiny, progress=False)
     assert [a.name for a in config.model.sensory] == ["proprioception", "exteroception", "interoception"]
@@ -53,3 +56,15 @@ def test_interoception_example_learns_and_tests_a_third_sense(tmp_path):
     np.testing.assert_array_equal(loaded.environment.effort, env.effort)
     responses = ex.context_responses(results, config)
     assert set(responses) == {"association", "proprioception", "exteroception", "interoception"}
+    # the environment came from the config (the example's registry entry), and the report has its panel
+    assert isinstance(config.environment, ex.EffortfulArmConfig) and config.environment.gain == ex.EFFORT_GAIN
+    run = tmp_path / "run"
+    summary = json.loads((run / "summary.json").read_text())
+    assert "interoception" in summary["test"]["areas"] and "interoception" in summary["learning"]["areas"]
+    assert summary["config"]["environment"]["kind"].endswith("interoception.py:EFFORTFUL_ARM")
+    assert (run / "figures" / "fig2_trial.png").is_file() and (run / "figures" / "video_s1.gif").is_file()
+    assert (run / "report.html").is_file() and "interoception" in (run / "report.md").read_text()
+    panels = ex.EFFORTFUL_ARM.trial_panels(
+        {k: np.asarray(v)[0, :, 0] for k, v in vars(env).items()}, config.environment, config.model
+    )
+    assert [p.ylabel for p in panels] == ["position", "effort"]

@@ -31,11 +31,14 @@ def test_a_record_has_every_measure_per_network_and_sequence_and_its_own_noise_p
     expected = (
         {f"{m}.{a}" for m in ("posterior_response", "prior_sigma", "kl") for a in areas}
         | {f"prediction_error.{a.name}" for a in cfg.model.sensory}
-        | {"prediction_error", "kl.executive", "free_energy", "executive_mu"}
+        | {"prediction_error", "kl.executive", "free_energy", "executive_mu", "executive_sigma"}
     )
     assert set(record) == expected
     assert all(v.shape[:2] == (N, S) for v in record.values())
     assert record["executive_mu"].shape == (N, S, cfg.model.executive_z_units)
+    # the executive's sigma is that of its posterior: softplus-positive, one per sequence
+    assert record["executive_sigma"].shape == (N, S, cfg.model.executive_z_units)
+    assert (record["executive_sigma"] > 0).all()
     again = development(state, cfg, targets)
     np.testing.assert_array_equal(record["free_energy"], again["free_energy"])  # fixed per epoch
     later = development(dataclasses.replace(state, epoch=1), cfg, targets)
@@ -56,6 +59,9 @@ def test_history_appends_cuts_and_round_trips(setup, tmp_path):
     np.testing.assert_array_equal(back.epochs, [0, 10, 20])
     np.testing.assert_array_equal(back.values["free_energy"][2], np.full((2, 3), 20.0))
     assert back.is_self.dtype == bool and back.is_self.tolist() == train.is_self.tolist()
+    # a history begun without a key (an older pvrnn's) keeps its keys when a record brings one more
+    longer = history.append(30, {"free_energy": np.zeros((2, 3)), "executive_sigma": np.ones((2, 3, 1))})
+    assert set(longer.values) == {"free_energy"} and longer.values["free_energy"].shape == (4, 2, 3)
 
 
 def test_a_damaged_history_is_refused_with_one_line(setup, tmp_path):

@@ -7,7 +7,7 @@ import pytest
 from helpers import tiny_config
 from pvrnn import closed_loop as CL
 from pvrnn import inference as I
-from pvrnn.arm import ArmEnvironment, forward_kinematics
+from pvrnn.arm import ArmConfig, ArmEnvironment, forward_kinematics
 from pvrnn.config import ConfigError
 from pvrnn.data import synthetic_sequences
 from pvrnn.ensemble import init_learning
@@ -63,7 +63,7 @@ def test_window_bookkeeping(tiny):
     # the next step's posterior starts from its prior (from the final window pass),
     # and a full window slides, carrying the state of its first step
     loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0)), env.reset(K)
-    motor = model.sensory_index(test.motor_area)
+    motor = model.sensory_index(ArmConfig().motor_area)
     for t in range(H + 3):
         loop_next, arm_next, _ = CL.step(net, model, test, env, loop, arm)
         proposal, proposed = I.propose(net, model, test, loop)
@@ -101,7 +101,7 @@ def test_sampled_goal_comes_from_iteration_zeros_pass(tiny):
     H, K = test.window, 2
     env = _arm(test, objects, K)
     loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(3)), env.reset(K)
-    motor = model.sensory_index(test.motor_area)
+    motor = model.sensory_index(ArmConfig().motor_area)
     for t in range(H + 2):
         pos = t - int(loop.start)
         noise = I.iteration_noise(model, test, loop, 0)
@@ -134,7 +134,7 @@ def test_published_first_window_is_one_pass(tiny):
     H, K = test.window, 2
     env = _arm(test, objects, K)
     loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(5)), env.reset(K)
-    motor = model.sensory_index(test.motor_area)
+    motor = model.sensory_index(ArmConfig().motor_area)
     goals = []
     for t in range(H):
         goals.append(np.asarray(I.propose(net, model, test, loop)[0][motor]))
@@ -165,7 +165,7 @@ def test_self_context_object_is_the_hand_and_arm_follows_goal(tiny):
     np.testing.assert_allclose(obj[s:], np.swapaxes(objects[:, s : test.length], 0, 1), atol=1e-6)
     np.testing.assert_array_equal(sensation[..., :3], joints)
     np.testing.assert_array_equal(sensation[..., 3:], obj)
-    goal = np.clip(np.asarray(rec.proposal[cfg.model.sensory_index(test.motor_area)])[0], -0.8, 0.8)
+    goal = np.clip(np.asarray(rec.proposal[cfg.model.sensory_index(ArmConfig().motor_area)])[0], -0.8, 0.8)
     assert np.abs(joints - goal).max() < 1e-4  # the PID reaches its goal (≈ 4e-6 of the distance)
     for k in rec.free_energy, *rec.kl, *rec.prediction_error:
         assert np.isfinite(np.asarray(k)).all()

@@ -1,7 +1,7 @@
 """``report.html`` as a page: its tables, figures and escaping, checked in a real browser.
 
 The browser check opens the report of a small real run (2 networks, 20 epochs, the
-test phase under both executive-KL weightings, the animation included) in headless
+test phase under the three executive-KL weightings, the animation included) in headless
 Chromium and reads back what the page shows. Chromium is driven over the Chrome
 DevTools protocol on a pipe (``--remote-debugging-pipe``): the browser reads
 commands from its file descriptor 3 and writes replies and events to 4, each a JSON
@@ -37,7 +37,8 @@ import pytest
 
 from helpers import tiny_config
 from pvrnn import pipeline
-from pvrnn.report import RunSummary, report_html
+from pvrnn.report import WEIGHTING_NAMES, report_html
+from pvrnn.summary import RunSummary
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 INSTALL = "apt-get update && apt-get install -y --no-install-recommends chromium"
@@ -228,7 +229,7 @@ def requested_urls(events: list[dict]) -> list[str]:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
-    """A small real run directory with its report (learning, both weightings, the animation)."""
+    """A small real run directory with its report (learning, the three weightings, the animation)."""
     run_dir = tmp_path_factory.mktemp("report") / "run <&'\">"  # a name the page must escape
     pipeline.reproduce(tiny_config(networks=2, epochs=20), run_dir, progress=False, animation=True)
     return run_dir
@@ -263,6 +264,7 @@ def expected_rows(summary: dict) -> dict[str, list[str]]:
     for label, w in (
         ("once per window", summary["weightings"]["once"]),
         ("at every window step", summary["weightings"]["every_step"]),
+        (WEIGHTING_NAMES["published"], summary["weightings"]["published"]),
     ):
         r, g = w["response"], w["sigma"]
         rows[label] = [
@@ -320,7 +322,15 @@ def test_report_page_in_chromium(browser, run, tmp_path):
         "figS3c_executive": "learning",
         "figS8_learning": "learning",
     }
-    assert facts["sections"] == ["test-phase", "executive-kl", "learning", "stages", "configuration", "versions"]
+    assert facts["sections"] == [
+        "test-phase",
+        "executive-kl",
+        "learning",
+        "per-network",
+        "stages",
+        "configuration",
+        "versions",
+    ]
 
     # the tables show summary.json's numbers, in the same form as report.md
     expected = expected_rows(summary)
@@ -339,7 +349,11 @@ def test_report_page_in_chromium(browser, run, tmp_path):
     assert tests["rows"][0][7] == "t(9) = -3.38, p = 0.0082"  # the paper's, beside ours
     assert "Paired two-tailed t-tests" in tests["caption"]
     weightings = table_in(facts, "executive-kl", "executive KL counted")
-    assert weightings["rows"] == [expected["once per window"], expected["at every window step"]]
+    assert weightings["rows"] == [
+        expected["once per window"],
+        expected["at every window step"],
+        expected[WEIGHTING_NAMES["published"]],
+    ]
     learning = table_in(facts, "learning", "area")
     assert [row[:5] for row in learning["rows"]] == [expected[f"learning {a}"] for a in summary["learning"]["areas"]]
     areas = table_in(facts, "test-phase", "area")
@@ -398,7 +412,7 @@ def test_report_page_escapes_and_needs_nothing_else(run):
     markup = parse(page)
     tags = [t for t, _ in markup.tags]
     assert "script" not in tags and "link" not in tags and "pre" not in tags
-    assert tags.count("table") == 5 and tags.count("img") == 8
+    assert tags.count("table") == 6 and tags.count("img") == 8  # the sixth: per network
     # every image is embedded, every link stays in the page
     assert all(
         a["src"].startswith(("data:image/png;base64,", "data:image/gif;base64,")) for t, a in markup.tags if t == "img"
@@ -408,7 +422,7 @@ def test_report_page_escapes_and_needs_nothing_else(run):
     assert str(run) in "".join(markup.text) and "run <&'\">" not in page
 
     # text from the run's config is escaped wherever it lands
-    summary = RunSummary(**json.loads((run / "summary.json").read_text()))
+    summary = RunSummary.from_dict(json.loads((run / "summary.json").read_text()))
     summary.config["model"]["association"]["name"] = "<script>alert(1)</script>"
     summary.stages["<b>stage</b>"] = {"seconds": 1.0}
     hostile = report_html(summary, {}, run)
@@ -420,18 +434,23 @@ def test_report_page_escapes_and_needs_nothing_else(run):
 
 def test_report_page_without_test_phase_or_figures(run):
     """A run with learning only: no test sections, no empty figure boxes, the contents list only what is there."""
-    summary = RunSummary(**json.loads((run / "summary.json").read_text()))
-    summary.test, summary.weightings, summary.stages = {}, {}, {}
+    summary = RunSummary.from_dict(json.loads((run / "summary.json").read_text()))
+    summary.test, summary.weightings, summary.stages = None, {}, {}
     page = report_html(summary, {}, run)
     ids = [a.get("id") for t, a in parse(page).tags if t == "section"]
-    assert ids == ["learning", "configuration", "versions"]
-    assert [a["href"] for t, a in parse(page).tags if t == "a"] == ["#learning", "#configuration", "#versions"]
+    assert ids == ["learning", "per-network", "configuration", "versions"]
+    assert [a["href"] for t, a in parse(page).tags if t == "a"] == [
+        "#learning",
+        "#per-network",
+        "#configuration",
+        "#versions",
+    ]
     assert "<img" not in page and 'class="figures"' not in page
 
 
 def test_report_markdown_unchanged_for_the_published_run():
     """report.md's text is the same as the committed result's (docs/results/fast-published)."""
     published = REPOSITORY / "docs" / "results" / "fast-published"
-    summary = RunSummary(**json.loads((published / "summary.json").read_text()))
+    summary = RunSummary.from_dict(json.loads((published / "summary.json").read_text()))
     committed = (published / "report.md").read_text()
     assert committed.startswith(summary.to_markdown() + "\n## Figures\n")

@@ -27,8 +27,10 @@ __all__ = [
     "trailing_moving_average",
     "executive_distance",
     "executive_sign_changes",
+    "executive_sign_changes_per_network",
     "PairedTest",
     "paired_t_test",
+    "paired_difference_ci",
     "ContextMeasures",
     "context_spans",
     "test_context_measures",
@@ -107,18 +109,25 @@ def executive_distance(mu_executive: np.ndarray, is_self: np.ndarray) -> np.ndar
     return np.abs(np.median(mu[..., is_self, :], axis=-2) - np.median(mu[..., ~is_self, :], axis=-2))
 
 
-def executive_sign_changes(exe_mu: np.ndarray, switch: int, horizon: int = 30) -> int:
-    """Trials whose executive posterior mean changes sign within ``horizon`` steps after
-    the switch: ``exe_mu`` (N, T, K) → count. A trial with a NaN or inf in the step
-    before the switch or in the horizon is never counted (NaN is no sign change)."""
+def executive_sign_changes_per_network(exe_mu: np.ndarray, switch: int, horizon: int = 30) -> np.ndarray:
+    """Per network, the trials whose executive posterior mean changes sign within
+    ``horizon`` steps after the switch (the executive's switch): ``exe_mu`` (N, T, K) →
+    (N,) counts. A trial with a NaN or inf in the step before the switch or in the
+    horizon is never counted (NaN is no sign change)."""
     exe = np.asarray(exe_mu, np.float64)
     T = exe.shape[1]
     if not 0 < switch < T:
-        return 0
+        return np.zeros(exe.shape[0], int)
     before, after = exe[:, switch - 1], exe[:, switch : min(switch + horizon, T)]
     valid = np.isfinite(before) & np.isfinite(after).all(axis=1)
     changed = (np.sign(after) != np.sign(before)[:, None]).any(axis=1) & (before != 0)
-    return int(np.sum(changed & valid))
+    return np.sum(changed & valid, axis=-1).astype(int)
+
+
+def executive_sign_changes(exe_mu: np.ndarray, switch: int, horizon: int = 30) -> int:
+    """Trials of all networks whose executive posterior mean changes sign within
+    ``horizon`` steps after the switch ([`executive_sign_changes_per_network`][pvrnn.analysis.executive_sign_changes_per_network], summed)."""
+    return int(executive_sign_changes_per_network(exe_mu, switch, horizon).sum())
 
 
 @dataclass(frozen=True)
@@ -126,7 +135,9 @@ class PairedTest:
     """A paired two-tailed t-test of ``a`` against ``b`` over networks.
 
     ``cohen_dz`` is the mean difference over its standard deviation;
-    ``hedges_gav`` uses the average of both conditions' SDs, bias-corrected.
+    ``hedges_gav`` uses the average of both conditions' SDs, bias-corrected;
+    ``ci_low``, ``ci_high`` bound the 95 % confidence interval of the mean difference
+    (mean ± t₀.₉₇₅(n − 1) · sd / √n).
     """
 
     t: float
@@ -138,6 +149,16 @@ class PairedTest:
     cohen_dz: float
     hedges_gav: float
     n: int
+    ci_low: float = float("nan")
+    ci_high: float = float("nan")
+
+
+def paired_difference_ci(a: np.ndarray, b: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    """The ``level`` confidence interval of the mean paired difference a − b (Student's t): (low, high)."""
+    diff = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    n = diff.size
+    half = stats.t.ppf(0.5 + level / 2, n - 1) * diff.std(ddof=1) / np.sqrt(n)
+    return float(diff.mean() - half), float(diff.mean() + half)
 
 
 def paired_t_test(a: np.ndarray, b: np.ndarray) -> PairedTest:
@@ -155,6 +176,7 @@ def paired_t_test(a: np.ndarray, b: np.ndarray) -> PairedTest:
     sd_av = (a.std(ddof=1) + b.std(ddof=1)) / 2
     d_av = diff.mean() / sd_av if sd_av > 0 else np.nan
     correction = 1 - 3 / (4 * (n - 1) - 1)
+    low, high = paired_difference_ci(a, b)
     return PairedTest(
         float(res.statistic),
         n - 1,
@@ -165,6 +187,8 @@ def paired_t_test(a: np.ndarray, b: np.ndarray) -> PairedTest:
         float(dz),
         float(d_av * correction),
         n,
+        low,
+        high,
     )
 
 

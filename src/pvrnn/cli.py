@@ -426,8 +426,9 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
     """Closed-loop test phase (docs/model.md#test-phase) of every network of CHECKPOINT (file or run directory)."""
     from .checkpoint import load_checkpoint
     from .data import load_test_objects
-    from .experiment import test_phase
+    from .experiment import test_columns, test_phase
     from .files import ensure_writable, refuse_overwriting
+    from .results import estimated_bytes
 
     refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
     # read once: the checkpoint's config is the base of the overrides, its size that
@@ -438,32 +439,13 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
     config = _config(config_path, overrides + extra, base=saved) if (config_path or overrides or extra) else saved
     obj = None
     if objects is not None:
-        m = config.model
-        obj = load_test_objects(objects, m.sensory_dim, m.sensory_slices()[m.sensory_index(config.test.object_area)])
-    ensure_writable(Path(out).parent, _results_bytes(config, state.networks, obj), str(out))
+        obj = load_test_objects(objects, config.model.sensory_dim, test_columns(config))
+    trials = len(obj) if obj is not None else (config.test.trials if config.test.trials > 0 else config.data.test_count)
+    ensure_writable(Path(out).parent, estimated_bytes(config, state.networks, trials), str(out))
     with _writing_into_run(Path(out), "pvrnn test"):
         results, config, meta = test_phase(checkpoint, config, obj, out, progress=not quiet, loaded=loaded)
     n, _, k = results.records.free_energy.shape[:3]
     click.echo(f"ran {n}×{k} trials of {config.test.length} steps; results in {out}")
-
-
-def _results_bytes(config: ExperimentConfig, networks: int, objects) -> int:
-    """About how large a test-results file will be (float32 per network, step and trial)."""
-    m, t = config.model, config.test
-    trials = len(objects) if objects is not None else (t.trials if t.trials > 0 else config.data.test_count)
-    per_step = (
-        4 * sum(a.z_units for a in m.areas)
-        + 2 * m.executive_z_units
-        + 2 * m.sensory_dim
-        + 3
-        + 3
-        + 2
-        + 2
-        + len(m.sensory)
-        + len(m.areas)
-        + 2
-    )
-    return 4 * networks * t.length * trials * per_step
 
 
 # -------------------------------------------------------------- analysis etc.
@@ -577,8 +559,16 @@ def reproduce(profile, config_path, overrides, full, data_dir, networks, epochs,
         from .files import ensure_writable
 
         ensure_writable(Path(run_dir), 8 << 20, "the run")
-        html = run(config, run_dir, progress=not quiet)
+        html = run(config, run_dir, progress=not quiet, command=_command_line())
     click.echo(f"done; report: {html}")
+
+
+def _command_line() -> str:
+    """The command line this process runs, as a shell would take it (for the run's provenance)."""
+    import shlex
+    import sys
+
+    return shlex.join(["pvrnn", *sys.argv[1:]])
 
 
 # --------------------------------------------------------------------- sweeps

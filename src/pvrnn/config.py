@@ -37,10 +37,13 @@ __all__ = [
     "AreaConfig",
     "ConfigError",
     "DataConfig",
+    "DEFAULT_ENVIRONMENT",
+    "EnvironmentConfig",
     "ExperimentConfig",
     "ModelConfig",
     "PROFILES",
     "TestConfig",
+    "check_field",
     "TrainConfig",
     "choices",
     "config_from_json",
@@ -97,6 +100,13 @@ def _checker(section: str) -> Callable[[bool, str, str], None]:
             raise _FieldError(section, field_name, detail)
 
     return require
+
+
+def check_field(condition: bool, field_name: str, detail: str, section: str = "environment") -> None:
+    """Raise [`ConfigError`][pvrnn.config.ConfigError] naming ``section.field_name`` unless ``condition``: the
+    check an environment's config class ([`EnvironmentConfig`][pvrnn.config.EnvironmentConfig]) makes of a value in
+    its ``__post_init__``, e.g. ``check_field(self.gain > 0, "gain", f"expected > 0, got {self.gain}")``."""
+    _checker(section)(condition, field_name, detail)
 
 
 @functools.cache
@@ -420,8 +430,9 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class TestConfig:
-    """The closed-loop test phase
-    ([docs/model.md#the-arm](../model.md#the-arm), [docs/model.md#test-phase](../model.md#test-phase)).
+    """The closed-loop test phase's protocol ([docs/model.md#test-phase](../model.md#test-phase)); the
+    environment acted on has a table of its own ([`EnvironmentConfig`][pvrnn.config.EnvironmentConfig],
+    ``[environment]``).
 
     Attributes:
       window: length H of the sliding inference window.
@@ -432,9 +443,6 @@ class TestConfig:
       direction: ``"self_to_external"`` (the paper) or ``"external_to_self"``.
       infer_areas: names of the areas whose posteriors are inferred (``"executive"``
         included); empty means all. Areas not listed keep their posterior = prior.
-      motor_area: the sensory area whose prediction drives the arm.
-      object_area: the sensory area that sees the object.
-      kp, ki, kd, pid_updates: the arm's PID controller.
       executive_kl: where the executive KL counts in the window: ``"once"`` (the
         paper: once per window, like once per sequence in learning) or
         ``"every_step"`` (at every step of the window).
@@ -451,9 +459,9 @@ class TestConfig:
         new step's posterior to its prior along that same pass. ``"mean"``: a
         noise-free pass. The paper is silent; see [docs/semantics.md](../semantics.md).
       compare_executive_kl: ``pvrnn reproduce`` also runs the test phase under the
-        other executive-KL weightings (``once``, ``every_step``, without the published
-        quirks) and reports them side by side: whether the executive infers the
-        context switch can depend on this choice.
+        other executive-KL weightings (``once`` and ``every_step`` without the published
+        quirks, and the published code's, ``published_quirks``) and reports them side by
+        side: whether the executive infers the context switch can depend on this choice.
       trials: number of test trajectories per network (-1: all available).
       seed: seed of the latent noise.
     """
@@ -465,12 +473,6 @@ class TestConfig:
     length: int = 200
     direction: Literal["self_to_external", "external_to_self"] = "self_to_external"
     infer_areas: tuple[str, ...] = ()
-    motor_area: str = "proprioception"
-    object_area: str = "exteroception"
-    kp: float = 0.3
-    ki: float = 0.3
-    kd: float = 0.02
-    pid_updates: int = 49
     executive_kl: Literal["once", "every_step"] = "once"
     published_quirks: bool = False
     sample: bool = True
@@ -495,26 +497,55 @@ class TestConfig:
             f"expected within the trial, 2 ... {self.length - 1} (test.length - 1), so that both contexts "
             f"hold steps, got {self.switch_step}",
         )
-        for gain in ("kp", "ki", "kd"):
-            require(getattr(self, gain) >= 0, gain, f"expected >= 0, got {getattr(self, gain)}")
-        require(self.pid_updates >= 1, "pid_updates", f"expected >= 1, got {self.pid_updates}")
         require(self.trials >= -1 and self.trials != 0, "trials", f"expected >= 1 or -1 (all), got {self.trials}")
         require(self.seed >= 0, "seed", f"expected >= 0, got {self.seed}")
 
 
+#: The environment of a config that names none: the paper's arm ([`pvrnn.arm.ArmConfig`][pvrnn.arm.ArmConfig]).
+DEFAULT_ENVIRONMENT = "arm"
+
+
+@dataclass(frozen=True)
+class EnvironmentConfig:
+    """The parameters of the test phase's environment: the ``[environment]`` table.
+
+    ``kind`` names the environment in [`pvrnn.environment`][pvrnn.environment]'s registry (``"arm"``,
+    a name a package registered, or ``"module:ATTRIBUTE"`` / ``"file.py:ATTRIBUTE"``);
+    that entry's config class, a subclass of this one, holds the other keys (the
+    arm's: [`pvrnn.arm.ArmConfig`][pvrnn.arm.ArmConfig]) and checks them in ``__post_init__``
+    (calling this class's first) and against the model in [`check_model`][pvrnn.config.EnvironmentConfig.check_model].
+    """
+
+    kind: str = DEFAULT_ENVIRONMENT
+
+    def __post_init__(self) -> None:
+        _check_types(self, "environment")
+        _checker("environment")(self.kind != "", "kind", f"expected an environment's name, got {self.kind!r}")
+
+    def check_model(self, model: ModelConfig) -> None:
+        """Raise [`ConfigError`][pvrnn.config.ConfigError] (naming ``environment.<key>``) unless the parameters fit ``model``."""
+
+
+def _default_environment() -> EnvironmentConfig:
+    from .arm import ArmConfig  # the arm imports this module
+
+    return ArmConfig()
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """Everything one run needs: model, data, learning and test phase.
+    """Everything one run needs: model, data, learning, test phase and its environment.
 
     Each section checks itself; this class checks what needs two sections (the test
     phase's areas exist in the model, the window fits the trial, the synthetic test
-    trajectories are long and many enough).
+    trajectories are long and many enough, the environment fits the model).
     """
 
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     test: TestConfig = field(default_factory=TestConfig)
+    environment: EnvironmentConfig = field(default_factory=_default_environment)
 
     def __post_init__(self) -> None:
         _check_types(self, "")
@@ -540,10 +571,7 @@ class ExperimentConfig:
                 "test.length",
                 f"{test.length} steps, but the synthetic test trajectories have data.length = {data.length}",
             )
-        sensory = [s.name for s in model.sensory]
-        for key in ("motor_area", "object_area"):
-            n = getattr(test, key)
-            require(n in sensory, f"test.{key}", f"{n!r} is not a sensory area; have {sensory}")
+        self.environment.check_model(model)
 
 
 # --------------------------------------------------------------------------- I/O
@@ -555,6 +583,13 @@ def _structure(tp: Any, value: Any, where: str) -> Any:
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {type(value).__name__}")
+        if tp is EnvironmentConfig:
+            from .environment import environment_kind  # the registry imports this module
+
+            kind = value.get("kind", DEFAULT_ENVIRONMENT)
+            if not isinstance(kind, str):
+                raise ConfigError(f"{where}.kind: expected an environment's name, got {kind!r}")
+            tp = environment_kind(kind).config
         return from_dict(tp, value, where)
     if typing.get_origin(tp) is tuple and isinstance(value, (list, tuple)):
         item_type = typing.get_args(tp)[0]
@@ -571,6 +606,8 @@ def from_dict(cls: type, data: dict, where: str = "") -> Any:
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{where or cls.__name__}: expected a table, got {type(data).__name__}")
+    if cls is ExperimentConfig:
+        data = _moved_test_keys(data)
     types_ = _field_types(cls)
     for key in data:
         if key not in types_:
@@ -585,6 +622,30 @@ def from_dict(cls: type, data: dict, where: str = "") -> Any:
     except _FieldError as err:
         # At the top (where == "") the section's own name is the path already.
         raise (err.at(where) if where else err) from None
+
+
+#: Keys of the arm that stood in ``[test]`` before the environment had a table of its own.
+_MOVED_TEST_KEYS = ("motor_area", "object_area", "kp", "ki", "kd", "pid_updates")
+
+
+def _moved_test_keys(data: dict) -> dict:
+    """``data`` with the arm's keys of an older ``[test]`` table (config files, run
+    directories' config.json, checkpoints) moved into ``[environment]``, where they
+    replace the values there: the same numbers, read from their new place."""
+    test = data.get("test")
+    if not isinstance(test, dict) or not any(k in test for k in _MOVED_TEST_KEYS):
+        return data
+    environment = data.get("environment", {})
+    if not isinstance(environment, dict):
+        return data  # the environment's own check names the error
+    if environment.get("kind", DEFAULT_ENVIRONMENT) != DEFAULT_ENVIRONMENT:
+        first = sorted(k for k in test if k in _MOVED_TEST_KEYS)[0]
+        raise ConfigError(
+            f"test.{first}: the arm's parameters belong in [environment] (kind = {environment['kind']!r} here)"
+        )
+    moved = {k: v for k, v in test.items() if k in _MOVED_TEST_KEYS}
+    rest = {k: v for k, v in test.items() if k not in _MOVED_TEST_KEYS}
+    return {**data, "test": rest, "environment": {**environment, **moved}}
 
 
 def to_dict(obj: Any) -> dict:
@@ -610,6 +671,17 @@ def _merge(base: dict, override: dict) -> dict:
         else:
             out[k] = v
     return out
+
+
+def _merge_config(base: dict, override: dict) -> dict:
+    """``_merge`` of whole configs, except that an override naming another
+    environment kind replaces the base's environment table (its keys are another kind's)."""
+    env = override.get("environment")
+    base_env = base.get("environment")
+    if isinstance(env, dict) and isinstance(base_env, dict) and "kind" in env:
+        if env["kind"] != base_env.get("kind", DEFAULT_ENVIRONMENT):
+            base = {k: v for k, v in base.items() if k != "environment"}
+    return _merge(base, override)
 
 
 def split_override(text: str) -> tuple[str, Any]:
@@ -758,9 +830,27 @@ def _read_config_file(path: Path) -> dict:
         raise ConfigError(f"{path}: not a valid {kind} file: {err}") from None
     if not isinstance(loaded, dict):
         raise ConfigError(
-            f"{path}: expected a {kind} table of sections (model, data, train, test), got a {type(loaded).__name__}"
+            f"{path}: expected a {kind} table of sections (model, data, train, test, environment), "
+            f"got a {type(loaded).__name__}"
         )
     return loaded
+
+
+def _environment_file_resolved(loaded: dict, path: Path) -> dict:
+    """``loaded`` with an environment kind of the form ``FILE.py:ATTRIBUTE`` made absolute,
+    FILE read relative to the config file ``path`` that names it (so that the run's
+    config.json finds it from any working directory)."""
+    env = loaded.get("environment")
+    if not isinstance(env, dict):
+        return loaded
+    kind = env.get("kind")
+    if not isinstance(kind, str) or ".py:" not in kind:
+        return loaded
+    file, attribute = kind.rsplit(":", 1)
+    if Path(file).is_absolute():
+        return loaded
+    resolved = f"{(path.parent / file).resolve()}:{attribute}"
+    return {**loaded, "environment": {**env, "kind": resolved}}
 
 
 def load_config(
@@ -791,9 +881,9 @@ def load_config(
     config = base if base is not None else profile_config(profile or "paper")
     if path is not None:
         path = Path(path)
-        loaded = _read_config_file(path)
+        loaded = _environment_file_resolved(_read_config_file(path), path)
         try:
-            config = from_dict(ExperimentConfig, _merge(to_dict(config), loaded))
+            config = from_dict(ExperimentConfig, _merge_config(to_dict(config), loaded))
         except ConfigError as err:
             raise ConfigError(f"{path}: {err}") from None
     return with_overrides(config, overrides)
@@ -809,6 +899,9 @@ def with_overrides(config: ExperimentConfig, overrides: Iterable[str]) -> Experi
     data = to_dict(config)
     for text in overrides:
         key, value = split_override(text)
+        env = data.get("environment")
+        if key == "environment.kind" and isinstance(env, dict) and value != env.get("kind", DEFAULT_ENVIRONMENT):
+            data["environment"] = {}  # another kind starts from its own defaults, not the base's keys
         set_key(data, key, value, f"override {text!r}")
     return from_dict(ExperimentConfig, data)
 
@@ -825,7 +918,8 @@ def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
         raise ConfigError(f"{where}not valid JSON ({err}); the file is truncated or was edited by hand") from None
     if not isinstance(data, dict):
         raise ConfigError(
-            f"{where}expected a JSON object of sections (model, data, train, test), got a {type(data).__name__}"
+            f"{where}expected a JSON object of sections (model, data, train, test, environment), "
+            f"got a {type(data).__name__}"
         )
     try:
         return from_dict(ExperimentConfig, data)

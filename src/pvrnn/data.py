@@ -1,8 +1,9 @@
-"""Sensorimotor sequences: the published recordings and the synthetic default
-([docs/model.md#the-data](../model.md#the-data)).
+"""Sensorimotor sequences: the published recordings, and synthetic data of an environment (docs/model.md#the-data).
 
 A data row holds the sensations of every sensory area, concatenated in the order of
-``ModelConfig.sensory`` (baseline: 3 joint angles, then the object's x, y).
+``ModelConfig.sensory`` (baseline: 3 joint angles, then the object's x, y). Synthetic
+sequences are the environment's own ([`pvrnn.environment.EnvironmentKind.synthetic`][pvrnn.environment.EnvironmentKind.synthetic];
+the arm's: [`pvrnn.arm_data`][pvrnn.arm_data]).
 """
 
 from __future__ import annotations
@@ -16,14 +17,12 @@ from typing import IO
 
 import numpy as np
 
-from .arm import JOINT_LIMIT, SET_POSTURE, forward_kinematics
-from .config import DataConfig
+from .config import DataConfig, EnvironmentConfig, ModelConfig
 from .errors import ConfigError, DataError
 from .files import atomic_write
 
 __all__ = [
     "BLOCK_SHUFFLE",
-    "CYCLE",
     "TARGET_PATTERN",
     "SequenceSet",
     "context_shuffle",
@@ -32,11 +31,10 @@ __all__ = [
     "read_directory",
     "load_sequences",
     "load_test_objects",
-    "synthetic_joints",
     "synthetic_sequences",
+    "synthetic_data",
     "write_sequences",
     "write_synthetic",
-    "cycle_statistics",
     "resolve_data_dirs",
     "load_data",
 ]
@@ -44,8 +42,6 @@ __all__ = [
 #: Within each block of 8 sequences, externally produced sequence k sees the object
 #: trajectory of self-produced sequence BLOCK_SHUFFLE[k mod 8] of the same block.
 BLOCK_SHUFFLE = (2, 7, 4, 1, 6, 3, 0, 5)
-#: Steps per movement cycle: random movement, return, then holding the set posture.
-CYCLE = 20
 TARGET_PATTERN = re.compile(r"target_(\d+)\.txt$")
 
 
@@ -232,69 +228,6 @@ def load_test_objects(directory: str | Path, columns: int, object_columns: slice
     return targets[:, :, object_columns]
 
 
-# ------------------------------------------------------------- synthetic default
-
-#: Per-phase envelope of the deviation from the set posture within a 20-step cycle:
-#: the arm leaves the posture, moves freely (phases 1–13), returns (14–16), holds (17–19).
-_ENVELOPE = np.array([0.35, 0.85] + [1.0] * 12 + [0.6, 0.3, 0.1, 0.0, 0.0, 0.0])
-#: Stationary mean and spread of the free movement per joint (from the recordings).
-_FREE_MEAN = np.array([0.0, -0.25, -0.15])
-_FREE_STD = np.array([0.42, 0.46, 0.36])
-#: Autocorrelation of the free movement between steps.
-_FREE_RHO = 0.45
-#: Residual tremor while holding the set posture, and how far the held posture of
-#: one cycle lies from the nominal set posture.
-_HOLD_STD = 0.004
-_POSTURE_JITTER = 0.04
-
-
-def synthetic_joints(rng: np.random.Generator, count: int, length: int) -> np.ndarray:
-    """Joint trajectories with the cycle structure of the recordings. (count, length, 3)."""
-    t = np.arange(length)
-    cycles = -(-length // CYCLE)
-    jitter = _POSTURE_JITTER * rng.normal(size=(count, cycles, 3))
-    posture = np.asarray(SET_POSTURE) + np.repeat(jitter, CYCLE, axis=1)[:, :length]
-    env = _ENVELOPE[t % CYCLE]
-    scale = rng.uniform(0.9, 1.1, size=(count, 1, 1))  # sequences differ in vigour
-    free = np.empty((count, length, 3))
-    x = rng.normal(size=(count, 3))
-    innov = math.sqrt(1 - _FREE_RHO**2)
-    for k in range(length):
-        x = _FREE_RHO * x + innov * rng.normal(size=(count, 3))
-        free[:, k] = x
-    free = _FREE_MEAN + _FREE_STD * scale * free
-    m = posture + env[None, :, None] * (free - posture)
-    m = m + _HOLD_STD * rng.normal(size=m.shape) * (env[None, :, None] < 0.1)
-    return np.clip(m, -JOINT_LIMIT, JOINT_LIMIT)
-
-
-def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
-    """Self-produced and externally produced training sequences plus test objects.
-
-    Self-produced sequence k: joints m_k and object FK(m_k). Externally produced
-    sequence k: joints m_k and the object of self-produced sequence π(k). Test objects:
-    FK of ``test_count`` unseen joint trajectories, shuffled with π.
-
-    Returns the training set (2·self_count sequences, 5 columns) and the test
-    objects (test_count, length, 2), all float32, reproducible from ``config.seed``.
-    """
-    rng = np.random.default_rng(config.seed)
-    n, length = config.self_count, config.length
-    joints = synthetic_joints(rng, n, length)
-    hand = forward_kinematics(joints)
-    perm = context_shuffle(n)
-    self_rows = np.concatenate([joints, hand], axis=-1)
-    ext_rows = np.concatenate([joints, hand[perm]], axis=-1)
-    targets = np.concatenate([self_rows, ext_rows]).astype(np.float32)
-    is_self = np.arange(2 * n) < n
-    names = tuple(f"synthetic_{i:04d}" for i in range(2 * n))
-    test_joints = synthetic_joints(rng, config.test_count, length)
-    test_hand = forward_kinematics(test_joints)
-    if config.test_count >= 2:
-        test_hand = test_hand[context_shuffle(config.test_count)]
-    return (SequenceSet(targets, is_self, names, f"synthetic(seed={config.seed})"), test_hand.astype(np.float32))
-
-
 def _write_sequence_text(f: IO[bytes], seq: np.ndarray) -> None:
     """One (T, D) sequence as tab-separated text, full float64 precision."""
     np.savetxt(f, np.asarray(seq, np.float64), delimiter="\t", fmt="%.18e")
@@ -312,58 +245,64 @@ def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) 
     return paths
 
 
-def write_synthetic(config: DataConfig, directory: str | Path) -> tuple[list[Path], list[Path]]:
+def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
+    """The arm's synthetic training sequences and test objects ([`pvrnn.arm_data.synthetic_sequences`][pvrnn.arm_data.synthetic_sequences])."""
+    from .arm_data import synthetic_sequences as arm_sequences
+
+    return arm_sequences(config)
+
+
+def synthetic_data(config: DataConfig, environment: EnvironmentConfig) -> tuple[SequenceSet, np.ndarray]:
+    """The synthetic training sequences and test trajectories of ``environment``'s kind;
+    [`ConfigError`][pvrnn.data.ConfigError] when it has none."""
+    from .environment import environment_kind
+
+    kind = environment_kind(environment.kind)
+    if kind.synthetic is None:
+        raise ConfigError(f"data.source: the environment {kind.name!r} has no synthetic data; give a data directory")
+    return kind.synthetic(config, environment)
+
+
+def write_synthetic(
+    config: DataConfig,
+    directory: str | Path,
+    environment: EnvironmentConfig | None = None,
+    model: ModelConfig | None = None,
+) -> tuple[list[Path], list[Path]]:
     """Write the synthetic data of ``config`` in the authors' layout under ``directory``.
 
     ``directory/training_targets/`` receives the 2·``self_count`` training sequences
     (self-produced first), ``directory/test_targets/`` the ``test_count`` test
-    trajectories, each (``length``, 5): the object columns hold the trajectory and
-    the joint columns zeros, since the test phase reads only the object (the
-    authors' test files have the same 5 columns). ``config.source`` is ignored.
+    trajectories, each a full data row per step: the columns of the test trajectories
+    (for the arm, the object's; [`pvrnn.environment.EnvironmentKind.test_columns`][pvrnn.environment.EnvironmentKind.test_columns])
+    hold them and the others zeros, since the test phase reads only those (the
+    authors' test files have the same 5 columns). ``environment`` and ``model``
+    default to the paper's (the arm). ``config.source`` is ignored.
 
     Returns the training and the test files written. Raises [`ConfigError`][pvrnn.errors.ConfigError] for a
     ``self_count`` below 1 and `OutputError` when ``training_targets/`` exists
     already (files of another data set would mix with these).
     """
+    from .environment import environment_kind
     from .errors import OutputError
 
     if config.self_count < 1:
         raise ConfigError(f"data.self_count: synthetic data need >= 1 self-produced sequence, got {config.self_count}")
+    if environment is None:
+        from .config import ExperimentConfig
+
+        environment = ExperimentConfig().environment
+    model = ModelConfig() if model is None else model
     directory = Path(directory)
     train_dir, test_dir = directory / "training_targets", directory / "test_targets"
     if train_dir.exists():
         raise OutputError(f"{train_dir} exists already; choose another directory")
-    train, test_objects = synthetic_sequences(config)
-    joints = np.zeros(test_objects.shape[:2] + (3,), np.float32)
-    test_rows = np.concatenate([joints, test_objects], axis=-1)
+    train, test_trajectories = synthetic_data(config, environment)
+    kind = environment_kind(environment.kind)
+    columns = slice(None) if kind.test_columns is None else kind.test_columns(environment, model)
+    test_rows = np.zeros(test_trajectories.shape[:2] + train.targets.shape[2:], np.float32)
+    test_rows[..., columns] = test_trajectories
     return write_sequences(train_dir, train.targets), write_sequences(test_dir, test_rows)
-
-
-def cycle_statistics(joints: np.ndarray) -> dict[str, float]:
-    """Statistics that characterise the recordings (used to check synthetic data).
-
-    ``joints``: (S, T, 3). Returns mean |Δm| in the movement phases (1–14) and in the
-    hold phases (17–19), the mean hold posture, its spread, and the range.
-    """
-    diff = np.abs(np.diff(joints, axis=1))
-    phase = np.arange(1, joints.shape[1]) % CYCLE
-    move = diff[:, (phase >= 1) & (phase <= 14)]
-    hold = diff[:, phase >= 17]
-    hold_pos = joints[:, np.arange(joints.shape[1]) % CYCLE >= 17]
-    per_seq_move = move.mean(axis=(1, 2))
-    return {
-        "move_mean_abs_step": float(move.mean()),
-        "move_per_sequence_min": float(per_seq_move.min()),
-        "move_per_sequence_max": float(per_seq_move.max()),
-        "hold_mean_abs_step": float(hold.mean()),
-        "hold_posture": hold_pos.mean(axis=(0, 1)),
-        "hold_spread": float(hold_pos.std(axis=(0, 1)).max()),
-        "min": float(joints.min()),
-        "max": float(joints.max()),
-        "move_std": joints[
-            :, (np.arange(joints.shape[1]) % CYCLE >= 2) & (np.arange(joints.shape[1]) % CYCLE <= 13)
-        ].std(axis=(0, 1)),
-    }
 
 
 def resolve_data_dirs(path: str | Path) -> tuple[Path, Path | None]:
@@ -379,19 +318,28 @@ def resolve_data_dirs(path: str | Path) -> tuple[Path, Path | None]:
     return path, None
 
 
-def load_data(config: DataConfig, columns: int, object_columns: slice) -> tuple[SequenceSet, np.ndarray | None]:
-    """The training set and test objects a [`DataConfig`][pvrnn.config.DataConfig] describes.
+def load_data(
+    config: DataConfig, columns: int, object_columns: slice, environment: EnvironmentConfig | None = None
+) -> tuple[SequenceSet, np.ndarray | None]:
+    """The training set and test trajectories a [`DataConfig`][pvrnn.data.DataConfig] describes.
 
-    The test objects are None for a data directory without ``test_source``.
+    ``object_columns``: the columns of a data row that are the test trajectories;
+    ``environment``: whose synthetic data ``source = "synthetic"`` means (default the
+    arm's). The test trajectories are None for a data directory without ``test_source``.
     """
     test: np.ndarray | None
     if config.source == "synthetic":
-        if columns != 5:
+        if environment is None:
+            from .config import ExperimentConfig
+
+            environment = ExperimentConfig().environment
+        train, test = synthetic_data(config, environment)
+        if train.targets.shape[-1] != columns:
             raise ConfigError(
-                f"data.source: synthetic data has 5 columns (3 joints, object x, y), "
-                f"but the model's sensory areas need {columns}; give a data directory"
+                f"data.source: the synthetic data of environment {environment.kind!r} has "
+                f"{train.targets.shape[-1]} columns, but the model's sensory areas need {columns}; "
+                "give a data directory or another environment"
             )
-        train, test = synthetic_sequences(config)
     else:
         train_dir, test_dir = resolve_data_dirs(config.source)
         train = load_sequences(train_dir, columns, config.self_count)

@@ -15,19 +15,21 @@ from pathlib import Path
 
 import numpy as np
 
-from .arm import ArmEnvironment
 from .checkpoint import latest_checkpoint, load_checkpoint
 from .closed_loop import TestResults, run_trials
 from .config import ExperimentConfig, TestConfig, choices, to_dict
 from .data import SequenceSet, load_data
 from .ensemble import LearningState
-from .errors import CheckpointError
+from .environment import Environment, environment_kind
+from .errors import CheckpointError, ConfigError
 from .files import array_digest, file_digest
 from .learning import train
 from .results import save_results
 
 __all__ = [
     "experiment_data",
+    "test_columns",
+    "build_environment",
     "learn",
     "EXECUTIVE_KL_WEIGHTINGS",
     "executive_kl_label",
@@ -37,11 +39,27 @@ __all__ = [
 ]
 
 
+def test_columns(config: ExperimentConfig) -> slice:
+    """The columns of a data row that are the environment's test trajectories (the arm: the object's)."""
+    kind = environment_kind(config.environment.kind)
+    return slice(None) if kind.test_columns is None else kind.test_columns(config.environment, config.model)
+
+
 def experiment_data(config: ExperimentConfig) -> tuple[SequenceSet, np.ndarray | None]:
-    """Training sequences and test object trajectories of a config."""
-    model = config.model
-    obj = model.sensory_slices()[model.sensory_index(config.test.object_area)]
-    return load_data(config.data, model.sensory_dim, obj)
+    """Training sequences and test trajectories of a config (synthetic ones are its environment's)."""
+    return load_data(config.data, config.model.sensory_dim, test_columns(config), config.environment)
+
+
+def build_environment(config: ExperimentConfig, trajectories: np.ndarray) -> Environment:
+    """The test phase's environment that ``config.environment`` names, for ``config.test``,
+    on the test trajectories (K, T, C) ([`pvrnn.environment`][pvrnn.environment]'s registry)."""
+    kind = environment_kind(config.environment.kind)
+    if not isinstance(config.environment, kind.config):
+        raise ConfigError(
+            f"environment: kind {config.environment.kind!r} takes a {kind.config.__name__}, "
+            f"got a {type(config.environment).__name__}"
+        )
+    return kind.build(config.environment, config.test, config.model, trajectories)
 
 
 def learn(
@@ -74,20 +92,36 @@ def executive_kl_label(test: TestConfig) -> str:
 
 
 def executive_kl_variants(test: TestConfig) -> dict[str, TestConfig]:
-    """The test configs that compare executive-KL weightings with ``test``: ``once`` and
-    ``every_step`` (without the published quirks, all else equal), less ``test``'s own."""
+    """The test configs that compare executive-KL weightings with ``test``, less ``test``'s
+    own: ``once`` and ``every_step`` (without the published quirks, all else equal) and
+    ``published`` (the published code's test phase: ``published_quirks``, which also
+    restarts the PID from angle 0 and takes the lower median of the start posterior)."""
     own = executive_kl_label(test)
     # w is one of the field's Literal values (read from the annotation at run time, so typed str)
-    return {
+    variants = {
         w: dataclasses.replace(test, executive_kl=w, published_quirks=False)  # type: ignore[arg-type]
         for w in choices(TestConfig, "executive_kl")
-        if w != own
     }
+    variants["published"] = dataclasses.replace(test, published_quirks=True)
+    return {w: v for w, v in variants.items() if w != own}
 
 
 def variant_results_path(run_dir: str | Path, weighting: str) -> Path:
     """Where a run directory keeps the test results of another executive-KL weighting."""
     return Path(run_dir) / f"test_results_{weighting}.npz"
+
+
+def _config_trajectories(path: Path, config: ExperimentConfig, ck_meta: dict) -> np.ndarray:
+    """The test trajectories of ``config``'s data, for the checkpoint ``path`` (metadata ``ck_meta``)."""
+    if "imported_from" in ck_meta and config.data.source == "synthetic":
+        raise CheckpointError(
+            f"{path}: an imported network needs its test trajectories; give --objects DIR "
+            "(e.g. the published test_targets)"
+        )
+    _, objects = experiment_data(config)
+    if objects is None:
+        raise CheckpointError("no test trajectories: the data directory has no test_targets/; give data.test_source")
+    return objects
 
 
 def test_phase(
@@ -98,15 +132,16 @@ def test_phase(
     progress: bool = True,
     loaded: tuple[LearningState, ExperimentConfig, dict] | None = None,
 ) -> tuple[TestResults, ExperimentConfig, dict]:
-    """Run the closed-loop test phase of every network of a checkpoint with the arm
-    ([`pvrnn.arm.ArmEnvironment`][pvrnn.arm.ArmEnvironment]; for another environment, call
-    [`pvrnn.closed_loop.run_trials`][pvrnn.closed_loop.run_trials]).
+    """Run the closed-loop test phase of every network of a checkpoint in the config's
+    environment (``[environment]``, built by [`build_environment`][pvrnn.experiment.build_environment]; the paper's arm
+    by default).
 
     Args:
       checkpoint: a checkpoint file or a run directory (its newest checkpoint).
       config: the config whose ``test`` section to use; its ``model`` must match the
         checkpoint (default: the checkpoint's own config).
-      objects: (K, T, 2) test object trajectories; default: those of the config's data.
+      objects: (K, T, C) test trajectories (the arm: the object's, C = 2); default:
+        those of the config's data.
       out: where to write the results file (atomically); None writes nothing.
       loaded: what [`pvrnn.checkpoint.load_checkpoint`][pvrnn.checkpoint.load_checkpoint] returned for this
         checkpoint file, when the caller has read it already (it is not read again).
@@ -124,21 +159,11 @@ def test_phase(
     else:  # with a config given, its model must match the checkpoint's (else a clear error)
         state, config, ck_meta = load_checkpoint(path, config)
     if objects is None:
-        data_cfg = config.data
-        if "imported_from" in ck_meta and data_cfg.source == "synthetic":
-            raise CheckpointError(
-                f"{path}: an imported network needs its test trajectories; give --objects DIR "
-                "(e.g. the published test_targets)"
-            )
-        _, objects = experiment_data(config)
-        if objects is None:
-            raise CheckpointError(
-                "no test trajectories: the data directory has no test_targets/; give data.test_source"
-            )
+        objects = _config_trajectories(path, config, ck_meta)
     is_self = np.asarray(ck_meta.get("is_self", []), bool)
     if is_self.size != state.posterior.executive.shape[1]:
         raise CheckpointError(f"{path}: the checkpoint does not say which training sequences were self-produced")
-    environment = ArmEnvironment.from_test_config(config.test, objects)
+    environment = build_environment(config, objects)
     results = run_trials(
         state.weights,
         state.biases,

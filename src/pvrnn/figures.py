@@ -8,6 +8,7 @@ externally produced orange, as in the paper.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -17,10 +18,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from . import analysis  # noqa: E402
-from .files import atomic_path, atomic_write  # noqa: E402
+from .files import atomic_write  # noqa: E402
 
 __all__ = [
     "CONTEXT_COLOURS",
+    "MEASURE_LABELS",
     "save_figure",
     "trial_figure",
     "free_energy_figure",
@@ -28,11 +30,21 @@ __all__ = [
     "development_figure",
     "executive_figure",
     "learning_curves_figure",
-    "trial_animation",
+    "Line",
+    "Panel",
 ]
 
 SELF, EXTERNAL = "#1f77b4", "#ff7f0e"
 CONTEXT_COLOURS = {"self": SELF, "external": EXTERNAL}
+#: What each measure is, for axis labels (docs/model.md#analyses).
+MEASURE_LABELS = {
+    "posterior response": "posterior response\n(mean |Δμ^q| per step)",
+    "posterior_response": "posterior response\n(mean |Δμ^q| per step)",
+    "prior sigma": "prior sigma\n(mean σ^p per step)",
+    "prior_sigma": "prior sigma\n(mean σ^p per step)",
+}
+#: How the history's recorded epochs are marked on learning curves (a few points are not a curve).
+_POINT = {"marker": "o", "markersize": 3}
 
 
 def save_figure(fig, stem: str | Path) -> list[Path]:
@@ -52,18 +64,42 @@ def _switch_line(ax, switch: int) -> None:
     ax.axvline(switch, color="k", lw=0.8, ls="--")
 
 
+@dataclass(frozen=True)
+class Line:
+    """One curve of a [`Panel`][pvrnn.figures.Panel]: its legend ``label``, ``values`` (T,), matplotlib colour and line style."""
+
+    label: str
+    values: np.ndarray
+    colour: str = "k"
+    style: str = "-"
+
+
+@dataclass(frozen=True)
+class Panel:
+    """One panel of the one-trial figure that an environment adds (e.g. the arm's positions)."""
+
+    ylabel: str
+    lines: tuple[Line, ...]
+
+
 def trial_figure(
-    trial: dict[str, np.ndarray], area_names: list[str], sensory_names: list[str], switch: int, title: str = ""
+    trial: dict[str, np.ndarray],
+    area_names: list[str],
+    sensory_names: list[str],
+    switch: int,
+    title: str = "",
+    panels: tuple[Panel, ...] | list[Panel] = (),
 ) -> plt.Figure:
     """Fig. 2: one trial's time series.
 
     ``trial`` holds (T, ...) arrays: ``executive_mu``, per area ``posterior_mu.<a>``,
     ``posterior_sigma.<a>``, ``prior_mu.<a>``, ``prior_sigma.<a>``, per sensory area
-    ``prediction_error.<s>``, and ``hand``, ``object``.
+    ``prediction_error.<s>``. ``panels``: the environment's own, drawn last (the arm:
+    the hand and object positions, [`pvrnn.arm.arm_panels`][pvrnn.arm.arm_panels]).
     """
-    rows = 1 + 2 * len(area_names) + 2
+    rows = 1 + 2 * len(area_names) + 1 + len(panels)
     fig, axes = plt.subplots(rows, 1, figsize=(8, 1.5 * rows), sharex=True)
-    t = np.arange(trial["hand"].shape[0])
+    t = np.arange(trial["executive_mu"].shape[0])
     ax = axes[0]
     ax.plot(t, trial["executive_mu"], color="k")
     ax.set_ylabel("exec. μ^q")
@@ -84,20 +120,12 @@ def trial_figure(
         ax.plot(t, trial[f"prediction_error.{s}"], label=s, color=f"C{j + 2}")
     ax.set_ylabel("PE")
     ax.legend(loc="upper right", fontsize=7)
-    ax = axes[r + 1]
-    for name, key in (("hand", "hand"), ("object", "object")):
-        for c in range(2):
-            ax.plot(
-                t,
-                trial[key][:, c],
-                color=("k" if name == "hand" else "r"),
-                ls=("-" if c == 0 else "--"),
-                lw=1.0,
-                label=f"{name} {'xy'[c]}",
-            )
-    ax.set_ylabel("position")
-    ax.legend(loc="upper right", fontsize=7, ncol=4)
-    ax.set_xlabel("step")
+    for ax, panel in zip(axes[r + 1 :], panels):
+        for line in panel.lines:
+            ax.plot(t, line.values, color=line.colour, ls=line.style, lw=1.0, label=line.label)
+        ax.set_ylabel(panel.ylabel)
+        ax.legend(loc="upper right", fontsize=7, ncol=4)
+    axes[-1].set_xlabel("step")
     for ax in axes:
         _switch_line(ax, switch)
     if title:
@@ -114,15 +142,15 @@ def free_energy_figure(free_energy: np.ndarray, spans: dict[str, tuple[int, int]
     mean, sd = flat.mean(0), flat.std(0)
     raw = np.moveaxis(free_energy, 1, 2).reshape(-1, free_energy.shape[1])
     t = np.arange(mean.size)
-    fig, ax = plt.subplots(figsize=(7, 3))
+    fig, ax = plt.subplots(figsize=(9, 4.5))
     ax.plot(t, mean, color="k", label=f"{window}-step moving average (mean of {flat.shape[0]} trials)")
     ax.fill_between(t, mean - sd, mean + sd, color="k", alpha=0.15, lw=0)
     for c, (a, b) in spans.items():
         m = raw[:, a:b].mean()
         ax.hlines(m, a, b - 1, color=CONTEXT_COLOURS[c], lw=2, label=f"{c} context mean {m:.4f}")
-    ax.set_xlabel("step")
-    ax.set_ylabel("free energy per step")
-    ax.legend(fontsize=7)
+    ax.set_xlabel("test step")
+    ax.set_ylabel("free energy per step\n(prediction error + W·KL)")
+    ax.legend(fontsize=10, loc="upper left")
     fig.tight_layout()
     return fig
 
@@ -141,6 +169,7 @@ def paired_boxplots(values: dict[str, dict[str, np.ndarray]], tests: dict[str, a
             ax.scatter(np.full(len(d), i), d, color=c, s=14, zorder=3)
         t = tests[name]
         ax.set_title(f"{name}\nt({t.df}) = {t.t:.2f}, p = {t.p:.3g}", fontsize=9)
+        ax.set_ylabel(MEASURE_LABELS.get(name, name) + ", per network", fontsize=8)
     fig.tight_layout()
     return fig
 
@@ -162,9 +191,11 @@ def development_figure(
         for j, a in enumerate(areas):
             ax = axes[i, j]
             for c, v in series[m][a].items():
-                ax.plot(epochs, v.mean(1), color=CONTEXT_COLOURS[c], label=c)
+                ax.plot(epochs, v.mean(1), color=CONTEXT_COLOURS[c], label=c, **_POINT)
                 ax.fill_between(epochs, v.min(1), v.max(1), color=CONTEXT_COLOURS[c], alpha=0.2, lw=0)
             ax.set_title(f"{a}: {m.replace('_', ' ')}", fontsize=9)
+            if j == 0:
+                ax.set_ylabel(MEASURE_LABELS.get(m, m.replace("_", " ")), fontsize=8)
             if i == len(measures) - 1:
                 ax.set_xlabel("epoch")
     axes[0, 0].legend(fontsize=7)
@@ -177,20 +208,21 @@ def development_figure(
 def executive_figure(epochs: np.ndarray, executive_mu: np.ndarray, is_self: np.ndarray) -> plt.Figure:
     """S3c and the executive posteriors per epoch: (R, N, S, z) executive means."""
     dist = analysis.executive_distance(executive_mu, is_self)[..., 0]  # (R, N)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     ax = axes[0]
-    ax.plot(epochs, dist.mean(1), color="k")
-    ax.fill_between(epochs, dist.min(1), dist.max(1), color="k", alpha=0.15, lw=0)
+    ax.plot(epochs, dist.mean(1), color="k", label="mean over networks", **_POINT)
+    ax.fill_between(epochs, dist.min(1), dist.max(1), color="k", alpha=0.15, lw=0, label="range of networks")
     ax.set_xlabel("epoch")
-    ax.set_ylabel("executive distance")
+    ax.set_ylabel("executive distance\n|median μ^q self − median μ^q external|")
+    ax.legend(fontsize=10)
     ax = axes[1]
     mu = executive_mu[..., 0]
-    for mask, c, label in ((is_self, SELF, "self"), (~is_self, EXTERNAL, "external")):
+    for mask, c, label in ((is_self, SELF, "self-produced"), (~is_self, EXTERNAL, "externally produced")):
         vals = mu[:, :, mask].reshape(len(epochs), -1)
-        ax.scatter(np.repeat(epochs, vals.shape[1]), vals.ravel(), s=3, color=c, alpha=0.4, label=label)
+        ax.scatter(np.repeat(epochs, vals.shape[1]), vals.ravel(), s=6, color=c, alpha=0.4, label=label)
     ax.set_xlabel("epoch")
-    ax.set_ylabel("executive μ^q per sequence")
-    ax.legend(fontsize=7, markerscale=3)
+    ax.set_ylabel("executive posterior mean μ^q\n(one point per network and sequence)")
+    ax.legend(fontsize=10, markerscale=2.5)
     fig.tight_layout()
     return fig
 
@@ -200,7 +232,7 @@ def learning_curves_figure(epochs: np.ndarray, pe: dict[str, np.ndarray], fe: di
     fig, axes = plt.subplots(1, 2, figsize=(8, 3))
     for ax, (name, d) in zip(axes, (("prediction error", pe), ("free energy", fe))):
         for c, v in d.items():
-            ax.plot(epochs, v.mean(1), color=CONTEXT_COLOURS[c], label=c)
+            ax.plot(epochs, v.mean(1), color=CONTEXT_COLOURS[c], label=c, **_POINT)
             ax.fill_between(epochs, v.min(1), v.max(1), color=CONTEXT_COLOURS[c], alpha=0.2, lw=0)
         ax.set_yscale("log")
         ax.set_xlabel("epoch")
@@ -208,51 +240,3 @@ def learning_curves_figure(epochs: np.ndarray, pe: dict[str, np.ndarray], fe: di
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     return fig
-
-
-def trial_animation(
-    path: str | Path,
-    joints: np.ndarray,
-    obj: np.ndarray,
-    predicted_hand: np.ndarray,
-    predicted_object: np.ndarray,
-    switch: int,
-    fps: int = 20,
-    every: int = 2,
-) -> Path:
-    """Video S1 as a GIF: the arm, the object and the predicted hand and object.
-
-    ``joints`` (T, 3), the others (T, 2).
-    """
-    from matplotlib.animation import FuncAnimation, PillowWriter
-
-    from .arm import LINKS, joint_radians
-
-    path = Path(path)
-    fig, ax = plt.subplots(figsize=(4, 4))
-    ax.set_xlim(-1, 1)
-    ax.set_ylim(-1, 1)
-    ax.set_aspect("equal")
-    (arm_line,) = ax.plot([], [], "-o", color="k", lw=3, ms=4)
-    (obj_pt,) = ax.plot([], [], "o", color="r", ms=10, label="object")
-    (ph,) = ax.plot([], [], "x", color="k", ms=8, label="predicted hand")
-    (po,) = ax.plot([], [], "x", color="r", ms=8, label="predicted object")
-    text = ax.text(-0.95, 0.9, "", fontsize=8)
-    ax.legend(loc="lower right", fontsize=7)
-
-    def frame(i):
-        phi = np.cumsum(joint_radians(joints[i]))
-        xs = np.concatenate([[0], -np.cumsum(np.asarray(LINKS) * np.cos(phi))])
-        ys = np.concatenate([[0], np.cumsum(np.asarray(LINKS) * np.sin(phi))])
-        arm_line.set_data(xs, ys)
-        obj_pt.set_data([obj[i, 0]], [obj[i, 1]])
-        ph.set_data([predicted_hand[i, 0]], [predicted_hand[i, 1]])
-        po.set_data([predicted_object[i, 0]], [predicted_object[i, 1]])
-        text.set_text(f"step {i}  ({'self-produced' if i < switch else 'externally produced'})")
-        return arm_line, obj_pt, ph, po, text
-
-    anim = FuncAnimation(fig, frame, frames=range(0, joints.shape[0], every), blit=True)
-    with atomic_path(path, suffix=".gif") as tmp:  # Pillow names the format by the suffix
-        anim.save(tmp, writer=PillowWriter(fps=fps))
-    plt.close(fig)
-    return path

@@ -42,7 +42,9 @@ def development(
 
     ``targets``: (T, S, D). Keys: ``posterior_response.<area>``, ``prior_sigma.<area>``,
     ``kl.<area>`` (unweighted, / z, summed over steps), ``prediction_error.<area>``,
-    ``prediction_error``, ``kl.executive``, ``free_energy``, and ``executive_mu`` (N, S, z_C).
+    ``prediction_error``, ``kl.executive``, ``free_energy``, and the executive posterior's
+    ``executive_mu`` and ``executive_sigma`` (N, S, z_C) (a history begun before σ was
+    recorded keeps its keys when resumed: [`History.append`][pvrnn.history.History.append]).
     """
     traj, terms, F = _evaluate(
         state.weights,
@@ -68,6 +70,7 @@ def development(
     out["kl.executive"] = np.asarray(terms.kl_executive)
     out["free_energy"] = np.asarray(F)
     out["executive_mu"] = np.asarray(traj.executive_posterior.mu)
+    out["executive_sigma"] = np.asarray(traj.executive_posterior.sigma)
     return out
 
 
@@ -94,8 +97,11 @@ class History:
     is_self: np.ndarray
 
     def append(self, epoch: int, record: dict[str, np.ndarray]) -> History:
-        """The history with ``record`` (arrays (N, S[, z]) of [`development`][pvrnn.history.development]) as its newest
-        entry."""
+        """The history with ``record`` (arrays (N, S[, z]) of [`development`][pvrnn.history.development]) as its newest entry.
+
+        The history's keys stay those of its first record: a key the record adds (e.g.
+        ``executive_sigma`` in a history begun by an older pvrnn) is left out, so that
+        every array holds every epoch."""
         if not self.values:
             values = {k: v[None] for k, v in record.items()}
         else:

@@ -17,7 +17,7 @@ import logging
 import time
 from pathlib import Path
 
-from .config import ExperimentConfig, profile_config, to_dict
+from .config import DEFAULT_ENVIRONMENT, ExperimentConfig, TestConfig, profile_config, to_dict
 from .errors import ConfigError
 from .files import json_digest, write_text
 
@@ -53,17 +53,62 @@ def default_config(full: bool = False, data_dir: str | None = None, profile: str
     return config
 
 
-def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = True, animation: bool = True) -> Path:
+def _learning_inputs(config: ExperimentConfig) -> dict:
+    """What learning depends on: every section but the test phase's. The environment
+    counts by its kind (its synthetic data), and the default (the arm) not at all, so
+    that a run directory of an older pvrnn, whose config had no environment, resumes."""
+    sections = {k: v for k, v in to_dict(config).items() if k not in ("test", "environment")}
+    if config.environment.kind != DEFAULT_ENVIRONMENT:
+        sections["environment_kind"] = config.environment.kind
+    return sections
+
+
+def _test_inputs(config: ExperimentConfig, test: TestConfig, checkpoint_digest: str) -> dict:
+    """What a test phase depends on: its protocol, its environment and the learned networks."""
+    return {"test": to_dict(test), "environment": to_dict(config.environment), "checkpoint": checkpoint_digest}
+
+
+def _compared_weightings(config, run_dir: Path, ckpt: Path, objects, stages: dict, save_stage, progress: bool) -> None:
+    """The test phase again under the other executive-KL weightings (once, every_step and the
+    published code's), for the report's comparison; each skipped when done with these inputs."""
+    from .experiment import executive_kl_variants, test_phase, variant_results_path
+    from .files import file_digest
+
+    checkpoint_digest = file_digest(ckpt)
+    for weighting, variant in executive_kl_variants(config.test).items():
+        path = variant_results_path(run_dir, weighting)
+        key = json_digest(_test_inputs(config, variant, checkpoint_digest))
+        if path.is_file() and stages.get(f"test_{weighting}", {}).get("key") == key:
+            continue
+        _log.info(f"[3/4] test phase with the executive KL weighted '{weighting}' (for comparison)")
+        t0 = time.perf_counter()
+        test_phase(ckpt, dataclasses.replace(config, test=variant), objects, path, progress=progress)
+        save_stage(f"test_{weighting}", seconds=time.perf_counter() - t0, key=key)
+
+
+def reproduce(
+    config: ExperimentConfig,
+    run_dir: str | Path,
+    progress: bool = True,
+    animation: bool = True,
+    command: str | None = None,
+) -> Path:
     """Run (or finish) every stage into ``run_dir``; returns the report's path.
 
     Each stage reports what it does (and what it skips) through this module's logger
     at INFO; ``progress`` switches the progress bars of learning and the test phase.
+    When learning runs, ``provenance.json`` records ``command`` (the command line that
+    made the run; None from Python) and the git commit of the pvrnn source (None when
+    not known), for the report. The test phase runs in the config's environment,
+    and, with ``test.compare_executive_kl``, again under each other executive-KL
+    weighting: ``once``, ``every_step`` and the published code's (``published_quirks``).
     """
     from .checkpoint import latest_checkpoint
-    from .experiment import executive_kl_variants, experiment_data, test_phase, variant_results_path
+    from .experiment import experiment_data, test_phase
     from .files import file_digest
     from .learning import train
     from .report import write_report
+    from .summary import PROVENANCE_FILE, provenance
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -82,7 +127,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     save_stage("data", seconds=time.perf_counter() - t0, source=data.source, sequences=S, steps=T)
 
     # 2. learning
-    learn_key = json_digest({k: v for k, v in to_dict(config).items() if k != "test"})
+    learn_key = json_digest(_learning_inputs(config))
     ckpt = latest_checkpoint(run_dir)
     done = stages.get("learn", {})
     state = None
@@ -102,6 +147,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
             "on a 2-core CPU"
         )
         t0 = time.perf_counter()
+        write_text(run_dir / PROVENANCE_FILE, json.dumps(provenance(command), indent=2))
         state = train(config, data, run_dir, resume=ckpt is not None, progress=progress)
         ckpt = latest_checkpoint(run_dir)
         assert ckpt is not None  # train writes a checkpoint at its last epoch
@@ -113,7 +159,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
     # 3. test phase
     results = run_dir / "test_results.npz"
     checkpoint_digest = file_digest(ckpt)
-    test_key = json_digest({"test": to_dict(config.test), "checkpoint": checkpoint_digest})
+    test_key = json_digest(_test_inputs(config, config.test, checkpoint_digest))
     if objects is None:
         _log.info("[3/4] test phase: no test trajectories in the data; skipped")
     elif results.is_file() and stages.get("test", {}).get("key") == test_key:
@@ -132,16 +178,7 @@ def reproduce(config: ExperimentConfig, run_dir: str | Path, progress: bool = Tr
         test_phase(ckpt, config, objects, results, progress=progress)
         save_stage("test", seconds=time.perf_counter() - t0, key=test_key)
     if objects is not None and config.test.compare_executive_kl:
-        # the same test phase under the other executive-KL weightings, for the report's comparison
-        for weighting, variant in executive_kl_variants(config.test).items():
-            path = variant_results_path(run_dir, weighting)
-            key = json_digest({"test": to_dict(variant), "checkpoint": checkpoint_digest})
-            if path.is_file() and stages.get(f"test_{weighting}", {}).get("key") == key:
-                continue
-            _log.info(f"[3/4] test phase with the executive KL weighted '{weighting}' (for comparison)")
-            t0 = time.perf_counter()
-            test_phase(ckpt, dataclasses.replace(config, test=variant), objects, path, progress=progress)
-            save_stage(f"test_{weighting}", seconds=time.perf_counter() - t0, key=key)
+        _compared_weightings(config, run_dir, ckpt, objects, stages, save_stage, progress)
 
     # 4. analysis and report
     _log.info("[4/4] analysis and report")

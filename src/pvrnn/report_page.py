@@ -35,6 +35,7 @@ __all__ = [
     "subheading",
     "collapsible",
     "paragraph",
+    "banner",
     "side_by_side",
     "definition_list",
     "section",
@@ -92,14 +93,15 @@ def table_html(table: Table, caption: str) -> str:
     )
 
 
-#: What each figure of :func:`pvrnn.report.draw_figures` shows: title and description
+#: What each figure of [`pvrnn.report.draw_figures`][pvrnn.report.draw_figures] shows: title and description
 #: (docs/model.md#figures). The page uses them as caption and as the image's alt text.
 FIGURE_TEXTS: dict[str, tuple[str, str]] = {
     "fig2_trial": (
         "Fig. 2 — one test trial",
         "Network 0, trial 0 of the test phase: the executive posterior mean; per area the posterior "
-        "(solid) and prior (dotted) means μ and sigmas σ; the sensory prediction errors; the hand and "
-        "object positions. The dashed line marks the context switch.",
+        "(solid) and prior (dotted) means μ and sigmas σ; the sensory prediction errors; then the "
+        "environment's own panels (the arm: the hand and object positions). The dashed line marks the "
+        "context switch.",
     ),
     "fig3_free_energy": (
         "Fig. 3 — free energy in the test phase",
@@ -115,7 +117,7 @@ FIGURE_TEXTS: dict[str, tuple[str, str]] = {
     "fig4cd_development": (
         "Fig. 4c–d — the sensory areas over learning",
         "Posterior response and prior sigma of each sensory area on the training sequences, per "
-        "context, over the epochs: mean over networks, their range shaded.",
+        "context, over the epochs: mean over networks, their range shaded; a point marks each recorded epoch.",
     ),
     "figS3ab_association": (
         "Fig. S3a–b — the association area over learning",
@@ -182,6 +184,11 @@ def paragraph(text: str, css_class: str = "") -> str:
     return f"<p{cls}>{escape(text)}</p>"
 
 
+def banner(text: str) -> str:
+    """``text`` as a warning that stands out at the top of the page (e.g. an underpowered run)."""
+    return f'<p class="banner" role="note"><strong>Note.</strong> {escape(text)}</p>'
+
+
 def side_by_side(text: str, *figures: str) -> str:
     """``text`` (HTML: a table, paragraphs; may be "") and the ``figures`` that illustrate
     it in one row where they fit, one under the other where they do not.
@@ -221,7 +228,9 @@ def section(anchor: str, heading: str, parts: Iterable[str]) -> str:
 # Why these rules: tables and definition lists keep numbers in aligned columns
 # (tabular figures, right-aligned values); `.table-scroll` and `max-width` on
 # images keep a narrow window from scrolling the whole page sideways; the grid of
-# `.side-by-side` puts a table beside its figure only where both fit; `max-height`
+# `.side-by-side` puts a table beside its figure only where both fit; on a phone the
+# cells may wrap and pad less, so that a whole table (the t and p columns too) fits
+# the screen more often than not, and scrolls in its box when it still does not; `max-height`
 # keeps a tall figure (Fig. 2) within one screen; `contain:inline-size` lets a
 # table's caption and the sentences beside it wrap to the table's width instead of
 # widening the text box (which would push the figure under it).
@@ -259,10 +268,12 @@ dl.fields dt{font-weight:600}
 dl.fields dd{margin:0;overflow-wrap:anywhere;font-variant-numeric:tabular-nums}
 dl.fields dl.fields{padding-left:.6rem;border-left:2px solid var(--line);margin-bottom:.4rem}
 .none{color:var(--muted)}
+.banner{margin:.6rem 0;padding:.6rem .8rem;border-left:4px solid #b26a00;background:#fff4e0;color:#4a2c00}
 details{margin:.4rem 0}
 summary{cursor:pointer;font-weight:600}
 @media (max-width:40rem){body{font-size:15px}dl.fields{grid-template-columns:minmax(0,1fr)}
- dl.fields dd{margin-left:.6rem}}
+ dl.fields dd{margin-left:.6rem}table{font-size:.82rem}th,td{padding:.25rem .4rem}
+ td,tbody th{white-space:normal;overflow-wrap:anywhere}}
 """
 
 

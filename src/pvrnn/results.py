@@ -6,11 +6,17 @@ The network's per-area fields are named by area, ``posterior_mu.<area>``; plain
 fields by their name (``executive_mu``, ``free_energy``); the environment's record
 fields ``environment.<field>`` (the arm: ``environment.joints``,
 ``environment.hand``, ``environment.object``).
+
+The environment's record type is written as ``module:QualifiedName`` and rebuilt on
+loading when that module is importable and the type is a dataclass of the same
+fields; otherwise (an older file, a type no longer there) the record loads as a
+namespace of the same arrays, read the same way (``record.hand``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import types
 from pathlib import Path
@@ -18,7 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from .arm import ArmRecord
 from .closed_loop import TestResults
 from .config import ModelConfig, config_from_json, to_dict
 from .errors import CheckpointError
@@ -32,6 +37,7 @@ __all__ = [
     "arrays_to_records",
     "save_results",
     "load_results",
+    "estimated_bytes",
 ]
 
 RESULTS_FORMAT = "pvrnn-test-results"
@@ -39,8 +45,6 @@ RESULTS_FORMAT = "pvrnn-test-results"
 #: ``proposal.<area>`` in place of the arm's ``goal``.
 RESULTS_VERSION = 2
 _ENVIRONMENT = "environment."
-#: Environment records rebuilt as their own type on loading; others load as a namespace.
-_RECORD_TYPES = {"ArmRecord": ArmRecord}
 
 
 def _field_areas(name: str, model: ModelConfig) -> list[str] | None:
@@ -95,7 +99,7 @@ def save_results(path: str | Path, results: TestResults, config, meta: dict) -> 
         "format": RESULTS_FORMAT,
         "version": RESULTS_VERSION,
         "config": to_dict(config),
-        "environment_record": {"type": type(results.environment).__name__, "fields": list(env)},
+        "environment_record": {"type": _type_name(type(results.environment)), "fields": list(env)},
     }
     full.update(meta)
     save_arrays(path, arrays, full)
@@ -118,10 +122,47 @@ def load_results(path: str | Path) -> tuple[TestResults, Any, dict]:
         env: dict[str, Any] = {k: arrays[_ENVIRONMENT + k] for k in described.get("fields", [])}
     except KeyError as err:
         raise CheckpointError(f"{path}: missing array {err}; truncated test-results file") from None
-    kind = _RECORD_TYPES.get(described.get("type"))
+    kind = _record_type(described.get("type"))
     environment = (
         kind(**env)
         if kind is not None and set(env) == {f.name for f in dataclasses.fields(kind)}
         else types.SimpleNamespace(**env)
     )
     return TestResults(records, environment), config, meta
+
+
+def _type_name(cls: type) -> str:
+    """``module:QualifiedName`` of a record type (a dict record is written as ``builtins:dict``)."""
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def _record_type(name: Any) -> type | None:
+    """The dataclass ``module:QualifiedName`` names, if its module imports; else None."""
+    if not isinstance(name, str) or ":" not in name:
+        return None  # written before version 2.1 (a bare class name): a namespace
+    module_name, _, qualname = name.partition(":")
+    try:
+        found: Any = importlib.import_module(module_name)
+        for part in qualname.split("."):
+            found = getattr(found, part)
+    except (ImportError, AttributeError):
+        return None
+    return found if isinstance(found, type) and dataclasses.is_dataclass(found) else None
+
+
+def estimated_bytes(config, networks: int, trials: int) -> int:
+    """About how large a test-results file of ``networks`` × ``trials`` trials will be: the
+    network's records of [`pvrnn.inference.Records`][pvrnn.inference.Records] (float32 per network, step and
+    trial) and, as an upper estimate of an environment's own record, twice the sensory
+    columns per step."""
+    m = config.model
+    per_step = (
+        4 * sum(a.z_units for a in m.areas)  # posterior and prior mu, sigma
+        + 2 * m.executive_z_units
+        + 3 * m.sensory_dim  # sensation, prediction, proposal
+        + len(m.sensory)  # prediction errors
+        + len(m.areas)  # KL
+        + 2  # free energy, its executive KL
+        + 2 * m.sensory_dim  # the environment's record (the arm: 7 of 10)
+    )
+    return 4 * networks * config.test.length * trials * per_step

@@ -1,0 +1,80 @@
+"""Typed run summaries (pvrnn.summary) and what the report states from them: a committed
+summary reads back, the per-network table, the underpowered banner, the provenance."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pvrnn import report
+from pvrnn.summary import RunSummary, provenance
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+PUBLISHED = REPOSITORY / "docs" / "results" / "fast-published" / "summary.json"
+
+
+@pytest.fixture(scope="module")
+def committed() -> dict:
+    return json.loads(PUBLISHED.read_text())
+
+
+def test_a_committed_summary_reads_back_with_every_key_and_number(committed):
+    back = RunSummary.from_dict(committed).to_dict()
+
+    def same(a, b, path=""):
+        if isinstance(a, dict):
+            for k in a:
+                assert k in b, path + "." + k
+                same(a[k], b[k], path + "." + k)
+        else:
+            assert a == b, path
+
+    same(committed, back)  # today's JSON keys and numbers, unchanged
+    assert back["command"] is None and back["git_commit"] is None  # not recorded then
+    test = back["test"]["tests"]["posterior response"]
+    diff = np.subtract(test["values_a"], test["values_b"])
+    assert test["ci_low"] < diff.mean() < test["ci_high"]
+
+
+def test_the_per_network_table_and_the_banner(committed):
+    summary = RunSummary.from_dict(committed)
+    assert summary.underpowered() == []  # 10 networks; the history length was not recorded then
+    # the committed run predates the per-network records: only the attenuation levels exist
+    table = report.per_network_table(summary.learning, summary.weightings)
+    assert table is None
+    d = json.loads(json.dumps(committed))
+    d["learning"].update(
+        history_points=3,
+        executive_distance_per_network=[1.9, 0.2] + [1.0] * 8,
+        executive_sigma_per_network=[0.02, 0.5] + [0.1] * 8,
+    )
+    d["weightings"]["once"]["executive_flips_per_network"] = [8, 0] + [4] * 8
+    small = RunSummary.from_dict(d)
+    table = report.per_network_table(small.learning, small.weightings)
+    assert table is not None
+    assert table.headers == (
+        "network",
+        "executive distance",
+        "executive σ^q",
+        "attenuation level",
+        "switches (once)",
+    )
+    att = committed["learning"]["attenuation_level"]
+    assert table.rows[0] == ("network 0", "1.900", "0.020", f"{att[0]:.3f}", "8 of 8")
+    assert table.rows[1][-1] == "0 of 8" and len(table.rows) == 10
+    reasons = small.underpowered()
+    assert len(reasons) == 1 and "3 recorded epochs" in reasons[0]
+    md = small.to_markdown()
+    assert md.splitlines()[2].startswith("> **An underpowered run") and "## Per network" in md
+    d["test"]["networks"] = d["learning"]["networks"] = 2
+    assert "2 networks: the paired t-tests have 1 degree of freedom" in RunSummary.from_dict(d).underpowered()[0]
+    page = report.report_html(RunSummary.from_dict(d), {}, Path("run"))
+    assert 'class="banner"' in page and "Command: (not recorded)" in page
+
+
+def test_provenance_names_the_command_and_a_commit_or_none():
+    found = provenance("pvrnn reproduce --out x")
+    assert found["command"] == "pvrnn reproduce --out x"
+    commit = found["git_commit"]
+    assert commit is None or (len(commit) == 40 and all(c in "0123456789abcdef" for c in commit))
