@@ -126,7 +126,8 @@ def executive_sign_changes_per_network(exe_mu: np.ndarray, switch: int, horizon:
 
 def executive_sign_changes(exe_mu: np.ndarray, switch: int, horizon: int = 30) -> int:
     """Trials of all networks whose executive posterior mean changes sign within
-    ``horizon`` steps after the switch ([`executive_sign_changes_per_network`][pvrnn.analysis.executive_sign_changes_per_network], summed)."""
+    ``horizon`` steps after the switch
+    ([`executive_sign_changes_per_network`][pvrnn.analysis.executive_sign_changes_per_network], summed)."""
     return int(executive_sign_changes_per_network(exe_mu, switch, horizon).sum())
 
 

@@ -306,7 +306,8 @@ def arm_animation(
 
 
 def _draw_video(path: Path, joints, obj, predicted_hand, predicted_object, self_produced, fps=20, every=2) -> Path:
-    """The GIF of [`arm_animation`][pvrnn.arm.arm_animation]: ``joints`` (T, 3), the positions (T, 2), ``self_produced`` (T,)."""
+    """The GIF of [`arm_animation`][pvrnn.arm.arm_animation]: ``joints`` (T, 3), the positions (T, 2),
+    ``self_produced`` (T,)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     from .figures import plt  # the non-interactive backend the figures use

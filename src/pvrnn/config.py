@@ -523,7 +523,8 @@ class EnvironmentConfig:
         _checker("environment")(self.kind != "", "kind", f"expected an environment's name, got {self.kind!r}")
 
     def check_model(self, model: ModelConfig) -> None:
-        """Raise [`ConfigError`][pvrnn.config.ConfigError] (naming ``environment.<key>``) unless the parameters fit ``model``."""
+        """Raise [`ConfigError`][pvrnn.config.ConfigError] (naming ``environment.<key>``) unless the parameters fit
+        ``model``."""
 
 
 def _default_environment() -> EnvironmentConfig:

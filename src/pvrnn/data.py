@@ -2,7 +2,8 @@
 
 A data row holds the sensations of every sensory area, concatenated in the order of
 ``ModelConfig.sensory`` (baseline: 3 joint angles, then the object's x, y). Synthetic
-sequences are the environment's own ([`pvrnn.environment.EnvironmentKind.synthetic`][pvrnn.environment.EnvironmentKind.synthetic];
+sequences are the environment's own
+([`pvrnn.environment.EnvironmentKind.synthetic`][pvrnn.environment.EnvironmentKind.synthetic];
 the arm's: [`pvrnn.arm_data`][pvrnn.arm_data]).
 """
 
@@ -246,7 +247,8 @@ def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) 
 
 
 def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
-    """The arm's synthetic training sequences and test objects ([`pvrnn.arm_data.synthetic_sequences`][pvrnn.arm_data.synthetic_sequences])."""
+    """The arm's synthetic training sequences and test objects
+    ([`pvrnn.arm_data.synthetic_sequences`][pvrnn.arm_data.synthetic_sequences])."""
     from .arm_data import synthetic_sequences as arm_sequences
 
     return arm_sequences(config)
@@ -274,7 +276,8 @@ def write_synthetic(
     ``directory/training_targets/`` receives the 2·``self_count`` training sequences
     (self-produced first), ``directory/test_targets/`` the ``test_count`` test
     trajectories, each a full data row per step: the columns of the test trajectories
-    (for the arm, the object's; [`pvrnn.environment.EnvironmentKind.test_columns`][pvrnn.environment.EnvironmentKind.test_columns])
+    (for the arm, the object's;
+    [`pvrnn.environment.EnvironmentKind.test_columns`][pvrnn.environment.EnvironmentKind.test_columns])
     hold them and the others zeros, since the test phase reads only those (the
     authors' test files have the same 5 columns). ``environment`` and ``model``
     default to the paper's (the arm). ``config.source`` is ignored.

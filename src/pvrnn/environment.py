@@ -29,7 +29,8 @@ interoceptive sense with an environment of its own.
 
 **The registry.** A config names its environment in ``[environment]`` (``kind = "arm"``,
 then the environment's own parameters), and ``pvrnn reproduce``, ``pvrnn test`` and
-[`pvrnn.experiment.test_phase`][pvrnn.experiment.test_phase] build it through [`environment_kind`][pvrnn.environment.environment_kind]. An
+[`pvrnn.experiment.test_phase`][pvrnn.experiment.test_phase] build it through
+[`environment_kind`][pvrnn.environment.environment_kind]. An
 [`EnvironmentKind`][pvrnn.environment.EnvironmentKind] says everything pvrnn needs of one: the class of its
 ``[environment]`` table, how to build it for a test phase, and optionally its
 synthetic training data, which data columns its test trajectories are, and the
@@ -113,7 +114,8 @@ class EnvironmentKind:
       name: its name in messages (and in the registry for [`register`][pvrnn.environment.register]).
       config: the class of its ``[environment]`` table, a frozen dataclass subclassing
         [`EnvironmentConfig`][pvrnn.config.EnvironmentConfig].
-      build: ``build(environment, test, model, trajectories)`` → the [`Environment`][pvrnn.environment.Environment] of one
+      build: ``build(environment, test, model, trajectories)`` → the [`Environment`][pvrnn.environment.Environment] of
+      one
         test phase: its config, the test protocol ([`TestConfig`][pvrnn.config.TestConfig]),
         the model, and the test trajectories (K, T, C) as read from the data (C =
         the columns [`test_columns`][pvrnn.environment.EnvironmentKind.test_columns] names). It checks them and raises
@@ -185,7 +187,8 @@ def environment_kind(name: str) -> EnvironmentKind:
 
 
 def _imported(target: str, name: str) -> EnvironmentKind:
-    """The [`EnvironmentKind`][pvrnn.environment.EnvironmentKind] ``ATTRIBUTE`` of ``module:ATTRIBUTE`` or ``file.py:ATTRIBUTE``."""
+    """The [`EnvironmentKind`][pvrnn.environment.EnvironmentKind] ``ATTRIBUTE`` of ``module:ATTRIBUTE`` or
+    ``file.py:ATTRIBUTE``."""
     where, _, attribute = target.rpartition(":")
     try:
         module = _module_of_file(Path(where)) if where.endswith(".py") else importlib.import_module(where)

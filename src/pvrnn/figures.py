@@ -66,7 +66,8 @@ def _switch_line(ax, switch: int) -> None:
 
 @dataclass(frozen=True)
 class Line:
-    """One curve of a [`Panel`][pvrnn.figures.Panel]: its legend ``label``, ``values`` (T,), matplotlib colour and line style."""
+    """One curve of a [`Panel`][pvrnn.figures.Panel]: its legend ``label``, ``values`` (T,), matplotlib colour and
+    line style."""
 
     label: str
     values: np.ndarray

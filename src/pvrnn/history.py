@@ -97,7 +97,8 @@ class History:
     is_self: np.ndarray
 
     def append(self, epoch: int, record: dict[str, np.ndarray]) -> History:
-        """The history with ``record`` (arrays (N, S[, z]) of [`development`][pvrnn.history.development]) as its newest entry.
+        """The history with ``record`` (arrays (N, S[, z]) of [`development`][pvrnn.history.development]) as its
+        newest entry.
 
         The history's keys stay those of its first record: a key the record adds (e.g.
         ``executive_sigma`` in a history begun by an older pvrnn) is left out, so that

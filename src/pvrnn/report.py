@@ -3,7 +3,8 @@
 A run directory may hold ``config.json``, ``history.npz`` (learning), ``test_results.npz``
 (test phase; ``test_results_<weighting>.npz`` under the other executive-KL weightings),
 ``stages.json`` (timings written by [`pvrnn.pipeline`][pvrnn.pipeline]) and ``provenance.json``.
-[`write_report`][pvrnn.report.write_report] reads them once ([`pvrnn.summary.load_run`][pvrnn.summary.load_run]), computes the
+[`write_report`][pvrnn.report.write_report] reads them once ([`pvrnn.summary.load_run`][pvrnn.summary.load_run]),
+computes the
 statistics once ([`pvrnn.summary.RunSummary`][pvrnn.summary.RunSummary]), draws every figure into
 ``figures/`` and writes ``report.md``, ``summary.json`` and ``report.html``, a
 self-contained page ([`report_html`][pvrnn.report.report_html]: tables, each figure embedded beside the
@@ -203,7 +204,8 @@ def _cell(values: list | None, i: int, fmt: str) -> str:
 
 
 def per_network_table(learning: LearningSummary | None, weightings: dict[str, WeightingSummary]) -> Table | None:
-    """One row per network ([`PER_NETWORK_CAPTION`][pvrnn.report.PER_NETWORK_CAPTION]); None when the run records none of it per network."""
+    """One row per network ([`PER_NETWORK_CAPTION`][pvrnn.report.PER_NETWORK_CAPTION]); None when the run records none
+    of it per network."""
     switching = {k: w for k, w in weightings.items() if w.executive_flips_per_network is not None}
     has_executive = learning is not None and learning.executive_distance_per_network is not None
     if not switching and not has_executive:
@@ -348,7 +350,8 @@ def run_markdown(summary: RunSummary) -> str:
 
 
 def _trial_of(records: Any, model: Any) -> dict[str, np.ndarray]:
-    """Network 0, trial 0 of the test records, as the arrays [`pvrnn.figures.trial_figure`][pvrnn.figures.trial_figure] draws."""
+    """Network 0, trial 0 of the test records, as the arrays
+    [`pvrnn.figures.trial_figure`][pvrnn.figures.trial_figure] draws."""
     trial = {"executive_mu": np.asarray(records.executive_mu)[0, :, 0]}
     for a, q, qs, p, ps in zip(
         model.areas, records.posterior_mu, records.posterior_sigma, records.prior_mu, records.prior_sigma
@@ -550,7 +553,8 @@ def _sections(summary: RunSummary, figure: Callable[[str], str], figure_names: l
 
 
 def _provenance_html(summary: RunSummary) -> str:
-    """[`provenance_sentence`][pvrnn.report.provenance_sentence] with the command and commit as code, which may wrap anywhere on a phone."""
+    """[`provenance_sentence`][pvrnn.report.provenance_sentence] with the command and commit as code, which may wrap
+    anywhere on a phone."""
     command = f"<code>{page.escape(summary.command)}</code>" if summary.command else "(not recorded)"
     commit = f"<code>{page.escape(summary.git_commit)}</code>" if summary.git_commit else "(not recorded)"
     return f"<p>Command: {command}; pvrnn git commit: {commit}.</p>"

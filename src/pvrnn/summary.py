@@ -532,5 +532,6 @@ def analyze(files: RunFiles, formula: str = "paper") -> RunSummary:
 
 
 def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
-    """The statistics of a run directory ([`load_run`][pvrnn.summary.load_run], then [`analyze`][pvrnn.summary.analyze])."""
+    """The statistics of a run directory ([`load_run`][pvrnn.summary.load_run], then
+    [`analyze`][pvrnn.summary.analyze])."""
     return analyze(load_run(run_dir), formula)
