@@ -218,7 +218,7 @@ def _markdown_table(table: page.Table) -> list[str]:
 
 def _intro(out: Path, state: dict, statuses: dict[str, SettingStatus]) -> list[str]:
     """The paragraphs above the tables: the sweep file, counts, and what the numbers are."""
-    from ..report import PAPER_TESTS
+    from ..paper import PAPER_TESTS
 
     counts: dict[str, int] = {}
     for s in statuses.values():
