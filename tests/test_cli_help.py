@@ -121,7 +121,7 @@ def test_profile_default_is_stated(path, default):
 def test_reproduce_takes_networks_and_epochs(monkeypatch, tmp_path):
     seen = {}
 
-    def fake_run(config, run_dir, progress=True):
+    def fake_run(config, run_dir, progress=True, command=None):
         seen["config"] = config
         return tmp_path / "report.html"
 
