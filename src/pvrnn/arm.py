@@ -5,7 +5,7 @@ The kinematics are pure functions usable from NumPy and JAX alike (``xp`` is
 inferred from the input). Joint angles are in the network's normalised units
 m ∈ [-0.8, 0.8]. [`ArmEnvironment`][pvrnn.arm.ArmEnvironment] is the paper's environment in the sense of
 [`pvrnn.environment`][pvrnn.environment]; [`ArmConfig`][pvrnn.arm.ArmConfig] is its ``[environment]`` table and
-[`ARM`][pvrnn.arm.ARM] its registry entry (``kind = "arm"``), with its synthetic data
+``ARM`` its registry entry (``kind = "arm"``), with its synthetic data
 ([`pvrnn.arm_data`][pvrnn.arm_data]), its panel of the one-trial figure and its animation (Video S1).
 """
 

@@ -3,7 +3,7 @@
 A data row holds the sensations of every sensory area, concatenated in the order of
 ``ModelConfig.sensory`` (baseline: 3 joint angles, then the object's x, y). Synthetic
 sequences are the environment's own
-([`pvrnn.environment.EnvironmentKind.synthetic`][pvrnn.environment.EnvironmentKind.synthetic];
+(``pvrnn.environment.EnvironmentKind.synthetic``;
 the arm's: [`pvrnn.arm_data`][pvrnn.arm_data]).
 """
 
@@ -277,7 +277,7 @@ def write_synthetic(
     (self-produced first), ``directory/test_targets/`` the ``test_count`` test
     trajectories, each a full data row per step: the columns of the test trajectories
     (for the arm, the object's;
-    [`pvrnn.environment.EnvironmentKind.test_columns`][pvrnn.environment.EnvironmentKind.test_columns])
+    ``pvrnn.environment.EnvironmentKind.test_columns``)
     hold them and the others zeros, since the test phase reads only those (the
     authors' test files have the same 5 columns). ``environment`` and ``model``
     default to the paper's (the arm). ``config.source`` is ignored.

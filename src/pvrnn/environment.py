@@ -114,11 +114,10 @@ class EnvironmentKind:
       name: its name in messages (and in the registry for [`register`][pvrnn.environment.register]).
       config: the class of its ``[environment]`` table, a frozen dataclass subclassing
         [`EnvironmentConfig`][pvrnn.config.EnvironmentConfig].
-      build: ``build(environment, test, model, trajectories)`` → the [`Environment`][pvrnn.environment.Environment] of
-      one
-        test phase: its config, the test protocol ([`TestConfig`][pvrnn.config.TestConfig]),
-        the model, and the test trajectories (K, T, C) as read from the data (C =
-        the columns [`test_columns`][pvrnn.environment.EnvironmentKind.test_columns] names). It checks them and raises
+      build: ``build(environment, test, model, trajectories)`` → the
+        [`Environment`][pvrnn.environment.Environment] of one test phase: its config, the test
+        protocol ([`TestConfig`][pvrnn.config.TestConfig]), the model, and the test
+        trajectories (K, T, C) as read from the data (C = the columns ``test_columns`` names). It checks them and raises
         [`ConfigError`][pvrnn.config.ConfigError] with one clear line.
       synthetic: ``synthetic(data, environment)`` → (training sequences as a
         [`pvrnn.data.SequenceSet`][pvrnn.data.SequenceSet], test trajectories (K, T, C)) for

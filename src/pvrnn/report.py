@@ -147,7 +147,7 @@ def executive_flips_sentence(test: TestSummary) -> str:
 
 def learning_table(learning: LearningSummary) -> Table:
     """Posterior response and prior sigma per area on the training data at the last
-    epoch, beside the published network's ([`pvrnn.paper.PUBLISHED_TRAINING`][pvrnn.paper.PUBLISHED_TRAINING])."""
+    epoch, beside the published network's (``pvrnn.paper.PUBLISHED_TRAINING``)."""
     rows = []
     for a, v in learning.areas.items():
         ref = PUBLISHED_TRAINING["posterior response"].get(a)
@@ -204,7 +204,7 @@ def _cell(values: list | None, i: int, fmt: str) -> str:
 
 
 def per_network_table(learning: LearningSummary | None, weightings: dict[str, WeightingSummary]) -> Table | None:
-    """One row per network ([`PER_NETWORK_CAPTION`][pvrnn.report.PER_NETWORK_CAPTION]); None when the run records none
+    """One row per network (``PER_NETWORK_CAPTION``); None when the run records none
     of it per network."""
     switching = {k: w for k, w in weightings.items() if w.executive_flips_per_network is not None}
     has_executive = learning is not None and learning.executive_distance_per_network is not None

@@ -3,7 +3,7 @@
 [`load_run`][pvrnn.summary.load_run] reads a run directory's files once (config, test results of every
 executive-KL weighting, learning history, stages, provenance); [`analyze`][pvrnn.summary.analyze] turns
 them into a [`RunSummary`][pvrnn.summary.RunSummary]; [`analyze_run`][pvrnn.summary.analyze_run] does both. report.md,
-report.html and summary.json ([`RunSummary.to_dict`][pvrnn.summary.RunSummary.to_dict], the JSON keys of earlier
+report.html and summary.json (``RunSummary.to_dict``, the JSON keys of earlier
 pvrnn versions plus new ones) are rendered from it by [`pvrnn.report`][pvrnn.report], and a
 committed ``summary.json`` reads back with [`RunSummary.from_dict`][pvrnn.summary.RunSummary.from_dict].
 """
