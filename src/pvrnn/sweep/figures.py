@@ -1,6 +1,6 @@
 """The sweep figures: the one registry of figure kinds (title, drawing, data they need).
 
-A kind is a [`FigureKind`][pvrnn.sweep.figures.FigureKind]; [`KINDS`][pvrnn.sweep.figures.KINDS] maps its name
+A kind is a [`FigureKind`][pvrnn.sweep.figures.FigureKind]; ``KINDS`` maps its name
 (the ``kind`` of a
 sweep file's ``[[figure]]``) to it. The sweep file is checked against this registry,
 the default figures take their titles from it, and the report draws with it, so

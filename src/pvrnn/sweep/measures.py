@@ -2,7 +2,7 @@
 
 Everything is read from the run directory's ``config.json`` and ``history.npz``
 ([`pvrnn.history.load_history`][pvrnn.history.load_history]), so the sweep report can be redrawn at any time.
-The per-network measures ([`MEASURES`][pvrnn.sweep.measures.MEASURES]) are those of the supplementary figures
+The per-network measures (``MEASURES``) are those of the supplementary figures
 (Idei et al. 2022, Fig. S4–S9), on the training data at the last recorded epoch.
 """
 
@@ -108,5 +108,5 @@ MEASURES: dict[str, tuple[str, Callable[[SettingData], np.ndarray]]] = {
 
 
 def measure(data: SettingData, name: str) -> np.ndarray:
-    """The per-network values (N,) of the measure ``name`` (a key of [`MEASURES`][pvrnn.sweep.measures.MEASURES])."""
+    """The per-network values (N,) of the measure ``name`` (a key of ``MEASURES``)."""
     return np.asarray(MEASURES[name][1](data), np.float64)

@@ -2,7 +2,7 @@
 
 Before ``ray.init`` the address is probed ([`check_ray_address`][pvrnn.sweep.on_ray.check_ray_address]): a TCP connect
 and the HTTP/2 handshake every Ray server (the GCS, the Ray client server) speaks,
-each within [`PROBE_SECONDS`][pvrnn.sweep.on_ray.PROBE_SECONDS]. So a port where nothing listens, or where
+each within ``PROBE_SECONDS``. So a port where nothing listens, or where
 something else does (a web server), fails within seconds with one line instead of
 ``ray.init`` waiting for a cluster that will not answer.
 """

@@ -5,7 +5,7 @@ directories, so ``pvrnn sweep-report OUT`` redraws it at any time, also while
 settings still run. [`write_sweep_report`][pvrnn.sweep.report.write_sweep_report] writes
 
 * ``OUT/figures/<name>.png`` (and ``.svg``): every figure of the sweep file, drawn by
-  its kind in [`pvrnn.sweep.figures.KINDS`][pvrnn.sweep.figures.KINDS];
+  its kind in ``pvrnn.sweep.figures.KINDS``;
 * ``OUT/sweep_report.md`` and ``OUT/sweep_report.html`` (self-contained, rendered
   through [`pvrnn.report_page`][pvrnn.report_page]): the verdict table ([`pvrnn.sweep.verdict`][pvrnn.sweep.verdict]),
   every setting's test-phase statistics (the paired t-tests of its ``summary.json``)

@@ -5,7 +5,7 @@
 into a frozen [`SweepSpec`][pvrnn.sweep.spec.SweepSpec]; nothing is written. Every problem is one
 [`ConfigError`][pvrnn.errors.ConfigError] naming the file, the key and the value. Override
 keys are checked by the one grammar of [`pvrnn.config.parse_key`][pvrnn.config.parse_key]; figure kinds
-by the registry [`pvrnn.sweep.figures.KINDS`][pvrnn.sweep.figures.KINDS]; findings by
+by the registry ``pvrnn.sweep.figures.KINDS``; findings by
 [`pvrnn.sweep.verdict.finding_from_table`][pvrnn.sweep.verdict.finding_from_table].
 """
 
@@ -56,7 +56,7 @@ class Setting:
 
 @dataclass(frozen=True)
 class FigureSpec:
-    """One sweep figure: its file stem, kind (a key of [`KINDS`][pvrnn.sweep.figures.KINDS]),
+    """One sweep figure: its file stem, kind (a key of ``KINDS``),
     title, settings and their axis labels."""
 
     name: str

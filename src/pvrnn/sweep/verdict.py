@@ -1,10 +1,10 @@
 """Verdicts: each finding of the supplement against what the sweep measured.
 
 A [`Finding`][pvrnn.sweep.verdict.Finding] is a claim of the paper (Idei et al. 2022, Fig. S4–S9) with the
-comparisons that test it, written as data ([`PAPER_FINDINGS`][pvrnn.sweep.verdict.PAPER_FINDINGS]; a sweep file adds
+comparisons that test it, written as data (``PAPER_FINDINGS``; a sweep file adds
 its own as ``[[finding]]`` tables, [`finding_from_table`][pvrnn.sweep.verdict.finding_from_table]). Each
 [`Comparison`][pvrnn.sweep.verdict.Comparison] names a per-network measure
-([`pvrnn.sweep.measures.MEASURES`][pvrnn.sweep.measures.MEASURES]),
+(``pvrnn.sweep.measures.MEASURES``),
 the settings in order and what is expected of them:
 
 * ``higher`` / ``lower`` / ``similar``: two settings, the second against the first
@@ -23,9 +23,9 @@ other setting), so one test serves every case:
 * else *Welch*: ``Σ w_i m_i`` over ``sqrt(Σ w_i² s_i² / n_i)`` with the
   Welch–Satterthwaite degrees of freedom (for two settings, Welch's t-test).
 
-p is two-tailed. The rule ([`ALPHA`][pvrnn.sweep.verdict.ALPHA] = 0.05): a directional comparison holds when
+p is two-tailed. The rule (``ALPHA`` = 0.05): a directional comparison holds when
 the contrast has the expected sign and p < 0.05; ``similar`` ("little effect") holds
-when p ≥ 0.05 and the change is at most [`SIMILAR_FRACTION`][pvrnn.sweep.verdict.SIMILAR_FRACTION] (25 %) of the
+when p ≥ 0.05 and the change is at most ``SIMILAR_FRACTION`` (25 %) of the
 reference's mean in size. A finding is *reproduced* when all its comparisons hold,
 *not reproduced* when none does, and *partly* otherwise; *not measured* when a
 setting it needs has no learning history (the row names it).
