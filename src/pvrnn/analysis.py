@@ -49,7 +49,11 @@ def _check_formula(formula: str) -> None:
 
 
 def step_response(mu: np.ndarray) -> np.ndarray:
-    """‖μ_t − μ_{t−1}‖ / z for t ≥ 1: (..., T, z) → (..., T−1). For one unit, |Δμ|."""
+    """‖μ_t − μ_{t−1}‖ / z for t ≥ 1: (..., T, z) → (..., T−1). For one unit, |Δμ|.
+
+    Args:
+      mu: (..., T, z) posterior means.
+    """
     mu = np.asarray(mu, np.float64)
     return np.linalg.norm(np.diff(mu, axis=-2), axis=-1) / mu.shape[-1]
 
@@ -59,6 +63,12 @@ def posterior_response(mu: np.ndarray, start: int = 0, stop: int | None = None, 
 
     A step t counts its change from t−1 (the first step of a sequence has none), so
     the span [100, 200) includes the change at the switch step 100.
+
+    Args:
+      mu: (..., T, z) posterior means.
+      start: the first step counted.
+      stop: the step after the last counted; default T.
+      formula: ``"paper"`` or ``"published"`` ([docs/semantics.md](../semantics.md)).
     """
     _check_formula(formula)
     T = mu.shape[-2]
@@ -73,6 +83,12 @@ def prior_sigma(sigma: np.ndarray, start: int = 0, stop: int | None = None, form
     """Mean prior σ over steps [start, stop) and units: (..., T, z) → (...).
 
     The paper formula leaves out step 0 (a fixed N(0, 1)); the published one keeps it.
+
+    Args:
+      sigma: (..., T, z) prior standard deviations.
+      start: the first step counted.
+      stop: the step after the last counted; default T.
+      formula: ``"paper"`` or ``"published"``: whether step 0 is left out.
     """
     _check_formula(formula)
     sigma = np.asarray(sigma, np.float64).mean(axis=-1)
@@ -88,6 +104,11 @@ def trailing_moving_average(x: np.ndarray, window: int = 20, formula: str = "pap
     ``"paper"``: mean of the ``window`` steps ending at and including t (fewer at the
     start). ``"published"``: mean of the ``window − 1`` steps before t, excluding t
     (the first step, with nothing before it, is NaN).
+
+    Args:
+      x: (..., T) the series.
+      window: how many steps the average spans.
+      formula: ``"paper"`` or ``"published"``, as above.
     """
     _check_formula(formula)
     x = np.asarray(x, np.float64)
@@ -104,7 +125,12 @@ def trailing_moving_average(x: np.ndarray, window: int = 20, formula: str = "pap
 
 def executive_distance(mu_executive: np.ndarray, is_self: np.ndarray) -> np.ndarray:
     """|median over self sequences − median over external sequences| of the executive
-    posterior mean: (..., S, z) → (..., z)."""
+    posterior mean: (..., S, z) → (..., z).
+
+    Args:
+      mu_executive: (..., S, z) executive posterior means per sequence.
+      is_self: (S,) bool, which sequences are self-produced.
+    """
     mu = np.asarray(mu_executive)
     return np.abs(np.median(mu[..., is_self, :], axis=-2) - np.median(mu[..., ~is_self, :], axis=-2))
 
@@ -113,7 +139,13 @@ def executive_sign_changes_per_network(exe_mu: np.ndarray, switch: int, horizon:
     """Per network, the trials whose executive posterior mean changes sign within
     ``horizon`` steps after the switch (the executive's switch): ``exe_mu`` (N, T, K) →
     (N,) counts. A trial with a NaN or inf in the step before the switch or in the
-    horizon is never counted (NaN is no sign change)."""
+    horizon is never counted (NaN is no sign change).
+
+    Args:
+      exe_mu: (N, T, K) the executive posterior mean (one unit) of every step and trial.
+      switch: the step at which the context switches.
+      horizon: how many steps after the switch count.
+    """
     exe = np.asarray(exe_mu, np.float64)
     T = exe.shape[1]
     if not 0 < switch < T:
@@ -127,7 +159,13 @@ def executive_sign_changes_per_network(exe_mu: np.ndarray, switch: int, horizon:
 def executive_sign_changes(exe_mu: np.ndarray, switch: int, horizon: int = 30) -> int:
     """Trials of all networks whose executive posterior mean changes sign within
     ``horizon`` steps after the switch
-    ([`executive_sign_changes_per_network`][pvrnn.analysis.executive_sign_changes_per_network], summed)."""
+    ([`executive_sign_changes_per_network`][pvrnn.analysis.executive_sign_changes_per_network], summed).
+
+    Args:
+      exe_mu: (N, T, K) the executive posterior mean (one unit) of every step and trial.
+      switch: the step at which the context switches.
+      horizon: how many steps after the switch count.
+    """
     return int(executive_sign_changes_per_network(exe_mu, switch, horizon).sum())
 
 
@@ -155,7 +193,13 @@ class PairedTest:
 
 
 def paired_difference_ci(a: np.ndarray, b: np.ndarray, level: float = 0.95) -> tuple[float, float]:
-    """The ``level`` confidence interval of the mean paired difference a − b (Student's t): (low, high)."""
+    """The ``level`` confidence interval of the mean paired difference a − b (Student's t): (low, high).
+
+    Args:
+      a: (n,) the first measure, one value per pair.
+      b: (n,) the second, paired with ``a``.
+      level: the interval's confidence level.
+    """
     diff = np.asarray(a, np.float64) - np.asarray(b, np.float64)
     n = diff.size
     half = stats.t.ppf(0.5 + level / 2, n - 1) * diff.std(ddof=1) / np.sqrt(n)
@@ -163,7 +207,12 @@ def paired_difference_ci(a: np.ndarray, b: np.ndarray, level: float = 0.95) -> t
 
 
 def paired_t_test(a: np.ndarray, b: np.ndarray) -> PairedTest:
-    """Paired two-tailed t-test (SciPy) with effect sizes; ``a``, ``b`` of shape (n,)."""
+    """Paired two-tailed t-test (SciPy) with effect sizes; ``a``, ``b`` of shape (n,).
+
+    Args:
+      a: (n,) the first measure, one value per pair (e.g. per network, self).
+      b: (n,) the second, paired with ``a`` (e.g. external).
+    """
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if a.shape != b.shape or a.ndim != 1 or a.size < 2:
         raise ValueError(
@@ -208,7 +257,13 @@ class ContextMeasures:
 
 
 def context_spans(switch: int, length: int, direction: str = "self_to_external") -> dict[str, tuple[int, int]]:
-    """Steps [start, stop) of each context in a trial."""
+    """Steps [start, stop) of each context in a trial.
+
+    Args:
+      switch: the step at which the context switches.
+      length: T, the trial's length.
+      direction: ``"self_to_external"`` (self first) or the reverse.
+    """
     first, second = (0, switch), (switch, length)
     if direction == "self_to_external":
         return {"self": first, "external": second}
@@ -221,7 +276,14 @@ def test_context_measures(
     spans: dict[str, tuple[int, int]],
     formula: str = "paper",
 ) -> ContextMeasures:
-    """Context measures from recorded (N, T, K, z) arrays keyed by area name."""
+    """Context measures from recorded (N, T, K, z) arrays keyed by area name.
+
+    Args:
+      posterior_mus: (N, T, K, z) posterior means by area name.
+      prior_sigmas: (N, T, K, z) prior σ by area name.
+      spans: steps [start, stop) of each context ([`context_spans`][pvrnn.analysis.context_spans]).
+      formula: ``"paper"`` or ``"published"`` ([docs/semantics.md](../semantics.md)).
+    """
     resp, sig = {}, {}
     for area, mu in posterior_mus.items():
         m = np.moveaxis(np.asarray(mu), 1, 2)  # (N, K, T, z)
@@ -232,13 +294,24 @@ def test_context_measures(
 
 
 def per_network(measure: dict[str, dict[str, np.ndarray]], areas: list[str]) -> dict[str, np.ndarray]:
-    """Mean over ``areas`` and over trials (or sequences): {context: (N,)}."""
+    """Mean over ``areas`` and over trials (or sequences): {context: (N,)}.
+
+    Args:
+      measure: {area: {context: (N, K) or (N, S)}}.
+      areas: the areas averaged over.
+    """
     contexts = next(iter(measure.values())).keys()
     return {c: np.mean([measure[a][c].mean(axis=-1) for a in areas], axis=0) for c in contexts}
 
 
 def free_energy_series(free_energy: np.ndarray, window: int = 20, formula: str = "paper") -> np.ndarray:
-    """Moving average of the per-step free energy of every trial: (N, T, K) → (N, K, T)."""
+    """Moving average of the per-step free energy of every trial: (N, T, K) → (N, K, T).
+
+    Args:
+      free_energy: (N, T, K) free energy per step and trial.
+      window: the moving average's length in steps.
+      formula: ``"paper"`` or ``"published"`` ([`trailing_moving_average`][pvrnn.analysis.trailing_moving_average]).
+    """
     return trailing_moving_average(np.moveaxis(np.asarray(free_energy), 1, 2), window, formula)
 
 
@@ -246,7 +319,12 @@ def free_energy_series(free_energy: np.ndarray, window: int = 20, formula: str =
 
 
 def development_by_context(values: np.ndarray, is_self: np.ndarray) -> dict[str, np.ndarray]:
-    """Split per-sequence records (R, N, S) into context means {context: (R, N)}."""
+    """Split per-sequence records (R, N, S) into context means {context: (R, N)}.
+
+    Args:
+      values: (R, N, S) per record, network and sequence.
+      is_self: (S,) bool, which sequences are self-produced.
+    """
     is_self = np.asarray(is_self, bool)
     return {"self": values[..., is_self].mean(-1), "external": values[..., ~is_self].mean(-1)}
 
@@ -254,5 +332,10 @@ def development_by_context(values: np.ndarray, is_self: np.ndarray) -> dict[str,
 def attenuation_level(response_self: np.ndarray, response_external: np.ndarray) -> np.ndarray:
     """Attenuation level
     ([docs/model.md#attenuation-level](../model.md#attenuation-level); Idei et al. 2022, Fig. S4/S9):
-    external − self sensory posterior response."""
+    external − self sensory posterior response.
+
+    Args:
+      response_self: the sensory posterior response in the self-produced context.
+      response_external: the same in the externally produced context, of the same shape.
+    """
     return np.asarray(response_external) - np.asarray(response_self)

@@ -54,7 +54,11 @@ def _xp(x):
 
 
 def joint_radians(m):
-    """Normalised angle m → radians: θ = (m + 0.8)·π/1.6 (m=-0.8 → 0, m=0.8 → π)."""
+    """Normalised angle m → radians: θ = (m + 0.8)·π/1.6 (m=-0.8 → 0, m=0.8 → π).
+
+    Args:
+      m: normalised joint angles, any shape.
+    """
     return (m + JOINT_LIMIT) * np.pi / (2 * JOINT_LIMIT)
 
 
@@ -63,6 +67,9 @@ def forward_kinematics(m):
 
     x = -(l1 cos φ1 + l2 cos φ2 + l3 cos φ3), y = l1 sin φ1 + l2 sin φ2 + l3 sin φ3,
     with φ the cumulative joint angles. ``forward_kinematics([0,0,0]) == (0.3, -0.4)``.
+
+    Args:
+      m: (..., 3) normalised joint angles.
     """
     xp = _xp(m)
     m = xp.asarray(m)
@@ -90,6 +97,12 @@ def pid_track(start, goal, pid: PID = PID(), limit: float = JOINT_LIMIT):
     e_0 = e_{−1} = 0. Each update is clipped to the joint range, since the physical
     joints cannot leave it. Shapes: ``start``, ``goal`` (..., 3) → reached angles (..., 3).
     Runs under ``jit`` (a ``fori_loop``).
+
+    Args:
+      start: (..., 3) the angles before the updates.
+      goal: (..., 3) the target angles.
+      pid: the gains and the number of updates.
+      limit: the joints' range, ±``limit``.
     """
     start = jnp.asarray(start)
     goal = jnp.clip(jnp.asarray(goal, start.dtype), -limit, limit)
@@ -135,7 +148,11 @@ class ArmConfig(EnvironmentConfig):
         check_field(self.pid_updates >= 1, "pid_updates", f"expected >= 1, got {self.pid_updates}")
 
     def check_model(self, model: ModelConfig) -> None:
-        """The motor and object areas are sensory areas of ``model``, of 3 and 2 columns."""
+        """The motor and object areas are sensory areas of ``model``, of 3 and 2 columns.
+
+        Args:
+          model: the model section the arm will drive.
+        """
         sensory = [s.name for s in model.sensory]
         for key in ("motor_area", "object_area"):
             n = getattr(self, key)
@@ -202,9 +219,11 @@ class ArmEnvironment:
         """The arm ``arm`` (default: the paper's, [`ArmConfig`][pvrnn.arm.ArmConfig]) for the test protocol ``test``.
 
         Args:
+          test: the test section (trials, length, switch, direction).
           objects: (K', T', 2) recorded object trajectories, T' ≥ ``test.length``;
             the first ``test.trials`` of them are used (all for -1).
           joints0: (3,) or (K, 3) the angles before step 0 (default the set posture).
+          arm: the arm's config; default the paper's.
         """
         arm = ArmConfig() if arm is None else arm
         objects = np.asarray(objects, np.float32)
@@ -239,15 +258,34 @@ class ArmEnvironment:
         return self.joints0.shape[0]
 
     def is_self_produced(self, t):
-        """Whether step ``t`` is in the self-produced context."""
+        """Whether step ``t`` is in the self-produced context.
+
+        Args:
+          t: the step (an int or a traced int32).
+        """
         return self.self_produced[t]
 
     def reset(self, trials: int) -> ArmState:
+        """The arm before step 0: the joints at ``joints0``.
+
+        Args:
+          trials: K; must be the number of trials the environment holds.
+        """
         if trials != self.joints0.shape[0]:
             raise ValueError(f"the arm holds {self.joints0.shape[0]} trials, asked for {trials}")
         return ArmState(self.joints0)
 
     def step(self, state: ArmState, action, t):
+        """The PID moves the joints towards ``action``; the arm senses the joints and the
+        object (the hand in the self-produced context, the recorded object otherwise).
+
+        Args:
+          state: the arm's state before the step (joints (K, 3)).
+          action: (K, 3) the predicted motor sensation: the joints' goal.
+          t: the step.
+        Returns (the new state, the sensation by area, the step's
+        [`ArmRecord`][pvrnn.arm.ArmRecord]).
+        """
         y0 = jnp.zeros_like(state.joints) if self.rest_start else state.joints
         joints = pid_track(y0, action, self.pid)
         hand = forward_kinematics(joints)
@@ -269,7 +307,13 @@ def _object_columns(arm: ArmConfig, model: ModelConfig) -> slice:
 
 
 def arm_panels(record: Mapping[str, np.ndarray], arm: ArmConfig, model: ModelConfig) -> list:
-    """The arm's panel of the one-trial figure: hand and object positions (x solid, y dashed)."""
+    """The arm's panel of the one-trial figure: hand and object positions (x solid, y dashed).
+
+    Args:
+      record: the arm's arrays of one trial (``hand`` and ``object``, (T, 2)).
+      arm: the arm's config.
+      model: the model section.
+    """
     from .figures import Line, Panel
 
     lines = [
@@ -290,7 +334,16 @@ def arm_animation(
 ) -> Path:
     """Video S1 of one trial as a GIF: the arm, the object and the hand and object the
     network predicts. ``record``: the arm's arrays of the trial (``joints`` (T, 3),
-    ``object`` (T, 2)); ``prediction``: the network's predictions (T, dim) by area."""
+    ``object`` (T, 2)); ``prediction``: the network's predictions (T, dim) by area.
+
+    Args:
+      path: the GIF file to write.
+      record: the arm's arrays of the trial (``joints`` (T, 3), ``object`` (T, 2)).
+      prediction: the network's predictions (T, dim) by sensory area name.
+      arm: the arm's config (its areas).
+      test: the test section (the switch step).
+      model: the model section.
+    """
     motor = np.clip(np.asarray(prediction[arm.motor_area]), -JOINT_LIMIT, JOINT_LIMIT).astype(np.float64)
     self_produced = np.arange(len(record["joints"])) < test.switch_step
     if test.direction != "self_to_external":

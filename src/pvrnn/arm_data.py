@@ -37,7 +37,13 @@ _POSTURE_JITTER = 0.04
 
 
 def synthetic_joints(rng: np.random.Generator, count: int, length: int) -> np.ndarray:
-    """Joint trajectories with the cycle structure of the recordings. (count, length, 3)."""
+    """Joint trajectories with the cycle structure of the recordings. (count, length, 3).
+
+    Args:
+      rng: the random generator.
+      count: how many trajectories.
+      length: their length in steps.
+    """
     t = np.arange(length)
     cycles = -(-length // CYCLE)
     jitter = _POSTURE_JITTER * rng.normal(size=(count, cycles, 3))
@@ -63,6 +69,8 @@ def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
     sequence k: joints m_k and the object of self-produced sequence π(k). Test objects:
     FK of ``test_count`` unseen joint trajectories, shuffled with π.
 
+    Args:
+      config: the data section (counts, length, seed).
     Returns the training set (2·self_count sequences, 5 columns) and the test
     objects (test_count, length, 2), all float32, reproducible from ``config.seed``.
     """
@@ -88,6 +96,9 @@ def cycle_statistics(joints: np.ndarray) -> dict[str, float | np.ndarray]:
 
     ``joints``: (S, T, 3). Returns mean |Δm| in the movement phases (1–14) and in the
     hold phases (17–19), the mean hold posture, its spread, and the range.
+
+    Args:
+      joints: (S, T, 3) joint trajectories.
     """
     diff = np.abs(np.diff(joints, axis=1))
     phase = np.arange(1, joints.shape[1]) % CYCLE

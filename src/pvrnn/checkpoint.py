@@ -61,12 +61,20 @@ def data_fingerprint(targets: np.ndarray, is_self: np.ndarray) -> str:
 
     ``targets`` (S, T, D) as float32, then ``is_self`` (S,) as bool, so the data read
     from text files with other spellings of the same numbers gives the same digest.
+
+    Args:
+      targets: (S, T, D) the training sequences.
+      is_self: (S,) bool, which sequences are self-produced.
     """
     return array_digest(np.asarray(targets, np.float32), np.asarray(is_self, bool))
 
 
 def checkpoint_arrays(state: LearningState) -> dict[str, np.ndarray]:
-    """The named arrays of a learning state, as a checkpoint stores them."""
+    """The named arrays of a learning state, as a checkpoint stores them.
+
+    Args:
+      state: a [`LearningState`][pvrnn.ensemble.LearningState] (leading axis N).
+    """
     out = {}
     out.update(flatten(state.weights, "weights"))
     out.update(flatten(state.biases, "biases"))
@@ -89,6 +97,13 @@ def save_checkpoint(
     ``extra``: more metadata (learning's data fingerprint, sequence names, ...).
     ``record``: the learning-history record at this epoch, stored in the same file.
     Refuses ([`TrainingDiverged`][pvrnn.errors.TrainingDiverged]) to write a state with any non-finite array.
+
+    Args:
+      path: the checkpoint file to write.
+      state: the [`LearningState`][pvrnn.ensemble.LearningState] (leading axis N).
+      config: the run's config, stored in the metadata.
+      extra: more metadata (learning's data fingerprint, sequence names, ...).
+      record: the learning-history record at this epoch, stored in the same file.
     """
     meta = {
         "format": FORMAT,
@@ -176,6 +191,10 @@ def load_checkpoint(
     areas); otherwise the checkpoint's own config is used. Returns (state, config, meta).
     A damaged checkpoint, one with hand-edited metadata or with any NaN/inf array is
     refused with one line (naming an intact older checkpoint of the run, if any).
+
+    Args:
+      path: a checkpoint file or a run directory.
+      config: a config to check the checkpoint against and use; default the checkpoint's own.
     """
     state, config, meta, _ = load_checkpoint_record(path, config)
     return state, config, meta
@@ -185,7 +204,13 @@ def load_checkpoint_record(
     path: str | Path, config: ExperimentConfig | None = None, suggest: bool = True
 ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray]]:
     """[`load_checkpoint`][pvrnn.checkpoint.load_checkpoint] plus the history record the checkpoint carries (``{}`` in
-    checkpoints without one). ``suggest``: name an intact older checkpoint in the error."""
+    checkpoints without one). ``suggest``: name an intact older checkpoint in the error.
+
+    Args:
+      path: a checkpoint file or a run directory.
+      config: a config to check the checkpoint against; default the checkpoint's own.
+      suggest: name an intact older checkpoint in the error.
+    """
     path = Path(path)
     if path.is_dir():
         found = latest_checkpoint(path)
@@ -227,6 +252,8 @@ def newest_usable_checkpoint(
 ) -> tuple[LearningState, ExperimentConfig, dict, dict[str, np.ndarray], Path, list[str]]:
     """The newest of ``files`` (sorted oldest first) that loads.
 
+    Args:
+      files: checkpoint files, oldest first (as [`list_checkpoints`][pvrnn.checkpoint.list_checkpoints] gives them).
     Returns (state, its config, meta, history record, path, the errors of the damaged
     newer files skipped). Raises [`CheckpointError`][pvrnn.errors.CheckpointError] listing every error when none loads.
     """
@@ -251,7 +278,13 @@ def _architecture(config: ExperimentConfig) -> dict:
 
 def config_differences(a: dict, b: dict, where: str) -> list[str]:
     """Every leaf where the config dicts ``a`` (the checkpoint's) and ``b`` (the config) differ,
-    as ``"<where>.<key>: checkpoint <a>, config <b>"``."""
+    as ``"<where>.<key>: checkpoint <a>, config <b>"``.
+
+    Args:
+      a: the checkpoint's config, as a dict.
+      b: the config it is compared with, as a dict.
+      where: the key path of these dicts, put before every difference (e.g. ``"model"``).
+    """
     out = []
     for k in sorted(set(a) | set(b)):
         if a.get(k) != b.get(k):
@@ -266,28 +299,50 @@ def config_differences(a: dict, b: dict, where: str) -> list[str]:
 
 
 def checkpoint_dir(run_dir: str | Path) -> Path:
-    """Where a run directory keeps its checkpoints."""
+    """Where a run directory keeps its checkpoints.
+
+    Args:
+      run_dir: the run directory.
+    """
     return Path(run_dir) / "checkpoints"
 
 
 def checkpoint_path(run_dir: str | Path, epoch: int) -> Path:
-    """The checkpoint of ``epoch`` in a run directory (``checkpoints/epoch_XXXXXXXX.npz``)."""
+    """The checkpoint of ``epoch`` in a run directory (``checkpoints/epoch_XXXXXXXX.npz``).
+
+    Args:
+      run_dir: the run directory.
+      epoch: the epoch the checkpoint is of.
+    """
     return checkpoint_dir(run_dir) / f"epoch_{epoch:08d}.npz"
 
 
 def list_checkpoints(run_dir: str | Path) -> list[Path]:
-    """A run directory's checkpoint files, oldest first (the zero-padded names sort by epoch)."""
+    """A run directory's checkpoint files, oldest first (the zero-padded names sort by epoch).
+
+    Args:
+      run_dir: the run directory.
+    """
     return sorted(checkpoint_dir(run_dir).glob("epoch_*.npz"))
 
 
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """A run directory's newest checkpoint file, or None."""
+    """A run directory's newest checkpoint file, or None.
+
+    Args:
+      run_dir: the run directory.
+    """
     files = list_checkpoints(run_dir)
     return files[-1] if files else None
 
 
 def prune_checkpoints(run_dir: str | Path, keep: int) -> list[Path]:
-    """Delete all but the newest ``keep`` checkpoints (``keep`` <= 0 keeps all); returns the deleted."""
+    """Delete all but the newest ``keep`` checkpoints (``keep`` <= 0 keeps all); returns the deleted.
+
+    Args:
+      run_dir: the run directory.
+      keep: how many of the newest to keep; <= 0 keeps all.
+    """
     if keep <= 0:
         return []
     old = list_checkpoints(run_dir)[:-keep]

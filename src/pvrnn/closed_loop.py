@@ -50,6 +50,13 @@ def closed_loop_step(
 ) -> tuple[LoopState, Any, Any]:
     """One step: propose → the environment acts and senses → observe.
 
+    Args:
+      net: the network's fixed parameters.
+      model: the model section of the config.
+      test: the test section of the config.
+      env: the environment ([`pvrnn.environment.Environment`][pvrnn.environment.Environment]).
+      loop: the network's [`LoopState`][pvrnn.inference.LoopState] before the step.
+      env_state: the environment's state before the step.
     Returns (the network's loop state, the environment's state, the environment's
     record of this step).
     """
@@ -90,7 +97,12 @@ def _start_all(starts, keys, env, model, test, trials):
 
 
 def trial_keys(test: TestConfig, seeds: tuple[int, ...]) -> Array:
-    """The latent-noise key of each network's trials (N, 2), from its seed and ``test.seed``."""
+    """The latent-noise key of each network's trials (N, 2), from its seed and ``test.seed``.
+
+    Args:
+      test: the test section (its ``seed``).
+      seeds: the networks' seeds (N of them).
+    """
     return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(s), TRIAL_STREAM + test.seed) for s in seeds])
 
 
@@ -123,12 +135,19 @@ def run_trials(
     so that a progress bar can follow).
 
     Args:
+      weights: the learned [`Weights`][pvrnn.model.Weights] of every network (leading axis N).
+      biases: per area (N, d), the networks' fixed biases.
       posterior: learned adaptive variables (N, ...) — their t = 0 values over the
         self-produced sequences (``is_self``) give the start posterior.
+      is_self: (S,) bool, the training sequences' contexts.
+      model: the model section of the config.
+      test: the test section of the config.
       environment: see [`pvrnn.environment`][pvrnn.environment]; the paper's is
         [`pvrnn.arm.ArmEnvironment.from_test_config`][pvrnn.arm.ArmEnvironment.from_test_config].
       seeds: per network, seeds of the latent noise (with ``test.seed``).
       trials: K; default ``environment.trials``.
+      progress: show a progress bar of the steps.
+      chunk: the steps advanced per compiled call (how often the progress bar moves).
       threads: how many threads the native kernels run the networks on (default: one
         per available core, [`pvrnn.parallel`][pvrnn.parallel]); the numbers do not depend on it.
     Returns [`TestResults`][pvrnn.closed_loop.TestResults] with arrays (N, T, K, ...).
@@ -195,7 +214,8 @@ def network_start(
       is_self: (S,) bool, the training sequences' contexts: the start posterior is the
         median of the self-produced sequences' learned values at t = 0
         ([`pvrnn.inference.start_posterior`][pvrnn.inference.start_posterior]).
-      model, test: the config's sections.
+      model: the model section of the config.
+      test: the test section of the config.
       trials: K, the trials run side by side.
       key: the latent noise's PRNG key; default that of [`run_trials`][pvrnn.closed_loop.run_trials] for this
         network (its seed and ``test.seed``), so that the steps repeat its trials.

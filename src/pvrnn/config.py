@@ -105,7 +105,14 @@ def _checker(section: str) -> Callable[[bool, str, str], None]:
 def check_field(condition: bool, field_name: str, detail: str, section: str = "environment") -> None:
     """Raise [`ConfigError`][pvrnn.config.ConfigError] naming ``section.field_name`` unless ``condition``: the
     check an environment's config class ([`EnvironmentConfig`][pvrnn.config.EnvironmentConfig]) makes of a value in
-    its ``__post_init__``, e.g. ``check_field(self.gain > 0, "gain", f"expected > 0, got {self.gain}")``."""
+    its ``__post_init__``, e.g. ``check_field(self.gain > 0, "gain", f"expected > 0, got {self.gain}")``.
+
+    Args:
+      condition: whether the value is acceptable.
+      field_name: the field's name within its section.
+      detail: what was expected and what was given.
+      section: the config section the field belongs to.
+    """
     _checker(section)(condition, field_name, detail)
 
 
@@ -188,6 +195,10 @@ def choices(cls: type, field_name: str) -> tuple[str, ...]:
     """The allowed values of a choice field, read from its ``Literal`` annotation.
 
     Example: ``choices(TestConfig, "executive_kl") == ("once", "every_step")``.
+
+    Args:
+      cls: a config dataclass.
+      field_name: one of its fields annotated with a ``Literal``.
     Raises [`ConfigError`][pvrnn.errors.ConfigError] when ``cls`` has no such field or it is not a choice.
     """
     if not dataclasses.is_dataclass(cls):
@@ -352,7 +363,11 @@ class ModelConfig:
         return tuple(out)
 
     def sensory_index(self, name: str) -> int:
-        """Position of the sensory area ``name`` in `sensory`; ConfigError if absent."""
+        """Position of the sensory area ``name`` in `sensory`; ConfigError if absent.
+
+        Args:
+          name: the sensory area's name.
+        """
         for i, s in enumerate(self.sensory):
             if s.name == name:
                 return i
@@ -535,7 +550,11 @@ class EnvironmentConfig:
 
     def check_model(self, model: ModelConfig) -> None:
         """Raise [`ConfigError`][pvrnn.config.ConfigError] (naming ``environment.<key>``) unless the parameters fit
-        ``model``."""
+        ``model``.
+
+        Args:
+          model: the model section the environment will drive.
+        """
 
 
 def _default_environment() -> EnvironmentConfig:
@@ -615,6 +634,11 @@ def from_dict(cls: type, data: dict, where: str = "") -> Any:
     ``where`` is the dotted path of ``data`` in the whole config (``"model.sensory[1]"``);
     errors name fields by it. Unknown keys, missing required keys and invalid values
     raise [`ConfigError`][pvrnn.errors.ConfigError]; missing optional keys keep their defaults.
+
+    Args:
+      cls: the config dataclass to build.
+      data: its fields as a nested dict.
+      where: the dotted path of ``data`` in the whole config, for error messages.
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{where or cls.__name__}: expected a table, got {type(data).__name__}")
@@ -661,7 +685,11 @@ def _moved_test_keys(data: dict) -> dict:
 
 
 def to_dict(obj: Any) -> dict:
-    """A JSON/TOML-ready nested dict of a config dataclass (tuples become lists)."""
+    """A JSON/TOML-ready nested dict of a config dataclass (tuples become lists).
+
+    Args:
+      obj: a config dataclass (or any value inside one).
+    """
 
     def conv(v: Any) -> Any:
         if dataclasses.is_dataclass(v):
@@ -698,7 +726,11 @@ def _merge_config(base: dict, override: dict) -> dict:
 
 def split_override(text: str) -> tuple[str, Any]:
     """``"train.epochs=100"`` → ``("train.epochs", 100)``: the key and its value in TOML
-    syntax (a bare word is taken as a string)."""
+    syntax (a bare word is taken as a string).
+
+    Args:
+      text: ``KEY=VALUE``.
+    """
     if "=" not in text:
         raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. train.epochs=100")
     key, raw = text.split("=", 1)
@@ -714,7 +746,11 @@ def split_override(text: str) -> tuple[str, Any]:
 
 def parse_override(text: str) -> dict:
     """``"train.epochs=100"`` → ``{"train": {"epochs": 100}}`` (see [`split_override`][pvrnn.config.split_override];
-    an indexed key such as ``model.sensory[0].d_units`` stays one part, ``sensory[0]``)."""
+    an indexed key such as ``model.sensory[0].d_units`` stays one part, ``sensory[0]``).
+
+    Args:
+      text: ``KEY=VALUE``.
+    """
     key, value = split_override(text)
     out: dict = {}
     node = out
@@ -732,6 +768,9 @@ _KEY_PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)(?:\[(\*|\d+|[A-Za-z_][A-Za-z0-
 def parse_key(key: str, where: str = "") -> list[tuple[str, str | None]]:
     """``model.sensory[*].d_units`` → ``[("model", None), ("sensory", "*"), ("d_units", None)]``.
 
+    Args:
+      key: a dotted key, parts optionally indexed.
+      where: put before the error message (e.g. the override's text).
     Raises [`ConfigError`][pvrnn.errors.ConfigError] (prefixed by ``where``) for a part that is not a name
     with an optional ``[*]``, ``[index]`` or ``[name]``.
     """
@@ -801,6 +840,12 @@ def set_key(data: dict, key: str, value: Any, where: str = "") -> None:
     ``model.sensory[exteroception].d_units``; ``model.areas[*].d_units`` stands for the
     association area and every sensory area. Unknown names are left for
     [`from_dict`][pvrnn.config.from_dict] to report.
+
+    Args:
+      data: a nested config dict, changed in place.
+      key: the dotted key (see [`parse_key`][pvrnn.config.parse_key]).
+      value: the value to set.
+      where: put before error messages (e.g. the override's text).
     """
     parts = parse_key(key, where)
 
@@ -907,6 +952,10 @@ def with_overrides(config: ExperimentConfig, overrides: Iterable[str]) -> Experi
 
     All overrides are applied before the result is checked, so that values that must
     agree (e.g. ``test.length`` and ``test.switch_step``) can change together.
+
+    Args:
+      config: the config to start from.
+      overrides: ``KEY=VALUE`` strings, applied in order.
     """
     data = to_dict(config)
     for text in overrides:
@@ -922,6 +971,10 @@ def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
     """A config from JSON text (a run's ``config.json``, a checkpoint's metadata).
 
     ``source`` names where the text came from in error messages.
+
+    Args:
+      text: the JSON text of a config.
+      source: where it came from (a file), for error messages.
     """
     where = f"{source}: " if source else ""
     try:
@@ -940,7 +993,11 @@ def config_from_json(text: str, source: str | Path = "") -> ExperimentConfig:
 
 
 def config_to_json(config: ExperimentConfig) -> str:
-    """``config`` as indented JSON with sorted keys (stable, so it can be hashed)."""
+    """``config`` as indented JSON with sorted keys (stable, so it can be hashed).
+
+    Args:
+      config: the config.
+    """
     return json.dumps(to_dict(config), indent=2, sort_keys=True)
 
 
@@ -985,6 +1042,8 @@ def _fast_profile() -> ExperimentConfig:
 def profile_config(name: str) -> ExperimentConfig:
     """The config of the profile ``name`` (one of [`PROFILES`][pvrnn.config.PROFILES]).
 
+    Args:
+      name: the profile's name (``quick``, ``fast`` or ``paper``).
     Raises:
       ConfigError: ``name`` is not a profile; the message lists them.
     """

@@ -72,7 +72,11 @@ class LearningState:
 
 
 def optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """Adam with the config's learning rate, betas and eps (one per network, under vmap)."""
+    """Adam with the config's learning rate, betas and eps (one per network, under vmap).
+
+    Args:
+      config: the train section (learning rate, betas, eps).
+    """
     return optax.adam(config.learning_rate, b1=config.beta1, b2=config.beta2, eps=config.eps)
 
 
@@ -99,6 +103,12 @@ def init_learning(
     generator seeded with ``s`` ([`pvrnn.model.init_biases`][pvrnn.model.init_biases]), adaptive
     variables = the prior's pre-activations along a pass sampled from the prior,
     for ``sequences`` sequences of ``steps`` steps.
+
+    Args:
+      config: the experiment's config (model and train sections).
+      steps: T, the training sequences' length.
+      sequences: S, how many training sequences.
+      seeds: the networks' seeds; default ``train.seed + range(train.networks)``.
     """
     if seeds is None:
         seeds = tuple(config.train.seed + i for i in range(config.train.networks))
@@ -111,7 +121,14 @@ def init_learning(
 
 def state_shapes(config: ExperimentConfig, steps: int, sequences: int, networks: int):
     """(weights, biases, posterior, opt_state) of an ensemble with the right structure and
-    shapes but placeholder values: wrap in ``jax.eval_shape`` to get the shapes only."""
+    shapes but placeholder values: wrap in ``jax.eval_shape`` to get the shapes only.
+
+    Args:
+      config: the experiment's config.
+      steps: T, the training sequences' length.
+      sequences: S, how many training sequences.
+      networks: N.
+    """
     model = config.model
     w = jax.vmap(lambda k: init_weights(k, model))(jax.random.split(jax.random.PRNGKey(0), networks))
     b = tuple(jnp.zeros((networks, a.d_units)) for a in model.areas)

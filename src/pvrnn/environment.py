@@ -90,12 +90,20 @@ class Environment(Protocol):
     action_area: str
 
     def reset(self, trials: int) -> Any:
-        """The environment's state before step 0, for ``trials`` trials (leaves (K, ...))."""
+        """The environment's state before step 0, for ``trials`` trials (leaves (K, ...)).
+
+        Args:
+          trials: K.
+        """
         ...
 
     def step(self, state: Any, action: Array, t: Array) -> tuple[Any, Sensation, Any]:
         """Act on ``action`` (K, dim of ``action_area``) at step ``t``.
 
+        Args:
+          state: the environment's state before the step.
+          action: (K, dim) the prediction of the action area.
+          t: the step (int32).
         Returns (the new state, the sensation of every sensory area at step t, this
         step's record: a pytree of (K, ...) arrays).
         """
@@ -149,7 +157,12 @@ _BUILT_IN = {DEFAULT_ENVIRONMENT: "pvrnn.arm:ARM"}
 
 def register(kind: EnvironmentKind, name: str | None = None) -> EnvironmentKind:
     """Make ``kind`` known under ``name`` (default ``kind.name``) to the configs read
-    after this call; returns it. Naming a built-in kind (``"arm"``) is refused."""
+    after this call; returns it. Naming a built-in kind (``"arm"``) is refused.
+
+    Args:
+      kind: the environment kind.
+      name: its name in ``environment.kind``; default ``kind.name``.
+    """
     name = kind.name if name is None else name
     if not isinstance(kind, EnvironmentKind):
         raise ConfigError(f"register: expected an EnvironmentKind, got {type(kind).__name__}")
@@ -168,7 +181,11 @@ def registered_kinds() -> tuple[str, ...]:
 def environment_kind(name: str) -> EnvironmentKind:
     """The [`EnvironmentKind`][pvrnn.environment.EnvironmentKind] that ``environment.kind = name`` names (see the
     module docstring for where it is looked for); a clear [`ConfigError`][pvrnn.config.ConfigError]
-    when none is found."""
+    when none is found.
+
+    Args:
+      name: the value of ``environment.kind``.
+    """
     if name in _REGISTERED:
         return _REGISTERED[name]
     if name in _BUILT_IN:
@@ -233,6 +250,10 @@ def check_environment(env: Any, model: ModelConfig) -> None:
 
     Checked before anything is compiled: the interface, and that the action area is
     one of the model's sensory areas.
+
+    Args:
+      env: the environment.
+      model: the model section.
     """
     missing = [m for m in ("action_area", "reset", "step") if not hasattr(env, m)]
     if missing:
@@ -253,6 +274,11 @@ def sensation_vector(model: ModelConfig, sensation: Sensation, env_name: str = "
 
     Every sensory area must be sensed, with its own dimension; this runs while the
     program is traced, so a mismatch is a clear error before anything is computed.
+
+    Args:
+      model: the model section (its sensory areas, in order).
+      sensation: the sensed areas, {area name: (K, dim)}.
+      env_name: the environment's name, for the error message.
     """
     names = [a.name for a in model.sensory]
     extra = sorted(set(sensation) - set(names))

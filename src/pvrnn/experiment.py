@@ -40,19 +40,32 @@ __all__ = [
 
 
 def test_columns(config: ExperimentConfig) -> slice:
-    """The columns of a data row that are the environment's test trajectories (the arm: the object's)."""
+    """The columns of a data row that are the environment's test trajectories (the arm: the object's).
+
+    Args:
+      config: the experiment's config (its model and environment).
+    """
     kind = environment_kind(config.environment.kind)
     return slice(None) if kind.test_columns is None else kind.test_columns(config.environment, config.model)
 
 
 def experiment_data(config: ExperimentConfig) -> tuple[SequenceSet, np.ndarray | None]:
-    """Training sequences and test trajectories of a config (synthetic ones are its environment's)."""
+    """Training sequences and test trajectories of a config (synthetic ones are its environment's).
+
+    Args:
+      config: the experiment's config (its ``data`` section).
+    """
     return load_data(config.data, config.model.sensory_dim, test_columns(config), config.environment)
 
 
 def build_environment(config: ExperimentConfig, trajectories: np.ndarray) -> Environment:
     """The test phase's environment that ``config.environment`` names, for ``config.test``,
-    on the test trajectories (K, T, C) ([`pvrnn.environment`][pvrnn.environment]'s registry)."""
+    on the test trajectories (K, T, C) ([`pvrnn.environment`][pvrnn.environment]'s registry).
+
+    Args:
+      config: the experiment's config (``environment``, ``test`` and ``model``).
+      trajectories: (K, T, C) the test trajectories.
+    """
     kind = environment_kind(config.environment.kind)
     if not isinstance(config.environment, kind.config):
         raise ConfigError(
@@ -75,6 +88,15 @@ def learn(
 
     ``data``: the training sequences of ``config`` when already read
     (``experiment_data(config)[0]``); read here when None.
+
+    Args:
+      config: the experiment's config.
+      run_dir: the run directory (created; holds the checkpoints and the history).
+      resume: continue from the run directory's newest checkpoint instead of refusing a used directory.
+      progress: show a progress bar.
+      keep_checkpoints: how many of the newest checkpoints to keep (<= 0: all).
+      data: the training sequences of ``config`` when already read
+        (``experiment_data(config)[0]``); read here when None.
     """
     if data is None:
         data, _ = experiment_data(config)
@@ -87,7 +109,11 @@ EXECUTIVE_KL_WEIGHTINGS = (*choices(TestConfig, "executive_kl"), "published")
 
 def executive_kl_label(test: TestConfig) -> str:
     """The weighting a test config uses: ``"published"`` under the published quirks
-    (steps 0, 2, 4, 6, 8 of the first window, every step later), else ``test.executive_kl``."""
+    (steps 0, 2, 4, 6, 8 of the first window, every step later), else ``test.executive_kl``.
+
+    Args:
+      test: the test section.
+    """
     return "published" if test.published_quirks else test.executive_kl
 
 
@@ -95,7 +121,11 @@ def executive_kl_variants(test: TestConfig) -> dict[str, TestConfig]:
     """The test configs that compare executive-KL weightings with ``test``, less ``test``'s
     own: ``once`` and ``every_step`` (without the published quirks, all else equal) and
     ``published`` (the published code's test phase: ``published_quirks``, which also
-    restarts the PID from angle 0 and takes the lower median of the start posterior)."""
+    restarts the PID from angle 0 and takes the lower median of the start posterior).
+
+    Args:
+      test: the test section compared with.
+    """
     own = executive_kl_label(test)
     # w is one of the field's Literal values (read from the annotation at run time, so typed str)
     variants = {
@@ -107,7 +137,12 @@ def executive_kl_variants(test: TestConfig) -> dict[str, TestConfig]:
 
 
 def variant_results_path(run_dir: str | Path, weighting: str) -> Path:
-    """Where a run directory keeps the test results of another executive-KL weighting."""
+    """Where a run directory keeps the test results of another executive-KL weighting.
+
+    Args:
+      run_dir: the run directory.
+      weighting: the weighting's label (``"once"``, ``"every_step"`` or ``"published"``).
+    """
     return Path(run_dir) / f"test_results_{weighting}.npz"
 
 
@@ -145,6 +180,7 @@ def test_phase(
       out: where to write the results file (atomically); None writes nothing.
       loaded: what [`pvrnn.checkpoint.load_checkpoint`][pvrnn.checkpoint.load_checkpoint] returned for this
         checkpoint file, when the caller has read it already (it is not read again).
+      progress: show a progress bar.
     Returns (results with arrays (N, T, K, ...), the config used, the provenance metadata).
     """
     path = Path(checkpoint)

@@ -48,7 +48,12 @@ _POINT = {"marker": "o", "markersize": 3}
 
 
 def save_figure(fig, stem: str | Path) -> list[Path]:
-    """Write ``stem.png`` (150 dpi) and ``stem.svg``; close the figure."""
+    """Write ``stem.png`` (150 dpi) and ``stem.svg``; close the figure.
+
+    Args:
+      fig: the Matplotlib figure.
+      stem: the path without suffix (its directory is created).
+    """
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -97,6 +102,14 @@ def trial_figure(
     ``posterior_sigma.<a>``, ``prior_mu.<a>``, ``prior_sigma.<a>``, per sensory area
     ``prediction_error.<s>``. ``panels``: the environment's own, drawn last (the arm:
     the hand and object positions, [`pvrnn.arm.arm_panels`][pvrnn.arm.arm_panels]).
+
+    Args:
+      trial: the trial's (T, ...) arrays by name (above).
+      area_names: the model's areas, association first.
+      sensory_names: its sensory areas.
+      switch: the step at which the context switches (a vertical line).
+      title: the figure's title.
+      panels: the environment's own panels, drawn last.
     """
     rows = 1 + 2 * len(area_names) + 1 + len(panels)
     fig, axes = plt.subplots(rows, 1, figsize=(8, 1.5 * rows), sharex=True)
@@ -137,7 +150,13 @@ def trial_figure(
 
 def free_energy_figure(free_energy: np.ndarray, spans: dict[str, tuple[int, int]], window: int = 20) -> plt.Figure:
     """Fig. 3: the per-step free energy's moving average over all trials (N, T, K),
-    with the context means."""
+    with the context means.
+
+    Args:
+      free_energy: (N, T, K) free energy per step and trial.
+      spans: steps [start, stop) of each context ([`pvrnn.analysis.context_spans`][pvrnn.analysis.context_spans]).
+      window: the moving average's length in steps.
+    """
     ma = analysis.free_energy_series(free_energy, window)  # (N, K, T)
     flat = ma.reshape(-1, ma.shape[-1])
     mean, sd = flat.mean(0), flat.std(0)
@@ -158,7 +177,12 @@ def free_energy_figure(free_energy: np.ndarray, spans: dict[str, tuple[int, int]
 
 def paired_boxplots(values: dict[str, dict[str, np.ndarray]], tests: dict[str, analysis.PairedTest]) -> plt.Figure:
     """Fig. 4a–b: per measure, box plots of the per-network means in each context,
-    with lines joining each network's pair and the paired t-test."""
+    with lines joining each network's pair and the paired t-test.
+
+    Args:
+      values: ``values[measure][context]`` (N,) per-network means.
+      tests: the paired t-test of each measure.
+    """
     fig, axes = plt.subplots(1, len(values), figsize=(3.2 * len(values), 3.2))
     axes = np.atleast_1d(axes)
     for ax, (name, ctx) in zip(axes, values.items()):
@@ -182,6 +206,11 @@ def development_figure(
 
     ``series[measure][area][context]`` is (R, N); curves are means over networks with
     the range of networks shaded.
+
+    Args:
+      epochs: (R,) the recorded epochs.
+      series: ``series[measure][area][context]`` (R, N).
+      title: the figure's title.
     """
     measures = list(series)
     areas = list(series[measures[0]])
@@ -207,7 +236,13 @@ def development_figure(
 
 
 def executive_figure(epochs: np.ndarray, executive_mu: np.ndarray, is_self: np.ndarray) -> plt.Figure:
-    """S3c and the executive posteriors per epoch: (R, N, S, z) executive means."""
+    """S3c and the executive posteriors per epoch: (R, N, S, z) executive means.
+
+    Args:
+      epochs: (R,) the recorded epochs.
+      executive_mu: (R, N, S, z_C) executive posterior means.
+      is_self: (S,) bool, which sequences are self-produced.
+    """
     dist = analysis.executive_distance(executive_mu, is_self)[..., 0]  # (R, N)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     ax = axes[0]
@@ -229,7 +264,13 @@ def executive_figure(epochs: np.ndarray, executive_mu: np.ndarray, is_self: np.n
 
 
 def learning_curves_figure(epochs: np.ndarray, pe: dict[str, np.ndarray], fe: dict[str, np.ndarray]) -> plt.Figure:
-    """S8: prediction error and free energy (per sequence) over learning, per context."""
+    """S8: prediction error and free energy (per sequence) over learning, per context.
+
+    Args:
+      epochs: (R,) the recorded epochs.
+      pe: prediction error per context, {context: (R, N)}.
+      fe: free energy per context, {context: (R, N)}.
+    """
     fig, axes = plt.subplots(1, 2, figsize=(8, 3))
     for ax, (name, d) in zip(axes, (("prediction error", pe), ("free energy", fe))):
         for c, v in d.items():

@@ -109,6 +109,10 @@ def atomic_path(path: str | Path, suffix: str = "") -> Iterator[Path]:
     fsynced; on an exception it is removed and ``target`` is untouched. An OS error
     (disk full, read-only directory, no permission) becomes an [`OutputError`][pvrnn.errors.OutputError]
     with one line naming ``target``.
+
+    Args:
+      path: the target file.
+      suffix: appended to the temporary's name after ``.tmp``.
     """
     path = Path(path)
     tmp: str | None = None
@@ -133,14 +137,25 @@ def atomic_path(path: str | Path, suffix: str = "") -> Iterator[Path]:
 
 def atomic_write(path: str | Path, write: Callable[[IO[bytes]], Any], suffix: str = "") -> Path:
     """Call ``write(fileobj)`` on a binary temporary, then make it ``path``
-    (see [`atomic_path`][pvrnn.files.atomic_path])."""
+    (see [`atomic_path`][pvrnn.files.atomic_path]).
+
+    Args:
+      path: the target file.
+      write: writes the content to the binary file object it is given.
+      suffix: appended to the temporary's name (see [`atomic_path`][pvrnn.files.atomic_path]).
+    """
     with atomic_path(path, suffix) as tmp, open(tmp, "wb") as f:
         write(f)
     return Path(path)
 
 
 def write_text(path: str | Path, text: str) -> Path:
-    """Atomically write a UTF-8 text file."""
+    """Atomically write a UTF-8 text file.
+
+    Args:
+      path: the target file.
+      text: its content.
+    """
     return atomic_write(path, lambda f: f.write(text.encode()))
 
 
@@ -148,7 +163,13 @@ def write_text(path: str | Path, text: str) -> Path:
 
 
 def save_arrays(path: str | Path, arrays: dict[str, np.ndarray], meta: dict) -> Path:
-    """Atomically write named arrays plus a JSON ``meta`` dict to an ``.npz`` file."""
+    """Atomically write named arrays plus a JSON ``meta`` dict to an ``.npz`` file.
+
+    Args:
+      path: the target ``.npz`` file.
+      arrays: the arrays by name.
+      meta: JSON-serialisable metadata, stored alongside.
+    """
     payload = dict(arrays)
     payload[META_KEY] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
     # numpy's stub reads **payload as possibly carrying allow_pickle (a bool); names here are array names
@@ -156,7 +177,11 @@ def save_arrays(path: str | Path, arrays: dict[str, np.ndarray], meta: dict) -> 
 
 
 def load_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Read an ``.npz`` file written by [`save_arrays`][pvrnn.files.save_arrays] (never unpickles): (arrays, meta)."""
+    """Read an ``.npz`` file written by [`save_arrays`][pvrnn.files.save_arrays] (never unpickles): (arrays, meta).
+
+    Args:
+      path: the ``.npz`` file.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such file")
@@ -179,7 +204,12 @@ def load_arrays(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def flatten(tree: Any, prefix: str) -> dict[str, np.ndarray]:
-    """Named leaves of a pytree: ``{prefix + path: array}``, e.g. ``weights.areas[0].recurrent``."""
+    """Named leaves of a pytree: ``{prefix + path: array}``, e.g. ``weights.areas[0].recurrent``.
+
+    Args:
+      tree: a pytree of arrays (e.g. a learning state's weights).
+      prefix: put before each leaf's path (e.g. ``"weights"``).
+    """
     leaves, _ = jax.tree_util.tree_flatten_with_path(tree)
     return {prefix + jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in leaves}
 
@@ -190,6 +220,12 @@ def unflatten(template: Any, arrays: dict[str, np.ndarray], prefix: str, source:
 
     ``source`` names the file in the [`CheckpointError`][pvrnn.errors.CheckpointError] raised for a missing
     array or a shape other than the template's.
+
+    Args:
+      template: a pytree of the expected structure and shapes.
+      arrays: named arrays, as [`flatten`][pvrnn.files.flatten] gives them.
+      prefix: the prefix they were flattened with.
+      source: the file they came from, for the error message.
     """
     leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
     out = []
@@ -216,6 +252,9 @@ def first_non_finite(arrays: dict[str, np.ndarray]) -> tuple[str, int, list[int]
     ``networks`` lists the indices along the leading axis that hold the bad values
     (every array of a learning state has the network axis first). None when all are
     finite.
+
+    Args:
+      arrays: the arrays by name, each with the network axis first.
     """
     for name in sorted(arrays):
         a = np.asarray(arrays[name])
@@ -236,6 +275,9 @@ def remove_temporaries(directories: Iterable[str | Path]) -> list[Path]:
 
     Only call this while holding the directory's lock ([`pvrnn.runlock`][pvrnn.runlock]): a
     live writer's temporary looks the same. Returns what was removed.
+
+    Args:
+      directories: the directories to clean (not recursively).
     """
     removed = []
     for d in directories:
@@ -255,6 +297,11 @@ def ensure_writable(directory: str | Path, nbytes: int = 1 << 16, what: str = "t
     Writes and deletes a temporary of that size (capped at 256 MiB), so a full disk,
     a read-only directory or missing permission are found in a second, not after a
     test phase of an hour. Raises [`OutputError`][pvrnn.errors.OutputError] with one line.
+
+    Args:
+      directory: where the output will go (created if missing).
+      nbytes: about how much will be written.
+      what: names the output in the error message.
     """
     directory = Path(directory)
     nbytes = int(min(max(nbytes, 4096), 256 << 20))
@@ -300,6 +347,11 @@ def refuse_overwriting(out: str | Path, inputs: Iterable[str | Path] = (), what:
     Protected: every path in ``inputs`` (and, for an input that is a run directory,
     its files), and in any run directory the output lies in: ``config.json``,
     ``history.npz``, ``stages.json`` and everything under ``checkpoints/``.
+
+    Args:
+      out: the output path.
+      inputs: the command's input files and directories.
+      what: names the output in the error message (the option or argument).
     Returns ``out`` as a Path; raises [`OutputError`][pvrnn.errors.OutputError] naming ``what``.
     """
     out = Path(out)
@@ -328,17 +380,32 @@ def refuse_overwriting(out: str | Path, inputs: Iterable[str | Path] = (), what:
 
 
 def bytes_digest(data: bytes, length: int = DIGEST_LENGTH) -> str:
-    """The first ``length`` hex characters of sha256(``data``)."""
+    """The first ``length`` hex characters of sha256(``data``).
+
+    Args:
+      data: the bytes.
+      length: how many hex characters to keep.
+    """
     return hashlib.sha256(data).hexdigest()[:length]
 
 
 def text_digest(text: str, length: int = DIGEST_LENGTH) -> str:
-    """Digest of ``text`` as UTF-8."""
+    """Digest of ``text`` as UTF-8.
+
+    Args:
+      text: the text.
+      length: how many hex characters to keep.
+    """
     return bytes_digest(text.encode(), length)
 
 
 def json_digest(obj: Any, length: int = DIGEST_LENGTH) -> str:
-    """Digest of ``obj`` as compact JSON with sorted keys (``json.dumps(obj, sort_keys=True)``)."""
+    """Digest of ``obj`` as compact JSON with sorted keys (``json.dumps(obj, sort_keys=True)``).
+
+    Args:
+      obj: any JSON-serialisable value.
+      length: how many hex characters to keep.
+    """
     return text_digest(json.dumps(obj, sort_keys=True), length)
 
 
@@ -347,6 +414,10 @@ def array_digest(*arrays: np.ndarray, length: int = DIGEST_LENGTH) -> str:
 
     The dtype is the caller's: cast first (``np.asarray(x, np.float32)``) where the
     digest must not depend on how the values were computed.
+
+    Args:
+      *arrays: the arrays, in order.
+      length: how many hex characters to keep.
     """
     h = hashlib.sha256()
     for a in arrays:
@@ -355,7 +426,12 @@ def array_digest(*arrays: np.ndarray, length: int = DIGEST_LENGTH) -> str:
 
 
 def file_digest(path: str | Path, length: int = DIGEST_LENGTH) -> str:
-    """Digest of a file's bytes (read in blocks of 1 MiB)."""
+    """Digest of a file's bytes (read in blocks of 1 MiB).
+
+    Args:
+      path: the file.
+      length: how many hex characters to keep.
+    """
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):

@@ -42,6 +42,10 @@ def kl_divergence(q: Gaussian, p: Gaussian) -> Array:
     """KL(q ‖ p) of diagonal Gaussians, summed over the last (unit) axis.
 
     KL = Σ_j [ log σ_p − log σ_q + ((μ_q − μ_p)² + σ_q²) / (2σ_p²) − ½ ].
+
+    Args:
+      q: the first Gaussian, μ and σ (..., z).
+      p: the second, of the same shape.
     """
     return jnp.sum(
         jnp.log(p.sigma) - jnp.log(q.sigma) + ((q.mu - p.mu) ** 2 + q.sigma**2) / (2.0 * p.sigma**2) - 0.5, axis=-1
@@ -49,6 +53,11 @@ def kl_divergence(q: Gaussian, p: Gaussian) -> Array:
 
 
 def standard_normal_like(g: Gaussian) -> Gaussian:
+    """N(0, 1) of ``g``'s shape: μ = 0, σ = 1.
+
+    Args:
+      g: any [`Gaussian`][pvrnn.model.Gaussian]; only its shapes are used.
+    """
     return Gaussian(jnp.zeros_like(g.mu), jnp.ones_like(g.sigma))
 
 
@@ -69,12 +78,23 @@ class FreeEnergyTerms:
 
 
 def split_sensations(x: Array, config: ModelConfig) -> tuple[Array, ...]:
-    """(..., D) rows → per sensory area (..., dim)."""
+    """(..., D) rows → per sensory area (..., dim).
+
+    Args:
+      x: (..., D) rows of all sensory areas' columns.
+      config: the model, whose sensory areas give the columns.
+    """
     return tuple(x[..., sl] for sl in config.sensory_slices())
 
 
 def free_energy_terms(traj: Trajectory, targets: Array, config: ModelConfig) -> FreeEnergyTerms:
-    """Prediction errors and KL terms of a trajectory against ``targets`` (T, S, D)."""
+    """Prediction errors and KL terms of a trajectory against ``targets`` (T, S, D).
+
+    Args:
+      traj: the [`Trajectory`][pvrnn.model.Trajectory] of a pass.
+      targets: (T, S, D) the sensations it should predict.
+      config: the model.
+    """
     pe = tuple(
         config.pe_factor * jnp.sum((x - xh) ** 2, axis=-1) / area.dim
         for x, xh, area in zip(split_sensations(targets, config), traj.predictions, config.sensory)
@@ -89,12 +109,21 @@ def free_energy_terms(traj: Trajectory, targets: Array, config: ModelConfig) -> 
 
 
 def weighted_kl(terms: FreeEnergyTerms, config: ModelConfig) -> Array:
-    """Σ_areas W · KL_t / z per step and sequence (T, S), executive excluded."""
+    """Σ_areas W · KL_t / z per step and sequence (T, S), executive excluded.
+
+    Args:
+      terms: the [`FreeEnergyTerms`][pvrnn.free_energy.FreeEnergyTerms] of a pass.
+      config: the model, whose areas give the meta-prior weights W.
+    """
     return functools.reduce(operator.add, (area.meta_prior * k for area, k in zip(config.areas, terms.kl)))
 
 
 def executive_weight_once(steps: int) -> Array:
-    """e_t of learning (steps,): the executive KL counts once per sequence, at t = 0."""
+    """e_t of learning (steps,): the executive KL counts once per sequence, at t = 0.
+
+    Args:
+      steps: T.
+    """
     return jnp.zeros(steps).at[0].set(1.0)
 
 
@@ -105,6 +134,11 @@ def window_executive_weight(test: TestConfig, window_start: Array, window: int) 
     learning; ``"every_step"``: every position. Under ``test.published_quirks`` the
     published code's weighting: positions 0, 2, 4, … of the first window
     (``window_start == 0``), every position later ([docs/semantics.md](../semantics.md)).
+
+    Args:
+      test: the test section (``executive_kl``, ``published_quirks``).
+      window_start: the first step the window holds (int32 scalar).
+      window: H, the window's length.
     """
     if not test.published_quirks:
         if test.executive_kl == "every_step":
@@ -119,6 +153,11 @@ def free_energy_per_step(terms: FreeEnergyTerms, config: ModelConfig, executive_
 
     ``executive_weight`` (T,) is e_t, where the executive KL counts (default
     [`executive_weight_once`][pvrnn.free_energy.executive_weight_once]); zeros leave the executive out.
+
+    Args:
+      terms: the [`FreeEnergyTerms`][pvrnn.free_energy.FreeEnergyTerms] of a pass.
+      config: the model (the meta-prior weights W).
+      executive_weight: (T,) e_t; default [`executive_weight_once`][pvrnn.free_energy.executive_weight_once].
     """
     pe = functools.reduce(operator.add, terms.prediction_error)
     T = pe.shape[0]
@@ -135,6 +174,12 @@ def free_energy(
 
     ``mask`` (T, S) or (T, 1): which steps count (the test phase: the window's steps
     up to the current one).
+
+    Args:
+      terms: the [`FreeEnergyTerms`][pvrnn.free_energy.FreeEnergyTerms] of a pass.
+      config: the model (the meta-prior weights W).
+      mask: (T, S) or (T, 1) which steps count; default all.
+      executive_weight: (T,) e_t; default [`executive_weight_once`][pvrnn.free_energy.executive_weight_once].
     """
     per_step = free_energy_per_step(terms, config, executive_weight)
     if mask is not None:

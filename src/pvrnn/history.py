@@ -45,6 +45,12 @@ def development(
     ``prediction_error``, ``kl.executive``, ``free_energy``, and the executive posterior's
     ``executive_mu`` and ``executive_sigma`` (N, S, z_C) (a history begun before σ was
     recorded keeps its keys when resumed: [`History.append`][pvrnn.history.History.append]).
+
+    Args:
+      state: the [`LearningState`][pvrnn.ensemble.LearningState] (leading axis N).
+      config: the experiment's config.
+      targets: (T, S, D) the training sequences, time-major.
+      formula: ``"paper"`` or ``"published"``: which formulas of the measures.
     """
     traj, terms, F = _evaluate(
         state.weights,
@@ -102,7 +108,12 @@ class History:
 
         The history's keys stay those of its first record: a key the record adds (e.g.
         ``executive_sigma`` in a history begun by an older pvrnn) is left out, so that
-        every array holds every epoch."""
+        every array holds every epoch.
+
+        Args:
+          epoch: the epoch of the record.
+          record: the measures of that epoch by key, arrays (N, S[, z]).
+        """
         if not self.values:
             values = {k: v[None] for k, v in record.items()}
         else:
@@ -110,20 +121,34 @@ class History:
         return History(np.append(self.epochs, epoch), values, self.is_self)
 
     def upto(self, epoch: int) -> History:
-        """The records of epochs up to ``epoch``, that one included."""
+        """The records of epochs up to ``epoch``, that one included.
+
+        Args:
+          epoch: the last epoch kept.
+        """
         keep = self.epochs <= epoch
         return History(self.epochs[keep], {k: v[keep] for k, v in self.values.items()}, self.is_self)
 
 
 def save_history(path: str | Path, history: History, meta: dict) -> Path:
-    """Atomically write ``history`` as ``history.npz`` with the metadata ``meta``."""
+    """Atomically write ``history`` as ``history.npz`` with the metadata ``meta``.
+
+    Args:
+      path: the file to write.
+      history: the [`History`][pvrnn.history.History].
+      meta: JSON-serialisable metadata stored with it.
+    """
     arrays = {"epochs": history.epochs, "is_self": history.is_self}
     arrays.update({_VALUE_PREFIX + k: v for k, v in history.values.items()})
     return save_arrays(path, arrays, meta)
 
 
 def load_history(path: str | Path) -> tuple[History, dict]:
-    """Read ``history.npz`` of a run directory: (history, meta); refuses non-finite values."""
+    """Read ``history.npz`` of a run directory: (history, meta); refuses non-finite values.
+
+    Args:
+      path: the ``history.npz`` file.
+    """
     arrays, meta = load_arrays(path)
     try:
         values = {k[len(_VALUE_PREFIX) :]: v for k, v in arrays.items() if k.startswith(_VALUE_PREFIX)}

@@ -166,6 +166,7 @@ def start_posterior(
     Args:
       posterior_t0: per area (S, 2, z) learned a at t = 0.
       executive: (S, 2, z_C).
+      is_self: (S,) bool, which training sequences are self-produced (the median is over these).
       lower_median: the published code's torch.median (lower of the two middle values).
     Returns per area (2, z) and the executive (2, z_C).
     """
@@ -215,7 +216,16 @@ def start(
 ) -> LoopState:
     """The loop before step 0: window position 0 holds the start posterior of every
     area (``start_areas`` per area (2, z), [`start_posterior`][pvrnn.inference.start_posterior]), the executive
-    ``start_executive`` (2, z_C); ``trials`` K."""
+    ``start_executive`` (2, z_C); ``trials`` K.
+
+    Args:
+      model: the model section.
+      test: the test section (the window H).
+      start_areas: per area (2, z), the start posterior's adaptive variables.
+      start_executive: (2, z_C), the executive's.
+      trials: K, the trials run side by side.
+      key: the PRNG key of the latent noise.
+    """
     H, K = test.window, trials
     window = []
     for a, area in zip(start_areas, model.areas):
@@ -259,7 +269,14 @@ def _step_key(test: TestConfig, state: LoopState) -> Array:
 
 def iteration_noise(model: ModelConfig, test: TestConfig, state: LoopState, iteration: Array | int) -> Noise:
     """ε of one inference iteration of step ``state.t`` over the window, (H, K, ·);
-    zero when ``test.sample`` is off."""
+    zero when ``test.sample`` is off.
+
+    Args:
+      model: the model section (the latent sizes).
+      test: the test section (``window``, ``sample``, the noise keys).
+      state: the loop state of step ``state.t``.
+      iteration: which inference iteration of the step.
+    """
     H, K = test.window, _trials(state)
     if not test.sample:
         return zero_noise(model, H, K)
@@ -273,6 +290,12 @@ def with_new_step_prior(net: Network, model: ModelConfig, state: LoopState, nois
     The prior of step t depends only on the steps before it, so one pass gives it;
     a second pass with the same ``noise`` then continues that same trajectory
     through step t.
+
+    Args:
+      net: the network.
+      model: the model section.
+      state: the loop state of step ``state.t``.
+      noise: the pass's ε, (H, K, ·).
     """
     pos = state.t - state.start
     traj = _window_pass(net, model, state, state.window, state.executive, noise)
@@ -294,6 +317,11 @@ def propose(
     pass, which the returned state keeps as the start of step t's inference);
     ``"mean"``: a noise-free pass over the window as it stands (state unchanged).
 
+    Args:
+      net: the network.
+      model: the model section.
+      test: the test section (``goal``, the window).
+      state: the loop state before step ``state.t``.
     Returns (the predictions, the state to give [`observe`][pvrnn.inference.observe]).
     """
     H, K = test.window, _trials(state)
@@ -322,7 +350,17 @@ def window_free_energy(
 ) -> Array:
     """F ([`pvrnn.free_energy.free_energy`][pvrnn.free_energy.free_energy]) over the window's valid steps (steps ≤ t),
     the executive KL weighted by
-    [`pvrnn.free_energy.window_executive_weight`][pvrnn.free_energy.window_executive_weight]."""
+    [`pvrnn.free_energy.window_executive_weight`][pvrnn.free_energy.window_executive_weight].
+
+    Args:
+      net: the network.
+      model: the model section.
+      test: the test section (the window, the executive KL's weighting).
+      state: the loop state (its step, targets and the state before the window).
+      window: per area (H, K, 2, z) adaptive variables of the window (those being inferred).
+      executive: (K, 2, z_C) executive adaptive variables.
+      noise: the pass's ε, (H, K, ·).
+    """
     traj = _window_pass(net, model, state, window, executive, noise)
     terms = free_energy_terms(traj, state.targets, model)
     valid = _valid_steps(test, state).astype(jnp.float32)
@@ -332,7 +370,14 @@ def window_free_energy(
 
 def infer(net: Network, model: ModelConfig, test: TestConfig, state: LoopState) -> LoopState:
     """``test.iterations`` Adam steps on the window's and the executive's adaptive
-    variables (a fresh optimiser every call)."""
+    variables (a fresh optimiser every call).
+
+    Args:
+      net: the network.
+      model: the model section.
+      test: the test section (iterations, learning rate, window).
+      state: the loop state of step ``state.t``, its sensation taken in.
+    """
     opt = optax.adam(test.learning_rate)
     area_mask, exe_mask = _inferred_mask(model, test)
     grad = jax.grad(lambda params, noise: window_free_energy(net, model, test, state, params[0], params[1], noise))
@@ -405,6 +450,14 @@ def observe(
 
     ``state`` is the one [`propose`][pvrnn.inference.propose] returned for step t, ``proposal`` its
     predictions (recorded when given).
+
+    Args:
+      net: the network.
+      model: the model section.
+      test: the test section.
+      state: the loop state [`propose`][pvrnn.inference.propose] returned for step t.
+      sensation: (K, D) step t's sensation of every trial.
+      proposal: [`propose`][pvrnn.inference.propose]'s predictions, per sensory area (K, dim), recorded when given.
     """
     H, K = test.window, sensation.shape[0]
     t, s0 = state.t, state.start

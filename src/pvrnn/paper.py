@@ -35,7 +35,12 @@ PUBLISHED_TRAINING: dict[str, dict[str, tuple[float, float]]] = {
 
 def paper_test_text(measure: str, minus: str = "-") -> str:
     """The paper's test of ``measure`` as text, e.g. ``"t(9) = -3.38, p = 0.0082"``; "" when
-    the paper has none. ``minus``: the sign to write (``"−"`` for prose)."""
+    the paper has none. ``minus``: the sign to write (``"−"`` for prose).
+
+    Args:
+      measure: the measure's name (a key of ``PAPER_TESTS``).
+      minus: the sign to write (``"−"`` for prose).
+    """
     found = PAPER_TESTS.get(measure)
     if found is None:
         return ""
@@ -44,5 +49,9 @@ def paper_test_text(measure: str, minus: str = "-") -> str:
 
 
 def paper_tests_sentence(minus: str = "−") -> str:
-    """Both of the paper's tests in one phrase: "posterior response t(9) = −3.38, p = 0.0082; prior sigma …"."""
+    """Both of the paper's tests in one phrase: "posterior response t(9) = −3.38, p = 0.0082; prior sigma …".
+
+    Args:
+      minus: the sign to write.
+    """
     return "; ".join(f"{m} {paper_test_text(m, minus)}" for m in PAPER_TESTS)

@@ -35,7 +35,11 @@ def available_cores() -> int:
 def set_threads(count: int | None = None) -> int:
     """Run the native kernels on ``count`` threads from now on (None: one per available
     core). Returns the count in use. Raises [`ConfigError`][pvrnn.errors.ConfigError] for a
-    count that is not a whole number >= 1."""
+    count that is not a whole number >= 1.
+
+    Args:
+      count: the number of threads; None for one per available core.
+    """
     if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
         raise ConfigError(f"threads: expected a whole number >= 1 (or None for one per core), got {count!r}")
     _native.set_threads(count)

@@ -67,8 +67,10 @@ def leaky_recurrence(
     Args:
       W: (D, D) recurrent matrix, PyTorch layout (out, in).
       u: (T, S, D) inputs.
-      h0, d0: (S, D) state before the first step.
-      keep, gain: (D,) per-unit leak factors (not differentiated).
+      h0: (S, D) internal state before the first step.
+      d0: (S, D) output before the first step.
+      keep: (D,) per-unit leak factors 1 − 1/τ (not differentiated).
+      gain: (D,) per-unit input factors 1/τ (not differentiated).
       impl: ``"custom"`` (lean reverse pass, the native loops where they apply), ``"native"``
         or ``"scan"`` (the same with the native kernel / ``lax.scan`` loops), or
         ``"autodiff"`` (a plain scan differentiated by JAX).
@@ -95,8 +97,14 @@ def leaky_recurrence_lowrank(
 
     Args:
       W: (D, D) recurrent matrix (out, in).
-      L: (D, Z) input matrix (out, in); z: (T, S, Z) inputs; c: (D,) constant input.
-      h0, d0, keep, gain, impl: as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
+      L: (D, Z) input matrix (out, in).
+      z: (T, S, Z) inputs.
+      c: (D,) constant input.
+      h0: (S, D) internal state before the first step.
+      d0: (S, D) output before the first step.
+      keep: (D,) per-unit leak factors, as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
+      gain: (D,) per-unit input factors, as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
+      impl: as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
     Returns:
       hs, ds: (T, S, D).
 
@@ -110,7 +118,12 @@ def leaky_recurrence_lowrank(
 
 
 def native_selected(impl: str = "custom", dtype=jnp.float32) -> bool:
-    """Whether ``impl`` runs the native kernel on the CPU for arrays of ``dtype``."""
+    """Whether ``impl`` runs the native kernel on the CPU for arrays of ``dtype``.
+
+    Args:
+      impl: one of ``IMPLS`` (see [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence]).
+      dtype: the arrays' dtype (the native kernel runs float32).
+    """
     _check_impl(impl)
     return impl != "autodiff" and _loop(impl, dtype) == "native"
 

@@ -63,7 +63,12 @@ __all__ = [
 
 
 def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
-    """The statistics of a run directory ([`pvrnn.summary.analyze_run`][pvrnn.summary.analyze_run])."""
+    """The statistics of a run directory ([`pvrnn.summary.analyze_run`][pvrnn.summary.analyze_run]).
+
+    Args:
+      run_dir: the run directory.
+      formula: ``"paper"`` or ``"published"``: which formulas of the measures.
+    """
     return analyze(load_run(run_dir), formula)
 
 
@@ -78,7 +83,11 @@ TEST_CAPTION = (
 
 
 def t_test_table(test: TestSummary) -> Table:
-    """The test phase's paired t-tests, one row per measure, beside the paper's."""
+    """The test phase's paired t-tests, one row per measure, beside the paper's.
+
+    Args:
+      test: the run's [`TestSummary`][pvrnn.summary.TestSummary].
+    """
     rows = []
     for name, s in test.tests.items():
         t = s.test
@@ -102,7 +111,11 @@ def t_test_table(test: TestSummary) -> Table:
 
 
 def difference_sentence(test: TestSummary) -> str:
-    """The mean paired difference self − external of each measure with its 95 % confidence interval."""
+    """The mean paired difference self − external of each measure with its 95 % confidence interval.
+
+    Args:
+      test: the run's [`TestSummary`][pvrnn.summary.TestSummary].
+    """
     if not test.tests:
         return ""
     parts = [
@@ -116,7 +129,11 @@ def difference_sentence(test: TestSummary) -> str:
 
 
 def test_area_table(test: TestSummary) -> Table:
-    """The test phase's posterior response and prior sigma per area and context."""
+    """The test phase's posterior response and prior sigma per area and context.
+
+    Args:
+      test: the run's [`TestSummary`][pvrnn.summary.TestSummary].
+    """
     rows = tuple(
         (
             a,
@@ -131,14 +148,22 @@ def test_area_table(test: TestSummary) -> Table:
 
 
 def free_energy_sentence(test: TestSummary) -> str:
-    """The test phase's free energy per step, mean over all trials in each context."""
+    """The test phase's free energy per step, mean over all trials in each context.
+
+    Args:
+      test: the run's [`TestSummary`][pvrnn.summary.TestSummary].
+    """
     return "Free energy per step, context means over all trials: " + ", ".join(
         f"{c} {m:.4f}" for c, m in test.free_energy_context_means.items()
     )
 
 
 def executive_flips_sentence(test: TestSummary) -> str:
-    """In how many trials the executive posterior mean changes sign soon after the switch."""
+    """In how many trials the executive posterior mean changes sign soon after the switch.
+
+    Args:
+      test: the run's [`TestSummary`][pvrnn.summary.TestSummary].
+    """
     return (
         f"Executive posterior mean changes sign within 30 steps after the switch in "
         f"{test.executive_flips} of {test.networks * test.trials} trials."
@@ -147,7 +172,11 @@ def executive_flips_sentence(test: TestSummary) -> str:
 
 def learning_table(learning: LearningSummary) -> Table:
     """Posterior response and prior sigma per area on the training data at the last
-    epoch, beside the published network's (``pvrnn.paper.PUBLISHED_TRAINING``)."""
+    epoch, beside the published network's (``pvrnn.paper.PUBLISHED_TRAINING``).
+
+    Args:
+      learning: the run's [`LearningSummary`][pvrnn.summary.LearningSummary].
+    """
     rows = []
     for a, v in learning.areas.items():
         ref = PUBLISHED_TRAINING["posterior response"].get(a)
@@ -177,7 +206,11 @@ def learning_table(learning: LearningSummary) -> Table:
 
 
 def learning_sentences(learning: LearningSummary) -> list[str]:
-    """Executive distance, attenuation levels, prediction error and free energy at the last epoch."""
+    """Executive distance, attenuation levels, prediction error and free energy at the last epoch.
+
+    Args:
+      learning: the run's [`LearningSummary`][pvrnn.summary.LearningSummary].
+    """
     lv = learning
     return [
         f"Executive distance (mean over networks): {lv.executive_distance:.3f}; "
@@ -205,7 +238,12 @@ def _cell(values: list | None, i: int, fmt: str) -> str:
 
 def per_network_table(learning: LearningSummary | None, weightings: dict[str, WeightingSummary]) -> Table | None:
     """One row per network (``PER_NETWORK_CAPTION``); None when the run records none
-    of it per network."""
+    of it per network.
+
+    Args:
+      learning: the run's [`LearningSummary`][pvrnn.summary.LearningSummary], None without a learning history.
+      weightings: the test phase's [`WeightingSummary`][pvrnn.summary.WeightingSummary] by executive-KL weighting label.
+    """
     switching = {k: w for k, w in weightings.items() if w.executive_flips_per_network is not None}
     has_executive = learning is not None and learning.executive_distance_per_network is not None
     if not switching and not has_executive:
@@ -232,7 +270,11 @@ def per_network_table(learning: LearningSummary | None, weightings: dict[str, We
 
 
 def stages_table(stages: dict) -> Table:
-    """Seconds per stage of ``pvrnn reproduce``; the stage still running has none yet."""
+    """Seconds per stage of ``pvrnn reproduce``; the stage still running has none yet.
+
+    Args:
+      stages: ``stages.json``'s content: per stage a dict with its ``seconds``.
+    """
     rows = []
     for k, v in stages.items():
         sec = v.get("seconds", float("nan"))
@@ -241,7 +283,11 @@ def stages_table(stages: dict) -> Table:
 
 
 def provenance_sentence(summary: RunSummary) -> str:
-    """The command and the git commit that made the run, as recorded."""
+    """The command and the git commit that made the run, as recorded.
+
+    Args:
+      summary: the run's [`RunSummary`][pvrnn.summary.RunSummary].
+    """
     command = summary.command if summary.command else "(not recorded)"
     commit = summary.git_commit if summary.git_commit else "(not recorded)"
     return f"Command: {command}; pvrnn git commit: {commit}."
@@ -265,7 +311,11 @@ WEIGHTINGS_CAPTION = (
 
 
 def weightings_table(weightings: dict[str, WeightingSummary]) -> Table:
-    """One row per executive-KL weighting."""
+    """One row per executive-KL weighting.
+
+    Args:
+      weightings: the test phase's [`WeightingSummary`][pvrnn.summary.WeightingSummary] by executive-KL weighting label.
+    """
     rows = []
     for label, w in weightings.items():
         cells = [WEIGHTING_NAMES.get(label, label)]
@@ -314,7 +364,11 @@ def _test_markdown(t: TestSummary) -> list[str]:
 
 
 def run_markdown(summary: RunSummary) -> str:
-    """The report's text as Markdown (``report.md``, before its figures)."""
+    """The report's text as Markdown (``report.md``, before its figures).
+
+    Args:
+      summary: the run's [`RunSummary`][pvrnn.summary.RunSummary].
+    """
     out = ["# pvrnn run summary", "", *_banner_markdown(summary), provenance_sentence(summary), ""]
     if summary.test:
         out += _test_markdown(summary.test)
@@ -431,6 +485,11 @@ def draw_figures(files: RunFiles, summary: RunSummary, animation: bool = True) -
 
     The one-trial figure gets the environment's panels and the animation is the
     environment's ([`pvrnn.environment.EnvironmentKind`][pvrnn.environment.EnvironmentKind]), where it has them.
+
+    Args:
+      files: the run's files, read once ([`RunFiles`][pvrnn.summary.RunFiles]).
+      summary: their [`RunSummary`][pvrnn.summary.RunSummary].
+      animation: also draw the trial's animation (a GIF; the slowest figure).
     """
     out = files.run_dir / "figures"
     made: dict[str, Path] = {}
@@ -562,7 +621,13 @@ def _provenance_html(summary: RunSummary) -> str:
 
 def report_html(summary: RunSummary, figure_files: dict[str, Path], run_dir: Path) -> str:
     """The self-contained ``report.html`` of ``summary``, with ``figure_files``
-    ({name: PNG or GIF}, as [`draw_figures`][pvrnn.report.draw_figures] returns) embedded beside their tables."""
+    ({name: PNG or GIF}, as [`draw_figures`][pvrnn.report.draw_figures] returns) embedded beside their tables.
+
+    Args:
+      summary: the run's [`RunSummary`][pvrnn.summary.RunSummary].
+      figure_files: {name: PNG or GIF file}.
+      run_dir: the run directory.
+    """
 
     def figure(name: str) -> str:
         return page.figure_html(name, figure_files[name]) if name in figure_files else ""
@@ -580,7 +645,13 @@ def report_html(summary: RunSummary, figure_files: dict[str, Path], run_dir: Pat
 
 def write_report(run_dir: str | Path, formula: str = "paper", animation: bool = True) -> Path:
     """Figures, ``report.md``, ``summary.json`` and a self-contained ``report.html``, from
-    the run's files read once."""
+    the run's files read once.
+
+    Args:
+      run_dir: the run directory; the report is written into it.
+      formula: ``"paper"`` or ``"published"``: which formulas of the measures.
+      animation: also draw the trial's animation (a GIF).
+    """
     files = load_run(run_dir)
     summary = analyze(files, formula)
     made = draw_figures(files, summary, animation)
@@ -602,6 +673,11 @@ def export_report(run_dir: str | Path, dest: str | Path, command: str = "") -> P
     ``docs/results/``): ``report.md``, ``summary.json``, the figures as PNG and
     ``README.md`` with the command that made the run. Checkpoints, results files and
     the training data stay where they are. Returns the exported ``report.md``.
+
+    Args:
+      run_dir: the run directory, its report already written ([`write_report`][pvrnn.report.write_report]).
+      dest: the directory to export into.
+      command: the command line that made the run, for ``README.md``.
     """
     run_dir, dest = Path(run_dir), Path(dest)
     if not (run_dir / "report.md").is_file():

@@ -67,7 +67,11 @@ class Table:
 
 
 def escape(value: object) -> str:
-    """``value`` as HTML text or attribute content, every special character escaped."""
+    """``value`` as HTML text or attribute content, every special character escaped.
+
+    Args:
+      value: any value; ``str(value)`` is escaped.
+    """
     return html.escape(str(value), quote=True)
 
 
@@ -77,6 +81,10 @@ def table_html(table: Table, caption: str) -> str:
 
     Column headers get ``scope="col"`` and each row's first cell is its row header
     (``scope="row"``), so that a screen reader names a value by its row and column.
+
+    Args:
+      table: the table (header and rows of cells).
+      caption: its caption, escaped.
     """
     head = "".join(f'<th scope="col">{escape(h)}</th>' for h in table.headers)
     body = [
@@ -147,7 +155,11 @@ MIME_TYPES = {".png": "image/png", ".gif": "image/gif", ".svg": "image/svg+xml",
 
 
 def data_uri(path: Path) -> str:
-    """The file at ``path`` as a ``data:`` URI (base64), its type from the suffix."""
+    """The file at ``path`` as a ``data:`` URI (base64), its type from the suffix.
+
+    Args:
+      path: the file (PNG, GIF or SVG).
+    """
     mime = MIME_TYPES.get(path.suffix.lower())
     if mime is None:
         raise PvrnnError(
@@ -158,7 +170,12 @@ def data_uri(path: Path) -> str:
 
 
 def figure_html(name: str, path: Path) -> str:
-    """The figure ``name`` (file ``path``) embedded in a ``<figure id=name>`` with caption and alt text."""
+    """The figure ``name`` (file ``path``) embedded in a ``<figure id=name>`` with caption and alt text.
+
+    Args:
+      name: the figure's name: its ``id`` and the key of its caption.
+      path: its image file, embedded as a ``data:`` URI.
+    """
     title, description = FIGURE_TEXTS.get(name, (name, ""))
     alt = f"{title}. {description}" if description else title
     caption = f"<strong>{escape(title)}.</strong>" + (f" {escape(description)}" if description else "")
@@ -169,23 +186,41 @@ def figure_html(name: str, path: Path) -> str:
 
 
 def subheading(text: str) -> str:
-    """``text`` as an escaped ``<h3>``."""
+    """``text`` as an escaped ``<h3>``.
+
+    Args:
+      text: the heading's text.
+    """
     return f"<h3>{escape(text)}</h3>"
 
 
 def collapsible(summary: str, body: str) -> str:
-    """``body`` (HTML) folded under the escaped one-line ``summary``, closed at first."""
+    """``body`` (HTML) folded under the escaped one-line ``summary``, closed at first.
+
+    Args:
+      summary: the line shown while folded.
+      body: the HTML folded under it.
+    """
     return f"<details><summary>{escape(summary)}</summary>{body}</details>"
 
 
 def paragraph(text: str, css_class: str = "") -> str:
-    """``text`` as an escaped ``<p>``, with an optional class."""
+    """``text`` as an escaped ``<p>``, with an optional class.
+
+    Args:
+      text: the paragraph's text.
+      css_class: its ``class`` attribute; none when "".
+    """
     cls = f' class="{escape(css_class)}"' if css_class else ""
     return f"<p{cls}>{escape(text)}</p>"
 
 
 def banner(text: str) -> str:
-    """``text`` as a warning that stands out at the top of the page (e.g. an underpowered run)."""
+    """``text`` as a warning that stands out at the top of the page (e.g. an underpowered run).
+
+    Args:
+      text: the warning's text.
+    """
     return f'<p class="banner" role="note"><strong>Note.</strong> {escape(text)}</p>'
 
 
@@ -196,6 +231,10 @@ def side_by_side(text: str, *figures: str) -> str:
     The text keeps its natural width (a wide table pushes its figure under it) and
     the figures share what is left; empty parts are left out, and with none there is
     nothing ("").
+
+    Args:
+      text: HTML (may be "").
+      *figures: HTML of the figures ([`figure_html`][pvrnn.report_page.figure_html]); empty ones are left out.
     """
     boxes = ([f'<div class="text">{text}</div>'] if text else []) + [
         f'<div class="figures">{f}</div>' for f in figures if f
@@ -215,13 +254,23 @@ def _value_html(value: object) -> str:
 
 
 def definition_list(mapping: Mapping) -> str:
-    """``mapping`` (e.g. a config as plain data) as a ``<dl>``; nested mappings nest."""
+    """``mapping`` (e.g. a config as plain data) as a ``<dl>``; nested mappings nest.
+
+    Args:
+      mapping: the mapping; its keys and values are escaped.
+    """
     items = "".join(f"<dt>{escape(k)}</dt><dd>{_value_html(v)}</dd>" for k, v in mapping.items())
     return f'<dl class="fields">{items}</dl>'
 
 
 def section(anchor: str, heading: str, parts: Iterable[str]) -> str:
-    """A ``<section id=anchor>`` with an ``<h2>`` heading and the HTML ``parts``."""
+    """A ``<section id=anchor>`` with an ``<h2>`` heading and the HTML ``parts``.
+
+    Args:
+      anchor: the section's ``id``.
+      heading: its heading's text.
+      parts: its HTML parts, in order.
+    """
     return f'<section id="{escape(anchor)}"><h2>{escape(heading)}</h2>{"".join(parts)}</section>'
 
 
@@ -284,6 +333,11 @@ def page(title: str, header: str, sections: Sequence[tuple[str, str, Sequence[st
     ``sections`` are ``(anchor, heading, parts)`` in order, each written by
     [`section`][pvrnn.report_page.section], and the table of contents links the same list, so that it
     names only the sections that are there.
+
+    Args:
+      title: the page's title.
+      header: HTML under the title.
+      sections: ``(anchor, heading, parts)`` of each section, in order.
     """
     nav = "".join(f'<li><a href="#{escape(anchor)}">{escape(heading)}</a></li>' for anchor, heading, _ in sections)
     body = "\n".join(section(anchor, heading, parts) for anchor, heading, parts in sections)

@@ -57,7 +57,12 @@ def _field_areas(name: str, model: ModelConfig) -> list[str] | None:
 
 
 def records_to_arrays(records: Records, model: ModelConfig) -> dict[str, np.ndarray]:
-    """Named arrays of [`Records`][pvrnn.inference.Records]: per-area fields as ``field.<area>``."""
+    """Named arrays of [`Records`][pvrnn.inference.Records]: per-area fields as ``field.<area>``.
+
+    Args:
+      records: the test phase's [`Records`][pvrnn.inference.Records], arrays (N, T, K, ...).
+      model: the model section (its areas name the arrays).
+    """
     out = {}
     for f in dataclasses.fields(Records):
         value, names = getattr(records, f.name), _field_areas(f.name, model)
@@ -69,7 +74,13 @@ def records_to_arrays(records: Records, model: ModelConfig) -> dict[str, np.ndar
 
 
 def arrays_to_records(arrays: dict[str, np.ndarray], model: ModelConfig, source: str) -> Records:
-    """The inverse of [`records_to_arrays`][pvrnn.results.records_to_arrays]; a missing array is a clear error."""
+    """The inverse of [`records_to_arrays`][pvrnn.results.records_to_arrays]; a missing array is a clear error.
+
+    Args:
+      arrays: the named arrays.
+      model: the model section.
+      source: the file they came from, for the error message.
+    """
     kw: dict[str, Any] = {}  # numpy arrays where the loop recorded jax arrays
     for f in dataclasses.fields(Records):
         names = _field_areas(f.name, model)
@@ -91,7 +102,14 @@ def _environment_fields(record: Any) -> dict[str, Any]:
 
 
 def save_results(path: str | Path, results: TestResults, config, meta: dict) -> None:
-    """Write test results atomically: arrays (N, T, K, ...) plus config and provenance."""
+    """Write test results atomically: arrays (N, T, K, ...) plus config and provenance.
+
+    Args:
+      path: the results file (``.npz``).
+      results: the [`TestResults`][pvrnn.closed_loop.TestResults].
+      config: the config the test phase ran with ([`ExperimentConfig`][pvrnn.config.ExperimentConfig]).
+      meta: provenance metadata (checkpoint, epoch, ...).
+    """
     env = _environment_fields(results.environment)
     arrays = records_to_arrays(results.records, config.model)
     arrays.update({_ENVIRONMENT + k: np.asarray(v) for k, v in env.items()})
@@ -106,7 +124,11 @@ def save_results(path: str | Path, results: TestResults, config, meta: dict) -> 
 
 
 def load_results(path: str | Path) -> tuple[TestResults, Any, dict]:
-    """Read a test-results file: (results as NumPy arrays, config, meta)."""
+    """Read a test-results file: (results as NumPy arrays, config, meta).
+
+    Args:
+      path: the results file.
+    """
     arrays, meta = load_arrays(path)
     if meta.get("format") != RESULTS_FORMAT:
         raise CheckpointError(f"{path}: not a pvrnn test-results file")
@@ -154,7 +176,13 @@ def estimated_bytes(config, networks: int, trials: int) -> int:
     """About how large a test-results file of ``networks`` × ``trials`` trials will be: the
     network's records of [`pvrnn.inference.Records`][pvrnn.inference.Records] (float32 per network, step and
     trial) and, as an upper estimate of an environment's own record, twice the sensory
-    columns per step."""
+    columns per step.
+
+    Args:
+      config: the [`ExperimentConfig`][pvrnn.config.ExperimentConfig]: the model's sizes and the trial's length.
+      networks: N.
+      trials: K per network.
+    """
     m = config.model
     per_step = (
         4 * sum(a.z_units for a in m.areas)  # posterior and prior mu, sigma

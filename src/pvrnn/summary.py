@@ -72,7 +72,12 @@ class MeasureTest:
 
     @classmethod
     def of(cls, a: np.ndarray, b: np.ndarray) -> MeasureTest:
-        """The test of per-network values ``a`` (self) and ``b`` (external), each (N,), N ≥ 2."""
+        """The test of per-network values ``a`` (self) and ``b`` (external), each (N,), N ≥ 2.
+
+        Args:
+          a: (N,) per-network values in the self-produced context.
+          b: (N,) the same networks' values in the externally produced context.
+        """
         a, b = np.asarray(a), np.asarray(b)
         test = analysis.paired_t_test(a, b)
         return cls(test, float(np.std(a, ddof=1)), float(np.std(b, ddof=1)), _floats(a), _floats(b))
@@ -89,7 +94,11 @@ class MeasureTest:
     @classmethod
     def from_dict(cls, d: dict) -> MeasureTest:
         """From [`to_dict`][pvrnn.summary.to_dict]'s form; a summary written before the confidence interval
-        was recorded gets it from its values (the same numbers [`of`][pvrnn.summary.MeasureTest.of] computes)."""
+        was recorded gets it from its values (the same numbers [`of`][pvrnn.summary.MeasureTest.of] computes).
+
+        Args:
+          d: the dict ``to_dict`` gave.
+        """
         kw = {f.name: d[f.name] for f in fields(analysis.PairedTest) if f.name in d}
         if "ci_low" not in d:
             kw["ci_low"], kw["ci_high"] = analysis.paired_difference_ci(d["values_a"], d["values_b"])
@@ -105,6 +114,11 @@ class AreaMeasures:
 
     @classmethod
     def from_dict(cls, d: dict) -> AreaMeasures:
+        """The per-area measures read back from its ``to_dict`` form (as in ``summary.json``).
+
+        Args:
+          d: the dict (``response`` and ``sigma`` by context).
+        """
         return cls(dict(d["response"]), dict(d["sigma"]))
 
 
@@ -139,6 +153,11 @@ class TestSummary:
 
     @classmethod
     def from_dict(cls, d: dict) -> TestSummary:
+        """The test summary read back from its ``to_dict`` form (as in ``summary.json``).
+
+        Args:
+          d: the dict ``to_dict`` gave.
+        """
         return cls(
             d["networks"],
             d["trials"],
@@ -177,6 +196,11 @@ class WeightingSummary:
 
     @classmethod
     def from_dict(cls, d: dict) -> WeightingSummary:
+        """The weighting summary read back from its ``to_dict`` form (as in ``summary.json``).
+
+        Args:
+          d: the dict (its fields by name).
+        """
         return cls(
             d["networks"],
             d["trials"],
@@ -218,6 +242,11 @@ class LearningSummary:
 
     @classmethod
     def from_dict(cls, d: dict) -> LearningSummary:
+        """The learning summary read back from its ``to_dict`` form (as in ``summary.json``).
+
+        Args:
+          d: the dict (its fields by name; ``areas`` as [`AreaMeasures`][pvrnn.summary.AreaMeasures] dicts).
+        """
         kw = {f.name: d[f.name] for f in fields(cls) if f.name in d}
         kw["areas"] = {k: AreaMeasures.from_dict(v) for k, v in d["areas"].items()}
         return cls(**kw)
@@ -258,7 +287,11 @@ class RunSummary:
 
     @classmethod
     def from_dict(cls, d: dict) -> RunSummary:
-        """A summary.json read back (also one written by an older pvrnn, without the newer keys)."""
+        """A summary.json read back (also one written by an older pvrnn, without the newer keys).
+
+        Args:
+          d: the dict, ``summary.json``'s content.
+        """
         return cls(
             d["config"],
             d["formula"],
@@ -349,7 +382,11 @@ def _json_file(path: Path) -> dict:
 
 
 def load_run(run_dir: str | Path) -> RunFiles:
-    """Read every file of a run directory the report uses, once."""
+    """Read every file of a run directory the report uses, once.
+
+    Args:
+      run_dir: the run directory.
+    """
     from .experiment import EXECUTIVE_KL_WEIGHTINGS, executive_kl_label, variant_results_path
     from .history import load_history
     from .results import load_results
@@ -382,7 +419,13 @@ def load_run(run_dir: str | Path) -> RunFiles:
 
 
 def test_summary(results: TestResults, config: ExperimentConfig, formula: str = "paper") -> TestSummary:
-    """The statistics of one test phase's results (arrays (N, T, K, ...))."""
+    """The statistics of one test phase's results (arrays (N, T, K, ...)).
+
+    Args:
+      results: the test phase's [`TestResults`][pvrnn.closed_loop.TestResults].
+      config: the config they ran with.
+      formula: ``"paper"`` or ``"published"``: which formulas of the measures.
+    """
     records, model, test = results.records, config.model, config.test
     spans = analysis.context_spans(test.switch_step, test.length, test.direction)
     names = [a.name for a in model.areas]
@@ -419,7 +462,11 @@ def test_summary(results: TestResults, config: ExperimentConfig, formula: str = 
 
 
 def weighting_summary(test: TestSummary) -> WeightingSummary:
-    """The headline numbers of one test summary, for the weighting comparison."""
+    """The headline numbers of one test summary, for the weighting comparison.
+
+    Args:
+      test: the [`TestSummary`][pvrnn.summary.TestSummary] of one weighting.
+    """
     cells = {}
     for name, key in _MEASURES:
         per = test.per_network[name]
@@ -437,7 +484,12 @@ def weighting_summary(test: TestSummary) -> WeightingSummary:
 
 
 def learning_summary(history: History, config: ExperimentConfig) -> LearningSummary:
-    """Development measures at the last recorded epoch (history from [`pvrnn.learning`][pvrnn.learning])."""
+    """Development measures at the last recorded epoch (history from [`pvrnn.learning`][pvrnn.learning]).
+
+    Args:
+      history: the run's learning [`History`][pvrnn.history.History].
+      config: the run's config.
+    """
     v, is_self = history.values, history.is_self
     last = {k: x[-1:] for k, x in v.items()}
 
@@ -498,7 +550,11 @@ def versions() -> dict[str, str]:
 
 def provenance(command: str | None = None) -> dict[str, str | None]:
     """What makes a run now: ``command`` (the command line; None when not given) and the
-    git commit of the pvrnn source (None when it is not a git checkout, or git is missing)."""
+    git commit of the pvrnn source (None when it is not a git checkout, or git is missing).
+
+    Args:
+      command: the command line, when known.
+    """
     commit: str | None
     try:
         done = subprocess.run(
@@ -516,7 +572,12 @@ def provenance(command: str | None = None) -> dict[str, str | None]:
 
 
 def analyze(files: RunFiles, formula: str = "paper") -> RunSummary:
-    """The statistics of a run's files (whatever of learning and test they hold)."""
+    """The statistics of a run's files (whatever of learning and test they hold).
+
+    Args:
+      files: a run's files ([`load_run`][pvrnn.summary.load_run]).
+      formula: ``"paper"`` or ``"published"``: which formulas of the measures.
+    """
     summary = RunSummary(config=to_dict(files.config), formula=formula, versions=versions())
     for label, (results, tconfig) in files.results.items():
         test = test_summary(results, tconfig, formula)
@@ -533,5 +594,10 @@ def analyze(files: RunFiles, formula: str = "paper") -> RunSummary:
 
 def analyze_run(run_dir: str | Path, formula: str = "paper") -> RunSummary:
     """The statistics of a run directory ([`load_run`][pvrnn.summary.load_run], then
-    [`analyze`][pvrnn.summary.analyze])."""
+    [`analyze`][pvrnn.summary.analyze]).
+
+    Args:
+      run_dir: the run directory.
+      formula: ``"paper"`` or ``"published"``: which formulas of the measures.
+    """
     return analyze(load_run(run_dir), formula)

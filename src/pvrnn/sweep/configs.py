@@ -18,7 +18,11 @@ __all__ = ["base_config", "setting_config", "config_digest", "plan"]
 
 
 def base_config(spec: SweepSpec) -> ExperimentConfig:
-    """The base of every setting: default (or full) scale, data, profile and config files."""
+    """The base of every setting: default (or full) scale, data, profile and config files.
+
+    Args:
+      spec: the sweep.
+    """
     from ..pipeline import default_config
 
     config = default_config(full=spec.full, data_dir=None if spec.data is None else str(spec.data))
@@ -31,7 +35,14 @@ def base_config(spec: SweepSpec) -> ExperimentConfig:
 def setting_config(
     spec: SweepSpec, setting: Setting, cli: tuple[tuple[str, Any], ...] = (), base: ExperimentConfig | None = None
 ) -> ExperimentConfig:
-    """The complete, validated config of one setting (base → base.set → setting → ``cli``)."""
+    """The complete, validated config of one setting (base → base.set → setting → ``cli``).
+
+    Args:
+      spec: the sweep.
+      setting: one of its settings.
+      cli: ``(key, value)`` overrides of the command line (``--set``), applied last.
+      base: the sweep's base config when already built ([`base_config`][pvrnn.sweep.configs.base_config]).
+    """
     data = to_dict(base if base is not None else base_config(spec))
     where = f"{spec.path}: setting {setting.name!r}"
     for group in (spec.base_overrides, setting.overrides, cli):
@@ -51,14 +62,24 @@ def setting_config(
 
 
 def config_digest(config: ExperimentConfig) -> str:
-    """The digest of a setting's config (its JSON text), stored in ``sweep.json`` to tell a finished setting."""
+    """The digest of a setting's config (its JSON text), stored in ``sweep.json`` to tell a finished setting.
+
+    Args:
+      config: the setting's config.
+    """
     return text_digest(config_to_json(config))
 
 
 def plan(
     spec: SweepSpec, cli: tuple[tuple[str, Any], ...] = (), only: tuple[str, ...] = ()
 ) -> list[tuple[Setting, ExperimentConfig]]:
-    """Every (selected) setting with its config, all checked before anything is written."""
+    """Every (selected) setting with its config, all checked before anything is written.
+
+    Args:
+      spec: the sweep.
+      cli: ``(key, value)`` overrides of the command line, applied to every setting.
+      only: the names of the settings to run; empty for all.
+    """
     for n in only:
         if n not in {s.name for s in spec.settings}:
             raise ConfigError(f"--only {n}: no such setting in {spec.path}; have {[s.name for s in spec.settings]}")

@@ -52,7 +52,14 @@ def _points_and_boxes(ax, values: list[np.ndarray], labels: list[str], ylabel: s
 
 
 def attenuation_figure(data: Data, labels: list[str], title: str, missing: list[str]):
-    """S4a–b, S9a–b: attenuation level per setting (networks as points, a box each)."""
+    """S4a–b, S9a–b: attenuation level per setting (networks as points, a box each).
+
+    Args:
+      data: per setting its [`SettingData`][pvrnn.sweep.measures.SettingData], None without data.
+      labels: per setting its axis label.
+      title: the figure's title.
+      missing: per setting what to say where it has no data.
+    """
     fig, ax = _plt.subplots(figsize=(max(3.0, 0.9 * len(labels) + 1.5), 3.2))
     values = [d.attenuation if d is not None else np.zeros(0) for d in data]
     _points_and_boxes(ax, values, labels, "attenuation level\n(response external − self)", missing)
@@ -79,6 +86,12 @@ def development_sweep_figure(data: Data, labels: list[str], title: str, missing:
     One row per measure and sensory area (posterior response of each area, then prior
     sigma of each: the panels of Fig. 4c–d), one column per setting; curves are the
     mean over networks, the range shaded.
+
+    Args:
+      data: per setting its [`SettingData`][pvrnn.sweep.measures.SettingData], None without data.
+      labels: per setting its legend label.
+      title: the figure's title.
+      missing: per setting what to say where it has no data.
     """
     rows = _development_rows(data) or [("response", "", "posterior response")]
     fig, axes = _plt.subplots(
@@ -117,6 +130,12 @@ def learning_sweep_figure(data: Data, labels: list[str], title: str, missing: li
 
     Top: per-network values at the last epoch (points and a box per setting).
     Bottom: their course over learning (mean over networks), one line per setting.
+
+    Args:
+      data: per setting its [`SettingData`][pvrnn.sweep.measures.SettingData], None without data.
+      labels: per setting its axis label.
+      title: the figure's title.
+      missing: per setting what to say where it has no data.
     """
     fig, axes = _plt.subplots(2, 2, figsize=(max(7.0, 1.4 * len(labels) + 3), 6.0))
     for j, (name, key) in enumerate((("prediction error", "prediction_error"), ("free energy", "free_energy"))):

@@ -44,7 +44,11 @@ class SettingData:
     free_energy: np.ndarray
 
     def sensory_mean(self, measure: str) -> dict[str, np.ndarray]:
-        """``"response"`` or ``"sigma"`` averaged over the sensory areas: {context: (R, N)}."""
+        """``"response"`` or ``"sigma"`` averaged over the sensory areas: {context: (R, N)}.
+
+        Args:
+          measure: ``"response"`` or ``"sigma"``.
+        """
         per = getattr(self, measure)
         return {c: np.mean([per[a][c] for a in self.areas], axis=0) for c in ("self", "external")}
 
@@ -56,7 +60,11 @@ class SettingData:
 
 
 def setting_data(run_dir: Path) -> SettingData | None:
-    """The learning measures of one run directory, or None without a learning history."""
+    """The learning measures of one run directory, or None without a learning history.
+
+    Args:
+      run_dir: the setting's run directory.
+    """
     from ..history import load_history
 
     if not (run_dir / "history.npz").is_file() or not (run_dir / "config.json").is_file():
@@ -108,5 +116,10 @@ MEASURES: dict[str, tuple[str, Callable[[SettingData], np.ndarray]]] = {
 
 
 def measure(data: SettingData, name: str) -> np.ndarray:
-    """The per-network values (N,) of the measure ``name`` (a key of ``MEASURES``)."""
+    """The per-network values (N,) of the measure ``name`` (a key of ``MEASURES``).
+
+    Args:
+      data: one setting's [`SettingData`][pvrnn.sweep.measures.SettingData].
+      name: the measure (a key of ``MEASURES``).
+    """
     return np.asarray(MEASURES[name][1](data), np.float64)

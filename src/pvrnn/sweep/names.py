@@ -33,7 +33,12 @@ def _safe(text: str, pattern: re.Pattern) -> bool:
 
 
 def check_name(name: Any, where: str) -> str:
-    """``name`` if it is a safe run-directory name (see the module), else [`ConfigError`][pvrnn.errors.ConfigError]."""
+    """``name`` if it is a safe run-directory name (see the module), else [`ConfigError`][pvrnn.errors.ConfigError].
+
+    Args:
+      name: the proposed name.
+      where: the sweep file's key it came from, for the error message.
+    """
     if not isinstance(name, str) or not _safe(name, _NAME) or name.lower() in RESERVED:
         raise ConfigError(
             f"{where}: expected a directory name of letters, digits and . _ + = - (not beginning with . _ + = -, "
@@ -43,7 +48,11 @@ def check_name(name: Any, where: str) -> str:
 
 
 def short_value(value: Any) -> str:
-    """A grid value as part of a setting name: numbers and safe words as they are, else a digest."""
+    """A grid value as part of a setting name: numbers and safe words as they are, else a digest.
+
+    Args:
+      value: a grid value.
+    """
     if isinstance(value, bool):
         return str(value).lower()
     if isinstance(value, float):
@@ -62,6 +71,9 @@ def grid_stems(keys: Sequence[str]) -> list[str]:
 
     ``model.association.z_units`` → ``z_units``; with ``model.sensory[*].z_units``
     beside it, ``association.z_units`` and ``sensory.z_units`` (brackets removed).
+
+    Args:
+      keys: the grid's dotted config keys.
     """
     depth = [1] * len(keys)
     while True:  # lengthen only the stems that collide
@@ -75,13 +87,24 @@ def grid_stems(keys: Sequence[str]) -> list[str]:
 
 
 def grid_name(stems: Sequence[str], values: Sequence[Any], where: str) -> str:
-    """The checked name of one grid setting: ``stem-value`` parts joined by ``_``."""
+    """The checked name of one grid setting: ``stem-value`` parts joined by ``_``.
+
+    Args:
+      stems: the grid keys' stems ([`grid_stems`][pvrnn.sweep.names.grid_stems]).
+      values: the setting's value of each key.
+      where: the sweep file's key, for the error message.
+    """
     return check_name("_".join(f"{stem}-{short_value(v)}" for stem, v in zip(stems, values)), where)
 
 
 def check_inside(out: Path, names: Sequence[str]) -> None:
     """Refuse a setting whose run directory would not lie directly inside ``out`` (e.g. a
-    symbolic link named like a setting that points elsewhere)."""
+    symbolic link named like a setting that points elsewhere).
+
+    Args:
+      out: the sweep's output directory.
+      names: the settings' names.
+    """
     root = out.resolve()
     for name in names:
         target = (root / name).resolve()

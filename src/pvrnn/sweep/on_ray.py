@@ -61,7 +61,13 @@ def _handshake(host: str, port: int, timeout: float) -> bytes:
 
 
 def check_ray_address(address: str, what: str, timeout: float = PROBE_SECONDS) -> None:
-    """Raise `ConnectionError` (one line) unless a Ray server answers at ``HOST:PORT``."""
+    """Raise `ConnectionError` (one line) unless a Ray server answers at ``HOST:PORT``.
+
+    Args:
+      address: ``HOST:PORT`` (or ``ray://HOST:PORT``).
+      what: the option it came from, for the message (e.g. ``"--address"``).
+      timeout: seconds to wait for the answer.
+    """
     host, _, port = address.removeprefix("ray://").rpartition(":")
     try:
         head = _handshake(host or "127.0.0.1", int(port), timeout)
@@ -84,7 +90,12 @@ def _current_cluster() -> str | None:
 
 
 def connect(ray, address: str | None) -> bool:
-    """Start or join Ray unless this process has already; True when started here."""
+    """Start or join Ray unless this process has already; True when started here.
+
+    Args:
+      ray: the imported ``ray`` module.
+      address: the cluster to join (``"auto"``, ``HOST:PORT`` or ``ray://HOST:PORT``); None starts a local one.
+    """
     if ray.is_initialized():
         return False
     if address == "auto":  # ray.init would wait minutes for a cluster that has gone; look first
@@ -144,7 +155,17 @@ def _mark_started(out: Path, names, token: str, state: SweepState, progress: Pro
 def run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, record, options) -> None:
     """Submit one task per setting (``todo``: (setting, config JSON) pairs) and follow
     them until every one has ended; ``options`` is the sweep's
-    [`SweepOptions`][pvrnn.sweep.runner.SweepOptions]. A stop cancels the unfinished tasks."""
+    [`SweepOptions`][pvrnn.sweep.runner.SweepOptions]. A stop cancels the unfinished tasks.
+
+    Args:
+      ray: the imported ``ray`` module, connected.
+      out: the sweep's output directory.
+      todo: (setting, config JSON) pairs to run.
+      state: the sweep's [`SweepState`][pvrnn.sweep.state.SweepState], updated as tasks start.
+      progress: the progress line, shown as tasks end.
+      record: called with each task's result dict as it ends.
+      options: the sweep's [`SweepOptions`][pvrnn.sweep.runner.SweepOptions].
+    """
     refs: dict = {}
     try:
         cpus, gpus = _resources(ray, options.cpus_per_setting, options.gpus_per_setting, len(todo), options.echo)

@@ -21,7 +21,11 @@ __all__ = ["checkpoint_epoch", "duration", "Progress"]
 
 
 def checkpoint_epoch(run_dir: Path) -> int:
-    """Epoch of the newest checkpoint in a run directory (0 when none)."""
+    """Epoch of the newest checkpoint in a run directory (0 when none).
+
+    Args:
+      run_dir: the setting's run directory.
+    """
     best = 0
     for f in (run_dir / "checkpoints").glob("epoch_*.npz"):
         try:
@@ -32,7 +36,11 @@ def checkpoint_epoch(run_dir: Path) -> int:
 
 
 def duration(seconds: float) -> str:
-    """``42 s``, ``17 min``, ``2.5 h``; ``–`` when unknown."""
+    """``42 s``, ``17 min``, ``2.5 h``; ``–`` when unknown.
+
+    Args:
+      seconds: the duration; NaN when unknown.
+    """
     if not math.isfinite(seconds):
         return "–"
     if seconds < 90:
@@ -95,6 +103,11 @@ class Progress:
         return "report" if "test" in stages else "test phase"
 
     def show(self, force: bool = False) -> None:
+        """Print the progress line when it says something new (elapsed time aside).
+
+        Args:
+          force: print even when nothing changed.
+        """
         text = self.line()
         core = text.split("] ", 1)[1].split(" | elapsed")[0]
         if force or core != self.last_line:

@@ -61,13 +61,25 @@ class SettingStatus:
 
 
 def setting_statuses(out: Path, state: dict, names) -> dict[str, SettingStatus]:
-    """A [`SettingStatus`][pvrnn.sweep.report.SettingStatus] per name (the learning histories read once)."""
+    """A [`SettingStatus`][pvrnn.sweep.report.SettingStatus] per name (the learning histories read once).
+
+    Args:
+      out: the sweep's output directory.
+      state: ``sweep.json``'s content.
+      names: the settings' names.
+    """
     settings = state.get("settings", {})
     return {n: SettingStatus(out, n, settings.get(n)) for n in dict.fromkeys(names)}
 
 
 def draw_sweep_figures(out: Path, state: dict, statuses: dict[str, SettingStatus]) -> dict[str, Path]:
-    """Every figure of ``sweep.json`` into ``out/figures`` (PNG and SVG); returns {name: png}."""
+    """Every figure of ``sweep.json`` into ``out/figures`` (PNG and SVG); returns {name: png}.
+
+    Args:
+      out: the sweep's output directory.
+      state: ``sweep.json``'s content.
+      statuses: per setting its [`SettingStatus`][pvrnn.sweep.report.SettingStatus].
+    """
     made = {}
     for f in state.get("figures", []):
         kind = KINDS.get(f.get("kind"))
@@ -93,7 +105,12 @@ def _findings(state: dict) -> tuple[Finding, ...]:
 
 
 def verdicts(state: dict, statuses: dict[str, SettingStatus]) -> list[Verdict]:
-    """The verdict of every finding of the sweep, from the settings' learning histories."""
+    """The verdict of every finding of the sweep, from the settings' learning histories.
+
+    Args:
+      state: ``sweep.json``'s content.
+      statuses: per setting its [`SettingStatus`][pvrnn.sweep.report.SettingStatus].
+    """
     out = []
     for finding in _findings(state):
         data = {n: statuses[n].data if n in statuses else None for n in finding.settings}
@@ -288,7 +305,11 @@ def _html(state: dict, intro: list[str], verdict: page.Table, settings: page.Tab
 
 def write_sweep_report(out: str | Path) -> Path:
     """Sweep figures, ``sweep_report.md``, ``sweep_report.html`` (figures embedded, links to
-    each setting's ``report.html``) and ``sweep_summary.json``; returns the HTML's path."""
+    each setting's ``report.html``) and ``sweep_summary.json``; returns the HTML's path.
+
+    Args:
+      out: the sweep's output directory (holding ``sweep.json``).
+    """
     out = Path(out)
     state = read_state(out)
     findings = _findings(state)

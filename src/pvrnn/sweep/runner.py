@@ -115,6 +115,11 @@ def run_sweep(spec: SweepSpec, out: str | Path, options: SweepOptions = SweepOpt
     """Run every setting of ``spec`` not finished yet into ``out/<name>/``, then the sweep report.
 
     Every config is built and checked, and Ray reached, before anything is written.
+
+    Args:
+      spec: the sweep ([`load_sweep`][pvrnn.sweep.spec.load_sweep]).
+      out: the sweep's output directory.
+      options: how to run it ([`SweepOptions`][pvrnn.sweep.runner.SweepOptions]).
     Raises [`Interrupted`][pvrnn.errors.Interrupted] when stopped by SIGINT/SIGTERM.
     """
     chosen = plan(spec, options.cli, options.only)
@@ -246,7 +251,11 @@ class _Driver:
 
 
 def sweep_summary(outcome: SweepOutcome) -> str:
-    """One closing line: counts, the report, and which settings failed."""
+    """One closing line: counts, the report, and which settings failed.
+
+    Args:
+      outcome: what [`run_sweep`][pvrnn.sweep.runner.run_sweep] returned.
+    """
     text = (
         f"sweep: {len(outcome.done)} done, {len(outcome.skipped)} skipped (done earlier), "
         f"{len(outcome.failed)} failed; report: {outcome.report}"

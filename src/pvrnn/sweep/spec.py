@@ -97,6 +97,11 @@ class SweepSpec:
     findings: tuple[Finding, ...] = ()
 
     def setting(self, name: str) -> Setting:
+        """The setting called ``name``; ``KeyError`` when there is none.
+
+        Args:
+          name: the setting's name.
+        """
         for s in self.settings:
             if s.name == name:
                 return s
@@ -142,7 +147,12 @@ def _overrides(value: Any, where: str) -> tuple[tuple[str, Any], ...]:
 
 
 def parse_sets(texts: tuple[str, ...] | list[str], where: str = "--set") -> tuple[tuple[str, Any], ...]:
-    """Command-line ``KEY=VALUE`` overrides as ``(key, value)`` pairs."""
+    """Command-line ``KEY=VALUE`` overrides as ``(key, value)`` pairs.
+
+    Args:
+      texts: ``KEY=VALUE`` strings.
+      where: the option they came from, for error messages.
+    """
     return _overrides(list(texts), where)
 
 
@@ -335,6 +345,11 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
     out the base's ``profile``; ``data`` (``--data``, relative to the working
     directory) replaces the base's ``data``. Raises [`ConfigError`][pvrnn.errors.ConfigError] naming the
     file, key and value of the first problem.
+
+    Args:
+      path: the sweep file (TOML).
+      full: the command line's ``--full``.
+      data: the command line's ``--data``; None keeps the base's.
     """
     path = _path(str(path), "sweep file", Path.cwd(), "")
     doc = _read(path)

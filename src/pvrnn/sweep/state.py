@@ -28,7 +28,11 @@ STATE_FILE = "sweep.json"
 
 def read_state(out: Path) -> dict:
     """The contents of ``out/sweep.json``, checked to be a sweep state
-    ([`CheckpointError`][pvrnn.errors.CheckpointError] if not)."""
+    ([`CheckpointError`][pvrnn.errors.CheckpointError] if not).
+
+    Args:
+      out: the sweep's output directory.
+    """
     path = out / STATE_FILE
     if not path.is_file():
         raise CheckpointError(f"{out}: no {STATE_FILE}; not a sweep directory (run pvrnn sweep first)")
@@ -62,7 +66,11 @@ class SweepState:
 
     @classmethod
     def load(cls, out: Path) -> SweepState:
-        """The state of ``out`` (empty when there is none yet)."""
+        """The state of ``out`` (empty when there is none yet).
+
+        Args:
+          out: the sweep's output directory.
+        """
         path = out / STATE_FILE
         return cls(path, read_state(out)) if path.is_file() else cls(path, {})
 
@@ -75,13 +83,24 @@ class SweepState:
         write_text(self.path, json.dumps(self.doc, indent=2, sort_keys=True))
 
     def finished(self, name: str, digest: str, run_dir: Path) -> bool:
-        """Done earlier with this very config, and its report still there."""
+        """Done earlier with this very config, and its report still there.
+
+        Args:
+          name: the setting's name.
+          digest: its config's digest ([`config_digest`][pvrnn.sweep.configs.config_digest]).
+          run_dir: its run directory (the report must be there).
+        """
         entry = self.settings.get(name, {})
         return entry.get("status") == "done" and entry.get("digest") == digest and (run_dir / "report.html").is_file()
 
 
 def spec_record(spec: SweepSpec, chosen: list[tuple[Setting, ExperimentConfig]]) -> dict:
-    """What ``sweep.json`` keeps of the sweep file, so that the report needs nothing else."""
+    """What ``sweep.json`` keeps of the sweep file, so that the report needs nothing else.
+
+    Args:
+      spec: the sweep.
+      chosen: the settings run, each with its config.
+    """
     return {
         "sweep_file": str(spec.path),
         "title": spec.title,

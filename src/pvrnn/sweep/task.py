@@ -29,7 +29,11 @@ TOKEN_FILE = ".sweep-token"
 
 
 def one_line(err: BaseException) -> str:
-    """``Type: first line of the message`` (the error line stored in ``sweep.json``)."""
+    """``Type: first line of the message`` (the error line stored in ``sweep.json``).
+
+    Args:
+      err: the error.
+    """
     text = str(err).strip().splitlines()
     return f"{type(err).__name__}: {text[0] if text else ''}".rstrip(": ")
 
@@ -49,6 +53,14 @@ def run_setting(
 ) -> dict:
     """Run one setting to its report in ``run_dir``.
 
+    Args:
+      name: the setting's name.
+      config_json: its config as JSON.
+      run_dir: its run directory.
+      token: the sweep's token (in ``out``'s ``TOKEN_FILE``): checks that ``run_dir``'s parent is the
+        sweep's directory on this node; None skips the check.
+      progress: show progress bars.
+      animation: also draw the trial's animation in the report.
     Returns ``{"name", "status": "done" | "failed" | "interrupted", "error": one line,
     "seconds", "host"}`` (and ``"signum"`` when interrupted).
     """

@@ -159,7 +159,12 @@ PAPER_FINDINGS: tuple[Finding, ...] = (
 def applicable_findings(names: Sequence[str], own: Sequence[Finding] = ()) -> tuple[Finding, ...]:
     """The paper's findings that name at least one of the settings ``names`` besides the
     shared ``baseline`` (the rest of their settings then show as missing), followed by
-    ``own``, which replace a paper finding of the same name."""
+    ``own``, which replace a paper finding of the same name.
+
+    Args:
+      names: the sweep's settings.
+      own: the sweep file's own findings.
+    """
     mine = {f.name for f in own}
     present = set(names) - {"baseline"}
     paper = [f for f in PAPER_FINDINGS if f.name not in mine and present & set(f.settings)]
@@ -198,7 +203,13 @@ def _comparison_from_table(table: Any, where: str, settings: Sequence[str]) -> C
 
 def finding_from_table(table: Any, where: str, settings: Sequence[str]) -> Finding:
     """A sweep file's ``[[finding]]`` table (``name``, ``claim``, ``[[finding.compare]]``),
-    checked against the sweep's ``settings``; raises [`ConfigError`][pvrnn.errors.ConfigError] naming the key."""
+    checked against the sweep's ``settings``; raises [`ConfigError`][pvrnn.errors.ConfigError] naming the key.
+
+    Args:
+      table: the ``[[finding]]`` table as read from TOML.
+      where: its key in the sweep file, for error messages.
+      settings: the sweep's setting names.
+    """
     if not isinstance(table, dict) or set(table) - {"name", "claim", "compare"}:
         _fail(where, f"expected a table of name, claim and [[finding.compare]] tables, got {table!r}")
     name, claim, parts = table.get("name"), table.get("claim", ""), table.get("compare")
@@ -230,6 +241,11 @@ def contrast_test(values: Sequence[np.ndarray], seeds: Sequence[tuple[int, ...]]
 
     Paired (per-network contrasts, one-sample t-test) when every setting has the same
     seeds; else Welch. Needs 2 networks per setting; NaN statistics otherwise.
+
+    Args:
+      values: per setting (N_i,) the per-network values.
+      seeds: per setting its networks' seeds.
+      weights: (settings,) the contrast's weights w_i.
     """
     values = [np.asarray(v, np.float64) for v in values]
     if any(v.size < 2 for v in values):
@@ -328,7 +344,13 @@ def _overall(holds: Sequence[bool]) -> str:
 
 
 def judge(finding: Finding, data: Mapping[str, SettingData | None], why_missing: Mapping[str, str]) -> Verdict:
-    """The verdict of ``finding`` from each setting's data (None: none yet; ``why_missing`` says why)."""
+    """The verdict of ``finding`` from each setting's data (None: none yet; ``why_missing`` says why).
+
+    Args:
+      finding: the finding.
+      data: per setting its [`SettingData`][pvrnn.sweep.measures.SettingData], None when none yet.
+      why_missing: per setting without data, why.
+    """
     absent = [s for s in finding.settings if data.get(s) is None]
     if absent:
         text = "; ".join(f"{s} ({why_missing.get(s, 'not in this sweep')})" for s in absent)
