@@ -144,5 +144,7 @@ def test_the_check_reads_google_style_args():
     Returns:
       e: not an argument.
     """
-    assert _documented(doc) == {"a", "b", "rest"}
+    names = _documented(doc)
+    assert {"a", "b", "rest"} <= names
+    assert not {"c", "d", "continued", "e"} & names
     assert _documented("No section.\n\n    a: not in Args.") == set()

@@ -94,7 +94,7 @@ def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
 def cycle_statistics(joints: np.ndarray) -> dict[str, float | np.ndarray]:
     """Statistics that characterise the recordings (used to check synthetic data).
 
-    ``joints``: (S, T, 3). Returns mean |Δm| in the movement phases (1–14) and in the
+    Returns mean |Δm| in the movement phases (1–14) and in the
     hold phases (17–19), the mean hold posture, its spread, and the range.
 
     Args:

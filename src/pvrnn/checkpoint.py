@@ -94,8 +94,6 @@ def save_checkpoint(
 ) -> Path:
     """Write a learning state atomically (``.npz``, no pickle) with its config.
 
-    ``extra``: more metadata (learning's data fingerprint, sequence names, ...).
-    ``record``: the learning-history record at this epoch, stored in the same file.
     Refuses ([`TrainingDiverged`][pvrnn.errors.TrainingDiverged]) to write a state with any non-finite array.
 
     Args:

@@ -86,9 +86,6 @@ def learn(
     """Learn the networks of ``config`` on its data into ``run_dir``
     (see [`pvrnn.learning.train`][pvrnn.learning.train]).
 
-    ``data``: the training sequences of ``config`` when already read
-    (``experiment_data(config)[0]``); read here when None.
-
     Args:
       config: the experiment's config.
       run_dir: the run directory (created; holds the checkpoints and the history).

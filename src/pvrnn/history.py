@@ -40,7 +40,7 @@ def development(
     and
     sequence (N, S), from a pass sampled with a noise stream of its own (fixed per epoch).
 
-    ``targets``: (T, S, D). Keys: ``posterior_response.<area>``, ``prior_sigma.<area>``,
+    Keys: ``posterior_response.<area>``, ``prior_sigma.<area>``,
     ``kl.<area>`` (unweighted, / z, summed over steps), ``prediction_error.<area>``,
     ``prediction_error``, ``kl.executive``, ``free_energy``, and the executive posterior's
     ``executive_mu`` and ``executive_sigma`` (N, S, z_C) (a history begun before σ was

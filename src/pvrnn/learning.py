@@ -85,7 +85,15 @@ def network_free_energy(
     trainable: tuple[Weights, Posterior], biases: tuple[Array, ...], targets: Array, noise: Noise, model: ModelConfig
 ) -> tuple[Array, tuple[Array, Array]]:
     """F of one network on all sequences (targets (T, S, D)), with (prediction error,
-    weighted KL) as aux."""
+    weighted KL) as aux.
+
+    Args:
+      trainable: the network's weights and adaptive variables, the arguments differentiated.
+      biases: per area (d,) fixed biases.
+      targets: (T, S, D) the training sequences.
+      noise: the epoch's ε ([`epoch_noise`][pvrnn.learning.epoch_noise]).
+      model: the model section.
+    """
     weights, posterior = trainable
     traj = generate(weights, biases, model, posterior, noise)
     terms = free_energy_terms(traj, targets, model)
@@ -95,7 +103,15 @@ def network_free_energy(
 
 
 def epoch_noise(key: Array, epoch: Array, model: ModelConfig, steps: int, sequences: int) -> Noise:
-    """The latent noise network ``key`` uses in ``epoch``."""
+    """The latent noise network ``key`` uses in ``epoch``.
+
+    Args:
+      key: the network's PRNG key.
+      epoch: the epoch (int32).
+      model: the model section (the latent sizes).
+      steps: T.
+      sequences: S.
+    """
     return draw_noise(jax.random.fold_in(jax.random.fold_in(key, NOISE_TAG), epoch), model, steps, sequences)
 
 
@@ -103,9 +119,13 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
     """A compiled ``(trainable, opt_state, keys, biases, epochs) → (trainable, opt_state, F, PE, KL)``
     that runs the epochs listed in ``epochs`` (n,) for every network.
 
-    ``targets``: (T, S, D), shared by all networks. F, PE, KL come back as (n, N).
-    ``threads``: how many threads the native kernels run the networks on (default:
-    one per available core, [`pvrnn.parallel`][pvrnn.parallel]); the numbers do not depend on it.
+    F, PE, KL come back as (n, N).
+
+    Args:
+      config: the experiment's config (model and train sections).
+      targets: (T, S, D), shared by all networks.
+      threads: how many threads the native kernels run the networks on (default: one per available core,
+        [`pvrnn.parallel`][pvrnn.parallel]); the numbers do not depend on it.
     """
     model = config.model
     opt = optimizer(config.train)
@@ -144,6 +164,10 @@ def train_epochs(
     """Advance every network by ``epochs`` epochs with a function of
     [`make_train_chunk`][pvrnn.learning.make_train_chunk].
 
+    Args:
+      state: the [`LearningState`][pvrnn.ensemble.LearningState] (leading axis N).
+      chunk_fn: what [`make_train_chunk`][pvrnn.learning.make_train_chunk] returned for this config and data.
+      epochs: how many epochs to run.
     Returns the new state and (F, PE, KL) per epoch and network, each (epochs, N).
     """
     ep = jnp.arange(state.epoch, state.epoch + epochs)
@@ -185,6 +209,12 @@ def ensemble_pass(state: LearningState, model: ModelConfig, mode: str = "mean", 
     sampled from the posterior; ``"prior"`` — every area's latent sampled from its
     prior p(z_t | d_{t−1}) (the executive from its learned posterior per sequence),
     i.e. free generation; ``"prior_mean"`` — the same with z = prior mean.
+
+    Args:
+      state: the [`LearningState`][pvrnn.ensemble.LearningState] (leading axis N).
+      model: the model section.
+      mode: ``"mean"``, ``"posterior"``, ``"prior"`` or ``"prior_mean"`` (above).
+      seed: seeds the noise of the sampled modes.
     Returns a [`Trajectory`][pvrnn.model.Trajectory] with a leading network axis.
     """
     if mode not in PASS_MODES:
