@@ -50,9 +50,8 @@ def _modules() -> list[tuple[str, ast.Module]]:
 
 def _public_names(module: ast.Module) -> set[str]:
     for node in module.body:
-        targets = node.targets if isinstance(node, ast.Assign) else []
-        if any(isinstance(t, ast.Name) and t.id == "__all__" for t in targets) and node.value is not None:
-            return {str(ast.literal_eval(e)) for e in node.value.elts}  # type: ignore[attr-defined]
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in node.targets):
+            return {str(name) for name in ast.literal_eval(node.value)}
     return {n.name for n in module.body if hasattr(n, "name") and not n.name.startswith("_")}
 
 
