@@ -311,8 +311,9 @@ def arm_panels(record: Mapping[str, np.ndarray], arm: ArmConfig, model: ModelCon
 
     Args:
       record: the arm's arrays of one trial (``hand`` and ``object``, (T, 2)).
-      arm: the arm's config.
-      model: the model section.
+      arm: the arm's config (unused: the panel needs none of it; the signature is that of
+        [`EnvironmentKind.trial_panels`][pvrnn.environment.EnvironmentKind]).
+      model: the model section (unused, as ``arm``).
     """
     from .figures import Line, Panel
 

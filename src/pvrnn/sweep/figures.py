@@ -89,7 +89,7 @@ def development_sweep_figure(data: Data, labels: list[str], title: str, missing:
 
     Args:
       data: per setting its [`SettingData`][pvrnn.sweep.measures.SettingData], None without data.
-      labels: per setting its legend label.
+      labels: per setting its column's title.
       title: the figure's title.
       missing: per setting what to say where it has no data.
     """
