@@ -93,7 +93,7 @@ class MeasureTest:
 
     @classmethod
     def from_dict(cls, d: dict) -> MeasureTest:
-        """From [`to_dict`][pvrnn.summary.to_dict]'s form; a summary written before the confidence interval
+        """From ``to_dict``'s form; a summary written before the confidence interval
         was recorded gets it from its values (the same numbers [`of`][pvrnn.summary.MeasureTest.of] computes).
 
         Args:
