@@ -52,6 +52,7 @@ nav:
       - free_energy: api/free_energy.md
       - ensemble: api/ensemble.md
       - learning: api/learning.md
+      - training: api/training.md
       - history: api/history.md
       - checkpoint: api/checkpoint.md
       - environment: api/environment.md

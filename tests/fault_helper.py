@@ -43,7 +43,7 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pvrnn import cli, files, learning  # noqa: E402
+from pvrnn import cli, files, training  # noqa: E402
 from pvrnn.config import ExperimentConfig, from_dict  # noqa: E402
 from pvrnn.data import synthetic_sequences  # noqa: E402
 
@@ -57,7 +57,7 @@ def _die() -> None:
 
 def _arm(kill: dict, events_fd: int) -> None:
     """Install the child's hooks: announce every chunk on ``events_fd``; kill where asked."""
-    real_epochs = learning.train_epochs
+    real_epochs = training.train_epochs
 
     calls = [0]
 
@@ -68,7 +68,7 @@ def _arm(kill: dict, events_fd: int) -> None:
             threading.Timer(kill["delay"], _die).start()
         return real_epochs(state, fn, epochs)
 
-    learning.train_epochs = train_epochs
+    training.train_epochs = train_epochs
     if kill["kind"] not in ("checkpoint", "history"):
         return
     real_write = files.atomic_write
@@ -112,7 +112,7 @@ def attempt(run_dir: str, kill: dict | None) -> dict:
             else:
                 _arm({"kind": "none"}, write_fd)
             resume = (Path(run_dir) / "config.json").is_file()
-            learning.train(CONFIG, DATA, run_dir, resume=resume, progress=False)
+            training.train(CONFIG, DATA, run_dir, resume=resume, progress=False)
             code = 0
         except BaseException as err:  # noqa: BLE001 - reported through the exit status
             print(f"child {os.getpid()}: {type(err).__name__}: {err}", file=sys.stderr, flush=True)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from helpers import tiny_config
-from pvrnn import learning
+from pvrnn import learning, training
 from pvrnn.checkpoint import load_checkpoint
 from pvrnn.data import load_sequences, synthetic_sequences
 from pvrnn.ensemble import init_learning
@@ -77,10 +77,10 @@ def test_short_learning_lowers_free_energy_on_published_data(published):
 
 def test_resume_equals_uninterrupted(tmp_path, tiny_data):
     cfg, train = tiny_data
-    full = learning.train(cfg, train, tmp_path / "full", progress=False)
+    full = training.train(cfg, train, tmp_path / "full", progress=False)
     half = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=10))
-    learning.train(half, train, tmp_path / "split", progress=False)
-    resumed = learning.train(cfg, train, tmp_path / "split", resume=True, progress=False)
+    training.train(half, train, tmp_path / "split", progress=False)
+    resumed = training.train(cfg, train, tmp_path / "split", resume=True, progress=False)
     assert resumed.epoch == full.epoch == 20
     for a, b in zip(
         jax.tree_util.tree_leaves((full.weights, full.posterior, full.opt_state)),
@@ -97,7 +97,7 @@ def test_resume_equals_uninterrupted(tmp_path, tiny_data):
 
 def test_checkpoint_round_trip_and_history_contents(tmp_path, tiny_data):
     cfg, train = tiny_data
-    state = learning.train(cfg, train, tmp_path / "run", progress=False)
+    state = training.train(cfg, train, tmp_path / "run", progress=False)
     loaded, loaded_cfg, meta = load_checkpoint(tmp_path / "run")
     assert loaded.epoch == 20 and loaded.seeds == state.seeds and loaded_cfg == cfg
     for a, b in zip(jax.tree_util.tree_leaves(state.weights), jax.tree_util.tree_leaves(loaded.weights)):
@@ -114,21 +114,21 @@ def test_checkpoint_round_trip_and_history_contents(tmp_path, tiny_data):
 
 def test_refuses_to_overwrite_and_to_resume_other_architecture(tmp_path, tiny_data):
     cfg, train = tiny_data
-    learning.train(cfg, train, tmp_path / "run", progress=False)
+    training.train(cfg, train, tmp_path / "run", progress=False)
     with pytest.raises(CheckpointError, match="resume"):
-        learning.train(cfg, train, tmp_path / "run", progress=False)
+        training.train(cfg, train, tmp_path / "run", progress=False)
     other = dataclasses.replace(
         cfg, model=dataclasses.replace(cfg.model, association=dataclasses.replace(cfg.model.association, d_units=6))
     )
     with pytest.raises(CheckpointError, match="model.association.d_units"):
-        learning.train(other, train, tmp_path / "run", resume=True, progress=False)
+        training.train(other, train, tmp_path / "run", resume=True, progress=False)
     with pytest.raises(CheckpointError, match="architecture does not match"):
         load_checkpoint(tmp_path / "run", other)
 
 
 def test_divergence_stops_with_clear_message_and_keeps_last_checkpoint(tmp_path, tiny_data, monkeypatch):
     cfg, train = tiny_data
-    real = learning.train_epochs
+    real = training.train_epochs
 
     def diverging(state, fn, epochs):  # the free energy blows up after epoch 10
         new, (F, pe, kl) = real(state, fn, epochs)
@@ -137,9 +137,9 @@ def test_divergence_stops_with_clear_message_and_keeps_last_checkpoint(tmp_path,
             F[-1, 1] = np.nan
         return new, (F, pe, kl)
 
-    monkeypatch.setattr(learning, "train_epochs", diverging)
+    monkeypatch.setattr(training, "train_epochs", diverging)
     with pytest.raises(TrainingDiverged, match=r"not finite.*seed\(s\) \[1\].*epoch_00000010"):
-        learning.train(cfg, train, tmp_path / "run", progress=False)
+        training.train(cfg, train, tmp_path / "run", progress=False)
     files = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
     assert files == ["epoch_00000010.npz"]
     state, _, _ = load_checkpoint(tmp_path / "run")

@@ -18,7 +18,7 @@ import pytest
 from click.testing import CliRunner
 
 from helpers import tiny_config
-from pvrnn import analysis, learning, runlock
+from pvrnn import analysis, runlock, training
 from pvrnn.checkpoint import load_checkpoint, save_checkpoint
 from pvrnn.cli import main
 from pvrnn.config import ConfigError, load_config, to_dict
@@ -450,22 +450,22 @@ def test_divergence_with_a_finite_but_exploding_free_energy(tmp_path, monkeypatc
     from pvrnn.data import synthetic_sequences
 
     train, _ = synthetic_sequences(cfg.data)
-    real = learning.train_epochs
+    real = training.train_epochs
 
     def exploding(state, fn, epochs):  # finite, but a million times the start after epoch 10
         new, (F, pe, kl) = real(state, fn, epochs)
         return new, ((F * 1e6 if state.epoch >= 10 else F), pe, kl)
 
-    monkeypatch.setattr(learning, "train_epochs", exploding)
+    monkeypatch.setattr(training, "train_epochs", exploding)
     with pytest.raises(TrainingDiverged, match=r"rose above 1000 times .* epochs 10 and 15 .*epoch_00000010"):
-        learning.train(cfg, train, tmp_path / "run", progress=False)
+        training.train(cfg, train, tmp_path / "run", progress=False)
     # a state with an overflowed Adam moment (F still finite) is named, and never written
     state, _, _ = load_checkpoint(tmp_path / "run")
     leaves, treedef = jax.tree_util.tree_flatten_with_path(state.opt_state)
     target = "[0].nu[1].executive"
     new = [leaf.at[1, 0, 0, 0].set(np.inf) if jax.tree_util.keystr(path) == target else leaf for path, leaf in leaves]
     inf_state = dataclasses.replace(state, opt_state=jax.tree_util.tree_unflatten(treedef, new))
-    assert learning._first_non_finite_leaf(inf_state) == ("opt_state" + target, [1])
+    assert training._first_non_finite_leaf(inf_state) == ("opt_state" + target, [1])
     with pytest.raises(TrainingDiverged, match=r"not written: opt_state\[0\].nu\[1\].executive holds 1 non-finite"):
         save_checkpoint(tmp_path / "x.npz", inf_state, cfg)
     assert not (tmp_path / "x.npz").exists()

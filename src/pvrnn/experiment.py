@@ -23,7 +23,7 @@ from .ensemble import LearningState
 from .environment import Environment, environment_kind
 from .errors import CheckpointError, ConfigError
 from .files import array_digest, file_digest
-from .learning import train
+from .training import train
 from .results import save_results
 
 __all__ = [
@@ -84,7 +84,7 @@ def learn(
     data: SequenceSet | None = None,
 ) -> LearningState:
     """Learn the networks of ``config`` on its data into ``run_dir``
-    (see [`pvrnn.learning.train`][pvrnn.learning.train]).
+    (see [`pvrnn.training.train`][pvrnn.training.train]).
 
     Args:
       config: the experiment's config.

@@ -106,7 +106,7 @@ def reproduce(
     from .checkpoint import latest_checkpoint
     from .experiment import experiment_data, test_phase
     from .files import file_digest
-    from .learning import train
+    from .training import train
     from .report import write_report
     from .summary import PROVENANCE_FILE, provenance
 
