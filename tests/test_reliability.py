@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -469,3 +470,65 @@ def test_divergence_with_a_finite_but_exploding_free_energy(tmp_path, monkeypatc
     with pytest.raises(TrainingDiverged, match=r"not written: opt_state\[0\].nu\[1\].executive holds 1 non-finite"):
         save_checkpoint(tmp_path / "x.npz", inf_state, cfg)
     assert not (tmp_path / "x.npz").exists()
+
+
+# ---------------------------------------------------------------- importing the authors' files
+
+
+class _Hostile:
+    """Unpickles into a call of os.system: what a hostile generate_*.npy would hide."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+@pytest.fixture(scope="module")
+def torch_files(published, tmp_path_factory):
+    """Hostile and malformed variants of the authors' model_*.pth and generate_*.npy."""
+    torch = pytest.importorskip("torch")
+    d, src = tmp_path_factory.mktemp("import"), published / "trained_model"
+    state = torch.load(src / "model_00200000.pth", weights_only=True)
+    np.save(d / "hostile.npy", np.array(_Hostile(d / "MARKER"), dtype=object), allow_pickle=True)
+    np.save(d / "scalar.npy", np.float64(3.0))
+    torch.save([1, 2, 3], d / "list.pth")
+    torch.save({**state, "top.layers.1.A.0": torch.zeros(5)}, d / "one_d.pth")
+    torch.save(torch.nn.Linear(2, 2), d / "module.pth")
+    return d, src
+
+
+@pytest.mark.parametrize(
+    "model, generate, message",
+    [
+        (None, "hostile.npy", r"hostile.npy: refused to rebuild posix.system; not the authors' result dictionary"),
+        (None, "scalar.npy", r"scalar.npy: holds a float64 array of shape \(\); expected the authors' result dict"),
+        ("list.pth", None, r"list.pth: holds a list, expected a PyTorch state_dict"),
+        ("one_d.pth", None, r"one_d.pth: top.layers.1.A.0 .* has shape \(5,\), expected \(sequences, steps, 6\)"),
+        ("module.pth", None, r"module.pth: holds pickled Python objects .* nothing of it was run"),
+    ],
+)
+def test_import_refuses_hostile_and_malformed_files_with_one_line(torch_files, tmp_path, model, generate, message):
+    d, src = torch_files
+    model_path = d / model if model else src / "model_00200000.pth"
+    generate_path = d / generate if generate else src / "generate_00200000.npy"
+    line = one_line(cli(["import", model_path, generate_path, "--out", tmp_path / "o.npz"]))
+    assert re.search(message, line), line
+    assert "weights_only=False" not in line
+    assert not (d / "MARKER").exists()  # the hostile pickle ran nothing
+    assert not (tmp_path / "o.npz").exists()
+
+
+def test_the_authors_result_dictionary_loads_with_the_restricted_unpickler(published):
+    torch = pytest.importorskip("torch")
+    from pvrnn.importer import read_result_dict
+
+    path = published / "trained_model" / "generate_00200000.npy"
+    ours, theirs = read_result_dict(path), np.load(path, allow_pickle=True).item()
+    assert list(ours) == list(theirs)
+    for key, value in theirs.items():
+        for a, b in zip(
+            ours[key] if isinstance(value, list) else [ours[key]], value if isinstance(value, list) else [value]
+        ):
+            assert torch.equal(a, b) if isinstance(b, torch.Tensor) else a == b, key

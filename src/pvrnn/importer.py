@@ -12,6 +12,9 @@ The published model has the baseline architecture (executive 1 latent; associati
 
 from __future__ import annotations
 
+import io
+import pickle
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -24,7 +27,7 @@ from .ensemble import LearningState, optimizer
 from .errors import CheckpointError
 from .model import AreaWeights, Posterior, Weights, network_key
 
-__all__ = ["read_published", "published_config", "import_published", "import_to_checkpoint"]
+__all__ = ["read_published", "read_result_dict", "published_config", "import_published", "import_to_checkpoint"]
 
 #: (prefix of the area in the state_dict, prefix of its results in generate_*.npy)
 _SENSORY_PREFIXES = (
@@ -44,6 +47,97 @@ def _torch():
     return torch
 
 
+def _allowed_globals(torch) -> dict[tuple[str, str], Callable]:
+    """What the authors' generate_*.npy may rebuild: NumPy arrays, ordered dicts and torch tensors.
+
+    The file is a pickled dict of torch tensors (docs/semantics.md#the-authors-files);
+    a tensor's storage is a nested ``torch.save`` blob, read here with torch's own
+    restricted loader (``weights_only=True``) instead of the unrestricted one its
+    pickle names. Anything else (``os.system``, ``builtins.eval``, ...) is refused.
+    """
+    import collections
+
+    reconstruct = np._core.multiarray._reconstruct  # type: ignore[attr-defined]
+
+    def storage_from_bytes(blob: bytes):
+        return torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+
+    return {
+        ("numpy", "ndarray"): np.ndarray,
+        ("numpy", "dtype"): np.dtype,
+        ("numpy.core.multiarray", "_reconstruct"): reconstruct,
+        ("numpy._core.multiarray", "_reconstruct"): reconstruct,
+        ("collections", "OrderedDict"): collections.OrderedDict,
+        ("torch._utils", "_rebuild_tensor_v2"): torch._utils._rebuild_tensor_v2,
+        ("torch.storage", "_load_from_bytes"): storage_from_bytes,
+    }
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    """An unpickler that rebuilds only the globals it is given; any other one is refused, unrun."""
+
+    def __init__(self, file, allowed: dict[tuple[str, str], Callable]):
+        super().__init__(file)
+        self._allowed = allowed
+
+    def find_class(self, module: str, name: str):
+        try:
+            return self._allowed[(module, name)]
+        except KeyError:
+            raise pickle.UnpicklingError(f"refused to rebuild {module}.{name}") from None
+
+
+def read_result_dict(path: str | Path) -> dict:
+    """The authors' result dictionary (``generate_*.npy``), unpickled without running foreign code.
+
+    The ``.npy`` holds a 0-d object array whose pickle may name only the globals of
+    :func:`_allowed_globals`; a file naming any other (which an ordinary
+    ``np.load(..., allow_pickle=True)`` would call) is refused before anything runs.
+    """
+    torch = _torch()
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read_header = (
+                np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            )
+            shape, _, dtype = read_header(f)
+            if dtype.kind != "O" or shape != ():
+                raise CheckpointError(
+                    f"{path}: holds a {dtype} array of shape {shape}; expected the authors' result "
+                    "dictionary (a pickled dict of tensors)"
+                )
+            value = _RestrictedUnpickler(f, _allowed_globals(torch)).load()
+    except CheckpointError:
+        raise
+    except pickle.UnpicklingError as err:
+        raise CheckpointError(f"{path}: {err}; not the authors' result dictionary, nothing of it was run") from None
+    except Exception as err:  # a truncated or foreign file: numpy's and pickle's own errors
+        raise CheckpointError(f"{path}: not the authors' result dictionary ({type(err).__name__}: {err})") from None
+    result = value.item() if isinstance(value, np.ndarray) and value.shape == () else value
+    if not isinstance(result, dict):
+        raise CheckpointError(f"{path}: holds a {type(result).__name__}, expected the authors' result dictionary")
+    return result
+
+
+def _read_state_dict(path: Path, torch) -> dict:
+    """The authors' ``model_*.pth`` state_dict, read by torch's restricted loader."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        # torch's own message advises weights_only=False, which would run the file's code
+        raise CheckpointError(
+            f"{path}: holds pickled Python objects (e.g. a whole model), not a PyTorch state_dict of "
+            "tensors; nothing of it was run. Give the authors' model_*.pth"
+        ) from None
+    except Exception as err:
+        raise CheckpointError(f"{path}: not a readable PyTorch state_dict ({type(err).__name__}: {err})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: holds a {type(state).__name__}, expected a PyTorch state_dict (a dict)")
+    return state
+
+
 def read_published(model_path: str | Path, generate_path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     """The authors' state_dict and result dict as NumPy arrays (lists stay lists)."""
     torch = _torch()
@@ -51,14 +145,8 @@ def read_published(model_path: str | Path, generate_path: str | Path) -> tuple[d
     for p in (model_path, generate_path):
         if not p.is_file():
             raise CheckpointError(f"{p}: no such file")
-    try:
-        state = torch.load(model_path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise CheckpointError(f"{model_path}: not a readable PyTorch state_dict ({err})") from None
-    try:
-        result = np.load(generate_path, allow_pickle=True).item()
-    except Exception as err:
-        raise CheckpointError(f"{generate_path}: not the authors' result dictionary ({err})") from None
+    state = _read_state_dict(model_path, torch)
+    result = read_result_dict(generate_path)
 
     def conv(v):
         if isinstance(v, (list, tuple)):
@@ -93,9 +181,15 @@ def import_published(
     state, result = read_published(model_path, generate_path)
     config = published_config()
     m: ModelConfig = config.model
-    S, T = np.asarray(state.get("top.layers.1.A.0", np.zeros((0, 0, 0)))).shape[:2]
-    if S == 0:
-        raise CheckpointError(f"{model_path}: no adaptive variables 'top.layers.1.A.0'")
+    if "top.layers.1.A.0" not in state:
+        raise CheckpointError(f"{model_path}: no adaptive variables 'top.layers.1.A.0'; not the published PV-RNN model")
+    adaptive_top = np.asarray(state["top.layers.1.A.0"])
+    if adaptive_top.ndim != 3 or adaptive_top.shape[0] == 0:
+        raise CheckpointError(
+            f"{model_path}: top.layers.1.A.0 (the association's adaptive variables) has shape "
+            f"{adaptive_top.shape}, expected (sequences, steps, {2 * m.association.z_units})"
+        )
+    S, T = adaptive_top.shape[:2]
 
     def one(x: np.ndarray) -> jax.Array:
         """An array as the leaf of a one-network ensemble: (...) -> (1, ...)."""
