@@ -23,8 +23,8 @@ from .ensemble import LearningState
 from .environment import Environment, environment_kind
 from .errors import CheckpointError, ConfigError
 from .files import array_digest, file_digest
-from .training import train
 from .results import save_results
+from .training import train
 
 __all__ = [
     "experiment_data",

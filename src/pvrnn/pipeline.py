@@ -106,9 +106,9 @@ def reproduce(
     from .checkpoint import latest_checkpoint
     from .experiment import experiment_data, test_phase
     from .files import file_digest
-    from .training import train
     from .report import write_report
     from .summary import PROVENANCE_FILE, provenance
+    from .training import train
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
