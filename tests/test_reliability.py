@@ -532,3 +532,40 @@ def test_the_authors_result_dictionary_loads_with_the_restricted_unpickler(publi
             ours[key] if isinstance(value, list) else [ours[key]], value if isinstance(value, list) else [value]
         ):
             assert torch.equal(a, b) if isinstance(b, torch.Tensor) else a == b, key
+
+
+def _target_files_in_a_small_process(directory: Path) -> subprocess.CompletedProcess:
+    """``data.target_files(directory)`` in a child limited to 1.5 GiB of data, so that a cost
+    growing with the numbers' range fails there (MemoryError), not on this machine."""
+    import resource
+
+    code = (
+        "import sys\nfrom pvrnn.data import target_files\nfrom pvrnn.errors import DataError\n"
+        f"try:\n    target_files({str(directory)!r})\nexcept DataError as err:\n    print(err)\n"
+    )
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_DATA, (3 << 29, 3 << 29))
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, preexec_fn=limit, env=env
+    )
+
+
+def test_a_huge_file_number_costs_what_the_files_present_cost(tmp_path):
+    d = _data_dir(tmp_path, ["target_0000.txt", "target_999999999999.txt"])
+    proc = _target_files_in_a_small_process(d)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == (
+        f"{d}: the target files are numbered 0-999999999999 but 999999999998 number(s) are missing "
+        "(1, 2, 3, 4, 5 ...); the context of a file follows from its position, so renumber the files without gaps"
+    )
+
+
+def test_only_ascii_digits_number_a_file(tmp_path):
+    d = _data_dir(tmp_path, ["target_0000.txt", "target_0001.txt", "target_\u0660\u0660\u0660\u0662.txt"])
+    with pytest.raises(
+        DataError, match=r"'target_\\u0660\\u0660\\u0660\\u0662.txt' numbers its file with digits other"
+    ):
+        load_sequences(d, 5)

@@ -43,7 +43,7 @@ __all__ = [
 #: Within each block of 8 sequences, externally produced sequence k sees the object
 #: trajectory of self-produced sequence BLOCK_SHUFFLE[k mod 8] of the same block.
 BLOCK_SHUFFLE = (2, 7, 4, 1, 6, 3, 0, 5)
-TARGET_PATTERN = re.compile(r"target_(\d+)\.txt$")
+TARGET_PATTERN = re.compile(r"target_([0-9]+)\.txt")  # ASCII digits only (\d also takes e.g. Arabic-Indic ones)
 
 
 @dataclass(frozen=True)
@@ -154,12 +154,34 @@ def _is_float(s: str) -> bool:
         return False
 
 
+def _first_missing(numbers: list[int], at_most: int) -> list[int]:
+    """The first ``at_most`` numbers missing between the smallest and largest of the sorted, distinct ``numbers``.
+
+    Walks the gaps between neighbours, so the cost is bounded by the numbers present,
+    not by the range they span (``target_999999999999.txt`` alone must not build a
+    list of a trillion numbers).
+    """
+    missing: list[int] = []
+    for a, b in zip(numbers, numbers[1:]):
+        missing.extend(range(a + 1, min(b, a + 1 + at_most - len(missing))))
+        if len(missing) >= at_most:
+            break
+    return missing
+
+
 def target_files(directory: str | Path) -> list[Path]:
     """The ``target_*.txt`` files of a directory in numeric order."""
     directory = Path(directory)
     if not directory.is_dir():
         raise DataError(f"{directory}: not a directory")
-    files = [p for p in directory.iterdir() if TARGET_PATTERN.fullmatch(p.name)]
+    names = [p for p in directory.iterdir() if p.name.startswith("target_")]
+    odd = next(
+        (p.name for p in names if re.fullmatch(r"target_(\d+)\.txt", p.name) and not TARGET_PATTERN.fullmatch(p.name)),
+        None,
+    )
+    if odd is not None:
+        raise DataError(f"{directory}: {odd!a} numbers its file with digits other than ASCII 0-9; rename it")
+    files = [p for p in names if TARGET_PATTERN.fullmatch(p.name)]
     if not files:
         raise DataError(f"{directory}: no target_*.txt files")
 
@@ -176,11 +198,11 @@ def target_files(directory: str | Path) -> list[Path]:
     # numbering would silently move the boundary between the contexts.
     first, last = number(files[0]), number(files[-1])
     if last - first + 1 != len(files):
-        present = {number(p) for p in files}
-        missing = [n for n in range(first, last + 1) if n not in present]
-        shown = ", ".join(map(str, missing[:5])) + (" ..." if len(missing) > 5 else "")
+        missing = _first_missing([number(p) for p in files], 5)
+        count = last - first + 1 - len(files)
+        shown = ", ".join(map(str, missing)) + (" ..." if count > len(missing) else "")
         raise DataError(
-            f"{directory}: the target files are numbered {first}-{last} but {len(missing)} number(s) "
+            f"{directory}: the target files are numbered {first}-{last} but {count} number(s) "
             f"are missing ({shown}); the context of a file follows from its position, so renumber "
             "the files without gaps"
         )
