@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import random
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -125,3 +126,92 @@ def test_sigterm_finishes_the_chunk_writes_a_checkpoint_and_exits_143(tmp_path, 
     history, _ = load_arrays(run / "history.npz")
     assert history["epochs"][-1] == epoch  # checkpoint and history agree
     assert not (run / ".pvrnn.lock").exists()  # the lock went with the process
+
+
+# ---------------------------------------------------------------- Ctrl-C and SIGHUP from outside
+
+
+def _signal_command(args: list, after: str, delay: float, signum: int, cache: Path) -> tuple[int, str]:
+    """Run ``pvrnn ARGS`` as a real process; send ``signum`` ``delay`` s after ``after`` shows in its
+    output; return (exit status, stdout and stderr together)."""
+    import os
+    import signal
+    import time
+
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(sys.path),
+        "JAX_COMPILATION_CACHE_DIR": str(cache),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pvrnn.cli", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as in a terminal
+    )
+    assert proc.stdout is not None
+    seen = b""
+    while after.encode() not in seen:
+        byte = proc.stdout.read(1)
+        assert byte, f"ended before {after!r}: {seen.decode(errors='replace')[-3000:]}"
+        seen += byte
+    time.sleep(delay)
+    proc.send_signal(signum)
+    rest = proc.stdout.read()
+    return proc.wait(timeout=300), (seen + rest).decode(errors="replace")
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory) -> Path:
+    """A tiny learned run directory (2 networks, 20 epochs, a 20-step test phase)."""
+    from click.testing import CliRunner
+
+    from pvrnn.cli import main
+
+    root = tmp_path_factory.mktemp("small-run")
+    cfg = to_dict(tiny_config(networks=2, epochs=20))
+    cfg["test"]["trials"] = 2
+    (root / "tiny.json").write_text(json.dumps(cfg))
+    res = CliRunner().invoke(
+        main, ["train", "--config", str(root / "tiny.json"), "--out", str(root / "run"), "--quiet"]
+    )
+    assert res.exit_code == 0, res.output
+    return root
+
+
+def _assert_clean_stop(rc: int, stderr: str, code: int = 130) -> None:
+    assert rc == code, (rc, stderr[-3000:])
+    assert "Traceback" not in stderr and "Segmentation" not in stderr, stderr[-3000:]
+
+
+@pytest.mark.parametrize("delay", [0.2, 1.5])
+def test_ctrl_c_during_the_test_phase_exits_130_without_a_crash(small_run, jax_cache, delay):
+    # the bar appears before the first chunk is compiled and dispatched: the signal lands
+    # while XLA works (before the fix: a segmentation fault, exit status 139)
+    out = small_run / "t.npz"
+    args = ["test", small_run / "run", "--out", out, "--set", "test.iterations=40"]
+    rc, stderr = _signal_command(args, "test phase (", delay, signal.SIGINT, jax_cache)
+    _assert_clean_stop(rc, stderr)
+    assert "interrupted; files written so far are complete" in stderr
+    assert not out.exists() and not list(small_run.glob(".t.npz*"))
+
+
+def test_ctrl_c_early_in_train_and_sighup_while_learning(small_run, jax_cache):
+    cfg = small_run / "tiny.json"
+    # Ctrl-C while learning starts (compiling): a checkpoint of the epoch reached, 130
+    run = small_run / "early"
+    args = ["train", "--config", cfg, "--out", run, "--epochs", "100000", "--quiet"]
+    rc, stderr = _signal_command(args, "data:", 0.5, signal.SIGINT, jax_cache)
+    _assert_clean_stop(rc, stderr)
+    # SIGHUP (the terminal closed) while learning: like SIGTERM, a checkpoint, the lock released, 129
+    run = small_run / "hup"
+    args = ["train", "--config", cfg, "--out", run, "--epochs", "100000"]
+    rc, stderr = _signal_command(args, "epoch 10:", 0.0, signal.SIGHUP, jax_cache)
+    _assert_clean_stop(rc, stderr, 129)
+    stop = [x for x in stderr.splitlines() if x.startswith("stopped by SIGHUP at epoch")]
+    assert len(stop) == 1 and "checkpoint" in stop[0], stderr[-3000:]
+    epoch = int(stop[0].split("at epoch ")[1].split()[0])
+    assert (run / "checkpoints" / f"epoch_{epoch:08d}.npz").is_file()
+    assert not (run / ".pvrnn.lock").exists()

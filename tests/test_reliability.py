@@ -569,3 +569,71 @@ def test_only_ascii_digits_number_a_file(tmp_path):
         DataError, match=r"'target_\\u0660\\u0660\\u0660\\u0662.txt' numbers its file with digits other"
     ):
         load_sequences(d, 5)
+
+
+# ---------------------------------------------------------------- reproduce's stages
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    """A tiny ``pvrnn reproduce`` run (2 networks, 20 epochs, 2 test trials, no comparison variants)."""
+    from pvrnn.pipeline import reproduce
+
+    cfg = tiny_config(networks=2, epochs=20)
+    cfg = dataclasses.replace(cfg, test=dataclasses.replace(cfg.test, trials=2, compare_executive_kl=False))
+    run = tmp_path_factory.mktemp("reproduced") / "R"
+    reproduce(cfg, run, progress=False, animation=False)
+    return cfg, run
+
+
+def _reproduce_again(cfg, run: Path, caplog) -> list[str]:
+    """Run reproduce once more; its stage lines."""
+    import logging
+
+    from pvrnn.pipeline import reproduce
+
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="pvrnn"):
+        reproduce(cfg, run, progress=False, animation=False)
+    return [r.getMessage() for r in caplog.records]
+
+
+def test_a_finished_stage_counts_only_if_its_file_is_its_own(reproduced, tmp_path, caplog):
+    cfg, original = reproduced
+    run = tmp_path / "R"
+    shutil.copytree(original, run)
+    results = run / "test_results.npz"
+    good = results.read_bytes()
+    # truncated: before, skipped as done, then BadZipFile for ever
+    results.write_bytes(good[: len(good) // 2])
+    lines = _reproduce_again(cfg, run, caplog)
+    assert any(
+        "test_results.npz: not a readable pvrnn file" in x and "running this test phase again" in x for x in lines
+    )
+    assert results.read_bytes() == good  # the rerun is the same computation
+    # one network's results (as if copied from another run): redone
+    arrays, meta = load_arrays(results)
+    save_arrays(results, {k: v[:1] for k, v in arrays.items()}, {**meta, "seeds": meta["seeds"][:1]})
+    lines = _reproduce_again(cfg, run, caplog)
+    assert any("holds 1 network(s), the run 2; running this test phase again" in x for x in lines), lines
+    # made with other test settings (pvrnn test --set test.trials=1 into the run): redone
+    save_arrays(
+        results, arrays, {**meta, "config": {**meta["config"], "test": {**meta["config"]["test"], "trials": 1}}}
+    )
+    lines = _reproduce_again(cfg, run, caplog)
+    assert any("made with other test.* settings; running this test phase again" in x for x in lines), lines
+    assert results.read_bytes() == good
+    # the intact file of this stage: skipped
+    lines = _reproduce_again(cfg, run, caplog)
+    assert any("test phase: done already, skipped" in x for x in lines), lines
+
+
+def test_a_damaged_stages_file_is_checked_again_not_a_traceback(reproduced, tmp_path, caplog):
+    cfg, original = reproduced
+    run = tmp_path / "R"
+    shutil.copytree(original, run)
+    text = (run / "stages.json").read_text()
+    (run / "stages.json").write_text(text[: len(text) // 2])
+    lines = _reproduce_again(cfg, run, caplog)
+    assert any("stages.json: not valid JSON" in x for x in lines), lines
+    assert json.loads((run / "stages.json").read_text())["learn"]["epoch"] == 20

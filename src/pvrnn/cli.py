@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import click
@@ -26,16 +29,45 @@ from .learning import PASS_MODES
 
 __all__ = ["main"]
 
-#: What the commands report as one line (PvrnnError covers ConfigError, DataError,
-#: CheckpointError, OutputError, RunLocked, TrainingDiverged).
-_ERRORS = (PvrnnError, ImportError, FileExistsError)
+
+class _SignalExit(SystemExit):
+    """The end of a command stopped by a signal: exit status 128 + its number (130 for Ctrl-C)."""
+
+
+def _stop_at_once(signum, frame) -> None:
+    """A second signal while an interrupted command settles: end the process now (every write is atomic)."""
+    os._exit(128 + signum)
+
+
+def _settle_device_work() -> None:
+    """Wait until the device work an interrupted command dispatched has finished.
+
+    JAX dispatches asynchronously: a Ctrl-C lands in Python while XLA still runs
+    computations on its threads, and tearing the interpreter down under them crashed
+    the process (a segmentation fault instead of exit status 130). Waiting on every
+    live array lets those computations end first; a second Ctrl-C meanwhile ends the
+    process at once.
+    """
+    jax = sys.modules.get("jax")
+    if jax is None:  # nothing was ever dispatched
+        return
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, _stop_at_once)
+    for array in jax.live_arrays():
+        try:
+            array.block_until_ready()
+        except Exception:  # noqa: BLE001 - a deleted or failed buffer has nothing left to wait for
+            pass
 
 
 def _friendly(fn):
     """Turn the project's own errors and OS errors into one clear line and exit status 1.
 
-    A learning run stopped by SIGINT/SIGTERM (after writing its checkpoint) exits
-    with 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM).
+    A learning run stopped by SIGINT/SIGTERM/SIGHUP (after writing its checkpoint)
+    exits with 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM, 129 for
+    SIGHUP); any other command stopped by Ctrl-C exits with 130 once the device work
+    in flight has finished.
     """
 
     @functools.wraps(fn)
@@ -43,17 +75,42 @@ def _friendly(fn):
         try:
             return fn(*args, **kwargs)
         except Interrupted as err:
+            _settle_device_work()
             click.echo(str(err), err=True)
-            sys.exit(128 + err.signum)
-        except _ERRORS as err:
+            raise _SignalExit(128 + err.signum) from None
+        except PvrnnError as err:  # every error pvrnn raises on purpose (pvrnn.errors)
             raise click.ClickException(str(err)) from None
         except OSError as err:
             raise click.ClickException(os_error_line(err)) from None
         except KeyboardInterrupt:
+            _settle_device_work()
             click.echo("interrupted; files written so far are complete (every write is atomic)", err=True)
-            sys.exit(130)
+            raise _SignalExit(130) from None
 
     return wrapper
+
+
+class _Commands(click.Group):
+    """The ``pvrnn`` group; run as a program, a command stopped by a signal ends without interpreter teardown.
+
+    Its locks are released and its temporaries removed by then (the stack has
+    unwound), and the device work has finished (:func:`_settle_device_work`);
+    destroying XLA's runtime at interpreter exit can still crash while its threads
+    wind down, so the process ends with ``os._exit`` after flushing its output.
+    ``CliRunner`` (tests) calls :meth:`main`, not this, and sees an ordinary
+    ``SystemExit``.
+    """
+
+    def __call__(self, *args, **kwargs):
+        try:
+            return self.main(*args, **kwargs)
+        except _SignalExit as end:
+            for stream in (sys.stdout, sys.stderr):
+                try:
+                    stream.flush()
+                except (OSError, ValueError):  # a closed pipe: nothing more to say
+                    pass
+            os._exit(end.code if isinstance(end.code, int) else 1)
 
 
 def _run_dir_of(path: Path) -> Path | None:
@@ -147,6 +204,7 @@ def _examples(*lines: str) -> str:
 
 
 @click.group(
+    cls=_Commands,
     context_settings={"help_option_names": ["-h", "--help"], "show_default": True},
     epilog=_examples(
         "pvrnn reproduce                                    # the embedded default, minutes",

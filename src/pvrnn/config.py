@@ -31,7 +31,7 @@ from typing import Any, Literal, NoReturn
 
 import numpy as np
 
-from .errors import ConfigError
+from .errors import ConfigError, FieldError
 
 __all__ = [
     "AreaConfig",
@@ -70,34 +70,12 @@ def _join(prefix: str, name: str) -> str:
     return f"{prefix}{name}" if name.startswith("[") else f"{prefix}.{name}"
 
 
-class _FieldError(ConfigError):
-    """A failed check of one field, named relative to the dataclass that checked it.
-
-    ``section`` is where that dataclass usually sits (``"test"``); [`from_dict`][pvrnn.config.from_dict],
-    which knows the path the values were read from (``"model.sensory[1]"``), names the
-    field by that path instead (`at`).
-    """
-
-    def __init__(self, section: str, field_name: str, detail: str):
-        super().__init__(f"{_join(section, field_name)}: {detail}")
-        self.field_name = field_name
-        self.detail = detail
-
-    def at(self, where: str) -> ConfigError:
-        """The same failure as a plain [`ConfigError`][pvrnn.errors.ConfigError], the field named below ``where``."""
-        return ConfigError(f"{_join(where, self.field_name)}: {self.detail}")
-
-    def __reduce__(self):
-        # Unpickles (e.g. from a Ray worker) as the plain ConfigError it reads as.
-        return ConfigError, (str(self),)
-
-
 def _checker(section: str) -> Callable[[bool, str, str], None]:
-    """``require(condition, field_name, detail)``, raising `_FieldError` in ``section``."""
+    """``require(condition, field_name, detail)``, raising [`FieldError`][pvrnn.errors.FieldError] in ``section``."""
 
     def require(condition: bool, field_name: str, detail: str) -> None:
         if not condition:
-            raise _FieldError(section, field_name, detail)
+            raise FieldError(section, field_name, detail)
 
     return require
 
@@ -133,7 +111,7 @@ def _canonical(tp: Any, value: Any, require: Callable[[bool, str, str], None], n
 
     Integers become ``int`` (so that numpy integers serialise to JSON), numbers of a
     float field become ``float``, a list of a tuple field becomes a tuple (the configs
-    are hashable). Raises `_FieldError` through ``require`` for field ``name``.
+    are hashable). Raises [`FieldError`][pvrnn.errors.FieldError] through ``require`` for field ``name``.
     """
     origin = typing.get_origin(tp)
     if origin is Literal:
@@ -655,7 +633,7 @@ def from_dict(cls: type, data: dict, where: str = "") -> Any:
     kwargs = {name: _structure(types_[name], value, _join(where, name)) for name, value in data.items()}
     try:
         return cls(**kwargs)
-    except _FieldError as err:
+    except FieldError as err:
         # At the top (where == "") the section's own name is the path already.
         raise (err.at(where) if where else err) from None
 

@@ -3,7 +3,8 @@
 Every error the project raises on purpose derives from [`PvrnnError`][pvrnn.errors.PvrnnError], so the
 command line catches one thing and prints its message as one line. The subclasses
 keep the built-in bases they always had (``ValueError`` for bad input,
-``RuntimeError`` for a run that cannot go on), so code written against those keeps
+``RuntimeError`` for a run that cannot go on, ``ImportError`` for a missing
+optional package), so code written against those keeps
 working. This module imports nothing from the package: every other module may
 import it.
 """
@@ -15,12 +16,14 @@ import errno as _errno
 __all__ = [
     "PvrnnError",
     "ConfigError",
+    "FieldError",
     "DataError",
     "CheckpointError",
     "OutputError",
     "RunLocked",
     "TrainingDiverged",
     "Interrupted",
+    "MissingDependency",
     "os_error_line",
 ]
 
@@ -31,6 +34,35 @@ class PvrnnError(Exception):
 
 class ConfigError(PvrnnError, ValueError):
     """A configuration value or file is invalid; the message names the field."""
+
+
+def _dotted(prefix: str, name: str) -> str:
+    """``("model", "sensory[1].dim")`` -> ``"model.sensory[1].dim"``; an empty prefix adds nothing."""
+    if not prefix:
+        return name
+    return f"{prefix}{name}" if name.startswith("[") else f"{prefix}.{name}"
+
+
+class FieldError(ConfigError):
+    """A failed check of one config field, named relative to the dataclass that checked it.
+
+    ``section`` is where that dataclass usually sits (``"test"``); a reader that
+    knows the path the values came from (``"model.sensory[1]"``) names the field by
+    that path instead (:meth:`at`).
+    """
+
+    def __init__(self, section: str, field_name: str, detail: str):
+        super().__init__(f"{_dotted(section, field_name)}: {detail}")
+        self.field_name = field_name
+        self.detail = detail
+
+    def at(self, where: str) -> FieldError:
+        """The same failure, the field named below ``where``."""
+        return FieldError(where, self.field_name, self.detail)
+
+    def __reduce__(self):
+        # Unpickles (e.g. from a Ray worker) as the plain ConfigError it reads as.
+        return ConfigError, (str(self),)
 
 
 class DataError(PvrnnError, ValueError):
@@ -64,6 +96,10 @@ class Interrupted(PvrnnError, RuntimeError):
     def __init__(self, message: str, signum: int):
         super().__init__(message)
         self.signum = signum
+
+
+class MissingDependency(PvrnnError, ImportError):
+    """An optional package a command needs is not installed; the message says what to install."""
 
 
 def os_error_line(err: OSError, action: str = "") -> str:

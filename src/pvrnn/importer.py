@@ -24,7 +24,7 @@ import numpy as np
 from .checkpoint import save_checkpoint
 from .config import ExperimentConfig, ModelConfig
 from .ensemble import LearningState, optimizer
-from .errors import CheckpointError
+from .errors import CheckpointError, MissingDependency
 from .model import AreaWeights, Posterior, Weights, network_key
 
 __all__ = ["read_published", "read_result_dict", "published_config", "import_published", "import_to_checkpoint"]
@@ -40,7 +40,7 @@ def _torch():
     try:
         import torch
     except ImportError:
-        raise ImportError(
+        raise MissingDependency(
             "importing the authors' .pth/.npy files needs PyTorch: "
             "pip install 'pvrnn[torch]' (or pip install torch==2.13.0)"
         ) from None

@@ -17,9 +17,11 @@ import logging
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .config import DEFAULT_ENVIRONMENT, ExperimentConfig, TestConfig, profile_config, to_dict
-from .errors import ConfigError
-from .files import json_digest, write_text
+from .errors import CheckpointError, ConfigError, OutputError
+from .files import array_digest, file_digest, json_digest, load_arrays, write_text
 
 __all__ = ["default_config", "reproduce"]
 
@@ -68,17 +70,91 @@ def _test_inputs(config: ExperimentConfig, test: TestConfig, checkpoint_digest: 
     return {"test": to_dict(test), "environment": to_dict(config.environment), "checkpoint": checkpoint_digest}
 
 
+def _read_stages(path: Path) -> dict:
+    """What ``stages.json`` records; a damaged one counts as nothing done (each stage is checked again)."""
+    if not path.is_file():
+        return {}
+    try:
+        stages = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        _log.warning(f"{path}: not valid JSON ({err}); checking every stage again")
+        return {}
+    if not isinstance(stages, dict) or not all(isinstance(v, dict) for v in stages.values()):
+        _log.warning(f"{path}: not a table of stages; checking every stage again")
+        return {}
+    return stages
+
+
+def _results_problem(path: Path, config: ExperimentConfig, test: TestConfig, inputs: dict) -> str | None:
+    """Why the test-results file ``path`` is not the result of this test stage (None: it is).
+
+    It must load, and its own metadata must name this test protocol and environment,
+    this checkpoint and these test trajectories (``inputs``: their digests,
+    ``checkpoint_sha256`` and ``objects_sha256``) and the run's number of networks: a
+    file copied from another run, rewritten by a ``pvrnn test`` with other settings,
+    or truncated is no finished stage.
+    """
+    if not path.is_file():
+        return "missing"
+    try:
+        arrays, meta = load_arrays(path)
+    except CheckpointError as err:
+        return str(err)
+    saved = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+    networks = config.train.networks
+    if meta.get("checkpoint_sha256") != inputs["checkpoint_sha256"]:
+        return f"{path}: from another checkpoint than the run's newest"
+    if meta.get("objects_sha256") != inputs["objects_sha256"]:
+        return f"{path}: made with other test trajectories"
+    if saved.get("test") != to_dict(test) or saved.get("environment") != to_dict(config.environment):
+        return f"{path}: made with other test.* or environment.* settings"
+    sizes = {a.shape[0] if a.ndim else -1 for a in arrays.values()}
+    if len(meta.get("seeds", [])) != networks or sizes != {networks}:
+        return f"{path}: holds {len(meta.get('seeds', []))} network(s), the run {networks}"
+    return None
+
+
+def _test_stage_done(path: Path, config: ExperimentConfig, test: TestConfig, inputs: dict) -> bool:
+    """Whether a test stage is finished: its file is its own (see `_results_problem`); else say why not.
+
+    The file's own metadata decides, not ``stages.json``: it is written with the
+    results, in one atomic write.
+    """
+    problem = _results_problem(path, config, test, inputs)
+    if problem is not None and path.is_file():
+        _log.info(f"{problem}; running this test phase again")
+    return problem is None
+
+
+def _stage_inputs(ckpt: Path, objects) -> dict:
+    """The digests a test stage's results must name: the checkpoint's and the test trajectories'."""
+    return {
+        "checkpoint_sha256": file_digest(ckpt),
+        "objects_sha256": array_digest(np.asarray(objects, np.float32)) if objects is not None else None,
+    }
+
+
+def _learning_done(run_dir: Path, config: ExperimentConfig, learn_key: str, recorded: dict) -> bool:
+    """Whether learning is finished: recorded for this config and epoch, at the newest checkpoint, unchanged since."""
+    from .checkpoint import latest_checkpoint
+
+    ckpt = latest_checkpoint(run_dir)
+    if ckpt is None or recorded.get("key") != learn_key or recorded.get("epoch") != config.train.epochs:
+        return False
+    return recorded.get("checkpoint") == ckpt.name and recorded.get("checkpoint_sha256") == file_digest(ckpt)
+
+
 def _compared_weightings(config, run_dir: Path, ckpt: Path, objects, stages: dict, save_stage, progress: bool) -> None:
     """The test phase again under the other executive-KL weightings (once, every_step and the
     published code's), for the report's comparison; each skipped when done with these inputs."""
     from .experiment import executive_kl_variants, test_phase, variant_results_path
-    from .files import file_digest
 
     checkpoint_digest = file_digest(ckpt)
+    inputs = _stage_inputs(ckpt, objects)
     for weighting, variant in executive_kl_variants(config.test).items():
         path = variant_results_path(run_dir, weighting)
         key = json_digest(_test_inputs(config, variant, checkpoint_digest))
-        if path.is_file() and stages.get(f"test_{weighting}", {}).get("key") == key:
+        if _test_stage_done(path, config, variant, inputs):
             continue
         _log.info(f"[3/4] test phase with the executive KL weighted '{weighting}' (for comparison)")
         t0 = time.perf_counter()
@@ -105,7 +181,6 @@ def reproduce(
     """
     from .checkpoint import latest_checkpoint
     from .experiment import experiment_data, test_phase
-    from .files import file_digest
     from .report import write_report
     from .summary import PROVENANCE_FILE, provenance
     from .training import train
@@ -113,7 +188,7 @@ def reproduce(
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     stages_path = run_dir / "stages.json"
-    stages = json.loads(stages_path.read_text()) if stages_path.is_file() else {}
+    stages = _read_stages(stages_path)
 
     def save_stage(name, **info):
         stages[name] = info
@@ -131,11 +206,11 @@ def reproduce(
     ckpt = latest_checkpoint(run_dir)
     done = stages.get("learn", {})
     state = None
-    if ckpt is not None and done.get("key") == learn_key and done.get("epoch") == config.train.epochs:
+    if ckpt is not None and _learning_done(run_dir, config, learn_key, done):
         _log.info(f"[2/4] learning: done already ({ckpt.name}), skipped")
     else:
         if ckpt is not None and done.get("key") not in (None, learn_key):
-            raise FileExistsError(
+            raise OutputError(
                 f"{run_dir}: holds a learning run of another config; use another run directory (pvrnn reproduce: --out)"
             )
         n, E = config.train.networks, config.train.epochs
@@ -153,7 +228,12 @@ def reproduce(
         assert ckpt is not None  # train writes a checkpoint at its last epoch
         earlier = done.get("seconds", 0.0) if done.get("key") == learn_key else 0.0  # a resumed run adds up
         save_stage(
-            "learn", seconds=earlier + time.perf_counter() - t0, key=learn_key, epoch=state.epoch, checkpoint=ckpt.name
+            "learn",
+            seconds=earlier + time.perf_counter() - t0,
+            key=learn_key,
+            epoch=state.epoch,
+            checkpoint=ckpt.name,
+            checkpoint_sha256=file_digest(ckpt),
         )
 
     # 3. test phase
@@ -162,7 +242,7 @@ def reproduce(
     test_key = json_digest(_test_inputs(config, config.test, checkpoint_digest))
     if objects is None:
         _log.info("[3/4] test phase: no test trajectories in the data; skipped")
-    elif results.is_file() and stages.get("test", {}).get("key") == test_key:
+    elif _test_stage_done(results, config, config.test, _stage_inputs(ckpt, objects)):
         _log.info("[3/4] test phase: done already, skipped")
     else:
         k = objects.shape[0] if config.test.trials == -1 else config.test.trials

@@ -20,6 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ..errors import MissingDependency
 from ..files import write_text
 from .progress import Progress
 from .state import SweepState
@@ -40,7 +41,7 @@ def import_ray():
     try:
         import ray
     except ImportError:
-        raise ImportError(
+        raise MissingDependency(
             "Ray is not installed: pip install 'pvrnn[ray]', or run the settings one after another with --local"
         ) from None
     return ray
