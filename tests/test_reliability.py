@@ -637,3 +637,70 @@ def test_a_damaged_stages_file_is_checked_again_not_a_traceback(reproduced, tmp_
     lines = _reproduce_again(cfg, run, caplog)
     assert any("stages.json: not valid JSON" in x for x in lines), lines
     assert json.loads((run / "stages.json").read_text())["learn"]["epoch"] == 20
+
+
+# ---------------------------------------------------------------- paths, edited configs, exports
+
+
+def test_a_symlink_loop_as_data_or_out_is_one_line(tmp_path):
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    for args, option in (
+        (["train", "--data", loop, "--out", tmp_path / "r"], "--data"),
+        (["train", "--out", loop], "--out"),
+        (["reproduce", "--data", loop, "--out", tmp_path / "r"], "--data"),
+        (["reproduce", "--out", loop], "--out"),
+    ):
+        assert (
+            one_line(cli(args))
+            == f"Error: {option} {loop}: a loop of symbolic links (it leads back to itself); give a real directory"
+        )
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_config_json_that_does_not_describe_the_checkpoints_is_refused(run):
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["model"]["association"]["z_units"] += 3
+    (run / "config.json").write_text(json.dumps(cfg))
+    line = one_line(cli(["analyze", run]))
+    newest = run / "checkpoints" / "epoch_00000020.npz"
+    assert line == (
+        f"Error: {run / 'config.json'}: does not describe the networks of {newest}: "
+        "model.association.z_units: checkpoint 2, config 5; the file was edited: put the run's own config.json back"
+    )
+
+
+def test_report_refuses_to_export_into_the_run_itself(run):
+    before = sorted(p.name for p in run.iterdir())
+    for target in (run, run / "figures"):
+        line = one_line(cli(["report", run, "--export", target]))
+        assert line.startswith(f"Error: --export {target}: lies in the run directory {run}, whose report it would")
+    assert sorted(p.name for p in run.iterdir()) == before
+
+
+def test_given_test_trajectories_set_how_long_a_trial_may_be(made, run, tmp_path):
+    objects = tmp_path / "objects"
+    objects.mkdir()
+    for i in range(2):
+        np.savetxt(objects / f"target_{i:04d}.txt", np.full((30, 5), 0.1), delimiter="\t")
+    out = tmp_path / "t.npz"
+    # the run's own (synthetic) test trajectories have 20 steps; the given ones 30
+    base = ["test", run, "--objects", objects, "--out", out, "--quiet", "--set", "test.iterations=1"]
+    res = cli([*base, "--set", "test.length=25", "--set", "test.switch_step=12"])
+    assert res.exit_code == 0, res.output
+    assert "ran 2×2 trials of 25 steps" in res.output
+    line = one_line(cli([*base, "--set", "test.length=40", "--set", "test.switch_step=12"]))
+    assert line == "Error: test trajectories have 30 steps, but test.length is 40"
+
+
+def test_report_in_the_c_locale_with_a_non_ascii_run_directory(reproduced, tmp_path):
+    _, original = reproduced
+    run = tmp_path / "Lauf-ü"
+    shutil.copytree(original, run)
+    env = {**os.environ, "LANG": "C", "LC_ALL": "C", "PYTHONUTF8": "0", "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "pvrnn.cli", "report", os.fsencode(run)], capture_output=True, env=env, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr.decode(errors="replace")[-3000:]
+    assert b"Traceback" not in proc.stderr
+    assert (run / "report.html").is_file()

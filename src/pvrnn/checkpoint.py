@@ -45,6 +45,7 @@ __all__ = [
     "latest_checkpoint",
     "prune_checkpoints",
     "config_differences",
+    "check_run_config",
 ]
 
 #: ``meta["format"]`` of every checkpoint.
@@ -243,6 +244,27 @@ def load_checkpoint_record(
     )
     record = {k[len(HISTORY_PREFIX) :]: v for k, v in arrays.items() if k.startswith(HISTORY_PREFIX)}
     return state, config, meta, record
+
+
+def check_run_config(run_dir: str | Path, config: ExperimentConfig, source: str | Path) -> None:
+    """Refuse a run's config (read from ``source``, e.g. its config.json) whose model is not the one
+    its newest checkpoint was learned with, so that nothing reports sizes the networks do not have.
+
+    Reads only the checkpoint's metadata; a run without checkpoints passes.
+    """
+    newest = latest_checkpoint(run_dir)
+    if newest is None:
+        return
+    _, meta = load_arrays(newest)
+    saved = meta.get("config", {}).get("model") if isinstance(meta.get("config"), dict) else None
+    if saved is None:
+        return  # a damaged checkpoint is named by whatever loads it
+    diffs = config_differences(saved, to_dict(config.model), "model")
+    if diffs:
+        raise CheckpointError(
+            f"{source}: does not describe the networks of {newest}: {'; '.join(diffs)}; "
+            "the file was edited: put the run's own config.json back"
+        )
 
 
 def newest_usable_checkpoint(

@@ -24,7 +24,7 @@ import click
 from .analysis import FORMULAS
 from .config import PROFILES, DataConfig, ExperimentConfig, load_config
 from .data import SequenceSet
-from .errors import ConfigError, Interrupted, PvrnnError, os_error_line
+from .errors import ConfigError, Interrupted, OutputError, PvrnnError, os_error_line
 from .learning import PASS_MODES
 
 __all__ = ["main"]
@@ -111,6 +111,28 @@ class _Commands(click.Group):
                 except (OSError, ValueError):  # a closed pipe: nothing more to say
                     pass
             os._exit(end.code if isinstance(end.code, int) else 1)
+
+
+def _no_link_loop(**options: str | None) -> None:
+    """Refuse a path option (``data_dir="--data"`` style: option name -> value) that is a loop of symbolic links.
+
+    ``Path.resolve`` raises RuntimeError (Python < 3.13) or OSError ELOOP on one,
+    deep inside whatever touches the path first.
+    """
+    import errno
+
+    for option, value in options.items():
+        if value is None:
+            continue
+        try:
+            Path(value).resolve()
+        except (RuntimeError, OSError) as err:
+            if isinstance(err, OSError) and err.errno != errno.ELOOP:
+                continue  # any other problem is named where the path is used
+            raise OutputError(
+                f"--{option.replace('_', '-')} {value}: a loop of symbolic links (it leads back to itself); "
+                "give a real directory"
+            ) from None
 
 
 def _run_dir_of(path: Path) -> Path | None:
@@ -332,6 +354,8 @@ def train(
     """Learn an ensemble of networks (docs/model.md#learning), checkpointing into --out."""
     from .experiment import experiment_data, learn
 
+    _no_link_loop(data=data_dir, out=run_dir)
+
     extra = {"data.self_count": self_count}
     if data_dir is not None:
         # stored absolute: the run's files must find the data from any working directory
@@ -488,12 +512,15 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
     from .files import ensure_writable, refuse_overwriting
     from .results import estimated_bytes
 
+    _no_link_loop(objects=objects, out=out)
     refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
     # read once: the checkpoint's config is the base of the overrides, its size that
     # of the results, and test_phase runs the networks it holds
     loaded = load_checkpoint(checkpoint)
     state, saved, _ = loaded
     extra = ("test.published_quirks=true",) if published_quirks else ()
+    if objects is not None:  # the given trajectories replace the data's: checks such as test.length's are against them
+        extra += (f"data.test_source={_toml_str(str(Path(objects).resolve()))}",)
     config = _config(config_path, overrides + extra, base=saved) if (config_path or overrides or extra) else saved
     obj = None
     if objects is not None:
@@ -561,6 +588,15 @@ def report(run_dir, export_dir, run_command) -> None:
 
     if not Path(run_dir).is_dir():
         raise click.ClickException(f"{run_dir}: no such run directory")
+    if export_dir is not None and Path(run_dir).resolve() in (
+        Path(export_dir).resolve(),
+        *Path(export_dir).resolve().parents,
+    ):
+        # the export is a trimmed copy (no animation, links for a docs page): it would replace the run's own report
+        raise OutputError(
+            f"--export {export_dir}: lies in the run directory {run_dir}, whose report it would replace; "
+            "export into another directory (e.g. docs/results/NAME)"
+        )
     with locked(run_dir, "pvrnn report"):
         ensure_writable(Path(run_dir) / "figures", 8 << 20, "the figures")
         html = write_report(run_dir)
@@ -606,6 +642,8 @@ def reproduce(profile, config_path, overrides, full, data_dir, networks, epochs,
     from .pipeline import default_config
     from .pipeline import reproduce as run
     from .runlock import locked
+
+    _no_link_loop(data=data_dir, out=run_dir)
 
     _report_stages(quiet)
     if full and profile not in ("quick", "paper"):
@@ -709,6 +747,7 @@ def sweep(
 
     if local and address:
         raise click.UsageError("--local runs without Ray; leave out --address")
+    _no_link_loop(data=data_dir, out=out_dir)
     spec = sw.load_sweep(sweep_file, full=full, data=data_dir)
     out = Path(out_dir) if out_dir else Path("results") / Path(sweep_file).stem
     options = sw.SweepOptions(

@@ -568,7 +568,7 @@ class ExperimentConfig:
             "test.window",
             f"the window ({test.window}) is longer than the trial (test.length = {test.length})",
         )
-        if data.source == "synthetic":
+        if data.source == "synthetic" and not data.test_source:  # the synthetic test trajectories are used
             require(
                 test.trials <= data.test_count,
                 "test.trials",

@@ -152,11 +152,15 @@ def atomic_write(path: str | Path, write: Callable[[IO[bytes]], Any], suffix: st
 def write_text(path: str | Path, text: str) -> Path:
     """Atomically write a UTF-8 text file.
 
+    A path that reached Python through a non-UTF-8 locale (``LC_ALL=C``) holds its
+    undecodable bytes as surrogates; they are written back as those bytes, so the
+    text names the file as the file system does.
+
     Args:
       path: the target file.
       text: its content.
     """
-    return atomic_write(path, lambda f: f.write(text.encode()))
+    return atomic_write(path, lambda f: f.write(text.encode("utf-8", errors="surrogateescape")))
 
 
 # ------------------------------------------------------------------ arrays

@@ -365,7 +365,11 @@ class RunFiles:
 def _run_config(run_dir: Path, results: tuple[TestResults, ExperimentConfig] | None) -> ExperimentConfig:
     path = run_dir / "config.json"
     if path.is_file():
-        return config_from_json(path.read_text(encoding="utf-8", errors="replace"), source=path)
+        from .checkpoint import check_run_config
+
+        config = config_from_json(path.read_text(encoding="utf-8", errors="replace"), source=path)
+        check_run_config(run_dir, config, path)  # a hand-edited config.json must not misreport the networks
+        return config
     if results is not None:
         return results[1]
     raise CheckpointError(f"{run_dir}: neither config.json nor test_results.npz; not a pvrnn run directory")
