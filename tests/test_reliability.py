@@ -111,6 +111,25 @@ def test_errors_share_one_base_and_keep_their_builtin_bases():
     assert issubclass(TrainingDiverged, RuntimeError) and issubclass(RunLocked, PvrnnError)
 
 
+def test_what_the_cli_catches_is_one_public_error_base():
+    from pvrnn import errors
+
+    assert issubclass(errors.MissingDependency, PvrnnError) and issubclass(errors.MissingDependency, ImportError)
+    # a failed field check shows a public type in a user's traceback (it was config._FieldError)
+    with pytest.raises(ConfigError) as caught:
+        load_config(overrides=["test.switch_step=500"])
+    assert type(caught.value) is errors.FieldError and type(caught.value).__module__ == "pvrnn.errors"
+    assert str(caught.value).startswith("test.switch_step: expected within the trial")
+
+
+def test_reproduce_into_a_run_of_another_config_is_an_output_error(run):
+    from pvrnn.pipeline import reproduce
+
+    (run / "stages.json").write_text(json.dumps({"learn": {"key": "another config's"}}))
+    with pytest.raises(OutputError, match="holds a learning run of another config; use another --out"):
+        reproduce(tiny_config(networks=2, epochs=20), run, progress=False)
+
+
 # --------------------------------------------------------------------- data
 
 

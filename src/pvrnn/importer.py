@@ -173,6 +173,19 @@ def _get(state: dict, key: str, shape: tuple[int, ...], source: Path) -> np.ndar
     return v
 
 
+def _sequences_and_steps(state: dict, model: ModelConfig, source: Path) -> tuple[int, int]:
+    """(S, T) of the published adaptive variables: the association's, (S, T, 2 z)."""
+    if "top.layers.1.A.0" not in state:
+        raise CheckpointError(f"{source}: no adaptive variables 'top.layers.1.A.0'; not the published PV-RNN model")
+    adaptive = np.asarray(state["top.layers.1.A.0"])
+    if adaptive.ndim != 3 or adaptive.shape[0] == 0:
+        raise CheckpointError(
+            f"{source}: top.layers.1.A.0 (the association's adaptive variables) has shape "
+            f"{adaptive.shape}, expected (sequences, steps, {2 * model.association.z_units})"
+        )
+    return adaptive.shape[0], adaptive.shape[1]
+
+
 def import_published(
     model_path: str | Path, generate_path: str | Path, epoch: int = 200_000
 ) -> tuple[LearningState, ExperimentConfig]:
@@ -181,15 +194,7 @@ def import_published(
     state, result = read_published(model_path, generate_path)
     config = published_config()
     m: ModelConfig = config.model
-    if "top.layers.1.A.0" not in state:
-        raise CheckpointError(f"{model_path}: no adaptive variables 'top.layers.1.A.0'; not the published PV-RNN model")
-    adaptive_top = np.asarray(state["top.layers.1.A.0"])
-    if adaptive_top.ndim != 3 or adaptive_top.shape[0] == 0:
-        raise CheckpointError(
-            f"{model_path}: top.layers.1.A.0 (the association's adaptive variables) has shape "
-            f"{adaptive_top.shape}, expected (sequences, steps, {2 * m.association.z_units})"
-        )
-    S, T = adaptive_top.shape[:2]
+    S, T = _sequences_and_steps(state, m, model_path)
 
     def one(x: np.ndarray) -> jax.Array:
         """An array as the leaf of a one-network ensemble: (...) -> (1, ...)."""
