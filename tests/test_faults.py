@@ -144,12 +144,12 @@ def _signal_command(args: list, after: str, delay: float, signum: int, cache: Pa
         "JAX_COMPILATION_CACHE_DIR": str(cache),
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
     }
+    # Ctrl-C raises KeyboardInterrupt as in a terminal, even where this test runs with SIGINT ignored
+    start = (
+        "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); from pvrnn.cli import main; main()"
+    )
     proc = subprocess.Popen(
-        [sys.executable, "-m", "pvrnn.cli", *map(str, args)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        env=env,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as in a terminal
+        [sys.executable, "-c", start, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env
     )
     assert proc.stdout is not None
     seen = b""
