@@ -135,7 +135,6 @@ def _signal_command(args: list, after: str, delay: float, signum: int, cache: Pa
     """Run ``pvrnn ARGS`` as a real process; send ``signum`` ``delay`` s after ``after`` shows in its
     output; return (exit status, stdout and stderr together)."""
     import os
-    import signal
     import time
 
     env = {
