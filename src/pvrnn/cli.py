@@ -518,7 +518,7 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
     # of the results, and test_phase runs the networks it holds
     loaded = load_checkpoint(checkpoint)
     state, saved, _ = loaded
-    extra = ("test.published_quirks=true",) if published_quirks else ()
+    extra: tuple[str, ...] = ("test.published_quirks=true",) if published_quirks else ()
     if objects is not None:  # the given trajectories replace the data's: checks such as test.length's are against them
         extra += (f"data.test_source={_toml_str(str(Path(objects).resolve()))}",)
     config = _config(config_path, overrides + extra, base=saved) if (config_path or overrides or extra) else saved
