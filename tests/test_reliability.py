@@ -623,15 +623,21 @@ def test_a_finished_stage_counts_only_if_its_file_is_its_own(reproduced, tmp_pat
     shutil.copytree(original, run)
     results = run / "test_results.npz"
     good = results.read_bytes()
+    arrays, meta = load_arrays(results)
+
+    def same_as_before() -> bool:  # the rerun is the same computation
+        again, again_meta = load_arrays(results)
+        same_meta = {**again_meta, "checkpoint": ""} == {**meta, "checkpoint": ""}  # the path is the copy's
+        return same_meta and all(np.array_equal(again[k], v) for k, v in arrays.items())
+
     # truncated: before, skipped as done, then BadZipFile for ever
     results.write_bytes(good[: len(good) // 2])
     lines = _reproduce_again(cfg, run, caplog)
     assert any(
         "test_results.npz: not a readable pvrnn file" in x and "running this test phase again" in x for x in lines
     )
-    assert results.read_bytes() == good  # the rerun is the same computation
+    assert same_as_before()
     # one network's results (as if copied from another run): redone
-    arrays, meta = load_arrays(results)
     save_arrays(results, {k: v[:1] for k, v in arrays.items()}, {**meta, "seeds": meta["seeds"][:1]})
     lines = _reproduce_again(cfg, run, caplog)
     assert any("holds 1 network(s), the run 2; running this test phase again" in x for x in lines), lines
@@ -641,7 +647,7 @@ def test_a_finished_stage_counts_only_if_its_file_is_its_own(reproduced, tmp_pat
     )
     lines = _reproduce_again(cfg, run, caplog)
     assert any("made with other test.* settings; running this test phase again" in x for x in lines), lines
-    assert results.read_bytes() == good
+    assert same_as_before()
     # the intact file of this stage: skipped
     lines = _reproduce_again(cfg, run, caplog)
     assert any("test phase: done already, skipped" in x for x in lines), lines
