@@ -208,7 +208,9 @@ def test_reproduce_reports_its_stages_through_logging(tmp_path, caplog, capsys):
     (run_dir / "checkpoints" / "epoch_00000010.npz").write_bytes(b"")
     (run_dir / "stages.json").write_text(json.dumps({"learn": {"key": "of another config"}}))
     caplog.set_level(logging.INFO, logger="pvrnn.pipeline")
-    with pytest.raises(FileExistsError, match="another config"):
+    from pvrnn.errors import OutputError
+
+    with pytest.raises(OutputError, match="another config"):
         pipeline.reproduce(tiny_config(networks=1), run_dir, progress=False)
     lines = [(r.name, r.levelno, r.getMessage()) for r in caplog.records]
     assert lines == [

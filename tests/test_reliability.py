@@ -690,7 +690,7 @@ def test_a_config_json_that_does_not_describe_the_checkpoints_is_refused(run):
     line = one_line(cli(["analyze", run]))
     newest = run / "checkpoints" / "epoch_00000020.npz"
     assert line == (
-        f"Error: {run / 'config.json'}: does not describe the networks of {newest}: "
+        f"Error: {run / 'config.json'}: describes another architecture than the networks of {newest}: "
         "model.association.z_units: checkpoint 2, config 5; the file was edited: put the run's own config.json back"
     )
 

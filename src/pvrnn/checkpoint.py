@@ -262,7 +262,7 @@ def check_run_config(run_dir: str | Path, config: ExperimentConfig, source: str 
     diffs = config_differences(saved, to_dict(config.model), "model")
     if diffs:
         raise CheckpointError(
-            f"{source}: does not describe the networks of {newest}: {'; '.join(diffs)}; "
+            f"{source}: describes another architecture than the networks of {newest}: {'; '.join(diffs)}; "
             "the file was edited: put the run's own config.json back"
         )
 
