@@ -126,7 +126,7 @@ def test_reproduce_into_a_run_of_another_config_is_an_output_error(run):
     from pvrnn.pipeline import reproduce
 
     (run / "stages.json").write_text(json.dumps({"learn": {"key": "another config's"}}))
-    with pytest.raises(OutputError, match="holds a learning run of another config; use another --out"):
+    with pytest.raises(OutputError, match="holds a learning run of another config; use another run directory"):
         reproduce(tiny_config(networks=2, epochs=20), run, progress=False)
 
 

@@ -94,10 +94,10 @@ class _Commands(click.Group):
     """The ``pvrnn`` group; run as a program, a command stopped by a signal ends without interpreter teardown.
 
     Its locks are released and its temporaries removed by then (the stack has
-    unwound), and the device work has finished (:func:`_settle_device_work`);
+    unwound), and the device work has finished (`_settle_device_work`);
     destroying XLA's runtime at interpreter exit can still crash while its threads
     wind down, so the process ends with ``os._exit`` after flushing its output.
-    ``CliRunner`` (tests) calls :meth:`main`, not this, and sees an ordinary
+    ``CliRunner`` (tests) calls `main`, not this, and sees an ordinary
     ``SystemExit``.
     """
 

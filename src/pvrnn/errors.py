@@ -48,7 +48,7 @@ class FieldError(ConfigError):
 
     ``section`` is where that dataclass usually sits (``"test"``); a reader that
     knows the path the values came from (``"model.sensory[1]"``) names the field by
-    that path instead (:meth:`at`).
+    that path instead (`at`).
     """
 
     def __init__(self, section: str, field_name: str, detail: str):

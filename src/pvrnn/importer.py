@@ -50,7 +50,8 @@ def _torch():
 def _allowed_globals(torch) -> dict[tuple[str, str], Callable]:
     """What the authors' generate_*.npy may rebuild: NumPy arrays, ordered dicts and torch tensors.
 
-    The file is a pickled dict of torch tensors (docs/semantics.md#the-authors-files);
+    The file is a pickled dict of torch tensors
+    ([docs/semantics.md#the-authors-files](../semantics.md#the-authors-files));
     a tensor's storage is a nested ``torch.save`` blob, read here with torch's own
     restricted loader (``weights_only=True``) instead of the unrestricted one its
     pickle names. Anything else (``os.system``, ``builtins.eval``, ...) is refused.
@@ -91,7 +92,7 @@ def read_result_dict(path: str | Path) -> dict:
     """The authors' result dictionary (``generate_*.npy``), unpickled without running foreign code.
 
     The ``.npy`` holds a 0-d object array whose pickle may name only the globals of
-    :func:`_allowed_globals`; a file naming any other (which an ordinary
+    `_allowed_globals`; a file naming any other (which an ordinary
     ``np.load(..., allow_pickle=True)`` would call) is refused before anything runs.
     """
     torch = _torch()

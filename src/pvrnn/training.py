@@ -1,12 +1,14 @@
-"""The learning run of a run directory: the driver around the compiled step of :mod:`pvrnn.learning`.
+"""The learning run of a run directory: the driver around the compiled step of [`pvrnn.learning`][pvrnn.learning].
 
-:func:`train` learns an ensemble into a run directory (docs/reliability.md#run-directories):
-it starts or resumes the run, advances it chunk by chunk with
-:func:`pvrnn.learning.train_epochs`, stops on divergence, writes checkpoints and the
-learning history (:mod:`pvrnn.checkpoint`, :mod:`pvrnn.history`) and, on SIGINT,
-SIGTERM or SIGHUP, finishes the chunk in flight and writes a checkpoint before
-raising :class:`~pvrnn.errors.Interrupted`. The numbers are those of the compiled
-step alone: a resumed run ends bit for bit where an uninterrupted run ends.
+[`train`][pvrnn.training.train] learns an ensemble into a run directory
+([docs/reliability.md#run-directories](../reliability.md#run-directories)): it starts or
+resumes the run, advances it chunk by chunk with
+[`pvrnn.learning.train_epochs`][pvrnn.learning.train_epochs], stops on divergence, writes
+checkpoints and the learning history ([`pvrnn.checkpoint`][pvrnn.checkpoint],
+[`pvrnn.history`][pvrnn.history]) and, on SIGINT, SIGTERM or SIGHUP, finishes the chunk in
+flight and writes a checkpoint before raising [`Interrupted`][pvrnn.errors.Interrupted].
+The numbers are those of the compiled step alone: a resumed run ends bit for bit where
+an uninterrupted run ends.
 """
 
 from __future__ import annotations
@@ -67,7 +69,8 @@ def _note(message: str) -> None:
 
 
 class _StopRequest:
-    """A stop signal (:data:`STOP_SIGNALS`) while learning: finish the chunk, write a checkpoint, then stop.
+    """A stop signal ([`STOP_SIGNALS`][pvrnn.training.STOP_SIGNALS]) while learning: finish the chunk, write a
+    checkpoint, then stop.
 
     A second signal stops at once (every file is written atomically, so the newest
     checkpoint stays intact). Only the main thread can install signal handlers; in
@@ -354,7 +357,7 @@ def _describe(name: str) -> str:
 def _check_divergence(
     state: LearningState, new: LearningState, F: np.ndarray, F0: np.ndarray, last_good: Path | None
 ) -> None:
-    """Raise :class:`TrainingDiverged` when the chunk from ``state`` to ``new`` diverged.
+    """Raise [`TrainingDiverged`][pvrnn.errors.TrainingDiverged] when the chunk from ``state`` to ``new`` diverged.
 
     ``F``: (epochs, N) free energies of the chunk; ``F0``: (N,) at epoch 0.
     """
@@ -469,13 +472,13 @@ def train(
     at every checkpoint; each checkpoint carries its own record too, so a kill
     between the two files loses nothing). With ``resume``, learning continues from
     the newest usable checkpoint and reaches the same numbers as an uninterrupted
-    run; :data:`RESUMABLE_KEYS` may change on resume (recorded as ``changes`` in the
+    run; [`RESUMABLE_KEYS`][pvrnn.training.RESUMABLE_KEYS] may change on resume (recorded as ``changes`` in the
     checkpoints' and the history's metadata), nothing else.
 
-    The run directory is locked (:mod:`pvrnn.runlock`) while learning runs. On a
-    signal of :data:`STOP_SIGNALS` the current chunk is finished, a checkpoint
-    written and :class:`~pvrnn.errors.Interrupted` raised. Raises
-    :class:`TrainingDiverged` when the free energy or any array of the state stops
+    The run directory is locked ([`pvrnn.runlock`][pvrnn.runlock]) while learning runs. On a
+    signal of [`STOP_SIGNALS`][pvrnn.training.STOP_SIGNALS] the current chunk is finished, a checkpoint
+    written and [`Interrupted`][pvrnn.errors.Interrupted] raised. Raises
+    [`TrainingDiverged`][pvrnn.errors.TrainingDiverged] when the free energy or any array of the state stops
     being finite; every checkpoint written is finite.
     """
     run_dir = Path(run_dir)
