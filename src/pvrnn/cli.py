@@ -51,14 +51,18 @@ def _settle_device_work() -> None:
     jax = sys.modules.get("jax")
     if jax is None:  # nothing was ever dispatched
         return
+    previous = {}
     if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            signal.signal(sig, _stop_at_once)
-    for array in jax.live_arrays():
-        try:
-            array.block_until_ready()
-        except Exception:  # noqa: BLE001 - a deleted or failed buffer has nothing left to wait for
-            pass
+        previous = {sig: signal.signal(sig, _stop_at_once) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        for array in jax.live_arrays():
+            try:
+                array.block_until_ready()
+            except Exception:  # noqa: BLE001 - a deleted or failed buffer has nothing left to wait for
+                pass
+    finally:  # a caller in the same process (a test, a notebook) keeps its own handlers
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _friendly(fn):
