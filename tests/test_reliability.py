@@ -646,7 +646,9 @@ def test_a_finished_stage_counts_only_if_its_file_is_its_own(reproduced, tmp_pat
         results, arrays, {**meta, "config": {**meta["config"], "test": {**meta["config"]["test"], "trials": 1}}}
     )
     lines = _reproduce_again(cfg, run, caplog)
-    assert any("made with other test.* settings; running this test phase again" in x for x in lines), lines
+    assert any("made with other test.* or environment.* settings; running this test phase again" in x for x in lines), (
+        lines
+    )
     assert same_as_before()
     # the intact file of this stage: skipped
     lines = _reproduce_again(cfg, run, caplog)

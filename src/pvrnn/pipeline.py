@@ -100,7 +100,7 @@ def _results_problem(path: Path, config: ExperimentConfig, test: TestConfig, inp
         arrays, meta = load_arrays(path)
     except CheckpointError as err:
         return str(err)
-    saved = meta.get("config") if isinstance(meta.get("config"), dict) else {}
+    saved: dict = meta["config"] if isinstance(meta.get("config"), dict) else {}
     networks = config.train.networks
     if meta.get("checkpoint_sha256") != inputs["checkpoint_sha256"]:
         return f"{path}: from another checkpoint than the run's newest"
