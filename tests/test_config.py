@@ -338,6 +338,8 @@ def test_old_config_json_still_loads():
     # written today: the arm's keys in a table of their own, the rest as before
     written, before = json.loads(config_to_json(ExperimentConfig())), json.loads(old)
     arm = {k: before["test"].pop(k) for k in ("motor_area", "object_area", "kp", "ki", "kd", "pid_updates")}
+    # and how the model is computed (model.recurrence, model.noise), at their defaults
+    before["model"].update(recurrence="auto", noise="auto")
     assert written == {**before, "environment": {"kind": "arm", **arm}}
 
 
