@@ -29,13 +29,13 @@ __all__ = ["default_config", "reproduce"]
 #: stderr unless --quiet; a notebook sees it only if it configures logging).
 _log = logging.getLogger(__name__)
 
-#: Rough costs on a 2-core CPU with the native kernel and the networks spread over
-#: both cores (pvrnn.devices), for the estimates shown: learning per network, sequence
-#: and step of an epoch (4.1 ms per network-epoch of 48 × 200, median, quiet machine;
-#: about twice that on a busy one); the test phase per trial-step-iteration (3.0 s for
-#: 80 trials). ``--full``: about 2.3 h of learning.
-_SECONDS_PER_SEQUENCE_STEP = 4.3e-7
-_SECONDS_PER_TEST_ITERATION = 3.8e-6
+#: Rough costs on a 2-core CPU with the native kernel on its own threads
+#: (pvrnn.parallel), for the estimates shown: learning per network, sequence and step of
+#: an epoch (6.3 ms per network-epoch of 48 × 200, quiet machine; about twice that on a
+#: busy one); the test phase per trial-step-iteration (6.2 s for 80 trials).
+#: ``--full``: about 3.5 h of learning.
+_SECONDS_PER_SEQUENCE_STEP = 6.6e-7
+_SECONDS_PER_TEST_ITERATION = 7.8e-6
 
 
 def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:
