@@ -707,6 +707,13 @@ def _command_line() -> str:
     "the base's profile (e.g. configs/fast.toml) is left out (default: the sweep file's base).",
 )
 @click.option(
+    "--profile",
+    type=click.Choice(PROFILES),
+    default=None,
+    help="Start every setting from this named profile instead of the sweep file's base.profile "
+    "(default: the sweep file's base).",
+)
+@click.option(
     "--data",
     "data_dir",
     type=click.Path(file_okay=False),
@@ -736,6 +743,7 @@ def sweep(
     address,
     local,
     full,
+    profile,
     data_dir,
     only,
     cpus_per_setting,
@@ -752,7 +760,7 @@ def sweep(
     if local and address:
         raise click.UsageError("--local runs without Ray; leave out --address")
     _no_link_loop(data=data_dir, out=out_dir)
-    spec = sw.load_sweep(sweep_file, full=full, data=data_dir)
+    spec = sw.load_sweep(sweep_file, full=full, data=data_dir, profile=profile)
     out = Path(out_dir) if out_dir else Path("results") / Path(sweep_file).stem
     options = sw.SweepOptions(
         cli=sw.parse_sets(overrides),

@@ -25,7 +25,9 @@ def base_config(spec: SweepSpec) -> ExperimentConfig:
     """
     from ..pipeline import default_config
 
-    config = default_config(full=spec.full, data_dir=None if spec.data is None else str(spec.data))
+    data = None if spec.data is None else str(spec.data)
+    # a named profile is complete: base.full adds nothing to it
+    config = default_config(full=spec.full and spec.profile_name is None, data_dir=data, profile=spec.profile_name)
     for path in (spec.profile, spec.config):
         if path is not None:
             config = load_config(path, base=config)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
 
-from ..config import ConfigError, parse_key, split_override
+from ..config import PROFILES, ConfigError, parse_key, split_override
 from .figures import KINDS
 from .names import check_name, grid_name, grid_stems, short_value
 from .verdict import Finding, applicable_findings, finding_from_table
@@ -75,6 +75,10 @@ class SweepSpec:
       title, description: free text for the report.
       full: start from the paper's scale ([`pvrnn.pipeline.default_config`][pvrnn.pipeline.default_config]).
       profile: config file giving the scale (absolute path), left out by ``--full``.
+      profile_name: the named profile the base starts from (one of
+        [`PROFILES`][pvrnn.config.PROFILES]), or None for the default (``quick``, or
+        ``paper`` with ``full``). ``base.profile`` names a file or a profile;
+        ``--profile`` overrides both.
       config: config file always applied (absolute path).
       data: directory of recordings (absolute path), or None for synthetic data.
       base_overrides: overrides applied to every setting, before its own.
@@ -89,6 +93,7 @@ class SweepSpec:
     description: str = ""
     full: bool = False
     profile: Path | None = None
+    profile_name: str | None = None
     config: Path | None = None
     data: Path | None = None
     base_overrides: tuple[tuple[str, Any], ...] = ()
@@ -328,17 +333,34 @@ def _findings(path: Path, raw: list, settings: list[Setting]) -> tuple[Finding, 
     return applicable_findings(names, own)
 
 
-def _base_paths(base: dict, path: Path, full: bool, data: str | Path | None) -> tuple:
-    """The base's profile, config and data paths (absolute; None where not given)."""
+def _base_paths(base: dict, path: Path, full: bool, data: str | Path | None, named: bool = False) -> tuple:
+    """The base's profile, config and data paths (absolute; None where not given);
+    ``named``: the base's or the command line's profile is a name, not a file."""
     root = path.parent
-    profile = None if full or "profile" not in base else _path(base["profile"], f"{path}: base.profile", root, "file")
+    skip = full or named or "profile" not in base
+    profile = None if skip else _path(base["profile"], f"{path}: base.profile", root, "file")
     config = _path(base["config"], f"{path}: base.config", root, "file") if "config" in base else None
     if data is not None:
         return profile, config, _path(str(data), "--data", Path.cwd(), "dir")
     return profile, config, (_path(base["data"], f"{path}: base.data", root, "dir") if "data" in base else None)
 
 
-def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = None) -> SweepSpec:
+def _profile_name(base: dict, path: Path, full: bool, profile: str | None) -> str | None:
+    """The named profile of the base: the command line's ``--profile``, else
+    ``base.profile`` when it is a profile's name (not a file), else None."""
+    named = profile if profile is not None else base.get("profile")
+    if not isinstance(named, str) or named not in PROFILES:
+        if profile is not None:
+            _fail("--profile", f"expected one of {', '.join(PROFILES)}, got {profile!r}")
+        return None
+    if full and named != "paper":
+        _fail("--full", f"is the 'paper' profile; leave it out to use the profile {named!r}")
+    return named
+
+
+def load_sweep(
+    path: str | Path, full: bool = False, data: str | Path | None = None, profile: str | None = None
+) -> SweepSpec:
     """Read and check a sweep file; nothing is written.
 
     ``full`` (the command line's ``--full``) starts from the paper's scale and leaves
@@ -350,6 +372,8 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
       path: the sweep file (TOML).
       full: the command line's ``--full``.
       data: the command line's ``--data``; None keeps the base's.
+      profile: the command line's ``--profile`` (a name of
+        [`PROFILES`][pvrnn.config.PROFILES]); None keeps the base's.
     """
     path = _path(str(path), "sweep file", Path.cwd(), "")
     doc = _read(path)
@@ -358,7 +382,8 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
     is_full = base.get("full", False)
     if not isinstance(is_full, bool):
         _fail(f"{path}: base.full", f"expected true/false, got {is_full!r}")
-    profile, config, data_dir = _base_paths(base, path, full, data)
+    profile_name = _profile_name(base, path, full, profile)
+    profile_file, config, data_dir = _base_paths(base, path, full, data, named=profile_name is not None)
     settings, raw_figures, raw_findings = _collect(path, doc, (path,))
     if not settings:
         _fail(str(path), "no settings; give [[setting]] tables or a [grid]")
@@ -367,7 +392,8 @@ def load_sweep(path: str | Path, full: bool = False, data: str | Path | None = N
         title=_string(doc, "title", str(path), path.stem),
         description=_string(doc, "description", str(path)),
         full=full or is_full,
-        profile=profile,
+        profile=profile_file,
+        profile_name=profile_name,
         config=config,
         data=data_dir,
         base_overrides=_overrides(base.get("set", {}), f"{path}: base.set"),
