@@ -20,18 +20,6 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "pvrnn"
 
-#: Modules not yet checked: another change was still editing them when this test was
-#: written. Empty it (and document what fails) once that change has merged.
-_PENDING = {
-    "pvrnn.cli",
-    "pvrnn.training",
-    "pvrnn.learning",
-    "pvrnn.importer",
-    "pvrnn.pipeline",
-    "pvrnn.data",
-    "pvrnn.errors",
-    "pvrnn.runlock",
-}
 
 
 def _modules() -> list[tuple[str, ast.Module]]:
@@ -43,8 +31,7 @@ def _modules() -> list[tuple[str, ast.Module]]:
         if any(p.startswith("_") for p in parts):  # private modules (pvrnn._native)
             continue
         name = ".".join(parts)
-        if name not in _PENDING:
-            found.append((name, ast.parse(path.read_text(encoding="utf-8"), filename=str(path))))
+        found.append((name, ast.parse(path.read_text(encoding="utf-8"), filename=str(path))))
     return found
 
 

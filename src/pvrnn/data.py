@@ -72,6 +72,10 @@ def context_shuffle(n: int) -> np.ndarray:
 
     Blocks of 8 use `BLOCK_SHUFFLE` (as in the published data); a shorter last
     block of r ≥ 2 sequences is rotated by one. Shape: (n,) int.
+
+    Args:
+      n: the number of sequences to pair (``data.self_count``); a last block of
+        one sequence (n = 8k + 1) raises [`ConfigError`][pvrnn.errors.ConfigError].
     """
     perm = np.empty(n, dtype=int)
     for start in range(0, n, 8):
@@ -96,6 +100,10 @@ def read_target_file(path: str | Path, columns: int) -> np.ndarray:
 
     Returns (T, columns) float32. Raises [`DataError`][pvrnn.errors.DataError] naming the file and line
     for a wrong column count, a non-number, a non-finite value or a value outside [-1, 1].
+
+    Args:
+      path: the file, UTF-8 (or ASCII) text; blank lines are skipped.
+      columns: the number of values every row must hold (D, the sum of the sensory dims).
     """
     path = Path(path)
     try:
@@ -170,7 +178,15 @@ def _first_missing(numbers: list[int], at_most: int) -> list[int]:
 
 
 def target_files(directory: str | Path) -> list[Path]:
-    """The ``target_*.txt`` files of a directory in numeric order."""
+    """The ``target_*.txt`` files of a directory in numeric order.
+
+    Raises [`DataError`][pvrnn.errors.DataError] when the directory holds none, when two
+    files share a number, or when the numbering has a gap (a file's context follows from
+    its position).
+
+    Args:
+      directory: the directory whose ``target_<number>.txt`` files are listed (ASCII digits).
+    """
     directory = Path(directory)
     if not directory.is_dir():
         raise DataError(f"{directory}: not a directory")
@@ -210,7 +226,16 @@ def target_files(directory: str | Path) -> list[Path]:
 
 
 def read_directory(directory: str | Path, columns: int, limit: int | None = None) -> tuple[np.ndarray, list[Path]]:
-    """Read ``target_*.txt`` files of one directory into (S, T, columns) float32."""
+    """Read ``target_*.txt`` files of one directory into (S, T, columns) float32.
+
+    Returns the array and the files read, in numeric order. Raises
+    [`DataError`][pvrnn.errors.DataError] when the files differ in length.
+
+    Args:
+      directory: the directory ([`target_files`][pvrnn.data.target_files]).
+      columns: the number of values per row ([`read_target_file`][pvrnn.data.read_target_file]).
+      limit: read only the first ``limit`` files; None reads all.
+    """
     files = target_files(directory)
     if limit is not None:
         files = files[:limit]
@@ -229,6 +254,11 @@ def load_sequences(directory: str | Path, columns: int, self_count: int = -1) ->
     ``self_count`` ≥ 0 marks the first ``self_count`` files self-produced and the rest
     externally produced; -1 takes the authors' layout (first half self-produced),
     which needs an even number of files.
+
+    Args:
+      directory: the directory of ``target_*.txt`` files (the authors' ``training_targets/``).
+      columns: the number of values per row, D = the sum of the sensory dims.
+      self_count: how many of the files (in numeric order) are self-produced; -1 for half.
     """
     targets, files = read_directory(directory, columns)
     n = len(files)
@@ -246,7 +276,14 @@ def load_sequences(directory: str | Path, columns: int, self_count: int = -1) ->
 
 
 def load_test_objects(directory: str | Path, columns: int, object_columns: slice, count: int = -1) -> np.ndarray:
-    """Test object trajectories: the object columns of a directory's files. (K, T, dim)."""
+    """Test object trajectories: the object columns of a directory's files. (K, T, dim).
+
+    Args:
+      directory: the directory of ``target_*.txt`` files (the authors' ``test_targets/``).
+      columns: the number of values per row of those files (all columns, D).
+      object_columns: the columns kept (dim of them), e.g. the object's x, y.
+      count: read only the first ``count`` files (K = count); -1 reads all.
+    """
     targets, _ = read_directory(directory, columns, None if count == -1 else count)
     return targets[:, :, object_columns]
 
@@ -257,7 +294,16 @@ def _write_sequence_text(f: IO[bytes], seq: np.ndarray) -> None:
 
 
 def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) -> list[Path]:
-    """Write (S, T, D) sequences as ``target_XXXX.txt`` files in the authors' format."""
+    """Write (S, T, D) sequences as ``target_XXXX.txt`` files in the authors' format.
+
+    Each file is written atomically, one row per step, tab-separated, at full float64
+    precision. Returns the paths written.
+
+    Args:
+      directory: where the files go; created if missing.
+      targets: (S, T, D) sequences, one file each.
+      start: the number of the first file (``target_{start:04d}.txt``).
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -270,7 +316,11 @@ def write_sequences(directory: str | Path, targets: np.ndarray, start: int = 0) 
 
 def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
     """The arm's synthetic training sequences and test objects
-    ([`pvrnn.arm_data.synthetic_sequences`][pvrnn.arm_data.synthetic_sequences])."""
+    ([`pvrnn.arm_data.synthetic_sequences`][pvrnn.arm_data.synthetic_sequences]).
+
+    Args:
+      config: the data settings (``self_count``, ``test_count``, length and seed).
+    """
     from .arm_data import synthetic_sequences as arm_sequences
 
     return arm_sequences(config)
@@ -278,7 +328,13 @@ def synthetic_sequences(config: DataConfig) -> tuple[SequenceSet, np.ndarray]:
 
 def synthetic_data(config: DataConfig, environment: EnvironmentConfig) -> tuple[SequenceSet, np.ndarray]:
     """The synthetic training sequences and test trajectories of ``environment``'s kind;
-    [`ConfigError`][pvrnn.data.ConfigError] when it has none."""
+    [`ConfigError`][pvrnn.errors.ConfigError] when it has none.
+
+    Args:
+      config: the data settings (``self_count``, ``test_count``, length and seed).
+      environment: the environment whose kind generates the data
+        ([`EnvironmentKind.synthetic`][pvrnn.environment.EnvironmentKind]).
+    """
     from .environment import environment_kind
 
     kind = environment_kind(environment.kind)
@@ -305,8 +361,14 @@ def write_synthetic(
     default to the paper's (the arm). ``config.source`` is ignored.
 
     Returns the training and the test files written. Raises [`ConfigError`][pvrnn.errors.ConfigError] for a
-    ``self_count`` below 1 and `OutputError` when ``training_targets/`` exists
+    ``self_count`` below 1 and [`OutputError`][pvrnn.errors.OutputError] when ``training_targets/`` exists
     already (files of another data set would mix with these).
+
+    Args:
+      config: the data settings of the synthetic set (``source`` is ignored).
+      directory: the directory that receives ``training_targets/`` and ``test_targets/``.
+      environment: the environment that generates the data; None for the paper's arm.
+      model: the model whose sensory areas lay out a data row; None for the paper's.
     """
     from .environment import environment_kind
     from .errors import OutputError
@@ -334,7 +396,11 @@ def resolve_data_dirs(path: str | Path) -> tuple[Path, Path | None]:
     """Training and test directories of a data path.
 
     A directory in the published layout (``training_targets/`` and ``test_targets/``
-    inside) gives both; a directory of ``target_*.txt`` files is the training set.
+    inside) gives both; a directory of ``target_*.txt`` files is the training set
+    (and None for the test directory).
+
+    Args:
+      path: a data directory in either layout.
     """
     path = Path(path)
     if (path / "training_targets").is_dir():
@@ -346,11 +412,16 @@ def resolve_data_dirs(path: str | Path) -> tuple[Path, Path | None]:
 def load_data(
     config: DataConfig, columns: int, object_columns: slice, environment: EnvironmentConfig | None = None
 ) -> tuple[SequenceSet, np.ndarray | None]:
-    """The training set and test trajectories a [`DataConfig`][pvrnn.data.DataConfig] describes.
+    """The training set and test trajectories a [`DataConfig`][pvrnn.config.DataConfig] describes.
 
-    ``object_columns``: the columns of a data row that are the test trajectories;
-    ``environment``: whose synthetic data ``source = "synthetic"`` means (default the
-    arm's). The test trajectories are None for a data directory without ``test_source``.
+    The test trajectories, (K, T, dim), are None for a data directory without
+    ``test_targets/`` and without ``test_source``.
+
+    Args:
+      config: where the data come from (``source``, ``test_source``, ``self_count``).
+      columns: the number of values per data row, D = the sum of the model's sensory dims.
+      object_columns: the columns of a data row that are the test trajectories (dim of them).
+      environment: whose synthetic data ``source = "synthetic"`` means; None for the arm's.
     """
     test: np.ndarray | None
     if config.source == "synthetic":

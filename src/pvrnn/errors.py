@@ -57,7 +57,12 @@ class FieldError(ConfigError):
         self.detail = detail
 
     def at(self, where: str) -> FieldError:
-        """The same failure, the field named below ``where``."""
+        """The same failure, the field named below ``where``.
+
+        Args:
+          where: the dotted path of the dataclass whose field failed, e.g.
+            ``"model.sensory[1]"``; it replaces ``section``.
+        """
         return FieldError(where, self.field_name, self.detail)
 
     def __reduce__(self):
@@ -105,8 +110,11 @@ class MissingDependency(PvrnnError, ImportError):
 def os_error_line(err: OSError, action: str = "") -> str:
     """One line for an OS error: what failed, on which path, and the system's reason.
 
-    ``action`` (e.g. "cannot write") is put first when given. Example:
-    ``cannot write runs/a/history.npz: No space left on device (ENOSPC)``.
+    Example: ``cannot write runs/a/history.npz: No space left on device (ENOSPC)``.
+
+    Args:
+      err: the error; its ``filename`` (and ``filename2``, for a rename) name the path.
+      action: what was attempted (e.g. ``"cannot write"``), put first; empty for none.
     """
     reason = err.strerror or str(err) or type(err).__name__
     code = _errno.errorcode.get(err.errno, "") if err.errno is not None else ""

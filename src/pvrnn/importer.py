@@ -94,6 +94,9 @@ def read_result_dict(path: str | Path) -> dict:
     The ``.npy`` holds a 0-d object array whose pickle may name only the globals of
     `_allowed_globals`; a file naming any other (which an ordinary
     ``np.load(..., allow_pickle=True)`` would call) is refused before anything runs.
+
+    Args:
+      path: the ``generate_*.npy`` file.
     """
     torch = _torch()
     path = Path(path)
@@ -140,7 +143,13 @@ def _read_state_dict(path: Path, torch) -> dict:
 
 
 def read_published(model_path: str | Path, generate_path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
-    """The authors' state_dict and result dict as NumPy arrays (lists stay lists)."""
+    """The authors' state_dict and result dict as NumPy arrays (lists stay lists).
+
+    Args:
+      model_path: the authors' ``model_*.pth`` (a PyTorch state_dict).
+      generate_path: the authors' ``generate_*.npy`` of the same network
+        ([`read_result_dict`][pvrnn.importer.read_result_dict]).
+    """
     torch = _torch()
     model_path, generate_path = Path(model_path), Path(generate_path)
     for p in (model_path, generate_path):
@@ -187,61 +196,86 @@ def _sequences_and_steps(state: dict, model: ModelConfig, source: Path) -> tuple
     return adaptive.shape[0], adaptive.shape[1]
 
 
-def import_published(
-    model_path: str | Path, generate_path: str | Path, epoch: int = 200_000
-) -> tuple[LearningState, ExperimentConfig]:
-    """The published network as a one-network [`LearningState`][pvrnn.ensemble.LearningState] (fresh Adam state)."""
-    model_path = Path(model_path)
-    state, result = read_published(model_path, generate_path)
-    config = published_config()
-    m: ModelConfig = config.model
-    S, T = _sequences_and_steps(state, m, model_path)
+def _one(x: np.ndarray) -> jax.Array:
+    """An array as the leaf of a one-network ensemble: (...) -> (1, ...)."""
+    return jnp.asarray(x)[None]
 
-    def one(x: np.ndarray) -> jax.Array:
-        """An array as the leaf of a one-network ensemble: (...) -> (1, ...)."""
-        return jnp.asarray(x)[None]
+
+def _published_weights(state: dict, m: ModelConfig, source: Path) -> Weights:
+    """The published connection weights: the association's, then each sensory area's with its readout."""
 
     def area(prefix: str, d: int, z: int, above: int) -> AreaWeights:
         return AreaWeights(
-            recurrent=one(_get(state, f"{prefix}.d_to_h.weight", (d, d), model_path)),
-            latent=one(_get(state, f"{prefix}.z_to_h.weight", (d, z), model_path)),
-            top_down=one(_get(state, f"{prefix}.hd_to_h.weight", (d, above), model_path)),
-            prior=one(_get(state, f"{prefix}.d_to_z.weight", (2 * z, d), model_path)),
+            recurrent=_one(_get(state, f"{prefix}.d_to_h.weight", (d, d), source)),
+            latent=_one(_get(state, f"{prefix}.z_to_h.weight", (d, z), source)),
+            top_down=_one(_get(state, f"{prefix}.hd_to_h.weight", (d, above), source)),
+            prior=_one(_get(state, f"{prefix}.d_to_z.weight", (2 * z, d), source)),
         )
 
     A = m.association
     areas = [area("top.layers.1", A.d_units, A.z_units, m.executive_z_units)]
     readouts: list[jax.Array] = []
-    posts: list[jax.Array] = []
     for (prefix, _, out_key), s in zip(_SENSORY_PREFIXES, m.sensory):
         areas.append(area(prefix, s.d_units, s.z_units, A.d_units))
-        readouts.append(one(_get(state, out_key, (s.dim, s.d_units), model_path)))
+        readouts.append(_one(_get(state, out_key, (s.dim, s.d_units), source)))
+    return Weights(tuple(areas), tuple(readouts))
+
+
+def _published_posterior(state: dict, m: ModelConfig, S: int, T: int, source: Path) -> Posterior:
+    """The published adaptive variables: the executive's (S, 2, z) at t = 0, each area's (T, S, 2, z)."""
 
     def adaptive(key: str, z: int) -> np.ndarray:
-        a = _get(state, key, (S, T, 2 * z), model_path)  # (S, T, [μ…, σ…])
+        a = _get(state, key, (S, T, 2 * z), source)  # (S, T, [μ…, σ…])
         return np.swapaxes(a.reshape(S, T, 2, z), 0, 1)  # (T, S, 2, z)
 
-    posts.append(one(adaptive("top.layers.1.A.0", A.z_units)))
+    posts = [_one(adaptive("top.layers.1.A.0", m.association.z_units))]
     for (prefix, _, _), s in zip(_SENSORY_PREFIXES, m.sensory):
-        posts.append(one(adaptive(f"{prefix}.A.0", s.z_units)))
-    exe = _get(state, "top.layers.0.A.0", (S, T, 2 * m.executive_z_units), model_path)[:, 0]
+        posts.append(_one(adaptive(f"{prefix}.A.0", s.z_units)))
+    exe = _get(state, "top.layers.0.A.0", (S, T, 2 * m.executive_z_units), source)[:, 0]
     exe = exe.reshape(S, 2, m.executive_z_units)
+    return Posterior(_one(exe), tuple(posts))
+
+
+def _published_biases(result: dict, m: ModelConfig, source: str | Path) -> tuple[jax.Array, ...]:
+    """The published unit biases (the association's, then each sensory area's), from the result dict."""
 
     def bias(key: str, index: int, d: int) -> np.ndarray:
         try:
             b = np.asarray(result[key][index], np.float32)
         except (KeyError, IndexError, TypeError):
-            raise CheckpointError(f"{generate_path}: no bias {key}[{index}]") from None
+            raise CheckpointError(f"{source}: no bias {key}[{index}]") from None
         if b.shape != (d,):
-            raise CheckpointError(f"{generate_path}: {key}[{index}] has shape {b.shape}, expected ({d},)")
+            raise CheckpointError(f"{source}: {key}[{index}] has shape {b.shape}, expected ({d},)")
         return b
 
-    bias_arrays = [bias("top_bias_d", 1, A.d_units)]
-    bias_arrays += [bias(f"{short}_bias_d", 0, s.d_units) for (_, short, _), s in zip(_SENSORY_PREFIXES, m.sensory)]
+    arrays = [bias("top_bias_d", 1, m.association.d_units)]
+    arrays += [bias(f"{short}_bias_d", 0, s.d_units) for (_, short, _), s in zip(_SENSORY_PREFIXES, m.sensory)]
+    return tuple(_one(b) for b in arrays)
 
-    weights = Weights(tuple(areas), tuple(readouts))
-    posterior = Posterior(one(exe), tuple(posts))
-    biases = tuple(one(b) for b in bias_arrays)
+
+def import_published(
+    model_path: str | Path, generate_path: str | Path, epoch: int = 200_000
+) -> tuple[LearningState, ExperimentConfig]:
+    """The published network as a one-network [`LearningState`][pvrnn.ensemble.LearningState] (fresh Adam state).
+
+    Returns the state and its configuration
+    ([`published_config`][pvrnn.importer.published_config]). Raises
+    [`CheckpointError`][pvrnn.errors.CheckpointError] naming the file and entry for a
+    missing entry or a shape that is not the baseline architecture's.
+
+    Args:
+      model_path: the authors' ``model_*.pth`` (weights and adaptive variables).
+      generate_path: the authors' ``generate_*.npy`` of the same network (its unit biases).
+      epoch: the epoch recorded in the state (the published network learned 200,000).
+    """
+    model_path = Path(model_path)
+    state, result = read_published(model_path, generate_path)
+    config = published_config()
+    m: ModelConfig = config.model
+    S, T = _sequences_and_steps(state, m, model_path)
+    weights = _published_weights(state, m, model_path)
+    posterior = _published_posterior(state, m, S, T, model_path)
+    biases = _published_biases(result, m, generate_path)
     opt_state = jax.vmap(optimizer(config.train).init)((weights, posterior))
     keys = network_key(0)[None]
     return LearningState(weights, biases, posterior, opt_state, keys, (0,), epoch), config
@@ -250,7 +284,17 @@ def import_published(
 def import_to_checkpoint(
     model_path: str | Path, generate_path: str | Path, out_path: str | Path, data_is_self: np.ndarray | None = None
 ) -> Path:
-    """Import the published network and write it as a pvrnn checkpoint file."""
+    """Import the published network and write it as a pvrnn checkpoint file.
+
+    Returns the checkpoint's path.
+
+    Args:
+      model_path: the authors' ``model_*.pth``.
+      generate_path: the authors' ``generate_*.npy`` of the same network.
+      out_path: the checkpoint file to write.
+      data_is_self: (S,) bool, which training sequences are self-produced, recorded in
+        the checkpoint; None for the authors' layout (the first half).
+    """
     state, config = import_published(model_path, generate_path)
     S = state.posterior.areas[0].shape[2]
     is_self = np.arange(S) < S // 2 if data_is_self is None else np.asarray(data_is_self, bool)

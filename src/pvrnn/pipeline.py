@@ -16,12 +16,16 @@ import json
 import logging
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .config import DEFAULT_ENVIRONMENT, ExperimentConfig, TestConfig, profile_config, to_dict
 from .errors import CheckpointError, ConfigError, OutputError
 from .files import array_digest, file_digest, json_digest, load_arrays, write_text
+
+if TYPE_CHECKING:
+    from .data import SequenceSet
 
 __all__ = ["default_config", "reproduce"]
 
@@ -43,9 +47,14 @@ def default_config(full: bool = False, data_dir: str | None = None, profile: str
 
     ``profile`` names it; without one, ``"paper"`` if ``full`` (the paper's scale),
     else ``"quick"``, the embedded default (minutes on 2 cores; see
-    [`pvrnn.config.profile_config`][pvrnn.config.profile_config]). ``data_dir`` replaces the synthetic data by
-    recordings in the authors' layout (the first half of the training files
-    self-produced).
+    [`pvrnn.config.profile_config`][pvrnn.config.profile_config]).
+
+    Args:
+      full: the paper's scale (the ``"paper"`` profile); with another ``profile`` it is a
+        [`ConfigError`][pvrnn.errors.ConfigError].
+      data_dir: recordings in the authors' layout to learn from instead of the synthetic
+        data (the first half of the training files self-produced); None keeps the profile's.
+      profile: the profile's name; None for ``"paper"`` if ``full``, else ``"quick"``.
     """
     if full and profile not in (None, "paper"):
         raise ConfigError(f"full=True is the 'paper' profile; leave it out to use profile={profile!r}")
@@ -144,7 +153,130 @@ def _learning_done(run_dir: Path, config: ExperimentConfig, learn_key: str, reco
     return recorded.get("checkpoint") == ckpt.name and recorded.get("checkpoint_sha256") == file_digest(ckpt)
 
 
-def _compared_weightings(config, run_dir: Path, ckpt: Path, objects, stages: dict, save_stage, progress: bool) -> None:
+class _StageRecord:
+    """``stages.json`` of a run directory: what each stage recorded, written again after every change."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.stages = _read_stages(path)
+
+    def get(self, name: str) -> dict:
+        """What stage ``name`` recorded; empty when it did not."""
+        return self.stages.get(name, {})
+
+    def save(self, name: str, **info) -> None:
+        """Record ``info`` for stage ``name`` (replacing what it recorded before) and write the file."""
+        self.stages[name] = info
+        write_text(self.path, json.dumps(self.stages, indent=2, sort_keys=True))
+
+
+def _data_stage(config: ExperimentConfig, record: _StageRecord) -> tuple[SequenceSet, np.ndarray | None]:
+    """Stage 1: the training set and test trajectories of ``config`` (``experiment_data``)."""
+    from .experiment import experiment_data
+
+    t0 = time.perf_counter()
+    data, objects = experiment_data(config)
+    S, T, _ = data.targets.shape
+    _log.info(f"[1/4] data: {S} sequences × {T} steps ({int(data.is_self.sum())} self-produced) from {data.source}")
+    record.save("data", seconds=time.perf_counter() - t0, source=data.source, sequences=S, steps=T)
+    return data, objects
+
+
+def _learning_stage(
+    config: ExperimentConfig,
+    run_dir: Path,
+    data: SequenceSet,
+    record: _StageRecord,
+    progress: bool,
+    command: str | None,
+) -> Path:
+    """Stage 2: learning, skipped when done for this config, else started or resumed; returns the newest checkpoint.
+
+    Raises [`OutputError`][pvrnn.errors.OutputError] when ``run_dir`` holds a learning
+    run of another config.
+    """
+    from .checkpoint import latest_checkpoint
+
+    learn_key = json_digest(_learning_inputs(config))
+    ckpt = latest_checkpoint(run_dir)
+    done = record.get("learn")
+    if ckpt is not None and _learning_done(run_dir, config, learn_key, done):
+        _log.info(f"[2/4] learning: done already ({ckpt.name}), skipped")
+        return ckpt
+    if ckpt is not None and done.get("key") not in (None, learn_key):
+        raise OutputError(
+            f"{run_dir}: holds a learning run of another config; use another run directory (pvrnn reproduce: --out)"
+        )
+    t0 = time.perf_counter()
+    epoch = _learn(config, run_dir, data, ckpt, progress, command)
+    ckpt = latest_checkpoint(run_dir)
+    assert ckpt is not None  # train writes a checkpoint at its last epoch
+    earlier = done.get("seconds", 0.0) if done.get("key") == learn_key else 0.0  # a resumed run adds up
+    record.save(
+        "learn",
+        seconds=earlier + time.perf_counter() - t0,
+        key=learn_key,
+        epoch=epoch,
+        checkpoint=ckpt.name,
+        checkpoint_sha256=file_digest(ckpt),
+    )
+    return ckpt
+
+
+def _learn(
+    config: ExperimentConfig, run_dir: Path, data: SequenceSet, ckpt: Path | None, progress: bool, command: str | None
+) -> int:
+    """Announce learning with its estimated duration, record the provenance and learn
+    (resuming from ``ckpt`` when there is one); returns the epoch reached."""
+    from .summary import PROVENANCE_FILE, provenance
+    from .training import train
+
+    S, T, _ = data.targets.shape
+    n, E = config.train.networks, config.train.epochs
+    # the epoch from the name: a damaged newest checkpoint is left to train's fallback to an older one
+    already = int(ckpt.stem.split("_")[-1]) if ckpt is not None else 0
+    estimate = (E - already) * n * S * T * _SECONDS_PER_SEQUENCE_STEP
+    _log.info(
+        f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {estimate / 60:.1f} min "
+        "on a 2-core CPU"
+    )
+    write_text(run_dir / PROVENANCE_FILE, json.dumps(provenance(command), indent=2))
+    return train(config, data, run_dir, resume=ckpt is not None, progress=progress).epoch
+
+
+def _test_stage(
+    config: ExperimentConfig,
+    run_dir: Path,
+    ckpt: Path,
+    objects: np.ndarray | None,
+    record: _StageRecord,
+    progress: bool,
+) -> None:
+    """Stage 3: the test phase into ``test_results.npz``, skipped without test trajectories or when done."""
+    from .experiment import test_phase
+
+    results = run_dir / "test_results.npz"
+    checkpoint_digest = file_digest(ckpt)
+    test_key = json_digest(_test_inputs(config, config.test, checkpoint_digest))
+    if objects is None:
+        _log.info("[3/4] test phase: no test trajectories in the data; skipped")
+        return
+    if _test_stage_done(results, config, config.test, _stage_inputs(ckpt, objects)):
+        _log.info("[3/4] test phase: done already, skipped")
+        return
+    k = objects.shape[0] if config.test.trials == -1 else config.test.trials
+    n = config.train.networks
+    estimate = max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80 * _SECONDS_PER_TEST_ITERATION
+    _log.info(
+        f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
+        f"{estimate / 60:.1f} min plus compilation"
+    )
+    t0 = time.perf_counter()
+    test_phase(ckpt, config, objects, results, progress=progress)
+    record.save("test", seconds=time.perf_counter() - t0, key=test_key)
+
+
+def _compared_weightings(config, run_dir: Path, ckpt: Path, objects, save_stage, progress: bool) -> None:
     """The test phase again under the other executive-KL weightings (once, every_step and the
     published code's), for the report's comparison; each skipped when done with these inputs."""
     from .experiment import executive_kl_variants, test_phase, variant_results_path
@@ -172,98 +304,37 @@ def reproduce(
     """Run (or finish) every stage into ``run_dir``; returns the report's path.
 
     Each stage reports what it does (and what it skips) through this module's logger
-    at INFO; ``progress`` switches the progress bars of learning and the test phase.
-    When learning runs, ``provenance.json`` records ``command`` (the command line that
-    made the run; None from Python) and the git commit of the pvrnn source (None when
-    not known), for the report. The test phase runs in the config's environment,
-    and, with ``test.compare_executive_kl``, again under each other executive-KL
-    weighting: ``once``, ``every_step`` and the published code's (``published_quirks``).
+    at INFO. When learning runs, ``provenance.json`` records ``command`` and the git
+    commit of the pvrnn source (None when not known), for the report. The test phase
+    runs in the config's environment, and, with ``test.compare_executive_kl``, again
+    under each other executive-KL weighting: ``once``, ``every_step`` and the
+    published code's (``published_quirks``).
+
+    Args:
+      config: the experiment ([`default_config`][pvrnn.pipeline.default_config] gives the profiles').
+      run_dir: the run directory (created if missing); a run of the same config in it is finished,
+        one of another config is refused ([`OutputError`][pvrnn.errors.OutputError]).
+      progress: show the progress bars of learning and the test phase.
+      animation: write the report's animation of a trial (the slowest part of the report).
+      command: the command line that made the run, recorded in ``provenance.json``; None from Python.
     """
-    from .checkpoint import latest_checkpoint
-    from .experiment import experiment_data, test_phase
+    # The report's module (and with it matplotlib) is imported before the first stage
+    # runs (the other stages' modules come with pvrnn itself): a missing package stops
+    # the run before learning, not after it.
     from .report import write_report
-    from .summary import PROVENANCE_FILE, provenance
-    from .training import train
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    stages_path = run_dir / "stages.json"
-    stages = _read_stages(stages_path)
-
-    def save_stage(name, **info):
-        stages[name] = info
-        write_text(stages_path, json.dumps(stages, indent=2, sort_keys=True))
-
-    # 1. data
-    t0 = time.perf_counter()
-    data, objects = experiment_data(config)
-    S, T, _ = data.targets.shape
-    _log.info(f"[1/4] data: {S} sequences × {T} steps ({int(data.is_self.sum())} self-produced) from {data.source}")
-    save_stage("data", seconds=time.perf_counter() - t0, source=data.source, sequences=S, steps=T)
-
-    # 2. learning
-    learn_key = json_digest(_learning_inputs(config))
-    ckpt = latest_checkpoint(run_dir)
-    done = stages.get("learn", {})
-    state = None
-    if ckpt is not None and _learning_done(run_dir, config, learn_key, done):
-        _log.info(f"[2/4] learning: done already ({ckpt.name}), skipped")
-    else:
-        if ckpt is not None and done.get("key") not in (None, learn_key):
-            raise OutputError(
-                f"{run_dir}: holds a learning run of another config; use another run directory (pvrnn reproduce: --out)"
-            )
-        n, E = config.train.networks, config.train.epochs
-        # the epoch from the name: a damaged newest checkpoint is left to train's fallback to an older one
-        already = int(ckpt.stem.split("_")[-1]) if ckpt is not None else 0
-        estimate = (E - already) * n * S * T * _SECONDS_PER_SEQUENCE_STEP
-        _log.info(
-            f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {estimate / 60:.1f} min "
-            "on a 2-core CPU"
-        )
-        t0 = time.perf_counter()
-        write_text(run_dir / PROVENANCE_FILE, json.dumps(provenance(command), indent=2))
-        state = train(config, data, run_dir, resume=ckpt is not None, progress=progress)
-        ckpt = latest_checkpoint(run_dir)
-        assert ckpt is not None  # train writes a checkpoint at its last epoch
-        earlier = done.get("seconds", 0.0) if done.get("key") == learn_key else 0.0  # a resumed run adds up
-        save_stage(
-            "learn",
-            seconds=earlier + time.perf_counter() - t0,
-            key=learn_key,
-            epoch=state.epoch,
-            checkpoint=ckpt.name,
-            checkpoint_sha256=file_digest(ckpt),
-        )
-
-    # 3. test phase
-    results = run_dir / "test_results.npz"
-    checkpoint_digest = file_digest(ckpt)
-    test_key = json_digest(_test_inputs(config, config.test, checkpoint_digest))
-    if objects is None:
-        _log.info("[3/4] test phase: no test trajectories in the data; skipped")
-    elif _test_stage_done(results, config, config.test, _stage_inputs(ckpt, objects)):
-        _log.info("[3/4] test phase: done already, skipped")
-    else:
-        k = objects.shape[0] if config.test.trials == -1 else config.test.trials
-        n = config.train.networks
-        estimate = (
-            max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80 * _SECONDS_PER_TEST_ITERATION
-        )
-        _log.info(
-            f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
-            f"{estimate / 60:.1f} min plus compilation"
-        )
-        t0 = time.perf_counter()
-        test_phase(ckpt, config, objects, results, progress=progress)
-        save_stage("test", seconds=time.perf_counter() - t0, key=test_key)
+    record = _StageRecord(run_dir / "stages.json")
+    data, objects = _data_stage(config, record)
+    ckpt = _learning_stage(config, run_dir, data, record, progress, command)
+    _test_stage(config, run_dir, ckpt, objects, record, progress)
     if objects is not None and config.test.compare_executive_kl:
-        _compared_weightings(config, run_dir, ckpt, objects, stages, save_stage, progress)
+        _compared_weightings(config, run_dir, ckpt, objects, record.save, progress)
 
-    # 4. analysis and report
     _log.info("[4/4] analysis and report")
     t0 = time.perf_counter()
-    save_stage("report", seconds=float("nan"))
+    record.save("report", seconds=float("nan"))
     html = write_report(run_dir, animation=animation)
-    save_stage("report", seconds=time.perf_counter() - t0)
+    record.save("report", seconds=time.perf_counter() - t0)
     return html

@@ -57,10 +57,60 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _lock_file(path: Path, run_dir: Path) -> int:
+    """An open descriptor of the lock file ``path``, exclusively flock-ed; ``run_dir`` names it in messages."""
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as err:
+            raise OutputError(os_error_line(err, "cannot lock the run directory")) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            pid, what = _holder(path)
+            who = f"process {pid}" + (f" ({what})" if what else "") if pid else "another process"
+            raise RunLocked(
+                f"{run_dir}: in use by {who}, which holds {path.name}; wait for it to "
+                "finish or stop it, or choose another directory"
+            ) from None
+        except OSError as err:  # a file system without flock (some network mounts)
+            os.close(fd)
+            err.filename = str(path)
+            raise OutputError(os_error_line(err, "cannot lock the run directory")) from None
+        # A releasing holder unlinks the file while it holds the lock; if that
+        # happened between our open and flock, we locked a deleted file: retry.
+        try:
+            st, now = os.fstat(fd), os.stat(path)
+            current = (st.st_dev, st.st_ino) == (now.st_dev, now.st_ino)
+        except FileNotFoundError:
+            current = False
+        if current:
+            return fd
+        os.close(fd)
+
+
+def _note_stale(path: Path) -> None:
+    """Say so on stderr when the lock file just taken was left by a process that has ended."""
+    stale, what = _holder(path)
+    if stale is not None and stale != os.getpid() and not _alive(stale):
+        print(
+            f"note: {path} was left by process {stale}"
+            + (f" ({what})" if what else "")
+            + ", which has ended; taking the run directory over",
+            file=sys.stderr,
+        )
+
+
 def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
     """Lock ``run_dir`` (created if missing) for this process; returns the key for [`release`][pvrnn.runlock.release].
 
     Raises [`RunLocked`][pvrnn.errors.RunLocked] naming the holder's PID when another process holds it.
+
+    Args:
+      run_dir: the run directory to lock.
+      command: what this process is doing (e.g. ``"pvrnn train"``), written to the lock
+        file for another writer's message.
     """
     run_dir = Path(run_dir)
     try:
@@ -73,43 +123,8 @@ def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
             _held[key][1] += 1
             return key
         path = key / LOCK_NAME
-        while True:
-            try:
-                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-            except OSError as err:
-                raise OutputError(os_error_line(err, "cannot lock the run directory")) from None
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
-                pid, what = _holder(path)
-                who = f"process {pid}" + (f" ({what})" if what else "") if pid else "another process"
-                raise RunLocked(
-                    f"{run_dir}: in use by {who}, which holds {path.name}; wait for it to "
-                    "finish or stop it, or choose another directory"
-                ) from None
-            except OSError as err:  # a file system without flock (some network mounts)
-                os.close(fd)
-                err.filename = str(path)
-                raise OutputError(os_error_line(err, "cannot lock the run directory")) from None
-            # A releasing holder unlinks the file while it holds the lock; if that
-            # happened between our open and flock, we locked a deleted file: retry.
-            try:
-                st, now = os.fstat(fd), os.stat(path)
-                current = (st.st_dev, st.st_ino) == (now.st_dev, now.st_ino)
-            except FileNotFoundError:
-                current = False
-            if current:
-                break
-            os.close(fd)
-        stale, what = _holder(path)
-        if stale is not None and stale != os.getpid() and not _alive(stale):
-            print(
-                f"note: {path} was left by process {stale}"
-                + (f" ({what})" if what else "")
-                + ", which has ended; taking the run directory over",
-                file=sys.stderr,
-            )
+        fd = _lock_file(path, run_dir)
+        _note_stale(path)
         try:
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()} {command}\n".encode())
@@ -120,7 +135,11 @@ def acquire(run_dir: str | Path, command: str = "pvrnn") -> Path:
 
 
 def release(key: Path) -> None:
-    """Undo one [`acquire`][pvrnn.runlock.acquire]; the last one removes the lock file and unlocks."""
+    """Undo one [`acquire`][pvrnn.runlock.acquire]; the last one removes the lock file and unlocks.
+
+    Args:
+      key: what [`acquire`][pvrnn.runlock.acquire] returned; a key not held does nothing.
+    """
     with _guard:
         entry = _held.get(key)
         if entry is None:
@@ -138,7 +157,12 @@ def release(key: Path) -> None:
 
 @contextlib.contextmanager
 def locked(run_dir: str | Path, command: str = "pvrnn") -> Iterator[Path]:
-    """``with locked(run_dir, "pvrnn train"):`` — hold the run directory's lock inside the block."""
+    """``with locked(run_dir, "pvrnn train"):`` — hold the run directory's lock inside the block.
+
+    Args:
+      run_dir: the run directory to lock ([`acquire`][pvrnn.runlock.acquire]).
+      command: what this process is doing, for another writer's message.
+    """
     key = acquire(run_dir, command)
     try:
         yield key
@@ -147,6 +171,10 @@ def locked(run_dir: str | Path, command: str = "pvrnn") -> Iterator[Path]:
 
 
 def holds(run_dir: str | Path) -> bool:
-    """Whether this process holds ``run_dir``'s lock."""
+    """Whether this process holds ``run_dir``'s lock.
+
+    Args:
+      run_dir: the run directory asked about.
+    """
     with _guard:
         return Path(run_dir).resolve() in _held
