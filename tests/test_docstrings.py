@@ -21,7 +21,6 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src" / "pvrnn"
 
 
-
 def _modules() -> list[tuple[str, ast.Module]]:
     found = []
     for path in sorted(SRC.rglob("*.py")):

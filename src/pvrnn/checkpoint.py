@@ -250,7 +250,13 @@ def check_run_config(run_dir: str | Path, config: ExperimentConfig, source: str 
     """Refuse a run's config (read from ``source``, e.g. its config.json) whose model is not the one
     its newest checkpoint was learned with, so that nothing reports sizes the networks do not have.
 
-    Reads only the checkpoint's metadata; a run without checkpoints passes.
+    Reads only the checkpoint's metadata; a run without checkpoints passes. Raises
+    [`CheckpointError`][pvrnn.errors.CheckpointError] naming ``source`` and the fields that differ.
+
+    Args:
+      run_dir: the run directory whose newest checkpoint is compared.
+      config: the config read from ``source``.
+      source: where ``config`` came from, for the message.
     """
     newest = latest_checkpoint(run_dir)
     if newest is None:

@@ -154,6 +154,23 @@ def run_trials(
     """
     from tqdm.auto import tqdm
 
+    trials = _checked_trials(environment, model, test, posterior, seeds, trials)
+    set_threads(threads)
+    starts = _starts(posterior, is_self, test.published_quirks)
+    nets = Network(weights, biases)
+    loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
+    bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
+    loops, environment_record = _advance_in_chunks(nets, loops, env_states, environment, model, test, chunk, bar)
+    bar.close()
+    return TestResults(loops.records, environment_record)
+
+
+def _checked_trials(
+    environment, model: ModelConfig, test: TestConfig, posterior: Posterior, seeds: tuple[int, ...], trials: int | None
+) -> int:
+    """K for [`run_trials`][pvrnn.closed_loop.run_trials] (``trials``, else the environment's),
+    after checking that the environment, the test settings and the seeds fit; else a
+    [`ConfigError`][pvrnn.errors.ConfigError]."""
     check_environment(environment, model)
     if trials is None:
         if not hasattr(environment, "trials"):
@@ -163,12 +180,15 @@ def run_trials(
         raise ConfigError(f"test.window ({test.window}) is longer than the trial (test.length = {test.length})")
     if len(seeds) != posterior.executive.shape[0]:
         raise ConfigError(f"{len(seeds)} seeds for {posterior.executive.shape[0]} networks")
-    set_threads(threads)
-    starts = _starts(posterior, is_self, test.published_quirks)
-    nets = Network(weights, biases)
-    loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
+    return trials
+
+
+def _advance_in_chunks(
+    nets: Network, loops: LoopState, env_states, environment, model: ModelConfig, test: TestConfig, chunk: int, bar
+) -> tuple[LoopState, Any]:
+    """All ``test.length`` steps, ``chunk`` per compiled call, the progress ``bar`` moved after each;
+    returns the final loop states and the environment's record, steps along axis 1."""
     env_records = []
-    bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
     done = 0
     while done < test.length:
         n = min(chunk, test.length - done)
@@ -177,9 +197,7 @@ def run_trials(
         env_records.append(recs)
         done += n
         bar.update(n)
-    bar.close()
-    environment_record = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *env_records)
-    return TestResults(loops.records, environment_record)
+    return loops, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *env_records)
 
 
 step = jax.jit(closed_loop_step, static_argnums=(1, 2))

@@ -180,17 +180,8 @@ def test_phase(
       progress: show a progress bar.
     Returns (results with arrays (N, T, K, ...), the config used, the provenance metadata).
     """
-    path = Path(checkpoint)
-    if path.is_dir():
-        found = latest_checkpoint(path)
-        if found is None:
-            raise CheckpointError(f"{path}: no checkpoints in this run directory")
-        path = found
-    if loaded is not None and (config is None or to_dict(config.model) == to_dict(loaded[1].model)):
-        state, saved, ck_meta = loaded
-        config = saved if config is None else config
-    else:  # with a config given, its model must match the checkpoint's (else a clear error)
-        state, config, ck_meta = load_checkpoint(path, config)
+    path = _checkpoint_file(checkpoint)
+    state, config, ck_meta = _checkpoint_and_config(path, config, loaded)
     if objects is None:
         objects = _config_trajectories(path, config, ck_meta)
     is_self = np.asarray(ck_meta.get("is_self", []), bool)
@@ -208,7 +199,38 @@ def test_phase(
         state.seeds,
         progress=progress,
     )
-    meta = {
+    meta = _test_provenance(path, state, is_self, objects)
+    if out is not None:
+        save_results(out, results, config, meta)
+    return results, config, meta
+
+
+def _checkpoint_file(checkpoint: str | Path) -> Path:
+    """A checkpoint file, or a run directory's newest checkpoint."""
+    path = Path(checkpoint)
+    if path.is_dir():
+        found = latest_checkpoint(path)
+        if found is None:
+            raise CheckpointError(f"{path}: no checkpoints in this run directory")
+        path = found
+    return path
+
+
+def _checkpoint_and_config(
+    path: Path, config: ExperimentConfig | None, loaded: tuple[LearningState, ExperimentConfig, dict] | None
+) -> tuple[LearningState, ExperimentConfig, dict]:
+    """The checkpoint's state, the config to test with (``config``, else the checkpoint's) and the
+    checkpoint's metadata; ``loaded`` is used instead of reading ``path`` when its model is ``config``'s."""
+    if loaded is not None and (config is None or to_dict(config.model) == to_dict(loaded[1].model)):
+        state, saved, ck_meta = loaded
+        return state, saved if config is None else config, ck_meta
+    # with a config given, its model must match the checkpoint's (else a clear error)
+    return load_checkpoint(path, config)
+
+
+def _test_provenance(path: Path, state: LearningState, is_self: np.ndarray, objects: np.ndarray) -> dict:
+    """The metadata a results file records: the checkpoint (and its digest), the networks and the trajectories."""
+    return {
         "checkpoint": str(path),
         "checkpoint_sha256": file_digest(path),
         "checkpoint_epoch": state.epoch,
@@ -216,6 +238,3 @@ def test_phase(
         "is_self": is_self.astype(int).tolist(),
         "objects_sha256": array_digest(np.asarray(objects, np.float32)),
     }
-    if out is not None:
-        save_results(out, results, config, meta)
-    return results, config, meta

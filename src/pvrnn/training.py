@@ -480,6 +480,17 @@ def train(
     written and [`Interrupted`][pvrnn.errors.Interrupted] raised. Raises
     [`TrainingDiverged`][pvrnn.errors.TrainingDiverged] when the free energy or any array of the state stops
     being finite; every checkpoint written is finite.
+
+    Args:
+      config: the experiment; its ``train`` and ``model`` sections decide the learning
+        (``data`` and ``environment`` are recorded in ``config.json``).
+      data: the training set: (S, T, D) targets and their (S,) contexts.
+      run_dir: the run directory (created if missing).
+      resume: continue the run in ``run_dir`` from its newest usable checkpoint (an error
+        when it holds nothing to resume); False starts a new run, refused where ``run_dir``
+        holds checkpoints already.
+      progress: show a progress bar of the epochs.
+      keep_checkpoints: how many of the newest checkpoints to keep; 0 keeps all.
     """
     run_dir = Path(run_dir)
     targets = _targets(config, data)
