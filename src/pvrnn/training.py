@@ -46,18 +46,20 @@ from .learning import make_train_chunk, train_epochs
 
 __all__ = ["RESUMABLE_KEYS", "DIVERGENCE_FACTOR", "STOP_SIGNALS", "train"]
 
-#: What a resumed run may change: these alter how learning goes on from the
-#: checkpoint, not what its numbers mean. Everything else (model, data, seeds,
-#: networks, Adam's betas and eps) must match the checkpoint; test.* is not used here.
 RESUMABLE_KEYS = ("train.learning_rate", "train.epochs", "train.checkpoint_every", "train.chunk")
-#: Learning has diverged when a network's free energy exceeds this multiple of its
-#: value at epoch 0 (F >= 0, and learning lowers it): F and every array may still be
-#: finite (F ~ 1e17 at a learning rate of 1), but the state is useless and its
-#: Adam moments overflow within epochs.
+"""What a resumed run may change: these alter how learning goes on from the
+checkpoint, not what its numbers mean. Everything else (model, data, seeds,
+networks, Adam's betas and eps) must match the checkpoint; test.* is not used here."""
+
 DIVERGENCE_FACTOR = 1000.0
-#: The signals that stop learning after the chunk in flight, with a checkpoint:
-#: Ctrl-C, ``kill``, and a closed terminal or SSH session.
+"""Learning has diverged when a network's free energy exceeds this multiple of its
+value at epoch 0 (F >= 0, and learning lowers it): F and every array may still be
+finite (F ~ 1e17 at a learning rate of 1), but the state is useless and its
+Adam moments overflow within epochs."""
+
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""The signals that stop learning after the chunk in flight, with a checkpoint:
+Ctrl-C, ``kill``, and a closed terminal or SSH session."""
 
 
 def _note(message: str) -> None:
