@@ -315,7 +315,7 @@ def reproduce(
       run_dir: the run directory (created if missing); a run of the same config in it is finished,
         one of another config is refused ([`OutputError`][pvrnn.errors.OutputError]).
       progress: show the progress bars of learning and the test phase.
-      animation: write the report's animation of a trial (the slowest part of the report).
+      animation: draw the environment's animation of a trial for the report (when its kind has one).
       command: the command line that made the run, recorded in ``provenance.json``; None from Python.
     """
     # The report's module (and with it matplotlib) is imported before the first stage
