@@ -46,18 +46,20 @@ from .learning import make_train_chunk, train_epochs
 
 __all__ = ["RESUMABLE_KEYS", "DIVERGENCE_FACTOR", "STOP_SIGNALS", "train"]
 
-#: What a resumed run may change: these alter how learning goes on from the
-#: checkpoint, not what its numbers mean. Everything else (model, data, seeds,
-#: networks, Adam's betas and eps) must match the checkpoint; test.* is not used here.
 RESUMABLE_KEYS = ("train.learning_rate", "train.epochs", "train.checkpoint_every", "train.chunk")
-#: Learning has diverged when a network's free energy exceeds this multiple of its
-#: value at epoch 0 (F >= 0, and learning lowers it): F and every array may still be
-#: finite (F ~ 1e17 at a learning rate of 1), but the state is useless and its
-#: Adam moments overflow within epochs.
+"""What a resumed run may change: these alter how learning goes on from the
+checkpoint, not what its numbers mean. Everything else (model, data, seeds,
+networks, Adam's betas and eps) must match the checkpoint; test.* is not used here."""
+
 DIVERGENCE_FACTOR = 1000.0
-#: The signals that stop learning after the chunk in flight, with a checkpoint:
-#: Ctrl-C, ``kill``, and a closed terminal or SSH session.
+"""Learning has diverged when a network's free energy exceeds this multiple of its
+value at epoch 0 (F >= 0, and learning lowers it): F and every array may still be
+finite (F ~ 1e17 at a learning rate of 1), but the state is useless and its
+Adam moments overflow within epochs."""
+
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""The signals that stop learning after the chunk in flight, with a checkpoint:
+Ctrl-C, ``kill``, and a closed terminal or SSH session."""
 
 
 def _note(message: str) -> None:
@@ -480,6 +482,17 @@ def train(
     written and [`Interrupted`][pvrnn.errors.Interrupted] raised. Raises
     [`TrainingDiverged`][pvrnn.errors.TrainingDiverged] when the free energy or any array of the state stops
     being finite; every checkpoint written is finite.
+
+    Args:
+      config: the experiment; its ``train`` and ``model`` sections decide the learning
+        (``data`` and ``environment`` are recorded in ``config.json``).
+      data: the training set: (S, T, D) targets and their (S,) contexts.
+      run_dir: the run directory (created if missing).
+      resume: continue the run in ``run_dir`` from its newest usable checkpoint (an error
+        when it holds nothing to resume); False starts a new run, refused where ``run_dir``
+        holds checkpoints already.
+      progress: show a progress bar of the epochs.
+      keep_checkpoints: how many of the newest checkpoints to keep; 0 keeps all.
     """
     run_dir = Path(run_dir)
     targets = _targets(config, data)
