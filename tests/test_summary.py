@@ -31,7 +31,8 @@ def test_a_committed_summary_reads_back_with_every_key_and_number(committed):
             assert a == b, path
 
     same(committed, back)  # today's JSON keys and numbers, unchanged
-    assert back["command"] is None and back["git_commit"] is None  # not recorded then
+    # the committed run recorded its command and commit (pvrnn reproduce did, since the provenance file)
+    assert back["command"].startswith("pvrnn reproduce --full") and len(back["git_commit"]) == 40
     test = back["test"]["tests"]["posterior response"]
     diff = np.subtract(test["values_a"], test["values_b"])
     assert test["ci_low"] < diff.mean() < test["ci_high"]
@@ -40,9 +41,10 @@ def test_a_committed_summary_reads_back_with_every_key_and_number(committed):
 def test_the_per_network_table_and_the_banner(committed):
     summary = RunSummary.from_dict(committed)
     assert summary.underpowered() == []  # 10 networks; the history length was not recorded then
-    # the committed run predates the per-network records: only the attenuation levels exist
+    # the committed run has the per-network records (its history predates the executive's σ: "–")
     table = report.per_network_table(summary.learning, summary.weightings)
-    assert table is None
+    assert table is not None and len(table.rows) == 10
+    assert all(row[2] == "–" for row in table.rows)
     d = json.loads(json.dumps(committed))
     d["learning"].update(
         history_points=3,
@@ -50,6 +52,9 @@ def test_the_per_network_table_and_the_banner(committed):
         executive_sigma_per_network=[0.02, 0.5] + [0.1] * 8,
     )
     d["weightings"]["once"]["executive_flips_per_network"] = [8, 0] + [4] * 8
+    for name in d["weightings"]:  # one weighting with per-network switches: one switch column
+        if name != "once":
+            d["weightings"][name].pop("executive_flips_per_network", None)
     small = RunSummary.from_dict(d)
     table = report.per_network_table(small.learning, small.weightings)
     assert table is not None
@@ -68,6 +73,7 @@ def test_the_per_network_table_and_the_banner(committed):
     md = small.to_markdown()
     assert md.splitlines()[2].startswith("> **An underpowered run") and "## Per network" in md
     d["test"]["networks"] = d["learning"]["networks"] = 2
+    d["command"] = d["git_commit"] = None  # a run that recorded neither
     assert "2 networks: the paired t-tests have 1 degree of freedom" in RunSummary.from_dict(d).underpowered()[0]
     page = report.report_html(RunSummary.from_dict(d), {}, Path("run"))
     assert 'class="banner"' in page and "Command: (not recorded)" in page

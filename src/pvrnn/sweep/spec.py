@@ -348,13 +348,15 @@ def _base_paths(base: dict, path: Path, full: bool, data: str | Path | None, nam
 def _profile_name(base: dict, path: Path, full: bool, profile: str | None) -> str | None:
     """The named profile of the base: the command line's ``--profile``, else
     ``base.profile`` when it is a profile's name (not a file), else None."""
-    named = profile if profile is not None else base.get("profile")
-    if not isinstance(named, str) or named not in PROFILES:
-        if profile is not None:
+    if profile is not None:
+        if profile not in PROFILES:
             _fail("--profile", f"expected one of {', '.join(PROFILES)}, got {profile!r}")
-        return None
-    if full and named != "paper":
-        _fail("--full", f"is the 'paper' profile; leave it out to use the profile {named!r}")
+        if full and profile != "paper":
+            _fail("--full", f"is the 'paper' profile; leave it out to use the profile {profile!r}")
+        return profile
+    named = base.get("profile")
+    if full or not isinstance(named, str) or named not in PROFILES:
+        return None  # --full leaves the base's profile out, as it leaves out a profile file
     return named
 
 
