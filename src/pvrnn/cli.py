@@ -120,8 +120,9 @@ class _Commands(click.Group):
 def _no_link_loop(**options: str | None) -> None:
     """Refuse a path option (``data_dir="--data"`` style: option name -> value) that is a loop of symbolic links.
 
-    ``Path.resolve`` raises RuntimeError (Python < 3.13) or OSError ELOOP on one,
-    deep inside whatever touches the path first.
+    ``Path.resolve`` raises RuntimeError on one before Python 3.13 and returns the
+    path unchanged from 3.13 on, so the loop would surface deep inside whatever touches
+    the path first; ``os.stat`` raises OSError ELOOP on every version.
     """
     import errno
 
@@ -129,6 +130,7 @@ def _no_link_loop(**options: str | None) -> None:
         if value is None:
             continue
         try:
+            os.stat(value)
             Path(value).resolve()
         except (RuntimeError, OSError) as err:
             if isinstance(err, OSError) and err.errno != errno.ELOOP:
