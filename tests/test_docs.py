@@ -379,20 +379,9 @@ def _evaluate(browser, session: str, expression: str):
 
 
 def _open(browser, url: str, width: int) -> tuple[str, str, int]:
-    since = len(browser.events)
-    target = browser.call("Target.createTarget", {"url": "about:blank"})["targetId"]
-    session = browser.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
-    for domain in ("Page", "Runtime", "Log", "Network"):
-        browser.call(f"{domain}.enable", session=session)
-    browser.call(
-        "Emulation.setDeviceMetricsOverride",
-        {"width": width, "height": 900, "deviceScaleFactor": 1, "mobile": False},
-        session=session,
-    )
-    navigated = browser.call("Page.navigate", {"url": url}, session=session)
-    assert "errorText" not in navigated, navigated
-    browser.wait_for("Page.loadEventFired", session, since)
-    return target, session, since
+    from test_report_html import open_tab
+
+    return open_tab(browser, url, width)
 
 
 @pytest.fixture(scope="module")

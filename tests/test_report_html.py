@@ -184,9 +184,9 @@ PAGE_FACTS = """(() => {
 })()"""
 
 
-def open_page(browser: DevToolsPipe, url: str, width: int, mobile: bool = False) -> tuple[dict, list[dict]]:
-    """Load ``url`` in a new tab ``width`` CSS pixels wide; returns the page's facts
-    (:data:`PAGE_FACTS`) and every event of the tab, from its first command to its load."""
+def open_tab(browser: DevToolsPipe, url: str, width: int, mobile: bool = False) -> tuple[str, str, int]:
+    """Load ``url`` in a new tab ``width`` CSS pixels wide and wait for its load event;
+    returns the tab's target and session ids and the index of its first event."""
     since = len(browser.events)
     target = browser.call("Target.createTarget", {"url": "about:blank"})["targetId"]
     session = browser.call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
@@ -200,6 +200,13 @@ def open_page(browser: DevToolsPipe, url: str, width: int, mobile: bool = False)
     navigated = browser.call("Page.navigate", {"url": url}, session=session)
     assert "errorText" not in navigated, navigated
     browser.wait_for("Page.loadEventFired", session, since)
+    return target, session, since
+
+
+def open_page(browser: DevToolsPipe, url: str, width: int, mobile: bool = False) -> tuple[dict, list[dict]]:
+    """Load ``url`` in a new tab ``width`` CSS pixels wide; returns the page's facts
+    (:data:`PAGE_FACTS`) and every event of the tab, from its first command to its load."""
+    target, session, since = open_tab(browser, url, width, mobile)
     result = browser.call("Runtime.evaluate", {"expression": PAGE_FACTS, "returnByValue": True}, session=session)
     assert "exceptionDetails" not in result, result
     events = [e for e in browser.events[since:] if e.get("sessionId") == session]
