@@ -224,11 +224,6 @@ void product2(const float* x, int S, int K, int ldx, const vf* M, const float* x
   }
 }
 
-// out (S, D) = x (S, D) × M (D, D).
-void product(const float* x, int S, int D, int nv, const vf* M, float* out) {
-  product2(x, S, D, D, M, nullptr, 0, 0, nullptr, out, D, nv);
-}
-
 struct Sizes {
   int64_t B, T, S, D, Z;
 };
