@@ -67,4 +67,6 @@ def test_wheel_metadata_and_files(dist):
     assert meta["Keywords"] and "sensory attenuation" in meta["Keywords"]
     assert meta["Description-Content-Type"] == "text/markdown"
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names), names
-    assert "pvrnn/py.typed" in names and any(n.startswith("pvrnn/_native/") and n.endswith(".cc") for n in names)
+    assert "pvrnn/py.typed" in names
+    # the native kernels' sources and their shared header, compiled on first use
+    assert {"pvrnn/_native/recurrence.cc", "pvrnn/_native/terms.cc", "pvrnn/_native/kernel.h"} <= set(names), names

@@ -28,6 +28,7 @@ __all__ = [
     "FreeEnergyTerms",
     "split_sensations",
     "free_energy_terms",
+    "terms_from_sums",
     "weighted_kl",
     "executive_weight_once",
     "window_executive_weight",
@@ -95,16 +96,36 @@ def free_energy_terms(traj: Trajectory, targets: Array, config: ModelConfig) -> 
       targets: (T, S, D) the sensations it should predict.
       config: the model.
     """
-    pe = tuple(
-        config.pe_factor * jnp.sum((x - xh) ** 2, axis=-1) / area.dim
-        for x, xh, area in zip(split_sensations(targets, config), traj.predictions, config.sensory)
+    squared_errors = tuple(
+        jnp.sum((x - xh) ** 2, axis=-1) for x, xh in zip(split_sensations(targets, config), traj.predictions)
     )
-    kl = tuple(kl_divergence(q, p) / area.z_units for q, p, area in zip(traj.posterior, traj.prior, config.areas))
+    kls = tuple(kl_divergence(q, p) for q, p in zip(traj.posterior, traj.prior))
+    return terms_from_sums(squared_errors, kls, traj.executive_posterior, config)
+
+
+def terms_from_sums(
+    squared_errors: tuple[Array, ...], kls: tuple[Array, ...], executive_posterior: Gaussian, config: ModelConfig
+) -> FreeEnergyTerms:
+    """The unweighted terms from per-step sums over units: ‖x − x̂‖² of every sensory area
+    and KL of every area (each (T, S)), as a pass computes them
+    ([`free_energy_terms`][pvrnn.free_energy.free_energy_terms], or the native kernel of
+    [`pvrnn.step_terms`][pvrnn.step_terms]). Each is scaled here, and only here: the prediction
+    error by pe_factor / dim, the KL by 1 / z; the executive KL is that of
+    ``executive_posterior`` (S, z_C) to N(0, 1), / z_C.
+
+    Args:
+      squared_errors: per sensory area (T, S) Σ over its columns of (x − x̂)².
+      kls: per area (T, S) KL(q ‖ p) summed over its latents (association first).
+      executive_posterior: the executive latent's posterior, μ and σ (S, z_C).
+      config: the model (pe_factor, the areas' dim and z).
+    """
+    pe = tuple(config.pe_factor * e / area.dim for e, area in zip(squared_errors, config.sensory))
+    kl = tuple(k / area.z_units for k, area in zip(kls, config.areas))
+    q = executive_posterior
     if config.executive_z_units:
-        q = traj.executive_posterior
         kl_exe = kl_divergence(q, standard_normal_like(q)) / config.executive_z_units
     else:
-        kl_exe = jnp.zeros(targets.shape[1])
+        kl_exe = jnp.zeros(q.mu.shape[:-1])
     return FreeEnergyTerms(pe, kl, kl_exe)
 
 

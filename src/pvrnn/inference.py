@@ -59,6 +59,7 @@ from .model import (
     pytree_dataclass,
     zero_noise,
 )
+from .step_terms import pass_terms
 
 __all__ = [
     "Network",
@@ -361,8 +362,9 @@ def window_free_energy(
       executive: (K, 2, z_C) executive adaptive variables.
       noise: the pass's ε, (H, K, ·).
     """
-    traj = _window_pass(net, model, state, window, executive, noise)
-    terms = free_energy_terms(traj, state.targets, model)
+    terms = pass_terms(
+        net.weights, net.biases, model, Posterior(executive, window), noise, state.targets, start=state.carried
+    )
     valid = _valid_steps(test, state).astype(jnp.float32)
     exe_w = window_executive_weight(test, state.start, test.window) * valid
     return free_energy(terms, model, mask=valid[:, None], executive_weight=exe_w)

@@ -28,7 +28,7 @@ import optax
 
 from .config import ExperimentConfig, ModelConfig
 from .ensemble import NOISE_TAG, LearningState, optimizer
-from .free_energy import free_energy, free_energy_terms
+from .free_energy import free_energy
 from .model import (
     Noise,
     Posterior,
@@ -41,6 +41,7 @@ from .model import (
     zero_noise,
 )
 from .parallel import set_threads
+from .step_terms import pass_terms
 
 __all__ = [
     "network_free_energy",
@@ -71,8 +72,7 @@ def network_free_energy(
       model: the model section.
     """
     weights, posterior = trainable
-    traj = generate(weights, biases, model, posterior, noise)
-    terms = free_energy_terms(traj, targets, model)
+    terms = pass_terms(weights, biases, model, posterior, noise, targets)
     F = free_energy(terms, model)
     pe = functools.reduce(operator.add, (jnp.sum(p) for p in terms.prediction_error))
     return F, (pe, F - pe)

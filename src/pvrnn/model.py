@@ -51,6 +51,8 @@ __all__ = [
     "posterior_samples",
     "latent_drive",
     "recurrence",
+    "staggered_states",
+    "recurrence_impl",
     "predictions",
     "generate",
     "generate_from_prior",
@@ -501,7 +503,7 @@ def _latent_matrix(weights: Weights, config: ModelConfig, zc: int) -> Array:
     return L
 
 
-def _recurrence_from_latents(
+def staggered_states(
     weights: Weights,
     biases: tuple[Array, ...],
     config: ModelConfig,
@@ -509,16 +511,28 @@ def _recurrence_from_latents(
     zs: tuple[Array, ...],
     start: State,
     impl: str = "custom",
-) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
-    """[`recurrence`][pvrnn.model.recurrence] of [`latent_drive`][pvrnn.model.latent_drive]'s drives, with the drives
-    formed
-    inside the loop ([`pvrnn.recurrence.leaky_recurrence_lowrank`][pvrnn.recurrence.leaky_recurrence_lowrank]).
+) -> tuple[Array, Array, Array, Array]:
+    """The recurrence of [`latent_drive`][pvrnn.model.latent_drive]'s drives in the loop's own (staggered) layout,
+    with the drives formed inside the loop
+    ([`pvrnn.recurrence.leaky_recurrence_lowrank`][pvrnn.recurrence.leaky_recurrence_lowrank]).
 
     All areas' latents enter as one (T, S, z_C + Σz) array through one (D, z_C + Σz)
-    block matrix (`_latent_matrix`), the biases as a constant input. The
-    association latents are taken one step ahead, as in [`recurrence`][pvrnn.model.recurrence]. Same
-    arguments and results, besides ``z_exe`` (T, S, z_C) and ``zs`` (per area
-    (T, S, z)) in place of drives.
+    block matrix (`_latent_matrix`), the biases as a constant input. Iteration t of the
+    loop advances the association area to step t + 1 and every sensory area to step t
+    (see [`recurrence`][pvrnn.model.recurrence]).
+
+    Args:
+      weights: the network's weights.
+      biases: per area (d,) fixed biases.
+      config: the architecture.
+      z_exe: (T, S, z_C) executive latent samples.
+      zs: per area (T, S, z) latent samples.
+      start: the state before the first step.
+      impl: as for [`recurrence`][pvrnn.model.recurrence].
+    Returns:
+      hs, ds: (T, S, D) the loop's internal states and outputs, areas side by side
+        (association first); hA0: (S, d_A) the association's step 0, taken before the loop;
+        d0: (S, D) the loop's start (the association at step 0, every sensory area before its step 0).
     """
     keep, gain = _leak(config)
     W = _block_matrix(weights, config)
@@ -531,11 +545,38 @@ def _recurrence_from_latents(
     z_in = jnp.concatenate([_one_ahead(z_exe), _one_ahead(zs[0]), *zs[1:]], axis=-1)  # (T, S, Zall)
     c = jnp.concatenate(biases, axis=-1)
     hs, ds = leaky_recurrence_lowrank(W, _latent_matrix(weights, config, zc), z_in, c, h0, d0, keep, gain, impl)
+    return hs, ds, hA0, d0
+
+
+def _recurrence_from_latents(
+    weights: Weights,
+    biases: tuple[Array, ...],
+    config: ModelConfig,
+    z_exe: Array,
+    zs: tuple[Array, ...],
+    start: State,
+    impl: str = "custom",
+) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
+    """[`recurrence`][pvrnn.model.recurrence] of [`latent_drive`][pvrnn.model.latent_drive]'s drives, formed inside the
+    loop ([`staggered_states`][pvrnn.model.staggered_states]): the same arguments and results, besides ``z_exe``
+    (T, S, z_C) and ``zs`` (per area (T, S, z)) in place of drives."""
+    hs, ds, hA0, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl)
     return _unstagger(config, hs, ds, hA0, d0)
 
 
 #: ``ModelConfig.recurrence`` → the ``impl`` of :mod:`pvrnn.recurrence`.
 _IMPL_OF = {"auto": "custom", "native": "native", "scan": "scan"}
+
+
+def recurrence_impl(config: ModelConfig, impl: str | None = None) -> str:
+    """The ``impl`` of [`pvrnn.recurrence`][pvrnn.recurrence] a pass runs: ``impl`` when given, else what
+    ``config.recurrence`` chooses.
+
+    Args:
+      config: the model (its ``recurrence`` field).
+      impl: an explicit choice, or None.
+    """
+    return _IMPL_OF[config.recurrence] if impl is None else impl
 
 
 def _shift_previous(d: Array, d_before: Array) -> Array:
@@ -576,7 +617,7 @@ def generate(
       start: the state before the first step; default h = d = 0 ([`initial_state`][pvrnn.model.initial_state]).
       impl: ``"custom"`` or ``"autodiff"``; default from ``config.recurrence``.
     """
-    impl = _IMPL_OF[config.recurrence] if impl is None else impl
+    impl = recurrence_impl(config, impl)
     S = posterior.areas[0].shape[1]
     start = initial_state(config, S) if start is None else start
     z_exe, zs, exe_q, qs = posterior_samples(posterior, noise)

@@ -1,11 +1,13 @@
-"""The native CPU kernels (the recurrence, normal draws): built on first use, cached,
-optional.
+"""The native CPU kernels (the recurrence, the free energy's per-step terms, normal
+draws): built on first use, cached, optional.
 
-``recurrence.cc`` and ``normal.cc`` (beside this file) are compiled with the system's C++ compiler
+``recurrence.cc``, ``terms.cc`` and ``normal.cc`` (beside this file, with their shared
+``kernel.h``) are compiled with the system's C++ compiler
 (``$CXX``, else ``g++``, else ``c++``) against the XLA FFI headers that ship with
 jaxlib, into a cache directory (``$PVRNN_NATIVE_CACHE``, else
 ``$XDG_CACHE_HOME/pvrnn``, else ``~/.cache/pvrnn``), and registered with JAX as
-the custom calls ``pvrnn_leaky_forward`` / ``pvrnn_leaky_backward`` / ``pvrnn_normal``. It is built
+the custom calls ``pvrnn_leaky_forward`` / ``pvrnn_leaky_backward``,
+``pvrnn_terms_forward`` / ``pvrnn_terms_backward`` and ``pvrnn_normal``. It is built
 for the machine it runs on (``-march=native``).
 
 The cache:
@@ -46,6 +48,8 @@ __all__ = [
     "FORWARD",
     "BACKWARD",
     "NORMAL",
+    "TERMS_FORWARD",
+    "TERMS_BACKWARD",
     "PRUNE_AFTER_DAYS",
     "cache_dir",
     "available",
@@ -59,10 +63,13 @@ __all__ = [
 FORWARD = "pvrnn_leaky_forward"
 BACKWARD = "pvrnn_leaky_backward"
 NORMAL = "pvrnn_normal"
+TERMS_FORWARD = "pvrnn_terms_forward"
+TERMS_BACKWARD = "pvrnn_terms_backward"
 #: Cached libraries unused for this many days are removed after a new build.
 PRUNE_AFTER_DAYS = 30
 
-_SOURCES = [Path(__file__).with_name(name) for name in ("recurrence.cc", "normal.cc")]
+_SOURCES = [Path(__file__).with_name(name) for name in ("recurrence.cc", "terms.cc", "normal.cc")]
+_HEADERS = [Path(__file__).with_name("kernel.h")]
 # -w: the FFI headers warn
 _FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-pthread", "-w"]
 _PREFIX = "pvrnn_recurrence_"
@@ -108,7 +115,7 @@ def library_path(cxx: str, include: str) -> Path:
 
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True, timeout=60).stdout
     parts = (
-        *(src.read_bytes() for src in _SOURCES),
+        *(src.read_bytes() for src in _SOURCES + _HEADERS),
         version.encode(),
         " ".join(_FLAGS).encode(),
         _header_bytes(include),
@@ -209,6 +216,8 @@ def _load() -> None:
     jax.ffi.register_ffi_target(FORWARD, jax.ffi.pycapsule(lib.PvrnnLeakyForward), platform="cpu")
     jax.ffi.register_ffi_target(BACKWARD, jax.ffi.pycapsule(lib.PvrnnLeakyBackward), platform="cpu")
     jax.ffi.register_ffi_target(NORMAL, jax.ffi.pycapsule(lib.PvrnnNormal), platform="cpu")
+    jax.ffi.register_ffi_target(TERMS_FORWARD, jax.ffi.pycapsule(lib.PvrnnTermsForward), platform="cpu")
+    jax.ffi.register_ffi_target(TERMS_BACKWARD, jax.ffi.pycapsule(lib.PvrnnTermsBackward), platform="cpu")
     lib.PvrnnSetThreads.argtypes = [ctypes.c_int]
     lib.PvrnnThreads.restype = ctypes.c_int
     lib.PvrnnParallelCalls.restype = ctypes.c_int64

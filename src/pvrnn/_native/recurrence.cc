@@ -46,106 +46,14 @@
 #include <sched.h>
 #include <vector>
 
+#include "kernel.h"
 #include "xla/ffi/api/ffi.h"
-
-#if defined(__AVX512F__)
-#include <immintrin.h>
-#endif
 
 namespace ffi = xla::ffi;
 
 namespace {
 
-// 16 floats: one AVX-512 register; GCC lowers it to two AVX2 registers (or four
-// SSE ones) on machines without AVX-512, so the code stays portable.
-constexpr int kLanes = 16;
-typedef float vf __attribute__((vector_size(kLanes * sizeof(float))));
-typedef int32_t vi __attribute__((vector_size(kLanes * sizeof(int32_t))));
-
-inline vf splat(float x) { return vf{} + x; }
-
-inline vf load(const float* p) {
-  vf v;
-  std::memcpy(&v, p, sizeof v);
-  return v;
-}
-
-inline void store(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
-
-// The first n (< kLanes) floats; the other lanes are zero.
-inline vf load_part(const float* p, int n) {
-  vf v = {};
-  std::memcpy(&v, p, n * sizeof(float));
-  return v;
-}
-
-inline void store_part(float* p, vf v, int n) { std::memcpy(p, &v, n * sizeof(float)); }
-
-inline vf select(vi mask, vf a, vf b) { return mask ? a : b; }
-
-// The first m (1 ≤ m ≤ kLanes) floats at p, the other lanes zero; never reads past
-// p + m (AVX-512's masked load, else a byte copy).
-inline vf load_mask(const float* p, int m) {
-#if defined(__AVX512F__)
-  if (m == kLanes) return load(p);
-  return reinterpret_cast<vf>(_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << m) - 1u), p));
-#else
-  return m == kLanes ? load(p) : load_part(p, m);
-#endif
-}
-
-// e^y for 0 ≤ y ≤ 20 (or NaN): y = n ln2 + r, |r| ≤ ln2/2, e^r by its Taylor
-// polynomial to r^7 (truncation ≈ 5e-9 relative), 2^n through the exponent bits.
-inline vf exp_small(vf y) {
-  const vf n = __builtin_convertvector(__builtin_convertvector(y * 1.44269504088896341f + 0.5f, vi), vf);
-  const vf r = (y - n * 0.693145751953125f) - n * 1.42860682030941723212e-6f;  // ln 2 in two parts
-  vf p = splat(1.0f / 5040.0f);
-  p = p * r + 1.0f / 720.0f;
-  p = p * r + 1.0f / 120.0f;
-  p = p * r + 1.0f / 24.0f;
-  p = p * r + 1.0f / 6.0f;
-  p = p * r + 0.5f;
-  p = p * r + 1.0f;
-  p = p * r + 1.0f;
-  const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
-  vf scale;
-  std::memcpy(&scale, &bits, sizeof scale);
-  return p * scale;
-}
-
-// tanh, accurate to a few float32 ulp, branch-free so that it runs 16 lanes at a
-// time. |x| < 0.55: the odd Taylor series to x^17 (the next term is < 6e-9
-// relative there). Otherwise 1 − 2/(e^{2|x|} + 1) with the sign of x; |x| is capped
-// at 10 (tanh rounds to 1 in float32 from 9.01 on). NaN stays NaN (the divergence check needs it).
-inline vf tanh_v(vf x) {
-  vi bits;
-  std::memcpy(&bits, &x, sizeof bits);
-  const vi sign = bits & static_cast<int32_t>(0x80000000u);
-  const vi abs_bits = bits & 0x7fffffff;
-  vf a;
-  std::memcpy(&a, &abs_bits, sizeof a);
-
-  const vf x2 = x * x;
-  vf p = splat(6404582.0f / 10854718875.0f);
-  p = p * x2 - 929569.0f / 638512875.0f;
-  p = p * x2 + 21844.0f / 6081075.0f;
-  p = p * x2 - 1382.0f / 155925.0f;
-  p = p * x2 + 62.0f / 2835.0f;
-  p = p * x2 - 17.0f / 315.0f;
-  p = p * x2 + 2.0f / 15.0f;
-  p = p * x2 - 1.0f / 3.0f;
-  const vf small = x + x * (x2 * p);
-
-  const vf capped = select(a > 10.0f, splat(10.0f), a);  // NaN > 10 is false: NaN stays
-  const vf e = exp_small(capped + capped);
-  const vf big_abs = 1.0f - 2.0f / (e + 1.0f);
-  vi big_bits;
-  std::memcpy(&big_bits, &big_abs, sizeof big_bits);
-  big_bits |= sign;
-  vf big;
-  std::memcpy(&big, &big_bits, sizeof big);
-  return select(a < 0.55f, small, big);
-}
+using namespace pvrnn;
 
 // Rows s .. s+R−1 of times_matrix: R × NV accumulators stay in registers.
 template <int R, int NV>
@@ -654,6 +562,10 @@ ffi::Error Backward(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd,
 }
 
 }  // namespace
+
+void pvrnn::parallel_for_each(int64_t B, double work, const std::function<void(int64_t)>& fn) {
+  parallel_for(B, work, fn);
+}
 
 // The thread count of later calls: n ≥ 1, or 0 for one per available core. Any count
 // gives the same numbers; it only changes the speed.

@@ -1,0 +1,191 @@
+// Shared by the native kernels (recurrence.cc, terms.cc): 16-float vectors, their
+// loads and stores, branch-free exp and tanh, and the kernels' worker threads.
+#pragma once
+
+#include <cstdint>
+#include <cstring>
+#include <functional>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
+namespace pvrnn {
+
+// 16 floats: one AVX-512 register; GCC lowers it to two AVX2 registers (or four
+// SSE ones) on machines without AVX-512, so the code stays portable.
+constexpr int kLanes = 16;
+typedef float vf __attribute__((vector_size(kLanes * sizeof(float))));
+typedef int32_t vi __attribute__((vector_size(kLanes * sizeof(int32_t))));
+
+inline vf splat(float x) { return vf{} + x; }
+
+inline vf load(const float* p) {
+  vf v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+
+inline void store(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
+
+// The first n (< kLanes) floats; the other lanes are zero.
+inline vf load_part(const float* p, int n) {
+  vf v = {};
+  std::memcpy(&v, p, n * sizeof(float));
+  return v;
+}
+
+inline void store_part(float* p, vf v, int n) { std::memcpy(p, &v, n * sizeof(float)); }
+
+inline vf select(vi mask, vf a, vf b) { return mask ? a : b; }
+
+// The first m (1 ≤ m ≤ kLanes) floats at p, the other lanes zero; never reads past
+// p + m (AVX-512's masked load, else a byte copy).
+inline vf load_mask(const float* p, int m) {
+#if defined(__AVX512F__)
+  if (m == kLanes) return load(p);
+  return reinterpret_cast<vf>(_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << m) - 1u), p));
+#else
+  return m == kLanes ? load(p) : load_part(p, m);
+#endif
+}
+
+// e^y for 0 ≤ y ≤ 20 (or NaN): y = n ln2 + r, |r| ≤ ln2/2, e^r by its Taylor
+// polynomial to r^7 (truncation ≈ 5e-9 relative), 2^n through the exponent bits.
+inline vf exp_small(vf y) {
+  const vf n = __builtin_convertvector(__builtin_convertvector(y * 1.44269504088896341f + 0.5f, vi), vf);
+  const vf r = (y - n * 0.693145751953125f) - n * 1.42860682030941723212e-6f;  // ln 2 in two parts
+  vf p = splat(1.0f / 5040.0f);
+  p = p * r + 1.0f / 720.0f;
+  p = p * r + 1.0f / 120.0f;
+  p = p * r + 1.0f / 24.0f;
+  p = p * r + 1.0f / 6.0f;
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+  vf scale;
+  std::memcpy(&scale, &bits, sizeof scale);
+  return p * scale;
+}
+
+// tanh, accurate to a few float32 ulp, branch-free so that it runs 16 lanes at a
+// time. |x| < 0.55: the odd Taylor series to x^17 (the next term is < 6e-9
+// relative there). Otherwise 1 − 2/(e^{2|x|} + 1) with the sign of x; |x| is capped
+// at 10 (tanh rounds to 1 in float32 from 9.01 on). NaN stays NaN (the divergence check needs it).
+inline vf tanh_v(vf x) {
+  vi bits;
+  std::memcpy(&bits, &x, sizeof bits);
+  const vi sign = bits & static_cast<int32_t>(0x80000000u);
+  const vi abs_bits = bits & 0x7fffffff;
+  vf a;
+  std::memcpy(&a, &abs_bits, sizeof a);
+
+  const vf x2 = x * x;
+  vf p = splat(6404582.0f / 10854718875.0f);
+  p = p * x2 - 929569.0f / 638512875.0f;
+  p = p * x2 + 21844.0f / 6081075.0f;
+  p = p * x2 - 1382.0f / 155925.0f;
+  p = p * x2 + 62.0f / 2835.0f;
+  p = p * x2 - 17.0f / 315.0f;
+  p = p * x2 + 2.0f / 15.0f;
+  p = p * x2 - 1.0f / 3.0f;
+  const vf small = x + x * (x2 * p);
+
+  const vf capped = select(a > 10.0f, splat(10.0f), a);  // NaN > 10 is false: NaN stays
+  const vf e = exp_small(capped + capped);
+  const vf big_abs = 1.0f - 2.0f / (e + 1.0f);
+  vi big_bits;
+  std::memcpy(&big_bits, &big_abs, sizeof big_bits);
+  big_bits |= sign;
+  vf big;
+  std::memcpy(&big, &big_bits, sizeof big);
+  return select(a < 0.55f, small, big);
+}
+
+// The first m (0 ≤ m ≤ kLanes) lanes of v to p; never writes past p + m.
+inline void store_mask(float* p, vf v, int m) {
+#if defined(__AVX512F__)
+  _mm512_mask_storeu_ps(p, static_cast<__mmask16>(m == kLanes ? 0xffffu : (1u << m) - 1u), reinterpret_cast<__m512>(v));
+#else
+  std::memcpy(p, &v, m * sizeof(float));
+#endif
+}
+
+// A 16 × 16 tile in registers, transposed in place: r[i] holds row i before and
+// column i after.
+inline void transpose_tile(vf r[kLanes]) {
+#if defined(__AVX512F__)
+  __m512 a[16], b[16];
+  auto ps = [](vf v) { return reinterpret_cast<__m512>(v); };
+  auto pd = [](__m512 v) { return _mm512_castps_pd(v); };
+  for (int i = 0; i < 8; ++i) {
+    a[2 * i] = _mm512_unpacklo_ps(ps(r[2 * i]), ps(r[2 * i + 1]));
+    a[2 * i + 1] = _mm512_unpackhi_ps(ps(r[2 * i]), ps(r[2 * i + 1]));
+  }
+  for (int i = 0; i < 4; ++i) {
+    b[4 * i] = _mm512_castpd_ps(_mm512_unpacklo_pd(pd(a[4 * i]), pd(a[4 * i + 2])));
+    b[4 * i + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(pd(a[4 * i]), pd(a[4 * i + 2])));
+    b[4 * i + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(pd(a[4 * i + 1]), pd(a[4 * i + 3])));
+    b[4 * i + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(pd(a[4 * i + 1]), pd(a[4 * i + 3])));
+  }
+  for (int i = 0; i < 4; ++i) {
+    a[i] = _mm512_shuffle_f32x4(b[i], b[i + 4], 0x88);
+    a[i + 4] = _mm512_shuffle_f32x4(b[i], b[i + 4], 0xdd);
+    a[i + 8] = _mm512_shuffle_f32x4(b[i + 8], b[i + 12], 0x88);
+    a[i + 12] = _mm512_shuffle_f32x4(b[i + 8], b[i + 12], 0xdd);
+  }
+  for (int i = 0; i < 4; ++i) {
+    r[i] = reinterpret_cast<vf>(_mm512_shuffle_f32x4(a[i], a[i + 8], 0x88));
+    r[i + 8] = reinterpret_cast<vf>(_mm512_shuffle_f32x4(a[i], a[i + 8], 0xdd));
+    r[i + 4] = reinterpret_cast<vf>(_mm512_shuffle_f32x4(a[i + 4], a[i + 12], 0x88));
+    r[i + 12] = reinterpret_cast<vf>(_mm512_shuffle_f32x4(a[i + 4], a[i + 12], 0xdd));
+  }
+#else
+  float m[kLanes][kLanes];
+  for (int i = 0; i < kLanes; ++i) std::memcpy(m[i], &r[i], sizeof m[i]);
+  for (int i = 0; i < kLanes; ++i)
+    for (int j = 0; j < kLanes; ++j) reinterpret_cast<float*>(&r[i])[j] = m[j][i];
+#endif
+}
+
+// out (cols, ·) rows ldo apart = the transpose of in (rows, cols) rows ldi apart, for
+// rows, cols ≤ kLanes; reads and writes only the tile's own floats.
+inline void transpose_block(const float* in, int64_t ldi, int rows, int cols, float* out, int64_t ldo) {
+  vf r[kLanes] = {};
+  for (int i = 0; i < rows; ++i) r[i] = load_mask(in + i * ldi, cols);
+  transpose_tile(r);
+  for (int j = 0; j < cols; ++j) store_mask(out + j * ldo, r[j], rows);
+}
+
+// e^y for any float y: y is clamped to [−87, 88] (e^y then stays a normal float;
+// NaN stays NaN), y = n ln2 + r with n the nearest integer, |r| ≤ ln2/2, and e^r by
+// its Taylor polynomial to r^7 (truncation ≈ 5e-9 relative).
+inline vf exp_v(vf y) {
+  y = select(y < -87.0f, splat(-87.0f), y);
+  y = select(y > 88.0f, splat(88.0f), y);
+  const vf scaled = y * 1.44269504088896341f;
+  vf n = __builtin_convertvector(__builtin_convertvector(scaled, vi), vf);  // rounds towards zero
+  n = select(n > scaled, n - 1.0f, n);                                       // the floor
+  n = select(scaled - n >= 0.5f, n + 1.0f, n);                               // the nearest integer
+  const vf r = (y - n * 0.693145751953125f) - n * 1.42860682030941723212e-6f;
+  vf p = splat(1.0f / 5040.0f);
+  p = p * r + 1.0f / 720.0f;
+  p = p * r + 1.0f / 120.0f;
+  p = p * r + 1.0f / 24.0f;
+  p = p * r + 1.0f / 6.0f;
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+  vf scale;
+  std::memcpy(&scale, &bits, sizeof scale);
+  return p * scale;
+}
+
+// fn(b) for every b in [0, B) on the kernels' worker threads, each b on one thread
+// from start to end (the split never changes a result); ``work`` (multiply-adds)
+// below a threshold runs everything on the calling thread.
+void parallel_for_each(int64_t B, double work, const std::function<void(int64_t)>& fn);
+
+}  // namespace pvrnn

@@ -1,0 +1,462 @@
+// The per-step terms of the free energy (pvrnn.step_terms), forward and reverse, as
+// XLA FFI custom calls for the CPU: every area's KL divergence of posterior to
+// prior and every sensory area's squared prediction error, computed from the
+// states of the staggered recurrence (pvrnn.model) in one pass per network.
+//
+// The loop's states, oldest first: hist_{−2} = start, hist_{−1} = d0, hist_t = ds_t,
+// where ds_t holds the association area at step t + 1 and every sensory area at
+// step t. For step t and sequence s (row n = t·S + s):
+//   prev = [association part of hist_{t−2} | sensory parts of hist_{t−1}]   d_{t−1} of every area
+//   cur  = hist_t                                                          d_t of the sensory areas
+//   m = prev Mμ,  l = prev Mσ   the prior's mean pre-activation and log σ_p, one lane per latent
+//   y = cur Mx                  the prediction's pre-activation, one lane per sensed column
+//   kl lane q = l − a1 + ((tanh a0 − tanh m)² + e^{2 a1}) e^{−2 l} / 2 − 1/2
+//   pe lane c = (x − tanh y)²
+//   kl[n, latent_area[q]] = Σ its lanes,   pe[n, sense_area[c]] = Σ its lanes
+// with a0, a1 the posterior's adaptive variables (μ_q = tanh a0, σ_q = e^{a1}) and
+// x the target. Mμ, Mσ (D, Z) and Mx (D, X) are block matrices [in, out] of every
+// area's prior and readout weights; the kernel knows areas only through
+// latent_area and sense_area. Weighting the terms is left to JAX (free_energy.py).
+//
+// Layouts (row-major float32; B is the product of the leading axes):
+//   Fwd(ds (B,T,S,D), d0 (B,S,D), start (B,S,D), post (B,T,S,2,Z), x (B,T,S,X),
+//       mmu (B,D,Z), msig (B,D,Z), mx (B,D,X); unit_offsets (A+1,), latent_area (Z,), sense_area (X,))
+//       -> kl (B,T,S,A), pe (B,T,S,K)
+//   Bwd(the same operands, gkl (B,T,S,A), gpe (B,T,S,K))
+//       -> gds, gd0, gstart, gpost, gmmu, gmsig, gmx (the operands' cotangents; x gets none)
+// Area a holds the state columns [unit_offsets[a], unit_offsets[a + 1]); area 0 is the
+// association area, sensory area k is area k + 1. Mμ, Mσ and Mx are zero outside
+// their areas' blocks, which the kernel never reads.
+// Deterministic: each network runs on one thread, its sums in a fixed order.
+
+#include <algorithm>
+#include <cstdint>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "kernel.h"
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+using namespace pvrnn;
+
+struct Shape {
+  int64_t B, T, S, D, Z, X, A, K;
+  const int64_t* unit_offsets;  // (A + 1,): area a holds the state columns [unit_offsets[a], unit_offsets[a + 1])
+  const int64_t* latent_area;   // (Z,)
+  const int64_t* sense_area;    // (X,): sensory area k is area k + 1
+};
+
+// Rows run 16 to a vector (one sequence per lane): each latent's and each sensed
+// column's arithmetic then fills whole vectors, and a product touches only the
+// weights of its own area. So every operand is first transposed into columns.
+
+// The transpose of a (rows, cols) row-major matrix: ``cols`` columns of ``rows``
+// floats, ``stride`` apart (with slack for a last partial vector), in storage of
+// the calling thread's own that later calls reuse (no allocation, no page faults,
+// per call). Zeroed only when it accumulates.
+struct Columns {
+  int64_t rows, cols, stride;
+  float* data;
+
+  Columns(int64_t r, int64_t c, std::vector<float>& storage, bool zero)
+      : rows(r), cols(c), stride(r + kLanes) {
+    const size_t size = static_cast<size_t>(c) * stride;
+    if (storage.size() < size) storage.resize(size);
+    data = storage.data();
+    if (zero) std::fill(data, data + size, 0.0f);
+  }
+
+  const float* col(int64_t c) const { return data + c * stride; }
+  float* col(int64_t c) { return data + c * stride; }
+
+  // Rows [first, first + n) from m (n × cols, row-major).
+  void fill(const float* m, int64_t first, int64_t n) {
+    for (int64_t i = 0; i < n; i += kLanes)
+      for (int64_t j = 0; j < cols; j += kLanes)
+        transpose_block(m + i * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, n - i)),
+                        static_cast<int>(std::min<int64_t>(kLanes, cols - j)), col(j) + first + i, stride);
+  }
+
+  // Rows [first, first + n) to m (n × cols, row-major).
+  void write(float* m, int64_t first, int64_t n) const {
+    for (int64_t i = 0; i < n; i += kLanes)
+      for (int64_t j = 0; j < cols; j += kLanes)
+        transpose_block(col(j) + first + i, stride, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
+                        static_cast<int>(std::min<int64_t>(kLanes, n - i)), m + i * cols + j, cols);
+  }
+};
+
+// Each thread's reusable storage for the columns of one network.
+struct Scratch {
+  std::vector<float> hist, adaptive, target, out_a, out_b, g_hist, g_adaptive, g_kl, g_pe;
+};
+
+Scratch& scratch() {
+  static thread_local Scratch s;
+  return s;
+}
+
+// One network's operands as columns: hist (row (k + 2)·S + s holds hist_k of
+// sequence s), the adaptive variables and the targets (row t·S + s).
+struct Network {
+  const Shape& z;
+  const float *mmu, *msig, *mx;
+  Columns hist, adaptive, target;
+  std::vector<vf> prev, cur;  // (D,) vectors of a block of rows: d_{t−1} of every area, d_t of the sensory areas
+
+  Network(const Shape& shape, int64_t b, const float* ds, const float* d0, const float* start, const float* post,
+          const float* x, const float* mmu_, const float* msig_, const float* mx_)
+      : z(shape), mmu(mmu_ + b * shape.D * shape.Z), msig(msig_ + b * shape.D * shape.Z),
+        mx(mx_ + b * shape.D * shape.X), hist((shape.T + 2) * shape.S, shape.D, scratch().hist, false),
+        adaptive(shape.T * shape.S, 2 * shape.Z, scratch().adaptive, false),
+        target(shape.T * shape.S, shape.X, scratch().target, false), prev(shape.D), cur(shape.D) {
+    const int64_t S = shape.S, D = shape.D, seq = shape.T * S;
+    hist.fill(start + b * S * D, 0, S);
+    hist.fill(d0 + b * S * D, S, S);
+    hist.fill(ds + b * seq * D, 2 * S, seq);
+    adaptive.fill(post + b * seq * 2 * shape.Z, 0, seq);
+    target.fill(x + b * seq * shape.X, 0, seq);
+  }
+
+  // prev and cur of rows s .. s + n − 1 of step t.
+  void load_block(int64_t t, int64_t s, int n) {
+    const int64_t lead = z.unit_offsets[1];
+    for (int64_t j = 0; j < z.D; ++j) {
+      prev[j] = load_mask(hist.col(j) + (j < lead ? t : t + 1) * z.S + s, n);
+      cur[j] = j < lead ? vf{} : load_mask(hist.col(j) + (t + 2) * z.S + s, n);
+    }
+  }
+
+  // Σ_j M[j, col] v[j] over the units of area a; M is (D, width) row-major.
+  vf area_product(const float* M, int64_t width, int64_t col, int64_t a, const std::vector<vf>& v) const {
+    vf acc = {};
+    for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) acc += M[j * width + col] * v[j];
+    return acc;
+  }
+};
+
+// The KL lanes of latent q and their pieces, for the block of rows n0 .. n0 + n − 1.
+struct Latent {
+  vf l, a1, mu_p, mu_q, inv, sq2, diff;  // log σ_p, a1, μ_p, μ_q, 1/σ_p², σ_q², μ_q − μ_p
+
+  Latent(const Network& net, int64_t q, int64_t n0, int n) {
+    const int64_t a = net.z.latent_area[q];
+    const vf m = net.area_product(net.mmu, net.z.Z, q, a, net.prev);
+    l = net.area_product(net.msig, net.z.Z, q, a, net.prev);
+    const vf a0 = load_mask(net.adaptive.col(q) + n0, n);
+    a1 = load_mask(net.adaptive.col(net.z.Z + q) + n0, n);
+    mu_p = tanh_v(m);
+    mu_q = tanh_v(a0);
+    inv = exp_v(-2.0f * l);
+    sq2 = exp_v(a1 + a1);
+    diff = mu_q - mu_p;
+  }
+
+  vf kl() const { return l - a1 + (diff * diff + sq2) * inv * 0.5f - 0.5f; }
+};
+
+// The prediction error lanes of sensed column c: x − x̂ and x̂.
+struct Sensed {
+  vf error, prediction;
+
+  Sensed(const Network& net, int64_t c, int64_t n0, int n) {
+    const vf y = net.area_product(net.mx, net.z.X, c, net.z.sense_area[c] + 1, net.cur);
+    prediction = tanh_v(y);
+    error = load_mask(net.target.col(c) + n0, n) - prediction;
+  }
+};
+
+// Blocks of rows: fn(t, s, n0, n) for every step t and every run of n ≤ kLanes
+// sequences from s (n0 = t·S + s).
+template <typename F>
+void for_blocks(const Shape& z, F fn) {
+  for (int64_t t = 0; t < z.T; ++t)
+    for (int64_t s = 0; s < z.S; s += kLanes) fn(t, s, t * z.S + s, static_cast<int>(std::min<int64_t>(kLanes, z.S - s)));
+}
+
+void forward_one(const Shape& z, Network& net, float* kl, float* pe) {
+  const int64_t seq = z.T * z.S;
+  Columns kl_cols(seq, z.A, scratch().out_a, true), pe_cols(seq, z.K, scratch().out_b, true);
+  for_blocks(z, [&](int64_t t, int64_t s, int64_t n0, int n) {
+    net.load_block(t, s, n);
+    for (int64_t q = 0; q < z.Z; ++q) {
+      float* out = kl_cols.col(z.latent_area[q]) + n0;
+      store_mask(out, load_mask(out, n) + Latent(net, q, n0, n).kl(), n);
+    }
+    for (int64_t c = 0; c < z.X; ++c) {
+      const vf e = Sensed(net, c, n0, n).error;
+      float* out = pe_cols.col(z.sense_area[c]) + n0;
+      store_mask(out, load_mask(out, n) + e * e, n);
+    }
+  });
+  kl_cols.write(kl, 0, seq);
+  pe_cols.write(pe, 0, seq);
+}
+
+// A weight gradient, (D, width) vectors of lane sums: summed over a few steps
+// (kStepsPerSum), then over those sums, then over lanes (rounding grows with
+// kStepsPerSum·S/kLanes + T/kStepsPerSum + kLanes additions, not T·S).
+struct LaneSums {
+  std::vector<vf> total, step;
+  LaneSums(int64_t D, int64_t width) : total(D * width), step(D * width) {}
+  void begin() { std::fill(step.begin(), step.end(), vf{}); }
+  void end() {
+    for (size_t i = 0; i < total.size(); ++i) total[i] += step[i];
+  }
+  void write(float* out) const {
+    for (size_t i = 0; i < total.size(); ++i) {
+      float lanes[kLanes];
+      std::memcpy(lanes, &total[i], sizeof lanes);
+      float sum = 0.0f;
+      for (float v : lanes) sum += v;
+      out[i] = sum;
+    }
+  }
+};
+
+// The reverse pass of one network: the weight gradients, and the cotangents of hist
+// and of the adaptive variables, as columns.
+struct Reverse {
+  const Shape& z;
+  Network& net;
+  LaneSums gmu, gsig, gx;
+  Columns g_hist, g_adaptive, g_kl, g_pe;
+  std::vector<vf> g_prev, g_cur;  // (D,) the block's cotangents of prev and cur
+
+  Reverse(const Shape& shape, Network& n, const float* gkl, const float* gpe)
+      : z(shape), net(n), gmu(shape.D, shape.Z), gsig(shape.D, shape.Z), gx(shape.D, shape.X),
+        g_hist((shape.T + 2) * shape.S, shape.D, scratch().g_hist, true),
+        g_adaptive(shape.T * shape.S, 2 * shape.Z, scratch().g_adaptive, false),
+        g_kl(shape.T * shape.S, shape.A, scratch().g_kl, false), g_pe(shape.T * shape.S, shape.K, scratch().g_pe, false),
+        g_prev(shape.D), g_cur(shape.D) {
+    g_kl.fill(gkl, 0, shape.T * shape.S);
+    g_pe.fill(gpe, 0, shape.T * shape.S);
+  }
+
+  void latent(int64_t q, int64_t n0, int n) {
+    const int64_t a = z.latent_area[q];
+    const vf gk = load_mask(g_kl.col(a) + n0, n);
+    const Latent v(net, q, n0, n);
+    const vf scaled = v.diff * v.inv;
+    const vf gm = gk * -scaled * (1.0f - v.mu_p * v.mu_p);
+    const vf gl = gk * (1.0f - (v.diff * v.diff + v.sq2) * v.inv);
+    store_mask(g_adaptive.col(q) + n0, gk * scaled * (1.0f - v.mu_q * v.mu_q), n);
+    store_mask(g_adaptive.col(z.Z + q) + n0, gk * (v.sq2 * v.inv - 1.0f), n);
+    for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
+      gmu.step[j * z.Z + q] += gm * net.prev[j];
+      gsig.step[j * z.Z + q] += gl * net.prev[j];
+      g_prev[j] += net.mmu[j * z.Z + q] * gm + net.msig[j * z.Z + q] * gl;
+    }
+  }
+
+  void sensed(int64_t c, int64_t n0, int n) {
+    const vf gp = load_mask(g_pe.col(z.sense_area[c]) + n0, n);
+    const Sensed v(net, c, n0, n);
+    const vf gy = gp * -2.0f * v.error * (1.0f - v.prediction * v.prediction);
+    const int64_t a = z.sense_area[c] + 1;
+    for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
+      gx.step[j * z.X + c] += gy * net.cur[j];
+      g_cur[j] += net.mx[j * z.X + c] * gy;
+    }
+  }
+
+  // Adds the block's g_prev and g_cur to the rows of hist they came from.
+  void spread(int64_t t, int64_t s, int n) {
+    const int64_t lead = z.unit_offsets[1];
+    for (int64_t j = 0; j < z.D; ++j) {
+      float* p = g_hist.col(j) + (j < lead ? t : t + 1) * z.S + s;
+      store_mask(p, load_mask(p, n) + g_prev[j], n);
+      if (j >= lead) {
+        float* c = g_hist.col(j) + (t + 2) * z.S + s;
+        store_mask(c, load_mask(c, n) + g_cur[j], n);
+      }
+    }
+  }
+};
+
+constexpr int64_t kStepsPerSum = 8;
+
+// Steps run from the last to the first, as a reverse pass fused into the
+// recurrence's own would run them: the weight gradients' sums then come out the same.
+void backward_one(const Shape& z, Network& net, Reverse& r) {
+  for (int64_t t = z.T - 1; t >= 0; --t) {
+    const int64_t back = z.T - 1 - t;  // steps done before this one
+    if (back % kStepsPerSum == 0) {
+      r.gmu.begin();
+      r.gsig.begin();
+      r.gx.begin();
+    }
+    for (int64_t s = 0; s < z.S; s += kLanes) {
+      const int n = static_cast<int>(std::min<int64_t>(kLanes, z.S - s));
+      const int64_t n0 = t * z.S + s;
+      net.load_block(t, s, n);
+      std::fill(r.g_prev.begin(), r.g_prev.end(), vf{});
+      std::fill(r.g_cur.begin(), r.g_cur.end(), vf{});
+      for (int64_t q = 0; q < z.Z; ++q) r.latent(q, n0, n);
+      for (int64_t c = 0; c < z.X; ++c) r.sensed(c, n0, n);
+      r.spread(t, s, n);
+    }
+    if (back % kStepsPerSum == kStepsPerSum - 1 || t == 0) {
+      r.gmu.end();
+      r.gsig.end();
+      r.gx.end();
+    }
+  }
+}
+
+ffi::Error shape_of(ffi::Span<const int64_t> ds, ffi::Span<const int64_t> post, ffi::Span<const int64_t> x,
+                    ffi::Span<const int64_t> kl, ffi::Span<const int64_t> pe, ffi::Span<const int64_t> unit_offsets,
+                    ffi::Span<const int64_t> latent_area, ffi::Span<const int64_t> sense_area, Shape* z) {
+  const size_t r = ds.size();
+  if (r < 3 || post.size() != r + 1 || x.size() != r || kl.size() != r || pe.size() != r)
+    return ffi::Error::InvalidArgument("pvrnn terms: ranks of the states, posterior, targets or terms");
+  int64_t B = 1;
+  for (size_t i = 0; i + 3 < r; ++i) B *= ds[i];
+  *z = Shape{B,         ds[r - 3], ds[r - 2], ds[r - 1],          post[r],           x[r - 1], kl[r - 1],
+             pe[r - 1], unit_offsets.begin(), latent_area.begin(), sense_area.begin()};
+  if (z->D <= 0 || z->Z <= 0 || z->X <= 0 || z->A < 2 || z->K != z->A - 1)
+    return ffi::Error::InvalidArgument("pvrnn terms: bad sizes");
+  if (static_cast<int64_t>(unit_offsets.size()) != z->A + 1 || unit_offsets[0] != 0 || unit_offsets[z->A] != z->D)
+    return ffi::Error::InvalidArgument("pvrnn terms: unit_offsets do not cover the states");
+  for (int64_t a = 0; a < z->A; ++a)
+    if (unit_offsets[a + 1] <= unit_offsets[a]) return ffi::Error::InvalidArgument("pvrnn terms: an empty area");
+  if (static_cast<int64_t>(latent_area.size()) != z->Z || static_cast<int64_t>(sense_area.size()) != z->X)
+    return ffi::Error::InvalidArgument("pvrnn terms: latent_area or sense_area of the wrong length");
+  for (int64_t a : latent_area)
+    if (a < 0 || a >= z->A) return ffi::Error::InvalidArgument("pvrnn terms: latent_area out of range");
+  for (int64_t k : sense_area)
+    if (k < 0 || k >= z->K) return ffi::Error::InvalidArgument("pvrnn terms: sense_area out of range");
+  return ffi::Error::Success();
+}
+
+ffi::Error expect(bool ok, const char* what) {
+  if (ok) return ffi::Error::Success();
+  return ffi::Error::InvalidArgument(std::string("pvrnn terms: wrong shape of ") + what);
+}
+
+#define PVRNN_CHECK(cond, what)             \
+  do {                                      \
+    ffi::Error e_ = expect((cond), (what)); \
+    if (e_.failure()) return e_;            \
+  } while (0)
+
+using F32 = ffi::Buffer<ffi::F32>;
+using R32 = ffi::ResultBuffer<ffi::F32>;
+using Ints = ffi::Span<const int64_t>;
+
+ffi::Error check_operands(const Shape& z, F32& ds, F32& d0, F32& start, F32& post, F32& x, F32& mmu, F32& msig,
+                          F32& mx) {
+  const size_t B = z.B, T = z.T, S = z.S, D = z.D, Z = z.Z, X = z.X;
+  PVRNN_CHECK(ds.element_count() == B * T * S * D, "ds");
+  PVRNN_CHECK(d0.element_count() == B * S * D && start.element_count() == B * S * D, "d0 or start");
+  PVRNN_CHECK(post.element_count() == B * T * S * 2 * Z, "the posterior");
+  PVRNN_CHECK(x.element_count() == B * T * S * X, "the targets");
+  PVRNN_CHECK(mmu.element_count() == B * D * Z && msig.element_count() == B * D * Z, "the prior matrices");
+  PVRNN_CHECK(mx.element_count() == B * D * X, "the readout matrix");
+  return ffi::Error::Success();
+}
+
+double work_of(const Shape& z) { return static_cast<double>(z.B) * z.T * z.S * (3 * z.D + 4 * (z.Z + z.X)); }
+
+ffi::Error Forward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msig, F32 mx, R32 kl, R32 pe,
+                   Ints unit_offsets, Ints latent_area, Ints sense_area) {
+  Shape z;
+  ffi::Error err = shape_of(ds.dimensions(), post.dimensions(), x.dimensions(), kl->dimensions(), pe->dimensions(),
+                            unit_offsets, latent_area, sense_area, &z);
+  if (err.failure()) return err;
+  err = check_operands(z, ds, d0, start, post, x, mmu, msig, mx);
+  if (err.failure()) return err;
+  const float *p_ds = ds.typed_data(), *p_d0 = d0.typed_data(), *p_start = start.typed_data(),
+              *p_post = post.typed_data(), *p_x = x.typed_data(), *p_mmu = mmu.typed_data(),
+              *p_msig = msig.typed_data(), *p_mx = mx.typed_data();
+  float *p_kl = kl->typed_data(), *p_pe = pe->typed_data();
+  parallel_for_each(z.B, work_of(z), [&](int64_t b) {
+    Network net(z, b, p_ds, p_d0, p_start, p_post, p_x, p_mmu, p_msig, p_mx);
+    forward_one(z, net, p_kl + b * z.T * z.S * z.A, p_pe + b * z.T * z.S * z.K);
+  });
+  return ffi::Error::Success();
+}
+
+ffi::Error Backward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msig, F32 mx, F32 gkl, F32 gpe,
+                    R32 gds, R32 gd0, R32 gstart, R32 gpost, R32 gmmu, R32 gmsig, R32 gmx,
+                    Ints unit_offsets, Ints latent_area, Ints sense_area) {
+  Shape z;
+  ffi::Error err = shape_of(ds.dimensions(), post.dimensions(), x.dimensions(), gkl.dimensions(), gpe.dimensions(),
+                            unit_offsets, latent_area, sense_area, &z);
+  if (err.failure()) return err;
+  err = check_operands(z, ds, d0, start, post, x, mmu, msig, mx);
+  if (err.failure()) return err;
+  PVRNN_CHECK(gds->element_count() == ds.element_count() && gd0->element_count() == d0.element_count() &&
+                  gstart->element_count() == start.element_count() && gpost->element_count() == post.element_count(),
+              "the states' or posterior's cotangents");
+  PVRNN_CHECK(gmmu->element_count() == mmu.element_count() && gmsig->element_count() == msig.element_count() &&
+                  gmx->element_count() == mx.element_count(),
+              "the matrices' cotangents");
+  const float *p_ds = ds.typed_data(), *p_d0 = d0.typed_data(), *p_start = start.typed_data(),
+              *p_post = post.typed_data(), *p_x = x.typed_data(), *p_mmu = mmu.typed_data(),
+              *p_msig = msig.typed_data(), *p_mx = mx.typed_data(), *p_gkl = gkl.typed_data(),
+              *p_gpe = gpe.typed_data();
+  float *p_gds = gds->typed_data(), *p_gd0 = gd0->typed_data(), *p_gstart = gstart->typed_data(),
+        *p_gpost = gpost->typed_data(), *p_gmmu = gmmu->typed_data(), *p_gmsig = gmsig->typed_data(),
+        *p_gmx = gmx->typed_data();
+  parallel_for_each(z.B, 2.0 * work_of(z), [&](int64_t b) {
+    const int64_t seq = z.T * z.S, state = z.S * z.D;
+    Network net(z, b, p_ds, p_d0, p_start, p_post, p_x, p_mmu, p_msig, p_mx);
+    Reverse r(z, net, p_gkl + b * seq * z.A, p_gpe + b * seq * z.K);
+    backward_one(z, net, r);
+    r.g_hist.write(p_gstart + b * state, 0, z.S);
+    r.g_hist.write(p_gd0 + b * state, z.S, z.S);
+    r.g_hist.write(p_gds + b * seq * z.D, 2 * z.S, seq);
+    r.g_adaptive.write(p_gpost + b * seq * 2 * z.Z, 0, seq);
+    r.gmu.write(p_gmmu + b * z.D * z.Z);
+    r.gsig.write(p_gmsig + b * z.D * z.Z);
+    r.gx.write(p_gmx + b * z.D * z.X);
+  });
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsForward, Forward,
+                              ffi::Ffi::Bind()
+                                  .Arg<F32>()  // ds (B,T,S,D)
+                                  .Arg<F32>()  // d0 (B,S,D)
+                                  .Arg<F32>()  // start (B,S,D)
+                                  .Arg<F32>()  // post (B,T,S,2,Z)
+                                  .Arg<F32>()  // x (B,T,S,X)
+                                  .Arg<F32>()  // mmu (B,D,Z)
+                                  .Arg<F32>()  // msig (B,D,Z)
+                                  .Arg<F32>()  // mx (B,D,X)
+                                  .Ret<F32>()  // kl (B,T,S,A)
+                                  .Ret<F32>()  // pe (B,T,S,K)
+                                  .Attr<Ints>("unit_offsets")
+                                  .Attr<Ints>("latent_area")
+                                  .Attr<Ints>("sense_area"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackward, Backward,
+                              ffi::Ffi::Bind()
+                                  .Arg<F32>()  // ds
+                                  .Arg<F32>()  // d0
+                                  .Arg<F32>()  // start
+                                  .Arg<F32>()  // post
+                                  .Arg<F32>()  // x
+                                  .Arg<F32>()  // mmu
+                                  .Arg<F32>()  // msig
+                                  .Arg<F32>()  // mx
+                                  .Arg<F32>()  // gkl (B,T,S,A)
+                                  .Arg<F32>()  // gpe (B,T,S,K)
+                                  .Ret<F32>()  // gds
+                                  .Ret<F32>()  // gd0
+                                  .Ret<F32>()  // gstart
+                                  .Ret<F32>()  // gpost
+                                  .Ret<F32>()  // gmmu
+                                  .Ret<F32>()  // gmsig
+                                  .Ret<F32>()  // gmx
+                                  .Attr<Ints>("unit_offsets")
+                                  .Attr<Ints>("latent_area")
+                                  .Attr<Ints>("sense_area"));

@@ -1,0 +1,256 @@
+"""The free energy's terms of one pass, step by step: every sensory area's squared
+prediction error and every area's KL of posterior to prior
+([docs/model.md#free-energy](../model.md#free-energy)), straight from the latents, without a
+[`Trajectory`][pvrnn.model.Trajectory] in between.
+
+[`pass_terms`][pvrnn.step_terms.pass_terms] is what learning and the test phase's inference
+minimise. It returns the same [`FreeEnergyTerms`][pvrnn.free_energy.FreeEnergyTerms] as
+[`pvrnn.free_energy.free_energy_terms`][pvrnn.free_energy.free_energy_terms] of
+[`pvrnn.model.generate`][pvrnn.model.generate]'s trajectory, the reference (to float32
+rounding), and the weighting stays in [`pvrnn.free_energy`][pvrnn.free_energy].
+
+Why a path of its own: priors, predictions, errors and KL are a few multiply-adds per
+unit, but over (T, S, D) arrays, and as separate XLA operations each reads and writes
+such an array — on a CPU these passes over memory cost more than the recurrence. On the
+CPU a native kernel (``_native/terms.cc``) computes them in one pass per network from
+the recurrence's own (staggered) states, forward and reverse; elsewhere, or with
+``model.recurrence = "scan"``, the same formulas run as JAX operations.
+
+The kernel sees every area's prior and readout weights as three block matrices,
+[in, out]: Mμ and Mσ (D, Σz) give the prior's mean pre-activation and log σ of every
+latent from the previous step's states, Mx (D, Σdim) every prediction's
+pre-activation from the sensory areas' states.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _native
+from .config import ModelConfig
+from .free_energy import FreeEnergyTerms, free_energy_terms, terms_from_sums
+from .model import (
+    Noise,
+    Posterior,
+    State,
+    Weights,
+    generate,
+    initial_state,
+    native_selected,
+    posterior_samples,
+    recurrence_impl,
+    staggered_states,
+)
+
+__all__ = ["pass_terms", "term_matrices", "step_sums"]
+
+Array = jax.Array
+
+
+def pass_terms(
+    weights: Weights,
+    biases: tuple[Array, ...],
+    config: ModelConfig,
+    posterior: Posterior,
+    noise: Noise,
+    targets: Array,
+    start: State | None = None,
+    impl: str | None = None,
+) -> FreeEnergyTerms:
+    """The free energy's unweighted terms of a pass with latents drawn from the posterior.
+
+    Runs the native kernel when the recurrence does (``impl``, default from
+    ``config.recurrence``; see [`pvrnn.recurrence`][pvrnn.recurrence]), otherwise
+    [`pvrnn.free_energy.free_energy_terms`][pvrnn.free_energy.free_energy_terms] of
+    [`pvrnn.model.generate`][pvrnn.model.generate].
+
+    Args:
+      weights: the network's weights.
+      biases: per area (d,) fixed biases.
+      config: the model.
+      posterior: the adaptive variables (executive (S, 2, z_C), per area (T, S, 2, z)).
+      noise: ε of the latents ([`pvrnn.model.draw_noise`][pvrnn.model.draw_noise]).
+      targets: (T, S, Σdim) the sensations to predict.
+      start: the state before the first step; default h = d = 0.
+      impl: an explicit ``impl`` of [`pvrnn.recurrence`][pvrnn.recurrence], or None.
+    """
+    impl = recurrence_impl(config, impl)
+    S = posterior.areas[0].shape[1]
+    start = initial_state(config, S) if start is None else start
+    z_exe, zs, exe_q, _ = posterior_samples(posterior, noise)
+    if not native_selected(impl, zs[0].dtype):
+        traj = generate(weights, biases, config, posterior, noise, start=start, impl=impl)
+        return free_energy_terms(traj, targets, config)
+    _, ds, _, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl)
+    kl, pe = step_sums(
+        config,
+        ds,
+        d0,
+        jnp.concatenate(start.d, axis=-1),
+        jnp.concatenate(posterior.areas, axis=-1),
+        targets,
+        *term_matrices(weights, config),
+    )
+    return terms_from_sums(tuple(jnp.moveaxis(pe, -1, 0)), tuple(jnp.moveaxis(kl, -1, 0)), exe_q, config)
+
+
+def term_matrices(weights: Weights, config: ModelConfig) -> tuple[Array, Array, Array]:
+    """Mμ, Mσ (D, Σz) and Mx (D, Σdim): every area's prior weights and every sensory
+    area's readout as block matrices [in, out], areas in the order of ``config.areas``.
+
+    Args:
+      weights: the network's weights.
+      config: the architecture.
+    """
+    d_off = np.concatenate([[0], np.cumsum([a.d_units for a in config.areas])])
+    z_off = np.concatenate([[0], np.cumsum([a.z_units for a in config.areas])])
+    x_off = np.concatenate([[0], np.cumsum([a.dim for a in config.sensory])])
+    D, Z, X = int(d_off[-1]), int(z_off[-1]), int(x_off[-1])
+    dtype = weights.areas[0].prior.dtype
+    mu, sigma, readout = jnp.zeros((D, Z), dtype), jnp.zeros((D, Z), dtype), jnp.zeros((D, X), dtype)
+    for i, (aw, area) in enumerate(zip(weights.areas, config.areas)):
+        rows, cols = slice(d_off[i], d_off[i + 1]), slice(z_off[i], z_off[i + 1])
+        mu = mu.at[rows, cols].set(aw.prior[: area.z_units].T)
+        sigma = sigma.at[rows, cols].set(aw.prior[area.z_units :].T)
+    for k, w in enumerate(weights.readouts):
+        rows, cols = slice(d_off[k + 1], d_off[k + 2]), slice(x_off[k], x_off[k + 1])
+        readout = readout.at[rows, cols].set(w.T)
+    return mu, sigma, readout
+
+
+def _layout(config: ModelConfig) -> tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...], int, int]:
+    """(where each area's state columns start (and the last ends), the area of every
+    latent, the sensory area of every sensed column, areas, sensory areas): what the
+    kernel knows of the areas."""
+    unit_offsets = tuple(int(o) for o in np.concatenate([[0], np.cumsum([a.d_units for a in config.areas])]))
+    latent_area = tuple(i for i, a in enumerate(config.areas) for _ in range(a.z_units))
+    sense_area = tuple(k for k, a in enumerate(config.sensory) for _ in range(a.dim))
+    return unit_offsets, latent_area, sense_area, len(config.areas), len(config.sensory)
+
+
+def step_sums(
+    config: ModelConfig,
+    ds: Array,
+    d0: Array,
+    start: Array,
+    posterior: Array,
+    targets: Array,
+    mu: Array,
+    sigma: Array,
+    readout: Array,
+) -> tuple[Array, Array]:
+    """KL(q ‖ p) of every area and ‖x − x̂‖² of every sensory area, per step and
+    sequence, from the staggered loop's states (native kernel on the CPU).
+
+    Args:
+      config: the architecture.
+      ds: (T, S, D) the loop's outputs ([`pvrnn.model.staggered_states`][pvrnn.model.staggered_states]).
+      d0: (S, D) the loop's start.
+      start: (S, D) every area's state before step 0, areas side by side.
+      posterior: (T, S, 2, Σz) every area's adaptive variables, side by side on the last axis.
+      targets: (T, S, Σdim) the sensations.
+      mu: (D, Σz) Mμ of [`term_matrices`][pvrnn.step_terms.term_matrices].
+      sigma: (D, Σz) Mσ.
+      readout: (D, Σdim) Mx.
+      Only each area's own block of the three matrices is read (and gets a cotangent):
+      the rest is zero in [`term_matrices`][pvrnn.step_terms.term_matrices]'s.
+    Returns:
+      kl: (T, S, areas); pe: (T, S, sensory areas).
+
+    Without the kernel (no compiler, or float64 arrays) the same formulas run as JAX operations.
+    """
+    targets = jnp.broadcast_to(targets, ds.shape[:-1] + targets.shape[-1:])
+    native = ds.dtype == jnp.float32 and _native.available()
+    return _step_sums((*_layout(config), native), ds, d0, start, posterior, targets, mu, sigma, readout)
+
+
+def _sums_equivalent(layout, ds, d0, start, posterior, targets, mu, sigma, readout):
+    """The kernel's formulas as JAX operations (see ``_native/terms.cc``)."""
+    unit_offsets, latent_area, sense_area, areas, senses, _ = layout
+    lead, T = unit_offsets[1], ds.shape[0]
+    # the kernel reads only each area's own block of the matrices (the rest is zero in use)
+    unit_area = np.repeat(np.arange(areas), np.diff(unit_offsets))
+    own_latents = jnp.asarray(unit_area[:, None] == np.asarray(latent_area)[None, :], ds.dtype)
+    own_columns = jnp.asarray(unit_area[:, None] == np.asarray(sense_area)[None, :] + 1, ds.dtype)
+    hist = jnp.concatenate([start[None], d0[None], ds], axis=0)  # hist_{t−2} at t
+    prev = jnp.concatenate([hist[:T, :, :lead], hist[1 : T + 1, :, lead:]], axis=-1)
+    m, log_sigma = prev @ (mu * own_latents), prev @ (sigma * own_latents)
+    y = hist[2:] @ (readout * own_columns)
+    a0, a1 = posterior[..., 0, :], posterior[..., 1, :]
+    diff = jnp.tanh(a0) - jnp.tanh(m)
+    kl_lanes = log_sigma - a1 + (diff * diff + jnp.exp(2.0 * a1)) * jnp.exp(-2.0 * log_sigma) * 0.5 - 0.5
+    pe_lanes = (targets - jnp.tanh(y)) ** 2
+    to_area = jax.nn.one_hot(jnp.asarray(latent_area), areas, dtype=ds.dtype)
+    to_sense = jax.nn.one_hot(jnp.asarray(sense_area), senses, dtype=ds.dtype)
+    return kl_lanes @ to_area, pe_lanes @ to_sense
+
+
+def _attrs(layout):
+    unit_offsets, latent_area, sense_area = layout[:3]
+    return {
+        "unit_offsets": np.asarray(unit_offsets, np.int64),
+        "latent_area": np.asarray(latent_area, np.int64),
+        "sense_area": np.asarray(sense_area, np.int64),
+    }
+
+
+def _sums_native(layout, ds, d0, start, posterior, targets, mu, sigma, readout):
+    areas, senses = layout[3], layout[4]
+    kl = jax.ShapeDtypeStruct(ds.shape[:-1] + (areas,), ds.dtype)
+    pe = jax.ShapeDtypeStruct(ds.shape[:-1] + (senses,), ds.dtype)
+    call = jax.ffi.ffi_call(_native.TERMS_FORWARD, (kl, pe), vmap_method="broadcast_all")
+    return call(ds, d0, start, posterior, targets, mu, sigma, readout, **_attrs(layout))
+
+
+def _reverse_native(layout, operands, g_kl, g_pe):
+    like = [jax.ShapeDtypeStruct(x.shape, x.dtype) for i, x in enumerate(operands) if i != 4]  # targets get none
+    call = jax.ffi.ffi_call(_native.TERMS_BACKWARD, tuple(like), vmap_method="broadcast_all")
+    return call(*operands, g_kl, g_pe, **_attrs(layout))
+
+
+def _reverse_equivalent(layout, operands, g_kl, g_pe):
+    targets = operands[4]
+    rest = operands[:4] + operands[5:]
+
+    def sums(ds, d0, start, posterior, mu, sigma, readout):
+        return _sums_equivalent(layout, ds, d0, start, posterior, targets, mu, sigma, readout)
+
+    _, vjp = jax.vjp(sums, *rest)
+    return vjp((g_kl, g_pe))
+
+
+def _step_sums_primal(layout, *operands):
+    if not layout[-1]:
+        return _sums_equivalent(layout, *operands)
+    return jax.lax.platform_dependent(
+        *operands,
+        cpu=lambda *ops: _sums_native(layout, *ops),
+        default=lambda *ops: _sums_equivalent(layout, *ops),
+    )
+
+
+_step_sums = jax.custom_vjp(_step_sums_primal, nondiff_argnums=(0,))
+
+
+def _step_sums_fwd(layout, *operands):
+    return _step_sums_primal(layout, *operands), operands
+
+
+def _step_sums_bwd(layout, operands, cotangents):
+    g_kl, g_pe = cotangents
+    if not layout[-1]:
+        g_ds, g_d0, g_start, g_post, g_mu, g_sigma, g_readout = _reverse_equivalent(layout, operands, g_kl, g_pe)
+        return g_ds, g_d0, g_start, g_post, jnp.zeros_like(operands[4]), g_mu, g_sigma, g_readout
+    g_ds, g_d0, g_start, g_post, g_mu, g_sigma, g_readout = jax.lax.platform_dependent(
+        operands,
+        g_kl,
+        g_pe,
+        cpu=lambda ops, a, b: _reverse_native(layout, ops, a, b),
+        default=lambda ops, a, b: _reverse_equivalent(layout, ops, a, b),
+    )
+    return g_ds, g_d0, g_start, g_post, jnp.zeros_like(operands[4]), g_mu, g_sigma, g_readout
+
+
+_step_sums.defvjp(_step_sums_fwd, _step_sums_bwd)
