@@ -5,15 +5,20 @@ executive-KL weighting, learning history, stages, provenance); [`analyze`][pvrnn
 them into a [`RunSummary`][pvrnn.summary.RunSummary]; [`analyze_run`][pvrnn.summary.analyze_run] does both. report.md,
 report.html and summary.json (``RunSummary.to_dict``, the JSON keys of earlier
 pvrnn versions plus new ones) are rendered from it by [`pvrnn.report`][pvrnn.report], and a
-committed ``summary.json`` reads back with [`RunSummary.from_dict`][pvrnn.summary.RunSummary.from_dict].
+committed ``summary.json`` reads back with [`RunSummary.from_dict`][pvrnn.summary.RunSummary.from_dict]; a
+``summary.json`` of unknown origin (a sweep's settings) with [`read_summary`][pvrnn.summary.read_summary], which
+checks every field's type first and names the file and field that is wrong.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import platform
 import subprocess
-from dataclasses import asdict, dataclass, field, fields
+import types
+import typing
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +27,7 @@ import numpy as np
 from . import analysis
 from .closed_loop import TestResults
 from .config import ExperimentConfig, config_from_json, to_dict
-from .errors import CheckpointError
+from .errors import CheckpointError, os_error_line
 from .history import History
 
 __all__ = [
@@ -34,6 +39,9 @@ __all__ = [
     "WeightingSummary",
     "LearningSummary",
     "RunSummary",
+    "SummaryError",
+    "summary_from_json",
+    "read_summary",
     "RunFiles",
     "PROVENANCE_FILE",
     "provenance",
@@ -333,6 +341,135 @@ class RunSummary:
                 f"{MIN_HISTORY_POINTS}): the development curves are straight lines between them"
             )
         return out
+
+
+# ------------------------------------------------------------------ summary.json, checked
+
+
+class SummaryError(CheckpointError):
+    """A ``summary.json`` that is a JSON object but not a run summary: one field is missing
+    or of the wrong type. ``field_name`` is its dotted path (``test.tests['prior sigma'].t``)."""
+
+    def __init__(self, source: str | Path, field_name: str, detail: str):
+        super().__init__(f"{source}: {field_name}: {detail}")
+        self.field_name = field_name
+        self.detail = detail
+
+    def __reduce__(self):
+        # Unpickles as the plain CheckpointError it reads as (the arguments differ from the message).
+        return CheckpointError, (str(self),)
+
+
+class _Mismatch(Exception):
+    """One field that does not fit (raised inside the check, re-raised as SummaryError with the file)."""
+
+    def __init__(self, where: str, detail: str):
+        super().__init__(where, detail)
+        self.where, self.detail = where, detail
+
+
+#: Dataclass fields whose JSON form is spread into the enclosing object (``MeasureTest.to_dict``).
+_FLATTENED = {(MeasureTest, "test")}
+_EXPECTED = {float: "a number", int: "an integer", str: "a string", dict: "an object"}
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_fields(cls: type, d: Any, where: str) -> None:
+    """``d`` is the JSON form of dataclass ``cls``: every required field there, every field present of its type."""
+    if not isinstance(d, dict):
+        raise _Mismatch(where or "(top level)", f"expected an object, got {_short(d)}")
+    for f in fields(cls):
+        path = f"{where}.{f.name}" if where else f.name
+        if (cls, f.name) in _FLATTENED:
+            _check_fields(_hints(cls)[f.name], d, where)
+        elif f.name in d:
+            _check_value(_hints(cls)[f.name], d[f.name], path)
+        elif f.default is MISSING and f.default_factory is MISSING:
+            raise _Mismatch(path, "required key missing")
+
+
+def _check_value(tp: Any, value: Any, where: str) -> None:
+    """``value`` (read from JSON) is of type ``tp`` (a field's annotation), else `_Mismatch` naming ``where``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (types.UnionType, typing.Union):  # X | None; None, and {} for a dataclass, read as None
+        (inner,) = [a for a in args if a is not type(None)]
+        if value is None or (value == {} and is_dataclass(inner)):
+            return
+        return _check_value(inner, value, where)
+    if is_dataclass(tp):
+        return _check_fields(tp, value, where)
+    if origin is dict:
+        _check_value(dict, value, where)
+        for k, v in value.items():
+            _check_value(args[1], v, f"{where}[{k!r}]")
+        return
+    if origin in (list, tuple):
+        if not isinstance(value, list) or (origin is tuple and len(value) != len(args)):
+            size = f" of {len(args)} items" if origin is tuple else ""
+            raise _Mismatch(where, f"expected a list{size}, got {_short(value)}")
+        for i, v in enumerate(value):
+            _check_value(args[i] if origin is tuple else args[0], v, f"{where}[{i}]")
+        return
+    allowed = (int, float) if tp is float else (tp,)
+    if isinstance(value, bool) or not isinstance(value, allowed):  # JSON's true/false are no numbers here
+        raise _Mismatch(where, f"expected {_EXPECTED[tp]}, got {_short(value)}")
+
+
+def summary_from_json(doc: Any, source: str | Path) -> RunSummary:
+    """``summary.json``'s parsed content as a [`RunSummary`][pvrnn.summary.RunSummary], each field's type checked
+    first (keys a newer pvrnn added are ignored, as [`RunSummary.from_dict`][pvrnn.summary.RunSummary.from_dict]
+    ignores them).
+
+    Raises [`CheckpointError`][pvrnn.errors.CheckpointError] when ``doc`` is not a JSON object, and its subclass
+    [`SummaryError`][pvrnn.summary.SummaryError], naming ``source`` and the field, when a field is missing or of
+    the wrong type.
+
+    Args:
+      doc: the parsed JSON.
+      source: the file it came from, for error messages.
+    """
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"{source}: expected a JSON object, got {type(doc).__name__}")
+    try:
+        _check_fields(RunSummary, doc, "")
+    except _Mismatch as err:
+        raise SummaryError(source, err.where, err.detail) from None
+    return RunSummary.from_dict(doc)
+
+
+def read_summary(path: str | Path) -> RunSummary:
+    """A run's ``summary.json`` read and checked ([`summary_from_json`][pvrnn.summary.summary_from_json]).
+
+    Raises [`CheckpointError`][pvrnn.errors.CheckpointError] naming the file when it cannot be read, is not
+    UTF-8 or not JSON, and [`SummaryError`][pvrnn.summary.SummaryError] naming the file and field when it is
+    JSON but not a run summary.
+
+    Args:
+      path: the ``summary.json`` file.
+    """
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except OSError as err:
+        raise CheckpointError(os_error_line(err, "cannot read")) from None
+    except UnicodeDecodeError as err:
+        raise CheckpointError(
+            f"{path}: not a UTF-8 text file (byte {err.object[err.start]:#04x} at offset {err.start})"
+        ) from None
+    try:
+        doc = json.loads(text)
+    except ValueError as err:
+        raise CheckpointError(f"{path}: not valid JSON ({err})") from None
+    return summary_from_json(doc, path)
 
 
 # ------------------------------------------------------------------ the run's files

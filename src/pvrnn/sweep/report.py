@@ -8,7 +8,8 @@ settings still run. [`write_sweep_report`][pvrnn.sweep.report.write_sweep_report
   its kind in ``pvrnn.sweep.figures.KINDS``;
 * ``OUT/sweep_report.md`` and ``OUT/sweep_report.html`` (self-contained, rendered
   through [`pvrnn.report_page`][pvrnn.report_page]): the verdict table ([`pvrnn.sweep.verdict`][pvrnn.sweep.verdict]),
-  every setting's test-phase statistics (the paired t-tests of its ``summary.json``)
+  every setting's test-phase statistics (the paired t-tests of its ``summary.json``, read as a typed
+  [`RunSummary`][pvrnn.summary.RunSummary] by [`read_summary`][pvrnn.summary.read_summary])
   with a link to its own report, and the figures;
 * ``OUT/sweep_summary.json``: the verdicts and the settings' rows as data.
 """
@@ -25,6 +26,7 @@ from .. import figures as run_figures
 from .. import report_page as page
 from ..errors import CheckpointError, ConfigError
 from ..files import write_text
+from ..summary import LearningSummary, RunSummary, SummaryError, TestSummary, read_summary
 from .figures import KINDS
 from .measures import SettingData, setting_data
 from .state import read_state
@@ -34,14 +36,17 @@ __all__ = ["SettingStatus", "setting_statuses", "draw_sweep_figures", "verdicts"
 
 
 class SettingStatus:
-    """What the report knows of one setting: its state entry, data and why data may be missing."""
+    """What the report knows of one setting: its state entry, learning data, typed run summary
+    (``summary.json``; None with ``summary_problem`` saying why when it is broken) and why data may be missing."""
 
     def __init__(self, out: Path, name: str, entry: dict | None):
         self.name, self.entry, self.present = name, entry or {}, entry is not None
         self.run = out / name
         self.status = str(self.entry.get("status", "pending")) if self.present else "not in this sweep"
         self.missing_dir = self.present and self.status == "done" and not self.run.is_dir()
-        self.data: SettingData | None = setting_data(self.run) if self.present and not self.missing_dir else None
+        readable = self.present and not self.missing_dir
+        self.data: SettingData | None = setting_data(self.run) if readable else None
+        self.summary, self.summary_problem = _read_summary(self.run) if readable else (None, "")
 
     @property
     def why_missing(self) -> str:
@@ -61,7 +66,7 @@ class SettingStatus:
 
 
 def setting_statuses(out: Path, state: dict, names) -> dict[str, SettingStatus]:
-    """A [`SettingStatus`][pvrnn.sweep.report.SettingStatus] per name (the learning histories read once).
+    """A [`SettingStatus`][pvrnn.sweep.report.SettingStatus] per name (learning histories and summaries read once).
 
     Args:
       out: the sweep's output directory.
@@ -122,31 +127,34 @@ def verdicts(state: dict, statuses: dict[str, SettingStatus]) -> list[Verdict]:
 # ------------------------------------------------------------------ tables
 
 
-def _summary(run: Path) -> tuple[dict, str]:
-    """A run's ``summary.json`` ({} when there is none), and a problem reading it ("" if none)."""
+def _read_summary(run: Path) -> tuple[RunSummary | None, str]:
+    """A run's ``summary.json`` as a typed summary (None when there is none, or it is broken), and the
+    problem reading it ("" if none): ``summary.json unreadable``, or the file and field that is wrong."""
     path = run / "summary.json"
     if not path.is_file():
-        return {}, ""
+        return None, ""
     try:
-        doc = json.loads(path.read_bytes().decode("utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError):
-        return {}, "summary.json unreadable"
-    return (doc, "") if isinstance(doc, dict) else ({}, "summary.json unreadable")
+        return read_summary(path), ""
+    except SummaryError as err:
+        return None, str(err)
+    except CheckpointError:  # not readable, not UTF-8, not JSON, not an object
+        return None, "summary.json unreadable"
 
 
 def _num(x, fmt: str = ".4f") -> str:
     return format(x, fmt) if isinstance(x, (int, float)) and math.isfinite(x) else "–"
 
 
-def _test_cells(summary: dict, measure: str) -> tuple[str, str]:
-    test = summary.get("test", {})
-    t = test.get("tests", {}).get(measure)
-    if t is None:
-        per = test.get("per_network", {}).get(measure)
+def _test_cells(test: TestSummary | None, measure: str) -> tuple[str, str]:
+    """One measure's test-phase means (self / external) and paired t-test, as text."""
+    st = test.tests.get(measure) if test is not None else None
+    if st is None:
+        per = test.per_network.get(measure) if test is not None else None
         if per:  # fewer than 2 networks: means only
             return f"{np.mean(per['self']):.4f} / {np.mean(per['external']):.4f}", "(one network)"
         return "–", "–"
-    return f"{t['mean_a']:.4f} / {t['mean_b']:.4f}", f"t({t['df']}) = {t['t']:.2f}, p = {t['p']:.3g}"
+    t = st.test
+    return f"{t.mean_a:.4f} / {t.mean_b:.4f}", f"t({t.df}) = {t.t:.2f}, p = {t.p:.3g}"
 
 
 _SETTING_HEADERS = (
@@ -163,22 +171,32 @@ _SETTING_HEADERS = (
 )
 
 
-def _setting_cells(status: SettingStatus, summary: dict) -> list[str]:
-    """One setting's text cells, in `_SETTING_HEADERS` order."""
-    s = summary
-    cfg = s.get("config", {}).get("train", {})
-    size = f"{cfg.get('networks', '–')} × {s.get('learning', {}).get('epoch', '–')}" if s else "–"
-    resp, resp_t = _test_cells(s, "posterior response")
-    sig, sig_t = _test_cells(s, "prior sigma")
-    lv = s.get("learning", {})
-    att = lv.get("attenuation_level")
+def _configured_networks(summary: RunSummary) -> object:
+    """``train.networks`` of the config the summary records ("–" where it records none)."""
+    train = summary.config.get("train")
+    return train.get("networks", "–") if isinstance(train, dict) else "–"
+
+
+def _learning_cells(learning: LearningSummary | None) -> tuple[str, str]:
+    """The attenuation level (mean ± sd over networks) and PE / FE per sequence, as text."""
+    if learning is None:
+        return "–", "–"
+    att = learning.attenuation_level
     att_text = f"{np.mean(att):.3f} ± {np.std(att, ddof=1) if len(att) > 1 else 0:.3f}" if att else "–"
-    pefe = (
-        f"{_num(np.mean(list(lv['prediction_error'].values())), '.3f')} / "
-        f"{_num(np.mean(list(lv['free_energy'].values())), '.3f')}"
-        if lv
-        else "–"
-    )
+    pe, fe = (np.mean(list(v.values())) for v in (learning.prediction_error, learning.free_energy))
+    return att_text, f"{_num(pe, '.3f')} / {_num(fe, '.3f')}"
+
+
+def _setting_cells(status: SettingStatus) -> list[str]:
+    """One setting's text cells, in `_SETTING_HEADERS` order, from its typed summary."""
+    s = status.summary
+    if s is None:
+        size = "–"
+    else:
+        size = f"{_configured_networks(s)} × {s.learning.epoch if s.learning is not None else '–'}"
+    resp, resp_t = _test_cells(s.test if s else None, "posterior response")
+    sig, sig_t = _test_cells(s.test if s else None, "prior sigma")
+    att_text, pefe = _learning_cells(s.learning if s else None)
     return [
         status.name,
         status.entry.get("overrides", ""),
@@ -200,10 +218,9 @@ def settings_table(state: dict, statuses: dict[str, SettingStatus], link) -> pag
         status = statuses.get(name)
         if status is None or not status.present:
             continue
-        summary, problem = _summary(status.run)
-        cells = _setting_cells(status, summary)
-        if problem and not status.entry.get("error"):
-            cells[2] += f": {problem}"
+        cells = _setting_cells(status)
+        if status.summary_problem and not status.entry.get("error"):
+            cells[2] += f": {status.summary_problem}"
         has_report = (status.run / "report.html").is_file()
         rows.append(tuple(cells + [link(name) if has_report else "–"]))
     return page.Table(_SETTING_HEADERS + ("report",), tuple(rows), "no settings yet")
