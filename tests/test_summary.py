@@ -1,14 +1,18 @@
 """Typed run summaries (pvrnn.summary) and what the report states from them: a committed
-summary reads back, the per-network table, the underpowered banner, the provenance."""
+summary reads back (also through the checked reader), the per-network table, the
+underpowered banner, the provenance."""
 
 import json
+import pickle
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pvrnn import report
-from pvrnn.summary import RunSummary, provenance
+from pvrnn.errors import CheckpointError
+from pvrnn.summary import RunSummary, SummaryError, provenance, read_summary
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 PUBLISHED = REPOSITORY / "docs" / "results" / "fast-published" / "summary.json"
@@ -36,6 +40,35 @@ def test_a_committed_summary_reads_back_with_every_key_and_number(committed):
     test = back["test"]["tests"]["posterior response"]
     diff = np.subtract(test["values_a"], test["values_b"])
     assert test["ci_low"] < diff.mean() < test["ci_high"]
+
+
+def test_the_checked_reader_reads_a_committed_summary_and_names_what_is_wrong(committed, tmp_path):
+    assert read_summary(PUBLISHED) == RunSummary.from_dict(committed)
+    path = tmp_path / "summary.json"
+    older = json.loads(json.dumps(committed))
+    del older["learning"]["history_points"], older["weightings"], older["command"]  # an older pvrnn's summary
+    older["test"]["tests"]["prior sigma"].pop("ci_low")
+    older["newer"] = {"key": "a newer pvrnn added"}
+    path.write_text(json.dumps(older))
+    assert read_summary(path) == RunSummary.from_dict(older)
+    older["learning"]["areas"]["proprioception"]["sigma"]["self"] = "0.3"
+    path.write_text(json.dumps(older))
+    with pytest.raises(SummaryError) as err:
+        read_summary(path)
+    assert str(err.value) == f"{path}: learning.areas['proprioception'].sigma['self']: expected a number, got '0.3'"
+    assert err.value.field_name == "learning.areas['proprioception'].sigma['self']"
+    assert str(pickle.loads(pickle.dumps(err.value))) == str(err.value)  # as from a Ray worker
+    for content, message in (
+        (b"\xff", "not a UTF-8 text file (byte 0xff"),
+        (b"{", "not valid JSON"),
+        (b"7", "got int"),
+    ):
+        path.write_bytes(content)
+        with pytest.raises(CheckpointError, match="^" + re.escape(f"{path}: ")) as err:
+            read_summary(path)
+        assert message in str(err.value) and not isinstance(err.value, SummaryError)
+    with pytest.raises(CheckpointError, match="cannot read .*No such file"):
+        read_summary(tmp_path / "missing.json")
 
 
 def test_the_per_network_table_and_the_banner(committed):
