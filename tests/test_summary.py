@@ -64,9 +64,9 @@ def test_the_checked_reader_reads_a_committed_summary_and_names_what_is_wrong(co
         (b"7", "got int"),
     ):
         path.write_bytes(content)
-        with pytest.raises(CheckpointError, match="^" + re.escape(f"{path}: ")) as err:
+        with pytest.raises(CheckpointError, match="^" + re.escape(f"{path}: ")) as broken:
             read_summary(path)
-        assert message in str(err.value) and not isinstance(err.value, SummaryError)
+        assert message in str(broken.value) and not isinstance(broken.value, SummaryError)
     with pytest.raises(CheckpointError, match="cannot read .*No such file"):
         read_summary(tmp_path / "missing.json")
 

@@ -405,7 +405,7 @@ def _check_value(tp: Any, value: Any, where: str) -> None:
         if value is None or (value == {} and is_dataclass(inner)):
             return
         return _check_value(inner, value, where)
-    if is_dataclass(tp):
+    if isinstance(tp, type) and is_dataclass(tp):
         return _check_fields(tp, value, where)
     if origin is dict:
         _check_value(dict, value, where)
