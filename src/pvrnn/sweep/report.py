@@ -190,13 +190,12 @@ def _learning_cells(learning: LearningSummary | None) -> tuple[str, str]:
 def _setting_cells(status: SettingStatus) -> list[str]:
     """One setting's text cells, in `_SETTING_HEADERS` order, from its typed summary."""
     s = status.summary
-    if s is None:
-        size = "–"
-    else:
-        size = f"{_configured_networks(s)} × {s.learning.epoch if s.learning is not None else '–'}"
-    resp, resp_t = _test_cells(s.test if s else None, "posterior response")
-    sig, sig_t = _test_cells(s.test if s else None, "prior sigma")
-    att_text, pefe = _learning_cells(s.learning if s else None)
+    test, learning = (s.test, s.learning) if s is not None else (None, None)
+    epoch = learning.epoch if learning is not None else "–"
+    size = f"{_configured_networks(s)} × {epoch}" if s is not None else "–"
+    resp, resp_t = _test_cells(test, "posterior response")
+    sig, sig_t = _test_cells(test, "prior sigma")
+    att_text, pefe = _learning_cells(learning)
     return [
         status.name,
         status.entry.get("overrides", ""),
