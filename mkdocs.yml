@@ -50,6 +50,7 @@ nav:
       - recurrence: api/recurrence.md
       - parallel: api/parallel.md
       - free_energy: api/free_energy.md
+      - step_terms: api/step_terms.md
       - ensemble: api/ensemble.md
       - learning: api/learning.md
       - training: api/training.md

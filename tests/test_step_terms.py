@@ -185,3 +185,20 @@ def test_scan_choice_and_float64_use_the_reference_path():
     ref = free_energy_terms(M.generate(weights, biases, config, posterior, noise), targets, config)
     for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_float64_falls_back_to_the_reference_with_one_warning(monkeypatch):
+    from pvrnn import recurrence
+
+    monkeypatch.setattr(recurrence, "_warned", set())
+    config, T, S = tiny_model(), 5, 2
+    with jax.enable_x64(True):
+        weights, biases, posterior, noise, targets = jax.tree.map(
+            lambda a: a.astype(jnp.float64), _network(config, T, S)
+        )
+        with pytest.warns(RuntimeWarning, match="computes in float32, these arrays are float64"):
+            ours = step_terms.pass_terms(weights, biases, config, posterior, noise, targets)
+        ref = free_energy_terms(M.generate(weights, biases, config, posterior, noise, impl="scan"), targets, config)
+        for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
+            assert a.dtype == jnp.float64
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

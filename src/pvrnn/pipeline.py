@@ -35,11 +35,11 @@ _log = logging.getLogger(__name__)
 
 #: Rough costs on a 2-core CPU with the native kernel on its own threads
 #: (pvrnn.parallel), for the estimates shown: learning per network, sequence and step of
-#: an epoch (6.3 ms per network-epoch of 48 × 200, quiet machine; about twice that on a
-#: busy one); the test phase per trial-step-iteration (6.2 s for 80 trials).
-#: ``--full``: about 3.5 h of learning.
-_SECONDS_PER_SEQUENCE_STEP = 6.6e-7
-_SECONDS_PER_TEST_ITERATION = 7.8e-6
+#: an epoch (3.7 ms per network-epoch of 48 × 200, quiet machine; about twice that on a
+#: busy one); the test phase per trial-step-iteration (5.3 s for 80 trials).
+#: ``--full``: about 2.1 h of learning.
+_SECONDS_PER_SEQUENCE_STEP = 3.9e-7
+_SECONDS_PER_TEST_ITERATION = 6.7e-6
 
 
 def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:
