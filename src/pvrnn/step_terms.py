@@ -153,9 +153,8 @@ def step_sums(
       targets: (T, S, Σdim) the sensations.
       mu: (D, Σz) Mμ of [`term_matrices`][pvrnn.step_terms.term_matrices].
       sigma: (D, Σz) Mσ.
-      readout: (D, Σdim) Mx.
-      Only each area's own block of the three matrices is read (and gets a cotangent):
-      the rest is zero in [`term_matrices`][pvrnn.step_terms.term_matrices]'s.
+      readout: (D, Σdim) Mx. Of the three matrices only each area's own block is read
+        (and gets a cotangent); the rest is zero as [`term_matrices`][pvrnn.step_terms.term_matrices] builds them.
     Returns:
       kl: (T, S, areas); pe: (T, S, sensory areas).
 
