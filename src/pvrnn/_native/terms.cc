@@ -94,6 +94,7 @@ struct Columns {
 // Each thread's reusable storage for the columns of one network.
 struct Scratch {
   std::vector<float> hist, adaptive, target, out_a, out_b, g_hist, g_adaptive, g_kl, g_pe;
+  std::vector<vf> sums_mu, sums_sigma, sums_x;
 };
 
 Scratch& scratch() {
@@ -198,23 +199,54 @@ void forward_one(const Shape& z, Network& net, float* kl, float* pe) {
   pe_cols.write(pe, 0, seq);
 }
 
-// A weight gradient, (D, width) vectors of lane sums: summed over a few steps
-// (kStepsPerSum), then over those sums, then over lanes (rounding grows with
-// kStepsPerSum·S/kLanes + T/kStepsPerSum + kLanes additions, not T·S).
+// A weight gradient (D, width) as vectors of lane sums, one per entry of the areas'
+// blocks (entry (j, q) for the units j of the area of output q): summed over a few
+// steps (kStepsPerSum), then over those sums, then over lanes (rounding grows with
+// kStepsPerSum·S/kLanes + T/kStepsPerSum + kLanes additions, not T·S). The vectors
+// live in the calling thread's storage, reused by later calls.
 struct LaneSums {
-  std::vector<vf> total, step;
-  LaneSums(int64_t D, int64_t width) : total(D * width), step(D * width) {}
-  void begin() { std::fill(step.begin(), step.end(), vf{}); }
-  void end() {
-    for (size_t i = 0; i < total.size(); ++i) total[i] += step[i];
+  const Shape& z;
+  int64_t width;
+  const int64_t* area_of;      // (width,) the area of each output, less ``shift``
+  int64_t shift;               // 0 for the latents, 1 for the sensed columns (sensory area k is area k + 1)
+  std::vector<int64_t> first;  // (width,) where output q's entries start
+  vf *total, *step;
+  int64_t size;
+
+  LaneSums(const Shape& shape, int64_t w, const int64_t* area, int64_t area_shift, std::vector<vf>& storage)
+      : z(shape), width(w), area_of(area), shift(area_shift), first(w) {
+    size = 0;
+    for (int64_t q = 0; q < w; ++q) {
+      first[q] = size;
+      const int64_t a = area[q] + shift;
+      size += z.unit_offsets[a + 1] - z.unit_offsets[a];
+    }
+    if (storage.size() < static_cast<size_t>(2 * size)) storage.resize(2 * size);
+    total = storage.data();
+    step = total + size;
+    std::fill(total, total + size, vf{});
   }
+
+  // The vector of entry (j, q); j is one of the units of q's area.
+  vf& at(int64_t j, int64_t q) { return step[first[q] + j - z.unit_offsets[area_of[q] + shift]]; }
+
+  void begin() { std::fill(step, step + size, vf{}); }
+  void end() {
+    for (int64_t i = 0; i < size; ++i) total[i] += step[i];
+  }
+
+  // The (D, width) gradient, zero outside the blocks.
   void write(float* out) const {
-    for (size_t i = 0; i < total.size(); ++i) {
-      float lanes[kLanes];
-      std::memcpy(lanes, &total[i], sizeof lanes);
-      float sum = 0.0f;
-      for (float v : lanes) sum += v;
-      out[i] = sum;
+    std::fill(out, out + z.D * width, 0.0f);
+    for (int64_t q = 0; q < width; ++q) {
+      const int64_t a = area_of[q] + shift;
+      for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
+        float lanes[kLanes];
+        std::memcpy(lanes, &total[first[q] + j - z.unit_offsets[a]], sizeof lanes);
+        float sum = 0.0f;
+        for (float v : lanes) sum += v;
+        out[j * width + q] = sum;
+      }
     }
   }
 };
@@ -229,7 +261,9 @@ struct Reverse {
   std::vector<vf> g_prev, g_cur;  // (D,) the block's cotangents of prev and cur
 
   Reverse(const Shape& shape, Network& n, const float* gkl, const float* gpe)
-      : z(shape), net(n), gmu(shape.D, shape.Z), gsig(shape.D, shape.Z), gx(shape.D, shape.X),
+      : z(shape), net(n), gmu(shape, shape.Z, shape.latent_area, 0, scratch().sums_mu),
+        gsig(shape, shape.Z, shape.latent_area, 0, scratch().sums_sigma),
+        gx(shape, shape.X, shape.sense_area, 1, scratch().sums_x),
         g_hist((shape.T + 2) * shape.S, shape.D, scratch().g_hist, true),
         g_adaptive(shape.T * shape.S, 2 * shape.Z, scratch().g_adaptive, false),
         g_kl(shape.T * shape.S, shape.A, scratch().g_kl, false), g_pe(shape.T * shape.S, shape.K, scratch().g_pe, false),
@@ -248,8 +282,8 @@ struct Reverse {
     store_mask(g_adaptive.col(q) + n0, gk * scaled * (1.0f - v.mu_q * v.mu_q), n);
     store_mask(g_adaptive.col(z.Z + q) + n0, gk * (v.sq2 * v.inv - 1.0f), n);
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
-      gmu.step[j * z.Z + q] += gm * net.prev[j];
-      gsig.step[j * z.Z + q] += gl * net.prev[j];
+      gmu.at(j, q) += gm * net.prev[j];
+      gsig.at(j, q) += gl * net.prev[j];
       g_prev[j] += net.mmu[j * z.Z + q] * gm + net.msig[j * z.Z + q] * gl;
     }
   }
@@ -260,7 +294,7 @@ struct Reverse {
     const vf gy = gp * -2.0f * v.error * (1.0f - v.prediction * v.prediction);
     const int64_t a = z.sense_area[c] + 1;
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
-      gx.step[j * z.X + c] += gy * net.cur[j];
+      gx.at(j, c) += gy * net.cur[j];
       g_cur[j] += net.mx[j * z.X + c] * gy;
     }
   }
