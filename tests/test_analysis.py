@@ -90,6 +90,25 @@ def test_executive_switches_are_counted_per_network():
     assert analysis.executive_sign_changes(exe, 20) == 2
 
 
+def test_rank_correlation_against_scipy_and_where_it_is_undefined(rng):
+    """Spearman's ρ and p as SciPy gives them (ties included); NaN, not a number, for a
+    constant measure, fewer than 3 networks or a NaN value."""
+    switches = np.array([0, 8, 8, 6, 0, 3, 2, 8, 8, 5])  # per network, of 8 trials (ties)
+    distance = rng.uniform(0.2, 1.9, 10)
+    got = analysis.rank_correlation(switches, distance)
+    want = stats.spearmanr(switches, distance)
+    assert (got.rho, got.p, got.n) == (pytest.approx(want.statistic), pytest.approx(want.pvalue), 10)
+    assert got.defined and -1 <= got.rho <= 1
+    ordered = analysis.rank_correlation(switches, switches**3 + 1.0)  # the same ranks: ρ = 1
+    assert ordered.rho == pytest.approx(1.0)
+    for a, b in (([4] * 10, distance), (switches[:2], distance[:2]), (switches, np.r_[distance[:9], np.nan])):
+        undefined = analysis.rank_correlation(a, b)
+        assert np.isnan(undefined.rho) and np.isnan(undefined.p) and not undefined.defined
+        assert undefined.n == len(a)
+    with pytest.raises(ValueError, match="equal-length"):
+        analysis.rank_correlation(switches, distance[:9])
+
+
 def test_published_training_reference_numbers(published):
     """The development measures, with the published formulas, on the authors' own
     learning-phase record equal docs/semantics.md#reference-numbers-of-the-published-network

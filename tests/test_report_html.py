@@ -461,3 +461,15 @@ def test_report_markdown_unchanged_for_the_published_run():
     summary = RunSummary.from_dict(json.loads((published / "summary.json").read_text()))
     committed = (published / "report.md").read_text()
     assert committed.startswith(summary.to_markdown() + "\n## Figures\n")
+
+
+def test_a_real_run_ranks_its_switches_against_its_executive(run):
+    """``pvrnn reproduce`` writes each weighting's switch correlation into summary.json and,
+    with two networks, says in report.md and report.html that there is none."""
+    summary = json.loads((run / "summary.json").read_text())
+    correlations = summary["switch_correlations"]
+    assert set(correlations) == {"once", "every_step", "published"}
+    for c in correlations.values():
+        assert c["distance"]["n"] == 2 and c["sigma"]["n"] == 2  # the history records the executive's σ
+    sentence = "Switches (once) vs the executive at the end of learning: no rank correlation with 2 networks"
+    assert sentence in (run / "report.md").read_text() and sentence in (run / "report.html").read_text()

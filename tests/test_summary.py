@@ -1,7 +1,8 @@
 """Typed run summaries (pvrnn.summary) and what the report states from them: a committed
 summary reads back (also through the checked reader), the per-network table, the
-underpowered banner, the provenance."""
+underpowered banner, the provenance, whether the executive's switches follow its separation."""
 
+import dataclasses
 import json
 import pickle
 import re
@@ -9,10 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from pvrnn import report
+from pvrnn.analysis import RankCorrelation
 from pvrnn.errors import CheckpointError
-from pvrnn.summary import RunSummary, SummaryError, provenance, read_summary
+from pvrnn.summary import RunSummary, SummaryError, provenance, read_summary, switch_correlations
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 PUBLISHED = REPOSITORY / "docs" / "results" / "fast-published" / "summary.json"
@@ -117,3 +120,81 @@ def test_provenance_names_the_command_and_a_commit_or_none():
     assert found["command"] == "pvrnn reproduce --out x"
     commit = found["git_commit"]
     assert commit is None or (len(commit) == 40 and all(c in "0123456789abcdef" for c in commit))
+
+
+def test_the_switch_correlations_read_back_and_older_summaries_have_none(committed, tmp_path):
+    """Per weighting, Spearman's ρ of the per-network switch count with the executive distance and
+    σ^q at the end of learning, as SciPy gives it; kept through summary.json and its checked reader."""
+    older = RunSummary.from_dict(committed)
+    assert older.switch_correlations == {}  # written before the correlations were
+    learning, weightings = older.learning, older.weightings
+    found = switch_correlations(learning, weightings)
+    assert list(found) == list(weightings)  # every weighting with per-network switches
+    for label, correlation in found.items():
+        want = stats.spearmanr(weightings[label].executive_flips_per_network, learning.executive_distance_per_network)
+        assert correlation.distance == RankCorrelation(pytest.approx(want.statistic), pytest.approx(want.pvalue), 10)
+        assert correlation.sigma is None  # that history predates the executive's σ
+    d = json.loads(json.dumps(committed))
+    sigma = [0.02, 0.5, 0.1, 0.3, 0.04, 0.2, 0.6, 0.9, 0.7, 0.05]
+    d["learning"]["executive_sigma_per_network"] = sigma
+    summary = RunSummary.from_dict(d)
+    summary.switch_correlations = switch_correlations(summary.learning, summary.weightings)
+    once = summary.switch_correlations["once"]
+    assert once.sigma is not None and once.networks == 10
+    assert once.sigma.rho == pytest.approx(stats.spearmanr(weightings["once"].executive_flips_per_network, sigma)[0])
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps(summary.to_dict(), default=float))
+    assert read_summary(path) == summary  # through JSON and the checked reader
+    broken = summary.to_dict()
+    broken["switch_correlations"]["once"]["distance"]["rho"] = "0.6"
+    path.write_text(json.dumps(broken))
+    with pytest.raises(SummaryError, match=re.escape("switch_correlations['once'].distance.rho: expected a number")):
+        read_summary(path)
+    summary.learning = dataclasses.replace(summary.learning, executive_distance_per_network=None)
+    assert switch_correlations(summary.learning, summary.weightings) == {}  # no executive: nothing to rank
+    assert switch_correlations(None, summary.weightings) == {}
+
+
+def test_the_report_says_whether_the_switches_follow_the_executive(committed):
+    """One sentence per weighting under the per-network table, in report.md and report.html:
+    ρ and p, or why there is none (σ^q not recorded, a constant switch count, fewer than 3 networks)."""
+    d = json.loads(json.dumps(committed))
+    d["learning"]["executive_distance_per_network"] = [1.9, 1.5, 1.8, 1.1, 1.7, 1.2, 1.3, 0.3, 0.8, 1.6]
+    d["learning"]["executive_sigma_per_network"] = [0.02, 0.5, 0.1, 0.3, 0.04, 0.2, 0.6, 0.9, 0.7, 0.05]
+    d["weightings"]["every_step"]["executive_flips_per_network"] = [8] * 10
+    summary = RunSummary.from_dict(d)
+    summary.switch_correlations = switch_correlations(summary.learning, summary.weightings)
+    flips = committed["weightings"]["once"]["executive_flips_per_network"]
+    by_distance = stats.spearmanr(flips, d["learning"]["executive_distance_per_network"])
+    by_sigma = stats.spearmanr(flips, d["learning"]["executive_sigma_per_network"])
+    sentences = report.switch_correlation_sentences(summary)
+    assert sentences[0] == (
+        f"Switches (once) vs executive distance: Spearman ρ = {by_distance[0]:.2f}, p = {by_distance[1]:.2g}; "
+        f"vs executive σ^q: ρ = {by_sigma[0]:.2f}, p = {by_sigma[1]:.2g}; 10 networks."
+    )
+    assert sentences[1] == (
+        "Switches (every step) vs executive distance: Spearman ρ undefined (every network switched in 8 trials); "
+        "vs executive σ^q: ρ undefined (every network switched in 8 trials); 10 networks."
+    )
+    assert len(sentences) == 3 and "nan" not in " ".join(sentences)
+    md = summary.to_markdown()
+    per_network = md.split("## Per network")[1]
+    assert per_network.index("| network 9 |") < per_network.index(sentences[0]) < per_network.index("## Stages")
+    page = report.report_html(summary, {}, Path("run"))
+    assert f"<p>{sentences[0]}</p>" in page and page.index('id="per-network"') < page.index(sentences[0])
+    # an older history without σ^q, and a run of two networks
+    older = dataclasses.replace(summary.switch_correlations["once"], sigma=None)
+    assert report.switch_correlation_sentence("once", older).endswith(
+        "vs executive σ^q: not recorded in this run's learning history (an older pvrnn); 10 networks."
+    )
+    d["learning"]["networks"] = 2
+    for key in ("executive_distance_per_network", "executive_sigma_per_network", "attenuation_level"):
+        d["learning"][key] = d["learning"][key][:2]
+    for w in d["weightings"].values():
+        w["executive_flips_per_network"] = w["executive_flips_per_network"][:2]
+    two = RunSummary.from_dict(d)
+    two.switch_correlations = switch_correlations(two.learning, two.weightings)
+    assert report.switch_correlation_sentences(two)[2] == (
+        "Switches (published code) vs the executive at the end of learning: no rank correlation with 2 networks "
+        "(it needs 3)."
+    )

@@ -14,6 +14,7 @@ for the development measures:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,9 @@ __all__ = [
     "executive_distance",
     "executive_sign_changes",
     "executive_sign_changes_per_network",
+    "MIN_RANK_PAIRS",
+    "RankCorrelation",
+    "rank_correlation",
     "PairedTest",
     "paired_t_test",
     "paired_difference_ci",
@@ -167,6 +171,49 @@ def executive_sign_changes(exe_mu: np.ndarray, switch: int, horizon: int = 30) -
       horizon: how many steps after the switch count.
     """
     return int(executive_sign_changes_per_network(exe_mu, switch, horizon).sum())
+
+
+#: Fewer pairs than this give no rank correlation (with 2, ρ is ±1 whatever the data).
+MIN_RANK_PAIRS = 3
+
+
+@dataclass(frozen=True)
+class RankCorrelation:
+    """Spearman's rank correlation of two per-network measures: ``rho``, its two-tailed
+    ``p`` and the number of pairs ``n``. ``rho`` and ``p`` are NaN where the correlation is
+    undefined: fewer than ``MIN_RANK_PAIRS`` (3) pairs, a measure
+    that is the same for every pair (no ranks to compare), or a NaN value.
+    """
+
+    rho: float
+    p: float
+    n: int
+
+    @property
+    def defined(self) -> bool:
+        """Whether ``rho`` is a number."""
+        return bool(np.isfinite(self.rho))
+
+
+def rank_correlation(a: np.ndarray, b: np.ndarray) -> RankCorrelation:
+    """Spearman's rank correlation (``scipy.stats.spearmanr``, ties get their mean rank)
+    of ``a`` with ``b``, each (n,), one value per network (e.g. its switch count and its
+    executive distance).
+
+    Args:
+      a: (n,) the first measure.
+      b: (n,) the second, paired with ``a``.
+    """
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"rank_correlation: need two equal-length vectors, got {a.shape} and {b.shape}")
+    n = a.size
+    if n < MIN_RANK_PAIRS or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return RankCorrelation(float("nan"), float("nan"), n)
+    with warnings.catch_warnings():  # a constant measure: SciPy warns and gives NaN, which is our answer
+        warnings.simplefilter("ignore", stats.ConstantInputWarning)
+        res = stats.spearmanr(a, b)
+    return RankCorrelation(float(res.statistic), float(res.pvalue), n)
 
 
 @dataclass(frozen=True)

@@ -26,12 +26,22 @@ import numpy as np
 
 from . import figures
 from . import report_page as page
+from .analysis import MIN_RANK_PAIRS, RankCorrelation
 from .environment import environment_kind
 from .errors import CheckpointError
 from .files import atomic_write, write_text
 from .paper import CITATION, PUBLISHED_TRAINING, paper_test_text
 from .report_page import Table
-from .summary import LearningSummary, RunFiles, RunSummary, TestSummary, WeightingSummary, analyze, load_run
+from .summary import (
+    LearningSummary,
+    RunFiles,
+    RunSummary,
+    SwitchCorrelation,
+    TestSummary,
+    WeightingSummary,
+    analyze,
+    load_run,
+)
 
 __all__ = [
     "RunSummary",
@@ -45,6 +55,8 @@ __all__ = [
     "learning_sentences",
     "per_network_table",
     "PER_NETWORK_CAPTION",
+    "switch_correlation_sentence",
+    "switch_correlation_sentences",
     "stages_table",
     "provenance_sentence",
     "WEIGHTING_NAMES",
@@ -269,6 +281,54 @@ def per_network_table(learning: LearningSummary | None, weightings: dict[str, We
     return Table(tuple(headers), tuple(rows))
 
 
+def _rank_text(r: RankCorrelation, flips: list[int] | None, name: str) -> str:
+    """ρ and p of one rank correlation, or why there is none."""
+    if r.defined:
+        return f"ρ = {r.rho:.2f}, p = {r.p:.2g}"
+    if flips is not None and len(set(flips)) == 1:
+        return f"ρ undefined (every network switched in {flips[0]} trials)"
+    return f"ρ undefined (the same {name} in every network, or one not a number)"
+
+
+def switch_correlation_sentence(label: str, correlation: SwitchCorrelation, flips: list[int] | None = None) -> str:
+    """Whether one weighting's switches follow the executive's separation: Spearman's ρ of
+    the per-network switch count with the executive distance and σ^q at the end of learning,
+    or why there is none (fewer than 3 networks, σ^q not recorded, a constant measure).
+
+    Args:
+      label: the executive-KL weighting's label (``once``, ``every_step``, ``published``).
+      correlation: its [`SwitchCorrelation`][pvrnn.summary.SwitchCorrelation].
+      flips: (N,) the weighting's switch count per network, to say which measure is constant.
+    """
+    head = f"Switches ({WEIGHTING_SHORT.get(label, label)})"
+    n = correlation.networks
+    if n < MIN_RANK_PAIRS:
+        return (
+            f"{head} vs the executive at the end of learning: no rank correlation with "
+            f"{n} network{'s' if n != 1 else ''} (it needs {MIN_RANK_PAIRS})."
+        )
+    by_distance = _rank_text(correlation.distance, flips, "executive distance")
+    if correlation.sigma is None:
+        by_sigma = "not recorded in this run's learning history (an older pvrnn)"
+    else:
+        by_sigma = _rank_text(correlation.sigma, flips, "executive σ^q")
+    return f"{head} vs executive distance: Spearman {by_distance}; vs executive σ^q: {by_sigma}; {n} networks."
+
+
+def switch_correlation_sentences(summary: RunSummary) -> list[str]:
+    """[`switch_correlation_sentence`][pvrnn.report.switch_correlation_sentence] of every
+    weighting the summary correlates, in the weightings' order.
+
+    Args:
+      summary: the run's [`RunSummary`][pvrnn.summary.RunSummary].
+    """
+    out = []
+    for label, correlation in summary.switch_correlations.items():
+        w = summary.weightings.get(label)
+        out.append(switch_correlation_sentence(label, correlation, w.executive_flips_per_network if w else None))
+    return out
+
+
 def stages_table(stages: dict) -> Table:
     """Seconds per stage of ``pvrnn reproduce``; the stage still running has none yet.
 
@@ -394,6 +454,8 @@ def run_markdown(summary: RunSummary) -> str:
     networks = per_network_table(summary.learning, summary.weightings)
     if networks is not None:
         out += ["## Per network", "", PER_NETWORK_CAPTION + ".", "", *networks.markdown(), ""]
+        correlations = switch_correlation_sentences(summary)
+        out += [*correlations, ""] if correlations else []
     if summary.stages:
         out += ["## Stages", "", *stages_table(summary.stages).markdown(), ""]
     out += ["## Versions", "", ", ".join(f"{k} {v}" for k, v in summary.versions.items()), ""]
@@ -598,7 +660,9 @@ def _sections(summary: RunSummary, figure: Callable[[str], str], figure_names: l
         sections.append(("learning", heading, _learning_parts(lv, summary.formula, figure)))
     networks = per_network_table(summary.learning, summary.weightings)
     if networks is not None:
-        sections.append(("per-network", "Per network", [page.table_html(networks, PER_NETWORK_CAPTION + ".")]))
+        parts = [page.table_html(networks, PER_NETWORK_CAPTION + ".")]
+        parts += [page.paragraph(text) for text in switch_correlation_sentences(summary)]
+        sections.append(("per-network", "Per network", parts))
     others = [name for name in figure_names if name not in TEST_FIGURES + LEARNING_FIGURES]
     if others:
         sections.append(("other-figures", "Other figures", [page.side_by_side("", *map(figure, others))]))

@@ -38,6 +38,7 @@ __all__ = [
     "TestSummary",
     "WeightingSummary",
     "LearningSummary",
+    "SwitchCorrelation",
     "RunSummary",
     "SummaryError",
     "summary_from_json",
@@ -50,6 +51,7 @@ __all__ = [
     "test_summary",
     "weighting_summary",
     "learning_summary",
+    "switch_correlations",
     "analyze",
     "analyze_run",
 ]
@@ -260,6 +262,43 @@ class LearningSummary:
         return cls(**kw)
 
 
+def _rank_from_dict(d: dict | None) -> analysis.RankCorrelation | None:
+    return analysis.RankCorrelation(float(d["rho"]), float(d["p"]), int(d["n"])) if d else None
+
+
+@dataclass(frozen=True)
+class SwitchCorrelation:
+    """Whether the executive's switch under one executive-KL weighting follows how far each
+    network's executive separated the contexts: over the networks, Spearman's rank
+    correlation ([`pvrnn.analysis.rank_correlation`][pvrnn.analysis.rank_correlation]) of
+    each network's switch count with its executive distance (``distance``) and with its
+    executive σ^q (``sigma``), both at the end of learning. ``sigma`` is None where the
+    learning history holds no σ^q (written before pvrnn recorded it).
+    """
+
+    distance: analysis.RankCorrelation
+    sigma: analysis.RankCorrelation | None = None
+
+    @property
+    def networks(self) -> int:
+        """How many networks were ranked."""
+        return self.distance.n
+
+    def to_dict(self) -> dict:
+        return {"distance": asdict(self.distance), "sigma": asdict(self.sigma) if self.sigma else None}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SwitchCorrelation:
+        """The correlation read back from its ``to_dict`` form (as in ``summary.json``).
+
+        Args:
+          d: the dict (``distance`` and ``sigma``, each ``rho``, ``p``, ``n``; ``sigma`` may be None).
+        """
+        distance = _rank_from_dict(d["distance"])
+        assert distance is not None  # a required field, checked by the reader
+        return cls(distance, _rank_from_dict(d.get("sigma")))
+
+
 @dataclass
 class RunSummary:
     """Everything the report states ([`to_dict`][pvrnn.summary.to_dict] gives summary.json).
@@ -267,7 +306,9 @@ class RunSummary:
     ``test`` is the test phase of ``test_results.npz``; ``weightings`` holds every
     executive-KL weighting tested (that one included), by label (``once``,
     ``every_step``, ``published``); ``command`` and ``git_commit`` say what made the
-    run (None when not recorded).
+    run (None when not recorded); ``switch_correlations`` by the same labels whether each
+    weighting's switches follow the executive's separation at the end of learning (empty
+    without per-network switches or executive distances, and in an older summary).
     """
 
     config: dict
@@ -279,6 +320,7 @@ class RunSummary:
     versions: dict = field(default_factory=dict)
     command: str | None = None
     git_commit: str | None = None
+    switch_correlations: dict[str, SwitchCorrelation] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
@@ -291,6 +333,7 @@ class RunSummary:
             "versions": self.versions,
             "command": self.command,
             "git_commit": self.git_commit,
+            "switch_correlations": {k: v.to_dict() for k, v in self.switch_correlations.items()},
         }
 
     @classmethod
@@ -310,6 +353,7 @@ class RunSummary:
             d.get("versions", {}),
             d.get("command"),
             d.get("git_commit"),
+            {k: SwitchCorrelation.from_dict(v) for k, v in d.get("switch_correlations", {}).items()},
         )
 
     def to_markdown(self) -> str:
@@ -670,6 +714,35 @@ def learning_summary(history: History, config: ExperimentConfig) -> LearningSumm
     )
 
 
+def switch_correlations(
+    learning: LearningSummary | None, weightings: dict[str, WeightingSummary]
+) -> dict[str, SwitchCorrelation]:
+    """Per executive-KL weighting with per-network switch counts, their rank correlation
+    with the executive distance and σ^q at the end of learning
+    ([`SwitchCorrelation`][pvrnn.summary.SwitchCorrelation]); empty without a learning
+    history's executive distances. A weighting tested on other networks than the history
+    holds (another count) is left out.
+
+    Args:
+      learning: the run's learning summary, None without a history.
+      weightings: the test phase's weighting summaries by label.
+    """
+    distance = learning.executive_distance_per_network if learning is not None else None
+    if learning is None or distance is None:
+        return {}
+    sigma = learning.executive_sigma_per_network
+    out = {}
+    for label, w in weightings.items():
+        if w.executive_flips_per_network is None or len(w.executive_flips_per_network) != len(distance):
+            continue
+        flips = np.asarray(w.executive_flips_per_network)
+        by_sigma = None
+        if sigma is not None and len(sigma) == flips.size:
+            by_sigma = analysis.rank_correlation(flips, np.asarray(sigma))
+        out[label] = SwitchCorrelation(analysis.rank_correlation(flips, np.asarray(distance)), by_sigma)
+    return out
+
+
 def versions() -> dict[str, str]:
     """The versions of pvrnn, Python and the libraries that computed the numbers, and the machine."""
     from importlib.metadata import version
@@ -727,6 +800,7 @@ def analyze(files: RunFiles, formula: str = "paper") -> RunSummary:
         summary.weightings[label] = weighting_summary(test)
     if files.history is not None:
         summary.learning = learning_summary(files.history, files.config)
+    summary.switch_correlations = switch_correlations(summary.learning, summary.weightings)
     summary.stages = files.stages
     summary.command = files.provenance.get("command")
     summary.git_commit = files.provenance.get("git_commit")
