@@ -101,7 +101,7 @@ def test_rank_correlation_against_scipy_and_where_it_is_undefined(rng):
     assert got.defined and -1 <= got.rho <= 1
     ordered = analysis.rank_correlation(switches, switches**3 + 1.0)  # the same ranks: ρ = 1
     assert ordered.rho == pytest.approx(1.0)
-    for a, b in (([4] * 10, distance), (switches[:2], distance[:2]), (switches, np.r_[distance[:9], np.nan])):
+    for a, b in ((np.full(10, 4), distance), (switches[:2], distance[:2]), (switches, np.r_[distance[:9], np.nan])):
         undefined = analysis.rank_correlation(a, b)
         assert np.isnan(undefined.rho) and np.isnan(undefined.p) and not undefined.defined
         assert undefined.n == len(a)

@@ -13,7 +13,6 @@ import pytest
 from scipy import stats
 
 from pvrnn import report
-from pvrnn.analysis import RankCorrelation
 from pvrnn.errors import CheckpointError
 from pvrnn.summary import RunSummary, SummaryError, provenance, read_summary, switch_correlations
 
@@ -128,11 +127,13 @@ def test_the_switch_correlations_read_back_and_older_summaries_have_none(committ
     older = RunSummary.from_dict(committed)
     assert older.switch_correlations == {}  # written before the correlations were
     learning, weightings = older.learning, older.weightings
+    assert learning is not None
     found = switch_correlations(learning, weightings)
     assert list(found) == list(weightings)  # every weighting with per-network switches
     for label, correlation in found.items():
         want = stats.spearmanr(weightings[label].executive_flips_per_network, learning.executive_distance_per_network)
-        assert correlation.distance == RankCorrelation(pytest.approx(want.statistic), pytest.approx(want.pvalue), 10)
+        got = correlation.distance
+        assert (got.rho, got.p, got.n) == (pytest.approx(want.statistic), pytest.approx(want.pvalue), 10)
         assert correlation.sigma is None  # that history predates the executive's σ
     d = json.loads(json.dumps(committed))
     sigma = [0.02, 0.5, 0.1, 0.3, 0.04, 0.2, 0.6, 0.9, 0.7, 0.05]
@@ -150,6 +151,7 @@ def test_the_switch_correlations_read_back_and_older_summaries_have_none(committ
     path.write_text(json.dumps(broken))
     with pytest.raises(SummaryError, match=re.escape("switch_correlations['once'].distance.rho: expected a number")):
         read_summary(path)
+    assert summary.learning is not None
     summary.learning = dataclasses.replace(summary.learning, executive_distance_per_network=None)
     assert switch_correlations(summary.learning, summary.weightings) == {}  # no executive: nothing to rank
     assert switch_correlations(None, summary.weightings) == {}
