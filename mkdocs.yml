@@ -42,6 +42,7 @@ nav:
       - "Every result beside the paper": results.md
       - "Published recordings, fast profile": results/fast-published/README.md
       - "Its report": results/fast-published/report.md
+      - "The authors' network, three weightings": results/published-network/README.md
   - Getting the data: data.md
   - API reference:
       - api.md
