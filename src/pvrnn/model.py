@@ -548,22 +548,6 @@ def staggered_states(
     return hs, ds, hA0, d0
 
 
-def _recurrence_from_latents(
-    weights: Weights,
-    biases: tuple[Array, ...],
-    config: ModelConfig,
-    z_exe: Array,
-    zs: tuple[Array, ...],
-    start: State,
-    impl: str = "custom",
-) -> tuple[tuple[Array, ...], tuple[Array, ...]]:
-    """[`recurrence`][pvrnn.model.recurrence] of [`latent_drive`][pvrnn.model.latent_drive]'s drives, formed inside the
-    loop ([`staggered_states`][pvrnn.model.staggered_states]): the same arguments and results, besides ``z_exe``
-    (T, S, z_C) and ``zs`` (per area (T, S, z)) in place of drives."""
-    hs, ds, hA0, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl)
-    return _unstagger(config, hs, ds, hA0, d0)
-
-
 #: ``ModelConfig.recurrence`` → the ``impl`` of :mod:`pvrnn.recurrence`.
 _IMPL_OF = {"auto": "custom", "native": "native", "scan": "scan"}
 
@@ -623,7 +607,7 @@ def generate(
     z_exe, zs, exe_q, qs = posterior_samples(posterior, noise)
     if native_selected(impl, zs[0].dtype):
         # the native kernel forms the drives in its loop: no (T, S, d) drive arrays
-        ds, hs = _recurrence_from_latents(weights, biases, config, z_exe, zs, start, impl=impl)
+        ds, hs = _unstagger(config, *staggered_states(weights, biases, config, z_exe, zs, start, impl))
     else:
         drives = latent_drive(weights, biases, z_exe, zs)
         ds, hs = recurrence(weights, config, drives, start, impl=impl)

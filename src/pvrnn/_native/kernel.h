@@ -5,6 +5,9 @@
 #include <cstdint>
 #include <cstring>
 #include <functional>
+#include <string>
+
+#include "xla/ffi/api/ffi.h"
 
 #if defined(__AVX512F__)
 #include <immintrin.h>
@@ -52,8 +55,9 @@ inline vf load_mask(const float* p, int m) {
 
 // e^y for 0 ≤ y ≤ 20 (or NaN): y = n ln2 + r, |r| ≤ ln2/2, e^r by its Taylor
 // polynomial to r^7 (truncation ≈ 5e-9 relative), 2^n through the exponent bits.
-inline vf exp_small(vf y) {
-  const vf n = __builtin_convertvector(__builtin_convertvector(y * 1.44269504088896341f + 0.5f, vi), vf);
+// e^y = 2^n e^r for y = n ln2 + r (n a whole number in a vector of floats, |r| small):
+// e^r by its Taylor polynomial to r^7, 2^n through the exponent bits.
+inline vf exp_split(vf y, vf n) {
   const vf r = (y - n * 0.693145751953125f) - n * 1.42860682030941723212e-6f;  // ln 2 in two parts
   vf p = splat(1.0f / 5040.0f);
   p = p * r + 1.0f / 720.0f;
@@ -67,6 +71,10 @@ inline vf exp_small(vf y) {
   vf scale;
   std::memcpy(&scale, &bits, sizeof scale);
   return p * scale;
+}
+
+inline vf exp_small(vf y) {
+  return exp_split(y, __builtin_convertvector(__builtin_convertvector(y * 1.44269504088896341f + 0.5f, vi), vf));
 }
 
 // tanh, accurate to a few float32 ulp, branch-free so that it runs 16 lanes at a
@@ -168,20 +176,24 @@ inline vf exp_v(vf y) {
   vf n = __builtin_convertvector(__builtin_convertvector(scaled, vi), vf);  // rounds towards zero
   n = select(n > scaled, n - 1.0f, n);                                       // the floor
   n = select(scaled - n >= 0.5f, n + 1.0f, n);                               // the nearest integer
-  const vf r = (y - n * 0.693145751953125f) - n * 1.42860682030941723212e-6f;
-  vf p = splat(1.0f / 5040.0f);
-  p = p * r + 1.0f / 720.0f;
-  p = p * r + 1.0f / 120.0f;
-  p = p * r + 1.0f / 24.0f;
-  p = p * r + 1.0f / 6.0f;
-  p = p * r + 0.5f;
-  p = p * r + 1.0f;
-  p = p * r + 1.0f;
-  const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
-  vf scale;
-  std::memcpy(&scale, &bits, sizeof scale);
-  return p * scale;
+  return exp_split(y, n);
 }
+
+// Success, or an InvalidArgument error "pvrnn KERNEL: wrong shape of WHAT".
+inline xla::ffi::Error expect_shape(bool ok, const char* kernel, const char* what) {
+  if (ok) return xla::ffi::Error::Success();
+  return xla::ffi::Error::InvalidArgument(std::string("pvrnn ") + kernel + ": wrong shape of " + what);
+}
+
+// Returns from the calling handler when ``cond`` fails; the file defines kKernel (its name).
+#define PVRNN_CHECK(cond, what)                                          \
+  do {                                                                   \
+    xla::ffi::Error e_ = pvrnn::expect_shape((cond), kKernel, (what));   \
+    if (e_.failure()) return e_;                                         \
+  } while (0)
+
+using F32 = xla::ffi::Buffer<xla::ffi::F32>;
+using R32 = xla::ffi::ResultBuffer<xla::ffi::F32>;
 
 // fn(b) for every b in [0, B) on the kernels' worker threads, each b on one thread
 // from start to end (the split never changes a result); ``work`` (multiply-adds)

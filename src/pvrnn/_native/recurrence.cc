@@ -497,19 +497,7 @@ ffi::Error sizes_of(ffi::Span<const int64_t> seq, ffi::Span<const int64_t> lat_s
   return ffi::Error::Success();
 }
 
-ffi::Error expect(bool ok, const char* what) {
-  if (ok) return ffi::Error::Success();
-  return ffi::Error::InvalidArgument(std::string("pvrnn recurrence: wrong shape of ") + what);
-}
-
-#define PVRNN_CHECK(cond, what)                  \
-  do {                                           \
-    ffi::Error e_ = expect((cond), (what));      \
-    if (e_.failure()) return e_;                 \
-  } while (0)
-
-using F32 = ffi::Buffer<ffi::F32>;
-using R32 = ffi::ResultBuffer<ffi::F32>;
+constexpr const char* kKernel = "recurrence";  // in shape errors
 
 ffi::Error Forward(F32 w, F32 lat, F32 zs, F32 c, F32 u, F32 h0, F32 d0, F32 keep, F32 gain,
                    R32 hs, R32 ds, int32_t with_u) {

@@ -368,19 +368,7 @@ ffi::Error shape_of(ffi::Span<const int64_t> ds, ffi::Span<const int64_t> post, 
   return ffi::Error::Success();
 }
 
-ffi::Error expect(bool ok, const char* what) {
-  if (ok) return ffi::Error::Success();
-  return ffi::Error::InvalidArgument(std::string("pvrnn terms: wrong shape of ") + what);
-}
-
-#define PVRNN_CHECK(cond, what)             \
-  do {                                      \
-    ffi::Error e_ = expect((cond), (what)); \
-    if (e_.failure()) return e_;            \
-  } while (0)
-
-using F32 = ffi::Buffer<ffi::F32>;
-using R32 = ffi::ResultBuffer<ffi::F32>;
+constexpr const char* kKernel = "terms";  // in shape errors
 using Ints = ffi::Span<const int64_t>;
 
 ffi::Error check_operands(const Shape& z, F32& ds, F32& d0, F32& start, F32& post, F32& x, F32& mmu, F32& msig,
