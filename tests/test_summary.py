@@ -76,10 +76,11 @@ def test_the_checked_reader_reads_a_committed_summary_and_names_what_is_wrong(co
 def test_the_per_network_table_and_the_banner(committed):
     summary = RunSummary.from_dict(committed)
     assert summary.underpowered() == []  # 10 networks; the history length was not recorded then
-    # the committed run has the per-network records (its history predates the executive's σ: "–")
+    # the committed run has the per-network records, the executive's σ at the end of learning among them
     table = report.per_network_table(summary.learning, summary.weightings)
     assert table is not None and len(table.rows) == 10
-    assert all(row[2] == "–" for row in table.rows)
+    sigma = committed["learning"]["executive_sigma_per_network"]
+    assert [row[2] for row in table.rows] == [f"{s:.3f}" for s in sigma]
     d = json.loads(json.dumps(committed))
     d["learning"].update(
         history_points=3,
@@ -124,18 +125,29 @@ def test_provenance_names_the_command_and_a_commit_or_none():
 def test_the_switch_correlations_read_back_and_older_summaries_have_none(committed, tmp_path):
     """Per weighting, Spearman's ρ of the per-network switch count with the executive distance and
     σ^q at the end of learning, as SciPy gives it; kept through summary.json and its checked reader."""
-    older = RunSummary.from_dict(committed)
-    assert older.switch_correlations == {}  # written before the correlations were
-    learning, weightings = older.learning, older.weightings
-    assert learning is not None
+    current = RunSummary.from_dict(committed)
+    learning, weightings = current.learning, current.weightings
+    assert learning is not None and learning.executive_sigma_per_network is not None
     found = switch_correlations(learning, weightings)
     assert list(found) == list(weightings)  # every weighting with per-network switches
+    assert found == current.switch_correlations  # what the committed run's summary.json holds
     for label, correlation in found.items():
-        want = stats.spearmanr(weightings[label].executive_flips_per_network, learning.executive_distance_per_network)
-        got = correlation.distance
-        assert (got.rho, got.p, got.n) == (pytest.approx(want.statistic), pytest.approx(want.pvalue), 10)
-        assert correlation.sigma is None  # that history predates the executive's σ
+        flips = weightings[label].executive_flips_per_network
+        for got, measure in (
+            (correlation.distance, learning.executive_distance_per_network),
+            (correlation.sigma, learning.executive_sigma_per_network),
+        ):
+            want = stats.spearmanr(flips, measure)
+            assert got is not None
+            assert (got.rho, got.p, got.n) == (pytest.approx(want.statistic), pytest.approx(want.pvalue), 10)
+    # a summary.json written before the correlations and the executive's σ were recorded
     d = json.loads(json.dumps(committed))
+    d.pop("switch_correlations")
+    d["learning"].pop("executive_sigma_per_network")
+    older = RunSummary.from_dict(d)
+    assert older.switch_correlations == {}
+    assert older.learning is not None
+    assert all(c.sigma is None for c in switch_correlations(older.learning, older.weightings).values())
     sigma = [0.02, 0.5, 0.1, 0.3, 0.04, 0.2, 0.6, 0.9, 0.7, 0.05]
     d["learning"]["executive_sigma_per_network"] = sigma
     summary = RunSummary.from_dict(d)
