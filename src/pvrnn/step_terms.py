@@ -239,16 +239,17 @@ def _step_sums_fwd(layout, *operands):
 
 def _step_sums_bwd(layout, operands, cotangents):
     g_kl, g_pe = cotangents
-    if not layout[-1]:
-        g_ds, g_d0, g_start, g_post, g_mu, g_sigma, g_readout = _reverse_equivalent(layout, operands, g_kl, g_pe)
-        return g_ds, g_d0, g_start, g_post, jnp.zeros_like(operands[4]), g_mu, g_sigma, g_readout
-    g_ds, g_d0, g_start, g_post, g_mu, g_sigma, g_readout = jax.lax.platform_dependent(
-        operands,
-        g_kl,
-        g_pe,
-        cpu=lambda ops, a, b: _reverse_native(layout, ops, a, b),
-        default=lambda ops, a, b: _reverse_equivalent(layout, ops, a, b),
-    )
+    if layout[-1]:
+        grads = jax.lax.platform_dependent(
+            operands,
+            g_kl,
+            g_pe,
+            cpu=lambda ops, a, b: _reverse_native(layout, ops, a, b),
+            default=lambda ops, a, b: _reverse_equivalent(layout, ops, a, b),
+        )
+    else:
+        grads = _reverse_equivalent(layout, operands, g_kl, g_pe)
+    g_ds, g_d0, g_start, g_post, g_mu, g_sigma, g_readout = grads
     return g_ds, g_d0, g_start, g_post, jnp.zeros_like(operands[4]), g_mu, g_sigma, g_readout
 
 
