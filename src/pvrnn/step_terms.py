@@ -79,10 +79,10 @@ def pass_terms(
     impl = recurrence_impl(config, impl)
     S = posterior.areas[0].shape[1]
     start = initial_state(config, S) if start is None else start
-    z_exe, zs, exe_q, _ = posterior_samples(posterior, noise)
-    if not native_selected(impl, zs[0].dtype):
+    if not native_selected(impl, posterior.areas[0].dtype):
         traj = generate(weights, biases, config, posterior, noise, start=start, impl=impl)
         return free_energy_terms(traj, targets, config)
+    z_exe, zs, exe_q, _ = posterior_samples(posterior, noise)
     _, ds, _, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl)
     kl, pe = step_sums(
         config,
