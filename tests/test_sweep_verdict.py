@@ -121,6 +121,22 @@ def test_missing_or_failed_settings_are_named(tmp_path):
     assert v["S4b"]["verdict"] in ("not reproduced", "reproduced", "partly")
 
 
+def test_settings_of_the_sweep_file_not_run_yet_say_so(tmp_path):
+    """A sweep run setting by setting (--only) names the file's other settings "not run yet",
+    not "not in this sweep", and counts them."""
+    out = tmp_path / "sweep"
+    for n in ("baseline", "executive_z0"):
+        fake_run(out / n, 0.1 + RNG.normal(0, 0.01, N))
+    state = json.loads(fake_state(out, ["baseline", "executive_z0"]).read_text())
+    state["order"] += ["association_z1", "association_z2"]
+    (out / "sweep.json").write_text(json.dumps(state))
+    sw.write_sweep_report(out)
+    v = _verdicts(out)
+    assert v["S4a"]["measured"] == "missing settings: association_z1 (not run yet); association_z2 (not run yet)"
+    assert v["S4b"]["verdict"] != "not measured"
+    assert "settings: 2 done, 2 not run yet." in (out / "sweep_report.md").read_text()
+
+
 def test_a_sweep_files_own_finding(tmp_path):
     path = tmp_path / "mine.toml"
     path.write_text(

@@ -39,10 +39,11 @@ class SettingStatus:
     """What the report knows of one setting: its state entry, learning data, typed run summary
     (``summary.json``; None with ``summary_problem`` saying why when it is broken) and why data may be missing."""
 
-    def __init__(self, out: Path, name: str, entry: dict | None):
+    def __init__(self, out: Path, name: str, entry: dict | None, listed: bool = False):
         self.name, self.entry, self.present = name, entry or {}, entry is not None
+        self.listed = listed  # named by the sweep file, whether or not a run (--only) chose it yet
         self.run = out / name
-        self.status = str(self.entry.get("status", "pending")) if self.present else "not in this sweep"
+        self.status = str(self.entry.get("status", "pending")) if self.present else self._absent_text
         self.missing_dir = self.present and self.status == "done" and not self.run.is_dir()
         readable = self.present and not self.missing_dir
         self.data: SettingData | None = setting_data(self.run) if readable else None
@@ -54,8 +55,12 @@ class SettingStatus:
         if self.missing_dir:
             return "directory missing"
         if not self.present:
-            return "not in this sweep"
+            return self._absent_text
         return "failed" if self.status == "failed" else "no data yet"
+
+    @property
+    def _absent_text(self) -> str:
+        return "not run yet" if self.listed else "not in this sweep"
 
     @property
     def status_text(self) -> str:
@@ -73,8 +78,8 @@ def setting_statuses(out: Path, state: dict, names) -> dict[str, SettingStatus]:
       state: ``sweep.json``'s content.
       names: the settings' names.
     """
-    settings = state.get("settings", {})
-    return {n: SettingStatus(out, n, settings.get(n)) for n in dict.fromkeys(names)}
+    settings, listed = state.get("settings", {}), set(state.get("order", ()))
+    return {n: SettingStatus(out, n, settings.get(n), n in listed) for n in dict.fromkeys(names)}
 
 
 def draw_sweep_figures(out: Path, state: dict, statuses: dict[str, SettingStatus]) -> dict[str, Path]:
@@ -255,7 +260,7 @@ def _intro(out: Path, state: dict, statuses: dict[str, SettingStatus]) -> list[s
 
     counts: dict[str, int] = {}
     for s in statuses.values():
-        if s.present:
+        if s.present or s.listed:
             counts[s.status] = counts.get(s.status, 0) + 1
     paper = "; ".join(f"{m} t({df}) = {t:.2f}, p = {p}".replace("-", "−") for m, (t, df, p) in PAPER_TESTS.items())
     return [
