@@ -271,7 +271,7 @@ def test_ray_sweep(ray_run):
         assert (out / "figures" / f"{fig}.png").is_file() and (out / "figures" / f"{fig}.svg").is_file()
     html = (out / "sweep_report.html").read_text()
     md = (out / "sweep_report.md").read_text()
-    assert "z_units-1/report.html" in html and "[report](z_units-2/report.html)" in md
+    assert "z_units-1/report.html" in html and "[report](z_units-2/report.md)" in md
     assert "DataError" in md
     before = (out / "sweep_report.md").stat().st_mtime_ns
     res = invoke(["sweep-report", out])  # redrawn from the directory alone

@@ -72,6 +72,21 @@ def test_the_settings_table_shows_each_summarys_numbers(tmp_path):
     assert saved["a"]["networks × epochs"] == "6 × 20" and saved["a"]["t-test"] == rows["a"][7]
 
 
+def test_the_markdown_links_each_settings_markdown_report_the_html_its_html(tmp_path):
+    """A setting's row links its report where the run directory holds one: report.md from
+    sweep_report.md (so a copy kept without the large report.html still links it), report.html
+    from sweep_report.html."""
+    out = tmp_path / "sweep"
+    _sweep(out)
+    (out / "a" / "report.md").write_text("# a\n")
+    (out / "one" / "report.html").write_text("<html></html>")
+    sw.write_sweep_report(out)
+    rows = _rows(out)
+    assert rows["a"][-1] == "[report](a/report.md)" and rows["one"][-1] == "–" and rows["none"][-1] == "–"
+    html = (out / "sweep_report.html").read_text()
+    assert "one/report.html" in html and "a/report.html" not in html
+
+
 def test_the_table_renders_from_the_typed_summary_read_once_per_setting(tmp_path, monkeypatch):
     out = tmp_path / "sweep"
     _sweep(out)

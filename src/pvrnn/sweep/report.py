@@ -215,8 +215,9 @@ def _setting_cells(status: SettingStatus) -> list[str]:
     ]
 
 
-def settings_table(state: dict, statuses: dict[str, SettingStatus], link) -> page.Table:
-    """One row per setting of the sweep: status, change and statistics; ``link(name)`` is the report cell."""
+def settings_table(state: dict, statuses: dict[str, SettingStatus], link, report: str = "report.html") -> page.Table:
+    """One row per setting of the sweep: status, change and statistics; ``link(name)`` is the report
+    cell of a setting whose run directory holds ``report``, "–" for the others."""
     rows = []
     for name in state.get("order", list(state.get("settings", {}))):
         status = statuses.get(name)
@@ -225,7 +226,7 @@ def settings_table(state: dict, statuses: dict[str, SettingStatus], link) -> pag
         cells = _setting_cells(status)
         if status.summary_problem and not status.entry.get("error"):
             cells[2] += f": {status.summary_problem}"
-        has_report = (status.run / "report.html").is_file()
+        has_report = (status.run / report).is_file()
         rows.append(tuple(cells + [link(name) if has_report else "–"]))
     return page.Table(_SETTING_HEADERS + ("report",), tuple(rows), "no settings yet")
 
@@ -343,7 +344,8 @@ def write_sweep_report(out: str | Path) -> Path:
         raise CheckpointError(f"{out}: cannot draw the sweep figures: {err}") from None
     rows = verdicts(state, statuses)
     intro = _intro(out, state, statuses)
-    md_settings = settings_table(state, statuses, lambda n: f"[report]({n}/report.html)")
+    # Markdown links Markdown: a copy kept without the (large) report.html still links each report
+    md_settings = settings_table(state, statuses, lambda n: f"[report]({n}/report.md)", "report.md")
     html_settings = settings_table(state, statuses, lambda n: f"{n}/report.html")
     write_text(out / "sweep_report.md", _markdown(state, intro, verdict_table(rows), md_settings, made))
     reports = [r[0] for r in html_settings.rows if r[-1] != "–"]
