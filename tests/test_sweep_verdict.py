@@ -137,6 +137,18 @@ def test_settings_of_the_sweep_file_not_run_yet_say_so(tmp_path):
     assert "settings: 2 done, 2 not run yet." in (out / "sweep_report.md").read_text()
 
 
+def test_a_running_setting_is_not_judged_on_its_partial_history(tmp_path):
+    """Only finished settings are judged: a running one's history ends at its last checkpoint."""
+    out = tmp_path / "sweep"
+    for n in ("baseline", "executive_z0"):
+        fake_run(out / n, 0.1 + RNG.normal(0, 0.01, N))
+    fake_state(out, ["baseline", "executive_z0"], status={"executive_z0": "running"})
+    sw.write_sweep_report(out)
+    v = _verdicts(out)
+    assert v["S4b"]["verdict"] == "not measured"
+    assert v["S4b"]["measured"] == "missing settings: executive_z0 (running)"
+
+
 def test_a_sweep_files_own_finding(tmp_path):
     path = tmp_path / "mine.toml"
     path.write_text(

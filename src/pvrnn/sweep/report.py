@@ -56,7 +56,15 @@ class SettingStatus:
             return "directory missing"
         if not self.present:
             return self._absent_text
-        return "failed" if self.status == "failed" else "no data yet"
+        if self.status in ("failed", "running"):
+            return self.status
+        return "no data yet"
+
+    @property
+    def finished_data(self) -> SettingData | None:
+        """The learning data of a finished setting, for verdicts: a running one's history
+        stops at its last checkpoint, an epoch the other settings have passed."""
+        return self.data if self.status == "done" else None
 
     @property
     def _absent_text(self) -> str:
@@ -123,7 +131,7 @@ def verdicts(state: dict, statuses: dict[str, SettingStatus]) -> list[Verdict]:
     """
     out = []
     for finding in _findings(state):
-        data = {n: statuses[n].data if n in statuses else None for n in finding.settings}
+        data = {n: statuses[n].finished_data if n in statuses else None for n in finding.settings}
         why = {n: statuses[n].why_missing if n in statuses else "not in this sweep" for n in finding.settings}
         out.append(judge(finding, data, why))
     return out
