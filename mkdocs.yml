@@ -43,6 +43,14 @@ nav:
       - "Published recordings, fast profile": results/fast-published/README.md
       - "Its report": results/fast-published/report.md
       - "The authors' network, three weightings": results/published-network/README.md
+      - "Supplement (Fig. S4–S9), fast profile": results/supplement/README.md
+      - "Its sweep report": results/supplement/sweep_report.md
+      - "Its settings' reports":
+          - "baseline": results/supplement/baseline/report.md
+          - "executive_z0": results/supplement/executive_z0/report.md
+          - "single_timescale": results/supplement/single_timescale/report.md
+          - "sensory_w0.001": results/supplement/sensory_w0.001/report.md
+          - "sensory_w0.025": results/supplement/sensory_w0.025/report.md
   - Getting the data: data.md
   - API reference:
       - api.md
