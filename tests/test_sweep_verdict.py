@@ -142,11 +142,12 @@ def test_a_running_setting_is_not_judged_on_its_partial_history(tmp_path):
     out = tmp_path / "sweep"
     for n in ("baseline", "executive_z0"):
         fake_run(out / n, 0.1 + RNG.normal(0, 0.01, N))
-    fake_state(out, ["baseline", "executive_z0"], status={"executive_z0": "running"})
-    sw.write_sweep_report(out)
-    v = _verdicts(out)
-    assert v["S4b"]["verdict"] == "not measured"
-    assert v["S4b"]["measured"] == "missing settings: executive_z0 (running)"
+    for state in ("running", "interrupted"):
+        fake_state(out, ["baseline", "executive_z0"], status={"executive_z0": state})
+        sw.write_sweep_report(out)
+        v = _verdicts(out)
+        assert v["S4b"]["verdict"] == "not measured"
+        assert v["S4b"]["measured"] == f"missing settings: executive_z0 ({state})"
 
 
 def test_a_sweep_files_own_finding(tmp_path):

@@ -56,9 +56,8 @@ class SettingStatus:
             return "directory missing"
         if not self.present:
             return self._absent_text
-        if self.status in ("failed", "running"):
-            return self.status
-        return "no data yet"
+        # any state but pending or done says more than "no data yet": failed, running, interrupted
+        return "no data yet" if self.status in ("pending", "done") else self.status
 
     @property
     def finished_data(self) -> SettingData | None:
