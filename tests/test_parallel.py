@@ -133,6 +133,40 @@ def test_bad_thread_counts_are_refused():
     assert parallel.set_threads(None) == parallel.available_cores()
 
 
+@needs_native
+def test_no_threads_argument_keeps_the_set_count():
+    """threads=None leaves set_threads' count (the CLI's --threads, a Ray task's CPUs) in force."""
+    config = _config()
+    train, _ = synthetic_sequences(config.data)
+    targets = np.swapaxes(train.targets, 0, 1)
+    state = init_learning(config, *targets.shape[:2])
+    try:
+        parallel.set_threads(1)
+        learning.train_epochs(state, learning.make_train_chunk(config, targets), 2)
+        assert parallel.threads() == 1
+        learning.train_epochs(state, learning.make_train_chunk(config, targets, threads=2), 2)
+        assert parallel.threads() == 2
+    finally:
+        parallel.set_threads(None)
+
+
+def test_cli_threads_option(tmp_path):
+    from click.testing import CliRunner
+
+    from pvrnn.cli import main
+
+    for command in (["train", "--out", str(tmp_path / "r")], ["reproduce", "--out", str(tmp_path / "r")]):
+        res = CliRunner().invoke(main, [*command, "--threads", "0"])
+        assert res.exit_code == 2 and "--threads" in res.output and "0" in res.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_ray_task_runs_as_many_threads_as_cpus_it_declares():
+    from pvrnn.sweep.on_ray import task_threads
+
+    assert [task_threads(c) for c in (0.25, 1.0, 1.5, 2.0, 8.0)] == [1, 1, 1, 2, 8]
+
+
 # ------------------------------------------------------------------ the build cache
 
 

@@ -19,6 +19,7 @@ import tomli_w
 from click.testing import CliRunner
 
 from helpers import tiny_config
+from pvrnn import parallel
 from pvrnn import sweep as sw
 from pvrnn.cli import main
 from pvrnn.config import ConfigError, to_dict
@@ -95,7 +96,9 @@ def ray_run(ray_session, sweep_file, tmp_path_factory):
 @pytest.fixture(scope="module")
 def local_run(sweep_file, tmp_path_factory):
     out = tmp_path_factory.mktemp("local") / "sweep"
-    res = invoke(["sweep", sweep_file, "--out", out, "--local", "--no-animation"])
+    # 3 kernel threads, against the Ray tasks' 1: the numbers must not change
+    res = invoke(["sweep", sweep_file, "--out", out, "--local", "--no-animation", "--threads", "3"])
+    parallel.set_threads(None)
     return out, res
 
 
@@ -267,6 +270,8 @@ def test_ray_sweep(ray_run):
         run = out / name
         assert (run / "report.html").is_file() and (run / "test_results.npz").is_file()
         assert json.loads((run / "stages.json").read_text())["learn"]["epoch"] == 20
+        # each task ran the kernels on the one CPU it declared (--cpus-per-setting 1), not on every core
+        assert json.loads((run / "sweep_task.json").read_text())["threads"] == 1
     for fig in ("attenuation", "development", "learning"):
         assert (out / "figures" / f"{fig}.png").is_file() and (out / "figures" / f"{fig}.svg").is_file()
     html = (out / "sweep_report.html").read_text()
@@ -282,6 +287,7 @@ def test_local_sweep_gives_the_same_numbers(ray_run, local_run):
     (ray_out, _), (local_out, res) = ray_run, local_run
     assert res.exit_code == 1 and "sweep: 2 done" in res.output
     for name in SETTINGS:
+        assert json.loads((local_out / name / "sweep_task.json").read_text())["threads"] == 3
         a, b = _summary(ray_out, name), _summary(local_out, name)
         for part in ("test", "learning"):
             assert a[part] == b[part], f"{name}: {part} differs: {_differences(a[part], b[part])}"

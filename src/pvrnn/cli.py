@@ -213,6 +213,23 @@ set_option = click.option(
 )
 
 
+threads_option = click.option(
+    "--threads",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Threads the native kernels run the networks on; any count gives the same numbers "
+    "(default: one per core this process may run on).",
+)
+
+
+def _use_threads(threads: int | None) -> None:
+    """``--threads``: the native kernels' thread count for this command (pvrnn.parallel)."""
+    if threads is not None:
+        from .parallel import set_threads
+
+        set_threads(threads)
+
+
 def profile_option(default: str):
     """``--profile`` of a command whose config starts from the profile ``default``."""
     return click.option(
@@ -352,15 +369,17 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...], profile: s
 @click.option("--seed", type=int, default=None, help="Seed of the first network (default: train.seed).")
 @click.option("--out", "run_dir", type=click.Path(file_okay=False), required=True, help="Run directory.")
 @click.option("--resume", is_flag=True, help="Continue from the newest checkpoint in --out (default: off).")
+@threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar (default: off).")
 @_friendly
 def train(
-    profile, config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, quiet
+    profile, config_path, overrides, data_dir, self_count, networks, epochs, seed, run_dir, resume, threads, quiet
 ) -> None:
     """Learn an ensemble of networks (docs/model.md#learning), checkpointing into --out."""
     from .experiment import experiment_data, learn
 
     _no_link_loop(data=data_dir, out=run_dir)
+    _use_threads(threads)
 
     extra = {"data.self_count": self_count}
     if data_dir is not None:
@@ -508,9 +527,10 @@ def forward(checkpoint, mode, seed, out) -> None:
 @click.option(
     "--published-quirks", is_flag=True, help="Reproduce the published code's test-phase quirks (default: off)."
 )
+@threads_option
 @click.option("--quiet", is_flag=True, help="No progress bar (default: off).")
 @_friendly
-def test(checkpoint, config_path, overrides, objects, out, published_quirks, quiet) -> None:
+def test(checkpoint, config_path, overrides, objects, out, published_quirks, threads, quiet) -> None:
     """Closed-loop test phase (docs/model.md#test-phase) of every network of CHECKPOINT (file or run directory)."""
     from .checkpoint import load_checkpoint
     from .data import load_test_objects
@@ -519,6 +539,7 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, qui
     from .results import estimated_bytes
 
     _no_link_loop(objects=objects, out=out)
+    _use_threads(threads)
     refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
     # read once: the checkpoint's config is the base of the overrides, its size that
     # of the results, and test_phase runs the networks it holds
@@ -641,15 +662,17 @@ def report(run_dir, export_dir, run_command) -> None:
     show_default=True,
     help="Run directory.",
 )
+@threads_option
 @click.option("--quiet", is_flag=True, help="No stage lines, no progress bars (default: off).")
 @_friendly
-def reproduce(profile, config_path, overrides, full, data_dir, networks, epochs, run_dir, quiet) -> None:
+def reproduce(profile, config_path, overrides, full, data_dir, networks, epochs, run_dir, threads, quiet) -> None:
     """data → learning → test → analysis → report, each stage resumable."""
     from .pipeline import default_config
     from .pipeline import reproduce as run
     from .runlock import locked
 
     _no_link_loop(data=data_dir, out=run_dir)
+    _use_threads(threads)
 
     _report_stages(quiet)
     if full and profile not in ("quick", "paper"):
@@ -728,13 +751,21 @@ def _command_line() -> str:
     type=float,
     default=1.0,
     show_default=True,
-    help="CPUs each Ray task declares (JAX uses every core of its node; this sets how many share one).",
+    help="CPUs each Ray task declares: how many settings share a node, and (rounded down) "
+    "the native kernels' threads of each.",
 )
 @click.option(
     "--gpus-per-setting",
     type=float,
     default=None,
     help="GPUs each Ray task declares (default: 1 when the cluster has GPUs, else 0).",
+)
+@click.option(
+    "--threads",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Threads the native kernels run each setting's networks on; any count gives the same numbers "
+    "(default: one per core with --local, the declared CPUs on Ray).",
 )
 @click.option("--no-animation", is_flag=True, help="Leave out each setting's video_s1.gif (default: off).")
 @_friendly
@@ -750,6 +781,7 @@ def sweep(
     only,
     cpus_per_setting,
     gpus_per_setting,
+    threads,
     no_animation,
 ) -> None:
     """Run the settings of SWEEP_FILE, each a complete `pvrnn reproduce` run, on Ray or --local.
@@ -770,6 +802,7 @@ def sweep(
         address=address,
         cpus_per_setting=cpus_per_setting,
         gpus_per_setting=gpus_per_setting,
+        threads=threads,
         only=only,
         animation=not no_animation,
         echo=lambda m: click.echo(m, err=True),

@@ -148,14 +148,16 @@ def run_trials(
       trials: K; default ``environment.trials``.
       progress: show a progress bar of the steps.
       chunk: the steps advanced per compiled call (how often the progress bar moves).
-      threads: how many threads the native kernels run the networks on (default: one
-        per available core, [`pvrnn.parallel`][pvrnn.parallel]); the numbers do not depend on it.
+      threads: how many threads the native kernels run the networks on; None keeps the
+        setting of [`pvrnn.parallel.set_threads`][pvrnn.parallel.set_threads] (one per
+        available core unless changed). The numbers do not depend on it.
     Returns [`TestResults`][pvrnn.closed_loop.TestResults] with arrays (N, T, K, ...).
     """
     from tqdm.auto import tqdm
 
     trials = _checked_trials(environment, model, test, posterior, seeds, trials)
-    set_threads(threads)
+    if threads is not None:
+        set_threads(threads)
     starts = _starts(posterior, is_self, test.published_quirks)
     nets = Network(weights, biases)
     loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)

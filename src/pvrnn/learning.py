@@ -100,8 +100,9 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
     Args:
       config: the experiment's config (model and train sections).
       targets: (T, S, D), shared by all networks.
-      threads: how many threads the native kernels run the networks on (default: one per available core,
-        [`pvrnn.parallel`][pvrnn.parallel]); the numbers do not depend on it.
+      threads: how many threads the native kernels run the networks on; None keeps the
+        setting of [`pvrnn.parallel.set_threads`][pvrnn.parallel.set_threads] (one per
+        available core unless changed). The numbers do not depend on it.
     """
     model = config.model
     opt = optimizer(config.train)
@@ -128,7 +129,8 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
         return trainable, opt_state, F, pe, kl
 
     def run(trainable, opt_state, keys, biases, epochs):
-        set_threads(threads)
+        if threads is not None:
+            set_threads(threads)
         return chunk(trainable, opt_state, keys, biases, epochs)
 
     return run

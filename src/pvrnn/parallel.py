@@ -8,10 +8,11 @@ threads, and on any number of cores. The rest of a pass is one XLA program on on
 device, the same program whatever the machine.
 
 Nothing is set at import: JAX's devices, its config and ``XLA_FLAGS`` stay as the
-user had them. The default is one thread per core this process may run on;
+user had them. The default is one thread per core this process may run on.
+[`set_threads`][pvrnn.parallel.set_threads] changes it for the calls that follow (the CLI's
+``--threads`` calls it; so does a Ray sweep task, with the CPUs it declares);
 [`pvrnn.learning.make_train_chunk`][pvrnn.learning.make_train_chunk] and
-[`pvrnn.closed_loop.run_trials`][pvrnn.closed_loop.run_trials]
-take ``threads=`` and the CLI ``--threads``.
+[`pvrnn.closed_loop.run_trials`][pvrnn.closed_loop.run_trials] also take ``threads=``.
 """
 
 from __future__ import annotations

@@ -379,8 +379,11 @@ void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, 
 // The kernels' own worker threads. fn(b) runs for b in [0, B) on the calling thread
 // and on up to threads − 1 workers. Batch elements are independent and each is
 // computed by one thread from start to end, so the split changes no result: the
-// numbers are the same for any thread count. Workers spin briefly after a job (calls
-// of the test phase follow each other within microseconds) and then sleep.
+// numbers are the same for any thread count. Waiting threads spin briefly (calls of
+// the test phase follow each other within microseconds) and then sleep: the workers
+// between jobs, and the caller for the workers' last elements. A thread that spun
+// for as long as it waited would hold a core that another process's (or another
+// pvrnn run's) working thread needs whenever there are more threads than cores.
 class Workers {
  public:
   static Workers& instance() {
@@ -410,7 +413,7 @@ class Workers {
     }
     cv_.notify_all();
     drain();
-    while (left_.load(std::memory_order_acquire) > 0) pause();
+    await_helpers();
     job_ = nullptr;
   }
 
@@ -419,11 +422,29 @@ class Workers {
  private:
   static constexpr double kParallelWork = 2e5;  // multiply-adds below which one thread is quicker
   static constexpr int64_t kMaxWorkers = 255;
+  static constexpr std::chrono::microseconds kSpin{200};  // how long a waiting thread spins before it sleeps
 
   static void pause() {
 #if defined(__x86_64__) || defined(__i386__)
     __builtin_ia32_pause();
 #endif
+  }
+
+  // Spins until ``until`` or ``ready()``; true when ready.
+  template <typename P>
+  static bool spin_until(std::chrono::steady_clock::time_point until, P ready) {
+    while (!ready()) {
+      for (int i = 0; i < 64; ++i) pause();
+      if (std::chrono::steady_clock::now() > until) return ready();
+    }
+    return true;
+  }
+
+  void await_helpers() {
+    auto done = [this] { return left_.load(std::memory_order_acquire) == 0; };
+    if (spin_until(std::chrono::steady_clock::now() + kSpin, done)) return;
+    std::unique_lock<std::mutex> lock(done_mu_);
+    done_cv_.wait(lock, done);
   }
 
   void drain() {
@@ -438,23 +459,25 @@ class Workers {
   }
 
   void work(int id) {
+    auto given = [&] { return todo_[id].load(std::memory_order_acquire) != 0; };
     for (;;) {
-      const auto until = std::chrono::steady_clock::now() + std::chrono::microseconds(200);
-      while (todo_[id].load(std::memory_order_acquire) == 0) {
-        for (int i = 0; i < 64; ++i) pause();
-        if (std::chrono::steady_clock::now() > until) {
-          std::unique_lock<std::mutex> lock(mu_);
-          cv_.wait(lock, [&] { return todo_[id].load() != 0; });
-        }
+      if (!spin_until(std::chrono::steady_clock::now() + kSpin, given)) {
+        std::unique_lock<std::mutex> lock(mu_);
+        cv_.wait(lock, given);
       }
       drain();
       todo_[id].store(0, std::memory_order_relaxed);
-      left_.fetch_sub(1, std::memory_order_acq_rel);
+      if (left_.fetch_sub(1, std::memory_order_acq_rel) == 1) {
+        // under the caller's mutex: a caller between its test of left_ and its wait
+        // holds it, so this notification cannot fall into that gap
+        std::lock_guard<std::mutex> lock(done_mu_);
+        done_cv_.notify_one();
+      }
     }
   }
 
-  std::mutex run_mu_, mu_;
-  std::condition_variable cv_;
+  std::mutex run_mu_, mu_, done_mu_;
+  std::condition_variable cv_, done_cv_;
   std::atomic<int> todo_[kMaxWorkers] = {};
   std::atomic<int64_t> next_{0};
   std::atomic<int> left_{0};

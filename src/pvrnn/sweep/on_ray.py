@@ -26,7 +26,7 @@ from .progress import Progress
 from .state import SweepState
 from .task import TASK_FILE, TOKEN_FILE, one_line, run_setting
 
-__all__ = ["PROBE_SECONDS", "import_ray", "check_ray_address", "connect", "run_on_ray"]
+__all__ = ["PROBE_SECONDS", "import_ray", "check_ray_address", "connect", "run_on_ray", "task_threads"]
 
 #: Seconds each step of the address probe (connect, handshake) may take.
 PROBE_SECONDS = 10.0
@@ -136,6 +136,17 @@ def _resources(ray, cpus: float, gpus: float | None, settings: int, echo: Callab
     return cpus, gpus
 
 
+def task_threads(cpus: float) -> int:
+    """The native kernels' thread count of a task that declares ``cpus`` CPUs: as many
+    as it declares, rounded down, at least 1. More would make the settings that share
+    a node run more threads than it has cores, each slowing the others.
+
+    Args:
+      cpus: the CPUs the task declares (``--cpus-per-setting``, fitted to the cluster).
+    """
+    return max(1, int(cpus))
+
+
 def _mark_started(out: Path, names, token: str, state: SweepState, progress: Progress) -> None:
     """A task has started when its marker with this run's token appears (a token, not a
     time: the nodes' clocks may differ)."""
@@ -173,7 +184,10 @@ def run_on_ray(ray, out: Path, todo, state: SweepState, progress: Progress, reco
         token = uuid.uuid4().hex
         write_text(out / TOKEN_FILE, token)
         task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=1)(run_setting)
-        refs = {task.remote(s.name, c, str(out / s.name), token, False, options.animation): s.name for s, c in todo}
+        threads = options.threads or task_threads(cpus)
+        refs = {
+            task.remote(s.name, c, str(out / s.name), token, False, options.animation, threads): s.name for s, c in todo
+        }
         last_line = 0.0
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1, timeout=options.poll_seconds)

@@ -42,6 +42,8 @@ class SweepOptions:
         process has already started); ``"auto"`` or ``"ray://host:port"`` joins a cluster.
       cpus_per_setting, gpus_per_setting: resources each Ray task declares; None
         for GPUs means one per setting when the cluster has GPUs, else none.
+      threads: the native kernels' threads per setting; None gives ``--local`` one per
+        core and a Ray task as many as the CPUs it declares (rounded down, at least 1).
       only: run just these settings (the report still shows all finished ones).
       animation: write each setting's ``video_s1.gif``.
       poll_seconds, line_every: how often the Ray runner looks, and prints a line at least.
@@ -53,6 +55,7 @@ class SweepOptions:
     address: str | None = None
     cpus_per_setting: float = 1.0
     gpus_per_setting: float | None = None
+    threads: int | None = None
     only: tuple[str, ...] = ()
     animation: bool = True
     poll_seconds: float = 5.0
@@ -217,7 +220,15 @@ class _Driver:
             self.echo(f"[sweep] setting {i}/{len(self.todo)}: {s.name} ({s.describe()})")
             self.progress.status[s.name] = self.state.settings[s.name]["status"] = "running"
             self.state.save()
-            result = run_setting(s.name, config_to_json(c), str(self.out / s.name), None, True, self.options.animation)
+            result = run_setting(
+                s.name,
+                config_to_json(c),
+                str(self.out / s.name),
+                None,
+                True,
+                self.options.animation,
+                self.options.threads,
+            )
             self.record(result)
             if result["status"] == "interrupted":
                 raise _Stop(result.get("signum", signal.SIGINT))

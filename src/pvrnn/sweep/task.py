@@ -22,7 +22,8 @@ from ..files import write_text
 
 __all__ = ["TASK_FILE", "TOKEN_FILE", "one_line", "run_setting"]
 
-#: Marker a task writes into its run directory when it starts (host, pid, time).
+#: Marker a task writes into its run directory when it starts (host, pid, time, token,
+#: the native kernels' thread count).
 TASK_FILE = "sweep_task.json"
 #: Token file in ``OUT``; a task reads it to check that it sees the same directory.
 TOKEN_FILE = ".sweep-token"
@@ -49,7 +50,13 @@ def _check_token(run: Path, token: str, host: str) -> None:
 
 
 def run_setting(
-    name: str, config_json: str, run_dir: str, token: str | None = None, progress: bool = False, animation: bool = True
+    name: str,
+    config_json: str,
+    run_dir: str,
+    token: str | None = None,
+    progress: bool = False,
+    animation: bool = True,
+    threads: int | None = None,
 ) -> dict:
     """Run one setting to its report in ``run_dir``.
 
@@ -61,9 +68,15 @@ def run_setting(
         sweep's directory on this node; None skips the check.
       progress: show progress bars.
       animation: also draw the trial's animation in the report.
+      threads: the native kernels' thread count for this setting
+        ([`pvrnn.parallel.set_threads`][pvrnn.parallel.set_threads]); None keeps the process's.
+        A Ray task passes the CPUs it declares, so that settings sharing a node do not
+        each run a thread per core.
     Returns ``{"name", "status": "done" | "failed" | "interrupted", "error": one line,
     "seconds", "host"}`` (and ``"signum"`` when interrupted).
     """
+    from ..parallel import set_threads
+    from ..parallel import threads as threads_in_use
     from ..pipeline import reproduce
     from ..runlock import locked
 
@@ -76,8 +89,11 @@ def run_setting(
     try:
         if token is not None:
             _check_token(run, token, host)
+        if threads is not None:
+            set_threads(threads)
         with locked(run, f"pvrnn sweep (setting {name})"):
-            write_text(run / TASK_FILE, json.dumps({"host": host, "pid": os.getpid(), "started": t0, "token": token}))
+            marker = {"host": host, "pid": os.getpid(), "started": t0, "token": token, "threads": threads_in_use()}
+            write_text(run / TASK_FILE, json.dumps(marker))
             reproduce(config_from_json(config_json), run, progress=progress, animation=animation)
     except Interrupted as err:
         return result("interrupted", one_line(err), signum=err.signum)
