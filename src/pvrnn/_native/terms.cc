@@ -53,41 +53,46 @@ struct Shape {
 
 // Rows run 16 to a vector (one sequence per lane): each latent's and each sensed
 // column's arithmetic then fills whole vectors, and a product touches only the
-// weights of its own area. So every operand is first transposed into columns.
+// weights of its own area. So every operand is first transposed, step by step.
 
-// The transpose of a (rows, cols) row-major matrix: ``cols`` columns of ``rows``
-// floats, ``stride`` apart (with slack for a last partial vector), in storage of
-// the calling thread's own that later calls reuse (no allocation, no page faults,
-// per call). Zeroed only when it accumulates.
-struct Columns {
-  int64_t rows, cols, stride;
+// Steps of (S, cols) row-major matrices, each transposed into ``cols`` columns of S
+// floats (``ld`` apart: S rounded up to whole vectors), in storage of the calling
+// thread's own that later calls reuse (no allocation, no page faults, per call).
+// Zeroed only when it accumulates. A block of rows of one step then touches a few
+// kilobytes of adjacent memory: columns running over the whole sequence made every
+// block walk one stream per column (dozens), and the reverse pass waited on memory.
+struct Tiles {
+  int64_t steps, S, cols, ld;
   float* data;
 
-  Columns(int64_t r, int64_t c, std::vector<float>& storage, bool zero)
-      : rows(r), cols(c), stride(r + kLanes) {
-    const size_t size = static_cast<size_t>(c) * stride;
+  Tiles(int64_t k, int64_t s, int64_t c, std::vector<float>& storage, bool zero)
+      : steps(k), S(s), cols(c), ld((s + kLanes - 1) / kLanes * kLanes) {
+    const size_t size = static_cast<size_t>(k) * c * ld;
     if (storage.size() < size) storage.resize(size);
     data = storage.data();
     if (zero) std::fill(data, data + size, 0.0f);
   }
 
-  const float* col(int64_t c) const { return data + c * stride; }
-  float* col(int64_t c) { return data + c * stride; }
+  // Column c of step k (S floats).
+  const float* at(int64_t k, int64_t c) const { return data + (k * cols + c) * ld; }
+  float* at(int64_t k, int64_t c) { return data + (k * cols + c) * ld; }
 
-  // Rows [first, first + n) from m (n × cols, row-major).
-  void fill(const float* m, int64_t first, int64_t n) {
-    for (int64_t i = 0; i < n; i += kLanes)
-      for (int64_t j = 0; j < cols; j += kLanes)
-        transpose_block(m + i * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, n - i)),
-                        static_cast<int>(std::min<int64_t>(kLanes, cols - j)), col(j) + first + i, stride);
+  // Steps [first, first + count) from m (count · S × cols, row-major).
+  void fill(const float* m, int64_t first, int64_t count) {
+    for (int64_t k = 0; k < count; ++k)
+      for (int64_t i = 0; i < S; i += kLanes)
+        for (int64_t j = 0; j < cols; j += kLanes)
+          transpose_block(m + (k * S + i) * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, S - i)),
+                          static_cast<int>(std::min<int64_t>(kLanes, cols - j)), at(first + k, j) + i, ld);
   }
 
-  // Rows [first, first + n) to m (n × cols, row-major).
-  void write(float* m, int64_t first, int64_t n) const {
-    for (int64_t i = 0; i < n; i += kLanes)
-      for (int64_t j = 0; j < cols; j += kLanes)
-        transpose_block(col(j) + first + i, stride, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
-                        static_cast<int>(std::min<int64_t>(kLanes, n - i)), m + i * cols + j, cols);
+  // Steps [first, first + count) to m (count · S × cols, row-major).
+  void write(float* m, int64_t first, int64_t count) const {
+    for (int64_t k = 0; k < count; ++k)
+      for (int64_t i = 0; i < S; i += kLanes)
+        for (int64_t j = 0; j < cols; j += kLanes)
+          transpose_block(at(first + k, j) + i, ld, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
+                          static_cast<int>(std::min<int64_t>(kLanes, S - i)), m + (k * S + i) * cols + j, cols);
   }
 };
 
@@ -102,34 +107,34 @@ Scratch& scratch() {
   return s;
 }
 
-// One network's operands as columns: hist (row (k + 2)·S + s holds hist_k of
-// sequence s), the adaptive variables and the targets (row t·S + s).
+// One network's operands as tiles: hist (step k + 2 holds hist_k), the adaptive
+// variables and the targets (step t).
 struct Network {
   const Shape& z;
   const float *mmu, *msig, *mx;
-  Columns hist, adaptive, target;
+  Tiles hist, adaptive, target;
   std::vector<vf> prev, cur;  // (D,) vectors of a block of rows: d_{t−1} of every area, d_t of the sensory areas
 
   Network(const Shape& shape, int64_t b, const float* ds, const float* d0, const float* start, const float* post,
           const float* x, const float* mmu_, const float* msig_, const float* mx_)
       : z(shape), mmu(mmu_ + b * shape.D * shape.Z), msig(msig_ + b * shape.D * shape.Z),
-        mx(mx_ + b * shape.D * shape.X), hist((shape.T + 2) * shape.S, shape.D, scratch().hist, false),
-        adaptive(shape.T * shape.S, 2 * shape.Z, scratch().adaptive, false),
-        target(shape.T * shape.S, shape.X, scratch().target, false), prev(shape.D), cur(shape.D) {
+        mx(mx_ + b * shape.D * shape.X), hist(shape.T + 2, shape.S, shape.D, scratch().hist, false),
+        adaptive(shape.T, shape.S, 2 * shape.Z, scratch().adaptive, false),
+        target(shape.T, shape.S, shape.X, scratch().target, false), prev(shape.D), cur(shape.D) {
     const int64_t S = shape.S, D = shape.D, seq = shape.T * S;
-    hist.fill(start + b * S * D, 0, S);
-    hist.fill(d0 + b * S * D, S, S);
-    hist.fill(ds + b * seq * D, 2 * S, seq);
-    adaptive.fill(post + b * seq * 2 * shape.Z, 0, seq);
-    target.fill(x + b * seq * shape.X, 0, seq);
+    hist.fill(start + b * S * D, 0, 1);
+    hist.fill(d0 + b * S * D, 1, 1);
+    hist.fill(ds + b * seq * D, 2, shape.T);
+    adaptive.fill(post + b * seq * 2 * shape.Z, 0, shape.T);
+    target.fill(x + b * seq * shape.X, 0, shape.T);
   }
 
   // prev and cur of rows s .. s + n − 1 of step t.
   void load_block(int64_t t, int64_t s, int n) {
     const int64_t lead = z.unit_offsets[1];
     for (int64_t j = 0; j < z.D; ++j) {
-      prev[j] = load_mask(hist.col(j) + (j < lead ? t : t + 1) * z.S + s, n);
-      cur[j] = j < lead ? vf{} : load_mask(hist.col(j) + (t + 2) * z.S + s, n);
+      prev[j] = load_mask(hist.at(j < lead ? t : t + 1, j) + s, n);
+      cur[j] = j < lead ? vf{} : load_mask(hist.at(t + 2, j) + s, n);
     }
   }
 
@@ -141,16 +146,16 @@ struct Network {
   }
 };
 
-// The KL lanes of latent q and their pieces, for the block of rows n0 .. n0 + n − 1.
+// The KL lanes of latent q and their pieces, for the block of rows s .. s + n − 1 of step t.
 struct Latent {
   vf l, a1, mu_p, mu_q, inv, sq2, diff;  // log σ_p, a1, μ_p, μ_q, 1/σ_p², σ_q², μ_q − μ_p
 
-  Latent(const Network& net, int64_t q, int64_t n0, int n) {
+  Latent(const Network& net, int64_t q, int64_t t, int64_t s, int n) {
     const int64_t a = net.z.latent_area[q];
     const vf m = net.area_product(net.mmu, net.z.Z, q, a, net.prev);
     l = net.area_product(net.msig, net.z.Z, q, a, net.prev);
-    const vf a0 = load_mask(net.adaptive.col(q) + n0, n);
-    a1 = load_mask(net.adaptive.col(net.z.Z + q) + n0, n);
+    const vf a0 = load_mask(net.adaptive.at(t, q) + s, n);
+    a1 = load_mask(net.adaptive.at(t, net.z.Z + q) + s, n);
     mu_p = tanh_v(m);
     mu_q = tanh_v(a0);
     inv = exp_v(-2.0f * l);
@@ -165,38 +170,37 @@ struct Latent {
 struct Sensed {
   vf error, prediction;
 
-  Sensed(const Network& net, int64_t c, int64_t n0, int n) {
+  Sensed(const Network& net, int64_t c, int64_t t, int64_t s, int n) {
     const vf y = net.area_product(net.mx, net.z.X, c, net.z.sense_area[c] + 1, net.cur);
     prediction = tanh_v(y);
-    error = load_mask(net.target.col(c) + n0, n) - prediction;
+    error = load_mask(net.target.at(t, c) + s, n) - prediction;
   }
 };
 
-// Blocks of rows: fn(t, s, n0, n) for every step t and every run of n ≤ kLanes
-// sequences from s (n0 = t·S + s).
+// Blocks of rows: fn(t, s, n) for every step t and every run of n ≤ kLanes
+// sequences from s.
 template <typename F>
 void for_blocks(const Shape& z, F fn) {
   for (int64_t t = 0; t < z.T; ++t)
-    for (int64_t s = 0; s < z.S; s += kLanes) fn(t, s, t * z.S + s, static_cast<int>(std::min<int64_t>(kLanes, z.S - s)));
+    for (int64_t s = 0; s < z.S; s += kLanes) fn(t, s, static_cast<int>(std::min<int64_t>(kLanes, z.S - s)));
 }
 
 void forward_one(const Shape& z, Network& net, float* kl, float* pe) {
-  const int64_t seq = z.T * z.S;
-  Columns kl_cols(seq, z.A, scratch().out_a, true), pe_cols(seq, z.K, scratch().out_b, true);
-  for_blocks(z, [&](int64_t t, int64_t s, int64_t n0, int n) {
+  Tiles kl_cols(z.T, z.S, z.A, scratch().out_a, true), pe_cols(z.T, z.S, z.K, scratch().out_b, true);
+  for_blocks(z, [&](int64_t t, int64_t s, int n) {
     net.load_block(t, s, n);
     for (int64_t q = 0; q < z.Z; ++q) {
-      float* out = kl_cols.col(z.latent_area[q]) + n0;
-      store_mask(out, load_mask(out, n) + Latent(net, q, n0, n).kl(), n);
+      float* out = kl_cols.at(t, z.latent_area[q]) + s;
+      store_mask(out, load_mask(out, n) + Latent(net, q, t, s, n).kl(), n);
     }
     for (int64_t c = 0; c < z.X; ++c) {
-      const vf e = Sensed(net, c, n0, n).error;
-      float* out = pe_cols.col(z.sense_area[c]) + n0;
+      const vf e = Sensed(net, c, t, s, n).error;
+      float* out = pe_cols.at(t, z.sense_area[c]) + s;
       store_mask(out, load_mask(out, n) + e * e, n);
     }
   });
-  kl_cols.write(kl, 0, seq);
-  pe_cols.write(pe, 0, seq);
+  kl_cols.write(kl, 0, z.T);
+  pe_cols.write(pe, 0, z.T);
 }
 
 // A weight gradient (D, width) as vectors of lane sums, one per entry of the areas'
@@ -252,35 +256,35 @@ struct LaneSums {
 };
 
 // The reverse pass of one network: the weight gradients, and the cotangents of hist
-// and of the adaptive variables, as columns.
+// and of the adaptive variables, as tiles.
 struct Reverse {
   const Shape& z;
   Network& net;
   LaneSums gmu, gsig, gx;
-  Columns g_hist, g_adaptive, g_kl, g_pe;
+  Tiles g_hist, g_adaptive, g_kl, g_pe;
   std::vector<vf> g_prev, g_cur;  // (D,) the block's cotangents of prev and cur
 
   Reverse(const Shape& shape, Network& n, const float* gkl, const float* gpe)
       : z(shape), net(n), gmu(shape, shape.Z, shape.latent_area, 0, scratch().sums_mu),
         gsig(shape, shape.Z, shape.latent_area, 0, scratch().sums_sigma),
         gx(shape, shape.X, shape.sense_area, 1, scratch().sums_x),
-        g_hist((shape.T + 2) * shape.S, shape.D, scratch().g_hist, true),
-        g_adaptive(shape.T * shape.S, 2 * shape.Z, scratch().g_adaptive, false),
-        g_kl(shape.T * shape.S, shape.A, scratch().g_kl, false), g_pe(shape.T * shape.S, shape.K, scratch().g_pe, false),
+        g_hist(shape.T + 2, shape.S, shape.D, scratch().g_hist, true),
+        g_adaptive(shape.T, shape.S, 2 * shape.Z, scratch().g_adaptive, false),
+        g_kl(shape.T, shape.S, shape.A, scratch().g_kl, false), g_pe(shape.T, shape.S, shape.K, scratch().g_pe, false),
         g_prev(shape.D), g_cur(shape.D) {
-    g_kl.fill(gkl, 0, shape.T * shape.S);
-    g_pe.fill(gpe, 0, shape.T * shape.S);
+    g_kl.fill(gkl, 0, shape.T);
+    g_pe.fill(gpe, 0, shape.T);
   }
 
-  void latent(int64_t q, int64_t n0, int n) {
+  void latent(int64_t q, int64_t t, int64_t s, int n) {
     const int64_t a = z.latent_area[q];
-    const vf gk = load_mask(g_kl.col(a) + n0, n);
-    const Latent v(net, q, n0, n);
+    const vf gk = load_mask(g_kl.at(t, a) + s, n);
+    const Latent v(net, q, t, s, n);
     const vf scaled = v.diff * v.inv;
     const vf gm = gk * -scaled * (1.0f - v.mu_p * v.mu_p);
     const vf gl = gk * (1.0f - (v.diff * v.diff + v.sq2) * v.inv);
-    store_mask(g_adaptive.col(q) + n0, gk * scaled * (1.0f - v.mu_q * v.mu_q), n);
-    store_mask(g_adaptive.col(z.Z + q) + n0, gk * (v.sq2 * v.inv - 1.0f), n);
+    store_mask(g_adaptive.at(t, q) + s, gk * scaled * (1.0f - v.mu_q * v.mu_q), n);
+    store_mask(g_adaptive.at(t, z.Z + q) + s, gk * (v.sq2 * v.inv - 1.0f), n);
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
       gmu.at(j, q) += gm * net.prev[j];
       gsig.at(j, q) += gl * net.prev[j];
@@ -288,9 +292,9 @@ struct Reverse {
     }
   }
 
-  void sensed(int64_t c, int64_t n0, int n) {
-    const vf gp = load_mask(g_pe.col(z.sense_area[c]) + n0, n);
-    const Sensed v(net, c, n0, n);
+  void sensed(int64_t c, int64_t t, int64_t s, int n) {
+    const vf gp = load_mask(g_pe.at(t, z.sense_area[c]) + s, n);
+    const Sensed v(net, c, t, s, n);
     const vf gy = gp * -2.0f * v.error * (1.0f - v.prediction * v.prediction);
     const int64_t a = z.sense_area[c] + 1;
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
@@ -303,10 +307,10 @@ struct Reverse {
   void spread(int64_t t, int64_t s, int n) {
     const int64_t lead = z.unit_offsets[1];
     for (int64_t j = 0; j < z.D; ++j) {
-      float* p = g_hist.col(j) + (j < lead ? t : t + 1) * z.S + s;
+      float* p = g_hist.at(j < lead ? t : t + 1, j) + s;
       store_mask(p, load_mask(p, n) + g_prev[j], n);
       if (j >= lead) {
-        float* c = g_hist.col(j) + (t + 2) * z.S + s;
+        float* c = g_hist.at(t + 2, j) + s;
         store_mask(c, load_mask(c, n) + g_cur[j], n);
       }
     }
@@ -327,12 +331,11 @@ void backward_one(const Shape& z, Network& net, Reverse& r) {
     }
     for (int64_t s = 0; s < z.S; s += kLanes) {
       const int n = static_cast<int>(std::min<int64_t>(kLanes, z.S - s));
-      const int64_t n0 = t * z.S + s;
       net.load_block(t, s, n);
       std::fill(r.g_prev.begin(), r.g_prev.end(), vf{});
       std::fill(r.g_cur.begin(), r.g_cur.end(), vf{});
-      for (int64_t q = 0; q < z.Z; ++q) r.latent(q, n0, n);
-      for (int64_t c = 0; c < z.X; ++c) r.sensed(c, n0, n);
+      for (int64_t q = 0; q < z.Z; ++q) r.latent(q, t, s, n);
+      for (int64_t c = 0; c < z.X; ++c) r.sensed(c, t, s, n);
       r.spread(t, s, n);
     }
     if (back % kStepsPerSum == kStepsPerSum - 1 || t == 0) {
@@ -431,10 +434,10 @@ ffi::Error Backward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msi
     Network net(z, b, p_ds, p_d0, p_start, p_post, p_x, p_mmu, p_msig, p_mx);
     Reverse r(z, net, p_gkl + b * seq * z.A, p_gpe + b * seq * z.K);
     backward_one(z, net, r);
-    r.g_hist.write(p_gstart + b * state, 0, z.S);
-    r.g_hist.write(p_gd0 + b * state, z.S, z.S);
-    r.g_hist.write(p_gds + b * seq * z.D, 2 * z.S, seq);
-    r.g_adaptive.write(p_gpost + b * seq * 2 * z.Z, 0, seq);
+    r.g_hist.write(p_gstart + b * state, 0, 1);
+    r.g_hist.write(p_gd0 + b * state, 1, 1);
+    r.g_hist.write(p_gds + b * seq * z.D, 2, z.T);
+    r.g_adaptive.write(p_gpost + b * seq * 2 * z.Z, 0, z.T);
     r.gmu.write(p_gmmu + b * z.D * z.Z);
     r.gsig.write(p_gmsig + b * z.D * z.Z);
     r.gx.write(p_gmx + b * z.D * z.X);
