@@ -51,6 +51,7 @@ nav:
           - "single_timescale": results/supplement/single_timescale/report.md
           - "sensory_w0.001": results/supplement/sensory_w0.001/report.md
           - "sensory_w0.025": results/supplement/sensory_w0.025/report.md
+          - "association_w0.001": results/supplement/association_w0.001/report.md
   - Getting the data: data.md
   - API reference:
       - api.md
