@@ -69,7 +69,10 @@ def test_the_settings_table_shows_each_summarys_numbers(tmp_path):
     ]
     assert rows["none"][2:] == ["done"] + ["–"] * 8
     saved = {r["setting"]: r for r in json.loads((out / "sweep_summary.json").read_text())["settings"]}
-    assert saved["a"]["networks × epochs"] == "6 × 20" and saved["a"]["t-test"] == rows["a"][7]
+    assert saved["a"]["networks × epochs"] == "6 × 20"
+    # every column as a field of its own (two named "t-test" once kept only the prior σ's)
+    assert saved["a"]["response t-test"] == rows["a"][5] and saved["a"]["prior σ t-test"] == rows["a"][7]
+    assert all(len(r) == len(rows["a"]) for r in saved.values())
 
 
 def test_the_markdown_links_each_settings_markdown_report_the_html_its_html(tmp_path):

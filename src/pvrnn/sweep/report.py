@@ -175,9 +175,9 @@ _SETTING_HEADERS = (
     "status",
     "networks × epochs",
     "test response self / external",
-    "t-test",
+    "response t-test",
     "test prior σ self / external",
-    "t-test",
+    "prior σ t-test",
     "attenuation level (learning)",
     "PE / FE per sequence",
 )
