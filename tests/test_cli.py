@@ -237,6 +237,19 @@ def test_bad_input_gives_one_clear_line(tmp_path):
     assert not (tmp_path / "o.npz").exists()
 
 
+def test_threads_option_sets_the_kernels_thread_count(tmp_path):
+    from helpers import NATIVE_REQUIRED
+    from pvrnn import _native, parallel
+
+    if not _native.available() and not NATIVE_REQUIRED:
+        pytest.skip(_native.status())
+    try:  # 3: neither the default of a 2-core machine nor the kernel-less 1
+        run(["train", "--out", str(tmp_path / "run"), "--quiet", "--threads", "3", *TINY, "--set", "train.epochs=10"])
+        assert parallel.threads() == 3
+    finally:
+        parallel.set_threads(None)
+
+
 def test_test_command_rejects_other_architecture(tmp_path):
     run(["train", "--out", str(tmp_path / "run"), "--quiet", *TINY])
     res = run(
