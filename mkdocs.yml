@@ -52,6 +52,13 @@ nav:
           - "sensory_w0.001": results/supplement/sensory_w0.001/report.md
           - "sensory_w0.025": results/supplement/sensory_w0.025/report.md
           - "association_w0.001": results/supplement/association_w0.001/report.md
+          - "association_w0.025": results/supplement/association_w0.025/report.md
+          - "executive_w0.001": results/supplement/executive_w0.001/report.md
+          - "executive_w0.025": results/supplement/executive_w0.025/report.md
+          - "units10": results/supplement/units10/report.md
+          - "units20": results/supplement/units20/report.md
+          - "association_z1": results/supplement/association_z1/report.md
+          - "association_z2": results/supplement/association_z2/report.md
   - Getting the data: data.md
   - API reference:
       - api.md
