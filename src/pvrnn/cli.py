@@ -26,6 +26,7 @@ from .config import PROFILES, DataConfig, ExperimentConfig, load_config
 from .data import SequenceSet
 from .errors import ConfigError, Interrupted, OutputError, PvrnnError, os_error_line
 from .learning import PASS_MODES
+from .parallel import use_threads
 
 __all__ = ["main"]
 
@@ -213,21 +214,14 @@ set_option = click.option(
 )
 
 
-threads_option = click.option(
-    "--threads",
-    type=click.IntRange(min=1),
-    default=None,
-    help="Threads the native kernels run the networks on; any count gives the same numbers "
-    "(default: one per core this process may run on).",
-)
-
-
-def _use_threads(threads: int | None) -> None:
-    """``--threads``: the native kernels' thread count for this command (pvrnn.parallel)."""
-    if threads is not None:
-        from .parallel import set_threads
-
-        set_threads(threads)
+def threads_option(default: str = "one per core this process may run on"):
+    """``--threads``: the native kernels' thread count (pvrnn.parallel); ``default`` says what none gives."""
+    return click.option(
+        "--threads",
+        type=click.IntRange(min=1),
+        default=None,
+        help=f"Threads the native kernels run the networks on; any count gives the same numbers (default: {default}).",
+    )
 
 
 def profile_option(default: str):
@@ -369,7 +363,7 @@ def _data_config(config_path: str | None, overrides: tuple[str, ...], profile: s
 @click.option("--seed", type=int, default=None, help="Seed of the first network (default: train.seed).")
 @click.option("--out", "run_dir", type=click.Path(file_okay=False), required=True, help="Run directory.")
 @click.option("--resume", is_flag=True, help="Continue from the newest checkpoint in --out (default: off).")
-@threads_option
+@threads_option()
 @click.option("--quiet", is_flag=True, help="No progress bar (default: off).")
 @_friendly
 def train(
@@ -379,7 +373,7 @@ def train(
     from .experiment import experiment_data, learn
 
     _no_link_loop(data=data_dir, out=run_dir)
-    _use_threads(threads)
+    use_threads(threads)
 
     extra = {"data.self_count": self_count}
     if data_dir is not None:
@@ -527,7 +521,7 @@ def forward(checkpoint, mode, seed, out) -> None:
 @click.option(
     "--published-quirks", is_flag=True, help="Reproduce the published code's test-phase quirks (default: off)."
 )
-@threads_option
+@threads_option()
 @click.option("--quiet", is_flag=True, help="No progress bar (default: off).")
 @_friendly
 def test(checkpoint, config_path, overrides, objects, out, published_quirks, threads, quiet) -> None:
@@ -539,7 +533,7 @@ def test(checkpoint, config_path, overrides, objects, out, published_quirks, thr
     from .results import estimated_bytes
 
     _no_link_loop(objects=objects, out=out)
-    _use_threads(threads)
+    use_threads(threads)
     refuse_overwriting(out, [checkpoint] + ([objects] if objects else []))
     # read once: the checkpoint's config is the base of the overrides, its size that
     # of the results, and test_phase runs the networks it holds
@@ -662,7 +656,7 @@ def report(run_dir, export_dir, run_command) -> None:
     show_default=True,
     help="Run directory.",
 )
-@threads_option
+@threads_option()
 @click.option("--quiet", is_flag=True, help="No stage lines, no progress bars (default: off).")
 @_friendly
 def reproduce(profile, config_path, overrides, full, data_dir, networks, epochs, run_dir, threads, quiet) -> None:
@@ -672,7 +666,7 @@ def reproduce(profile, config_path, overrides, full, data_dir, networks, epochs,
     from .runlock import locked
 
     _no_link_loop(data=data_dir, out=run_dir)
-    _use_threads(threads)
+    use_threads(threads)
 
     _report_stages(quiet)
     if full and profile not in ("quick", "paper"):
@@ -760,13 +754,7 @@ def _command_line() -> str:
     default=None,
     help="GPUs each Ray task declares (default: 1 when the cluster has GPUs, else 0).",
 )
-@click.option(
-    "--threads",
-    type=click.IntRange(min=1),
-    default=None,
-    help="Threads the native kernels run each setting's networks on; any count gives the same numbers "
-    "(default: one per core with --local, the declared CPUs on Ray).",
-)
+@threads_option("one per core with --local, the declared CPUs on Ray")
 @click.option("--no-animation", is_flag=True, help="Leave out each setting's video_s1.gif (default: off).")
 @_friendly
 def sweep(

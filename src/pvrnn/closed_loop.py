@@ -24,7 +24,7 @@ from .config import ConfigError, ModelConfig, TestConfig
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, pytree_dataclass
-from .parallel import set_threads
+from .parallel import use_threads
 
 __all__ = ["TestResults", "closed_loop_step", "network_start", "step", "run_trials", "trial_keys"]
 
@@ -156,8 +156,7 @@ def run_trials(
     from tqdm.auto import tqdm
 
     trials = _checked_trials(environment, model, test, posterior, seeds, trials)
-    if threads is not None:
-        set_threads(threads)
+    use_threads(threads)
     starts = _starts(posterior, is_self, test.published_quirks)
     nets = Network(weights, biases)
     loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)

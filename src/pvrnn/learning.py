@@ -40,7 +40,7 @@ from .model import (
     generate_from_prior,
     zero_noise,
 )
-from .parallel import set_threads
+from .parallel import use_threads
 from .step_terms import pass_terms
 
 __all__ = [
@@ -129,8 +129,7 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
         return trainable, opt_state, F, pe, kl
 
     def run(trainable, opt_state, keys, biases, epochs):
-        if threads is not None:
-            set_threads(threads)
+        use_threads(threads)
         return chunk(trainable, opt_state, keys, biases, epochs)
 
     return run

@@ -22,7 +22,7 @@ import os
 from . import _native
 from .errors import ConfigError
 
-__all__ = ["available_cores", "set_threads", "threads"]
+__all__ = ["available_cores", "set_threads", "threads", "use_threads"]
 
 
 def available_cores() -> int:
@@ -45,6 +45,17 @@ def set_threads(count: int | None = None) -> int:
         raise ConfigError(f"threads: expected a whole number >= 1 (or None for one per core), got {count!r}")
     _native.set_threads(count)
     return count or available_cores()
+
+
+def use_threads(count: int | None) -> None:
+    """[`set_threads`][pvrnn.parallel.set_threads]``(count)`` when a count is given; None keeps
+    the count in force (what ``threads=None`` and an absent ``--threads`` mean).
+
+    Args:
+      count: the number of threads, or None.
+    """
+    if count is not None:
+        set_threads(count)
 
 
 def threads() -> int:

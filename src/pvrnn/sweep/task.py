@@ -75,8 +75,8 @@ def run_setting(
     Returns ``{"name", "status": "done" | "failed" | "interrupted", "error": one line,
     "seconds", "host"}`` (and ``"signum"`` when interrupted).
     """
-    from ..parallel import set_threads
     from ..parallel import threads as threads_in_use
+    from ..parallel import use_threads
     from ..pipeline import reproduce
     from ..runlock import locked
 
@@ -89,8 +89,7 @@ def run_setting(
     try:
         if token is not None:
             _check_token(run, token, host)
-        if threads is not None:
-            set_threads(threads)
+        use_threads(threads)
         with locked(run, f"pvrnn sweep (setting {name})"):
             marker = {"host": host, "pid": os.getpid(), "started": t0, "token": token, "threads": threads_in_use()}
             write_text(run / TASK_FILE, json.dumps(marker))
