@@ -160,10 +160,13 @@ inline void transpose_tile(vf r[kLanes]) {
 // out (cols, ·) rows ldo apart = the transpose of in (rows, cols) rows ldi apart, for
 // rows, cols ≤ kLanes; reads and writes only the tile's own floats.
 inline void transpose_block(const float* in, int64_t ldi, int rows, int cols, float* out, int64_t ldo) {
-  vf r[kLanes] = {};
-  for (int i = 0; i < rows; ++i) r[i] = load_mask(in + i * ldi, cols);
+  // Loops over all kLanes rows: with a constant trip count the tile stays in registers.
+  // A loop to ``rows`` kept it in a stack array that every call first cleared (memset).
+  vf r[kLanes];
+  for (int i = 0; i < kLanes; ++i) r[i] = i < rows ? load_mask(in + i * ldi, cols) : vf{};
   transpose_tile(r);
-  for (int j = 0; j < cols; ++j) store_mask(out + j * ldo, r[j], rows);
+  for (int j = 0; j < kLanes; ++j)
+    if (j < cols) store_mask(out + j * ldo, r[j], rows);
 }
 
 // e^y for any float y: y is clamped to [−87, 88] (e^y then stays a normal float;
