@@ -197,6 +197,42 @@ def test_ctrl_c_during_the_test_phase_exits_130_without_a_crash(small_run, jax_c
     assert not out.exists() and not list(small_run.glob(".t.npz*"))
 
 
+# A garbage-collector callback that raises KeyboardInterrupt once, at the first collection
+# inside the test phase's loop of chunks: what a Ctrl-C arriving while JAX's own gc
+# callback runs does. Python reports it as "Exception ignored" and carries on.
+_DROPPED_CTRL_C = """
+import gc, signal, sys
+signal.signal(signal.SIGINT, signal.default_int_handler)
+fired = []
+def callback(phase, info):
+    frame = sys._getframe(1)
+    while frame is not None and frame.f_code.co_name != "_advance_in_chunks":
+        frame = frame.f_back
+    if phase == "start" and frame is not None and not fired:
+        fired.append(1)
+        print("dropping a Ctrl-C", file=sys.stderr, flush=True)
+        raise KeyboardInterrupt
+gc.callbacks.append(callback)
+from pvrnn.cli import main
+main()
+"""
+
+
+def test_a_ctrl_c_python_drops_in_a_gc_callback_still_stops_the_test_phase(small_run, jax_cache):
+    import os
+
+    out = small_run / "dropped.npz"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "JAX_COMPILATION_CACHE_DIR": str(jax_cache)}
+    args = ["test", str(small_run / "run"), "--out", str(out), "--set", "test.iterations=40"]
+    proc = subprocess.run(
+        [sys.executable, "-c", _DROPPED_CTRL_C, *args], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert "dropping a Ctrl-C" in proc.stderr, proc.stderr[-3000:]
+    _assert_clean_stop(proc.returncode, proc.stderr)
+    assert "interrupted; files written so far are complete" in proc.stderr
+    assert not out.exists() and not list(small_run.glob(".dropped.npz*"))
+
+
 def test_ctrl_c_early_in_train_and_sighup_while_learning(small_run, jax_cache):
     cfg = small_run / "tiny.json"
     # Ctrl-C while learning starts (compiling): a checkpoint of the epoch reached, 130

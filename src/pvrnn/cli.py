@@ -11,6 +11,7 @@ print those lines to stderr unless ``--quiet``.
 
 from __future__ import annotations
 
+import _thread
 import functools
 import logging
 import os
@@ -107,6 +108,8 @@ class _Commands(click.Group):
     """
 
     def __call__(self, *args, **kwargs):
+        previous_hook = sys.unraisablehook
+        sys.unraisablehook = functools.partial(_interrupt_again, previous_hook)
         try:
             return self.main(*args, **kwargs)
         except _SignalExit as end:
@@ -116,6 +119,26 @@ class _Commands(click.Group):
                 except (OSError, ValueError):  # a closed pipe: nothing more to say
                     pass
             os._exit(end.code if isinstance(end.code, int) else 1)
+        finally:
+            sys.unraisablehook = previous_hook
+
+
+def _interrupt_again(previous_hook, unraisable) -> None:
+    """``sys.unraisablehook`` while the program runs a command: a Ctrl-C dropped is delivered again.
+
+    A Ctrl-C that arrives while Python runs a finalizer or a garbage-collector callback
+    (JAX registers one) raises its KeyboardInterrupt there, where Python reports it as
+    "Exception ignored" and goes on: the command would run to its end as if nothing had
+    been pressed. So the interrupt is sent to the main thread again, shortly after, from
+    another thread; by then the main thread runs ordinary code, where it stops the
+    command (exit status 130). Anything else goes to the previous hook.
+    """
+    if issubclass(unraisable.exc_type, KeyboardInterrupt):
+        again = threading.Timer(0.05, _thread.interrupt_main)
+        again.daemon = True  # never what keeps the process alive
+        again.start()
+    else:
+        previous_hook(unraisable)
 
 
 def _no_link_loop(**options: str | None) -> None:
