@@ -10,6 +10,27 @@ import pytest
 from helpers import PUBLISHED
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """One persistent XLA compilation cache for the suite, in pytest's cache directory.
+
+    Many tests compile the same programs (a tiny network's learning, its test phase);
+    with the cache a repeated compilation is a read, within a run of the suite and in
+    the next one (CI's second suite, on Python 3.13 with the same jaxlib, reuses the
+    first's). It caches XLA's compiled code only: every test still traces, and runs,
+    its program. Measured on four test files (learning, inference, step by step, model)
+    on the 2-core machine: 157 s without, 143 s with an empty cache, 75 s with a full one.
+    ``--cache-clear`` empties it; ``-p no:cacheprovider`` runs without it.
+    """
+    cache = getattr(config, "cache", None)
+    if cache is None:
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(cache.mkdir("jax-compilation")))
+    # programs that compile faster than this are not worth a file
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
+
+
 @pytest.fixture(scope="session")
 def published() -> Path:
     if not (PUBLISHED / "training_targets").is_dir():
