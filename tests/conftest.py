@@ -10,7 +10,8 @@ import pytest
 from helpers import PUBLISHED
 
 
-def pytest_configure(config: pytest.Config) -> None:
+@pytest.fixture(scope="session", autouse=True)
+def xla_compilation_cache(request: pytest.FixtureRequest) -> None:
     """One persistent XLA compilation cache for the suite, in pytest's cache directory.
 
     Many tests compile the same programs (a tiny network's learning, its test phase);
@@ -21,7 +22,7 @@ def pytest_configure(config: pytest.Config) -> None:
     on the 2-core machine: 157 s without, 143 s with an empty cache, 75 s with a full one.
     ``--cache-clear`` empties it; ``-p no:cacheprovider`` runs without it.
     """
-    cache = getattr(config, "cache", None)
+    cache = getattr(request.config, "cache", None)
     if cache is None:
         return
     import jax
