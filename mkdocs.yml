@@ -42,6 +42,8 @@ nav:
       - "Every result beside the paper": results.md
       - "Published recordings, fast profile": results/fast-published/README.md
       - "Its report": results/fast-published/report.md
+      - "Published recordings, paper's scale": results/paper-published/README.md
+      - "Its report (paper's scale)": results/paper-published/report.md
       - "The authors' network, three weightings": results/published-network/README.md
       - "Supplement (Fig. S4–S9), fast profile": results/supplement/README.md
       - "Its sweep report": results/supplement/sweep_report.md

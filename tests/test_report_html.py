@@ -455,9 +455,10 @@ def test_report_page_without_test_phase_or_figures(run):
     assert "<img" not in page and 'class="figures"' not in page
 
 
-def test_report_markdown_unchanged_for_the_published_run():
-    """report.md's text is the same as the committed result's (docs/results/fast-published)."""
-    published = REPOSITORY / "docs" / "results" / "fast-published"
+@pytest.mark.parametrize("result", ["fast-published", "paper-published"])
+def test_report_markdown_unchanged_for_the_published_run(result):
+    """report.md's text is the same as the committed result's (docs/results/<result>)."""
+    published = REPOSITORY / "docs" / "results" / result
     summary = RunSummary.from_dict(json.loads((published / "summary.json").read_text()))
     committed = (published / "report.md").read_text()
     assert committed.startswith(summary.to_markdown() + "\n## Figures\n")
