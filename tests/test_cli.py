@@ -1,6 +1,7 @@
 """The command line, end to end on small settings (figures and report included)."""
 
 import json
+import shlex
 
 import matplotlib.image as mpimg
 import numpy as np
@@ -85,7 +86,9 @@ def test_reproduce_end_to_end(tmp_path):
     assert (out / "test_results_every_step.npz").is_file()
     assert set(summary["weightings"]) == {"once", "every_step", "published"}
     # what made the run, recorded when it was made
-    assert summary["command"].startswith("pvrnn ") and summary["command"] in md
+    # the arguments given to pvrnn, not those of the program that called it (pytest here)
+    assert summary["command"] == shlex.join(["pvrnn", "reproduce", "--out", str(out), "--quiet", *TINY])
+    assert summary["command"] in md
     assert summary["git_commit"] is None or len(summary["git_commit"]) == 40
     for w in summary["weightings"].values():
         assert set(w["response"]) >= {"self", "external", "t", "p"} and set(w["sigma"]) >= {

@@ -96,6 +96,10 @@ def _friendly(fn):
     return wrapper
 
 
+#: Where `_Commands.make_context` keeps the arguments of the command line (``ctx.meta``).
+_GIVEN_ARGUMENTS = "pvrnn.given_arguments"
+
+
 class _Commands(click.Group):
     """The ``pvrnn`` group; run as a program, a command stopped by a signal ends without interpreter teardown.
 
@@ -106,6 +110,13 @@ class _Commands(click.Group):
     ``CliRunner`` (tests) calls `main`, not this, and sees an ordinary
     ``SystemExit``.
     """
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        """The context, with the arguments it was given kept for `_command_line` (parsing consumes them)."""
+        given = list(args)
+        context = super().make_context(info_name, args, parent=parent, **extra)
+        context.meta[_GIVEN_ARGUMENTS] = given
+        return context
 
     def __call__(self, *args, **kwargs):
         previous_hook = sys.unraisablehook
@@ -706,11 +717,16 @@ def reproduce(profile, config_path, overrides, full, data_dir, networks, epochs,
 
 
 def _command_line() -> str:
-    """The command line this process runs, as a shell would take it (for the run's provenance)."""
-    import shlex
-    import sys
+    """The command line being run, as a shell would take it (for the run's provenance).
 
-    return shlex.join(["pvrnn", *sys.argv[1:]])
+    The arguments ``pvrnn`` was given, whether from the shell or from Python
+    (``main([...])``, click's test runner): not ``sys.argv``, which in a notebook or a
+    test runner is that program's own.
+    """
+    import shlex
+
+    given = click.get_current_context().meta.get(_GIVEN_ARGUMENTS, sys.argv[1:])
+    return shlex.join(["pvrnn", *given])
 
 
 # --------------------------------------------------------------------- sweeps
