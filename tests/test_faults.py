@@ -131,18 +131,25 @@ def test_sigterm_finishes_the_chunk_writes_a_checkpoint_and_exits_143(tmp_path, 
 # ---------------------------------------------------------------- Ctrl-C and SIGHUP from outside
 
 
-def _signal_command(args: list, after: str, delay: float, signum: int, cache: Path) -> tuple[int, str]:
-    """Run ``pvrnn ARGS`` as a real process; send ``signum`` ``delay`` s after ``after`` shows in its
-    output; return (exit status, stdout and stderr together)."""
+def _command_env(cache: Path) -> dict[str, str]:
+    """The environment of a ``pvrnn`` child process: this process's, its import path, and
+    the compilation cache ``cache`` (every program kept, so a later child reuses it)."""
     import os
-    import time
 
-    env = {
+    return {
         **os.environ,
         "PYTHONPATH": os.pathsep.join(sys.path),
         "JAX_COMPILATION_CACHE_DIR": str(cache),
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
     }
+
+
+def _signal_command(args: list, after: str, delay: float, signum: int, cache: Path) -> tuple[int, str]:
+    """Run ``pvrnn ARGS`` as a real process; send ``signum`` ``delay`` s after ``after`` shows in its
+    output; return (exit status, stdout and stderr together)."""
+    import time
+
+    env = _command_env(cache)
     # Ctrl-C raises KeyboardInterrupt as in a terminal, even where this test runs with SIGINT ignored
     start = (
         "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); from pvrnn.cli import main; main()"
@@ -219,10 +226,8 @@ main()
 
 
 def test_a_ctrl_c_python_drops_in_a_gc_callback_still_stops_the_test_phase(small_run, jax_cache):
-    import os
-
     out = small_run / "dropped.npz"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), "JAX_COMPILATION_CACHE_DIR": str(jax_cache)}
+    env = _command_env(jax_cache)
     args = ["test", str(small_run / "run"), "--out", str(out), "--set", "test.iterations=40"]
     proc = subprocess.run(
         [sys.executable, "-c", _DROPPED_CTRL_C, *args], capture_output=True, text=True, env=env, timeout=300
