@@ -61,6 +61,8 @@ nav:
           - "units20": results/supplement/units20/report.md
           - "association_z1": results/supplement/association_z1/report.md
           - "association_z2": results/supplement/association_z2/report.md
+          - "association_z4": results/supplement/association_z4/report.md
+          - "association_z5": results/supplement/association_z5/report.md
   - Getting the data: data.md
   - API reference:
       - api.md
