@@ -35,10 +35,10 @@ _log = logging.getLogger(__name__)
 
 #: Rough costs on a 2-core CPU with the native kernel on its own threads
 #: (pvrnn.parallel), for the estimates shown: learning per network, sequence and step of
-#: an epoch (3.7 ms per network-epoch of 48 × 200, quiet machine; about twice that on a
-#: busy one); the test phase per trial-step-iteration (5.3 s for 80 trials).
-#: ``--full``: about 2.1 h of learning.
-_SECONDS_PER_SEQUENCE_STEP = 3.9e-7
+#: an epoch (3.4 ms per network-epoch of 48 × 200: the paper-scale run alone on the
+#: machine, 2026-12-20; about twice that on a busy one); the test phase per
+#: trial-step-iteration (5.3–5.8 s for 80 trials). ``--full``: about 1.9 h of learning.
+_SECONDS_PER_SEQUENCE_STEP = 3.5e-7
 _SECONDS_PER_TEST_ITERATION = 6.7e-6
 
 
