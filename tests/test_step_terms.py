@@ -95,7 +95,8 @@ def _terms_and_grads(config, weights, biases, posterior, noise, targets, start, 
 
 @needs_native
 @pytest.mark.parametrize("name", list(CONFIGS))
-@pytest.mark.parametrize("T,S", [(12, 5), (9, 17)])
+# T = 1 and 2: fewer steps than the kernel's ring of three states
+@pytest.mark.parametrize("T,S", [(12, 5), (9, 17), (1, 5), (2, 16)])
 def test_native_terms_equal_the_reference(name, T, S):
     config = CONFIGS[name]
     weights, biases, posterior, noise, targets = _network(config, T, S)
@@ -109,7 +110,9 @@ def test_native_terms_equal_the_reference(name, T, S):
     ):
         _close(a, b)
     # every gradient is really there: no leaf of the reference is all zeros where ours is too by accident
-    assert all(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(ref[2]) if g.size)
+    # (with one or two steps some weights, e.g. the association's recurrence, reach no term at all)
+    if T > 2:
+        assert all(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(ref[2]) if g.size)
 
 
 @needs_native

@@ -152,10 +152,31 @@ void pad_scaled_transpose(const float* m, const float* scale, int D, int K, int 
 
 int vectors(int64_t width) { return static_cast<int>((width + kLanes - 1) / kLanes); }
 
+// n elements of storage the calling thread keeps for later calls (contents
+// undefined): one call of the test phase's window is a few microseconds of
+// arithmetic, and fresh buffers (allocation, zeroing) cost a sizeable share of it.
+template <typename T>
+T* reused(std::vector<T>& storage, size_t n) {
+  if (storage.size() < n) storage.resize(n);
+  return storage.data();
+}
+
+// Each thread's storage for the loops of one batch element.
+struct LoopScratch {
+  std::vector<vf> M, ML, x, G_total, G_step, gc_step;
+  std::vector<float> bias, keep_t, gain_t, bias_t, acc, keep, gain, total, gu, back;
+  std::vector<double> gc;
+};
+
+LoopScratch& loop_scratch() {
+  static thread_local LoopScratch s;
+  return s;
+}
+
 // Per-unit rows tiled S times: (S, D) copies of a (D,) vector, for flat passes.
-std::vector<float> tiled(const float* row, int S, int D) {
-  std::vector<float> out(static_cast<size_t>(S) * D);
-  for (int s = 0; s < S; ++s) std::memcpy(&out[static_cast<size_t>(s) * D], row, D * sizeof(float));
+float* tiled(const float* row, int S, int D, std::vector<float>& storage) {
+  float* out = reused(storage, static_cast<size_t>(S) * D);
+  for (int s = 0; s < S; ++s) std::memcpy(out + static_cast<size_t>(s) * D, row, D * sizeof(float));
   return out;
 }
 
@@ -167,18 +188,21 @@ void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, co
   const int S = z.S, D = z.D, Z = z.Z, nv = vectors(D);
   const int64_t n = static_cast<int64_t>(S) * D;
   const float* g = gain + b * D;
-  std::vector<vf> M(static_cast<size_t>(D) * nv), ML(static_cast<size_t>(Z) * nv);
-  pad_scaled_transpose(w + b * D * D, g, D, D, nv, M.data());
-  pad_scaled_transpose(lat + b * D * Z, g, D, Z, nv, ML.data());
-  std::vector<float> bias(D);
+  LoopScratch& mem = loop_scratch();
+  vf* M = reused(mem.M, static_cast<size_t>(D) * nv);
+  vf* ML = reused(mem.ML, static_cast<size_t>(Z) * nv);
+  pad_scaled_transpose(w + b * D * D, g, D, D, nv, M);
+  pad_scaled_transpose(lat + b * D * Z, g, D, Z, nv, ML);
+  float* bias = reused(mem.bias, D);
   for (int i = 0; i < D; ++i) bias[i] = g[i] * c[b * D + i];
-  const std::vector<float> keep_t = tiled(keep + b * D, S, D), gain_t = tiled(g, S, D), bias_t = tiled(bias.data(), S, D);
-  std::vector<float> acc(n + kLanes);
+  const float *keep_t = tiled(keep + b * D, S, D, mem.keep_t), *gain_t = tiled(g, S, D, mem.gain_t),
+              *bias_t = tiled(bias, S, D, mem.bias_t);
+  float* acc = reused(mem.acc, n + kLanes);  // every float read is first written by the product
   const float* h_prev = h0 + b * n;
   const float* d_prev = d0 + b * n;
   for (int64_t t = 0; t < z.T; ++t) {
     const int64_t at = (b * z.T + t) * n;
-    product2(d_prev, S, D, D, M.data(), zs + (b * z.T + t) * S * Z, Z, Z, ML.data(), acc.data(), D, nv);
+    product2(d_prev, S, D, D, M, zs + (b * z.T + t) * S * Z, Z, Z, ML, acc, D, nv);
     const float* u = us ? us + at : nullptr;
     float* h = hs + at;
     float* d = ds + at;
@@ -252,8 +276,12 @@ void outer(const float* g, int ldg, const vf* x, int S, int D, int nv, vf* G) {
 // A sum over steps kept in two levels: each step's share is summed apart and then
 // added, so that rounding grows with T + S additions rather than T·S.
 struct StepSum {
-  std::vector<vf> total, step;
-  explicit StepSum(size_t n) : total(n), step(n) {}
+  std::vector<vf>&total, &step;
+  StepSum(size_t n, std::vector<vf>& total_storage, std::vector<vf>& step_storage)
+      : total(total_storage), step(step_storage) {
+    total.assign(n, vf{});
+    step.assign(n, vf{});
+  }
   void begin() { for (auto& x : step) x = vf{}; }
   void end() { for (size_t i = 0; i < total.size(); ++i) total[i] += step[i]; }
 };
@@ -266,28 +294,38 @@ void unpad_columns(const std::vector<vf>& G, int rows, int nv, int first, int wi
   }
 }
 
-// The reverse pass's per-element state of one batch element. Rows are padded to
-// whole vectors (P floats for D units, PC for the D + Z columns of the combined
-// products); padded lanes hold zeros.
+// The reverse pass's per-element state of one batch element, in the calling thread's
+// storage (LoopScratch; ``assign`` keeps its capacity, so a later call allocates
+// nothing). Rows are padded to whole vectors (P floats for D units, PC for the D + Z
+// columns of the combined products); padded lanes hold zeros.
 struct Reverse {
   int S, D, Z, nv, nvc, P, PC;
-  std::vector<vf> M;            // D rows of nvc vectors: [Wb_j | gain_j L_j], the step back and the latents' share
-  std::vector<float> keep, gain;  // (P,) with zero padding
-  std::vector<float> total;     // δ_t (S × P)
-  std::vector<float> gu;        // gain ⊙ δ_t (S × P)
-  std::vector<float> back;      // δ_t [Wb | gain L] (S × PC, + slack): from_next and gz
-  std::vector<vf> x;            // [d_{t−1} | z_t] (S rows of nvc vectors, + slack)
-  StepSum G;                    // Σ_t gu_tᵀ [d_{t−1} | z_t] (D rows of nvc vectors)
-  std::vector<vf> gc_step;
-  std::vector<double> gc;
+  std::vector<vf>& M;                // D rows of nvc vectors: [Wb_j | gain_j L_j], the step back and the latents' share
+  std::vector<float>&keep, &gain;    // (P,) with zero padding
+  std::vector<float>& total;         // δ_t (S × P)
+  std::vector<float>& gu;            // gain ⊙ δ_t (S × P)
+  std::vector<float>& back;          // δ_t [Wb | gain L] (S × PC, + slack): from_next and gz
+  std::vector<vf>& x;                // [d_{t−1} | z_t] (S rows of nvc vectors, + slack)
+  StepSum G;                         // Σ_t gu_tᵀ [d_{t−1} | z_t] (D rows of nvc vectors)
+  std::vector<vf>& gc_step;
+  std::vector<double>& gc;
 
-  Reverse(const Sizes& z, const float* wb, const float* lat, const float* k, const float* g)
+  Reverse(const Sizes& z, const float* wb, const float* lat, const float* k, const float* g, LoopScratch& mem)
       : S(z.S), D(z.D), Z(z.Z), nv(vectors(z.D)), nvc(vectors(z.D + z.Z)), P(nv * kLanes), PC(nvc * kLanes),
-        M(static_cast<size_t>(D) * nvc), keep(P, 0.0f), gain(P, 0.0f), total(static_cast<size_t>(S) * P, 0.0f),
-        gu(static_cast<size_t>(S) * P, 0.0f), back(static_cast<size_t>(S) * PC + kLanes, 0.0f),
-        x(static_cast<size_t>(S) * nvc + 1), G(static_cast<size_t>(D) * nvc), gc_step(nv), gc(D, 0.0) {
+        M(mem.M), keep(mem.keep), gain(mem.gain), total(mem.total), gu(mem.gu), back(mem.back), x(mem.x),
+        G(static_cast<size_t>(D) * nvc, mem.G_total, mem.G_step), gc_step(mem.gc_step), gc(mem.gc) {
+    M.assign(static_cast<size_t>(D) * nvc, vf{});
+    keep.assign(P, 0.0f);
+    gain.assign(P, 0.0f);
+    total.assign(static_cast<size_t>(S) * P, 0.0f);
+    gu.assign(static_cast<size_t>(S) * P, 0.0f);
+    back.assign(static_cast<size_t>(S) * PC + kLanes, 0.0f);
+    x.assign(static_cast<size_t>(S) * nvc + 1, vf{});
+    gc_step.assign(nv, vf{});
+    gc.assign(D, 0.0);
+    std::vector<float>& row = mem.acc;  // the forward loop's storage, unused here
     for (int j = 0; j < D; ++j) {
-      std::vector<float> row(PC, 0.0f);
+      row.assign(PC, 0.0f);
       for (int i = 0; i < D; ++i) row[i] = wb[static_cast<int64_t>(j) * D + i];
       for (int q = 0; q < Z; ++q) row[D + q] = g[j] * lat[static_cast<int64_t>(j) * Z + q];
       for (int v = 0; v < nvc; ++v) M[static_cast<size_t>(j) * nvc + v] = load(&row[v * kLanes]);
@@ -348,7 +386,7 @@ void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, 
                   float* gd0) {
   const int S = z.S, D = z.D, Z = z.Z;
   const int64_t n = static_cast<int64_t>(S) * D;
-  Reverse r(z, wb + b * D * D, lat + b * D * Z, keep + b * D, gain + b * D);
+  Reverse r(z, wb + b * D * D, lat + b * D * Z, keep + b * D, gain + b * D, loop_scratch());
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t at = (b * z.T + t) * n;
     r.state_step(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at);

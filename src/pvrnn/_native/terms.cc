@@ -53,46 +53,47 @@ struct Shape {
 
 // Rows run 16 to a vector (one sequence per lane): each latent's and each sensed
 // column's arithmetic then fills whole vectors, and a product touches only the
-// weights of its own area. So every operand is first transposed, step by step.
+// weights of its own area. So every operand is transposed, step by step, just
+// before the step that reads it (and every result just after the step that
+// completes it): the few steps in use stay in the first-level caches. Transposing
+// whole sequences first (megabytes per network) left the reverse pass waiting on
+// memory for every state it read back and every cotangent it added to.
 
-// Steps of (S, cols) row-major matrices, each transposed into ``cols`` columns of S
-// floats (``ld`` apart: S rounded up to whole vectors), in storage of the calling
-// thread's own that later calls reuse (no allocation, no page faults, per call).
-// Zeroed only when it accumulates. A block of rows of one step then touches a few
-// kilobytes of adjacent memory: columns running over the whole sequence made every
-// block walk one stream per column (dozens), and the reverse pass waited on memory.
+// A ring of ``steps`` (S, cols) matrices, each transposed into ``cols`` columns of S
+// floats (``ld`` apart: S rounded up to whole vectors); step k lives in slot
+// k mod steps. Storage is the calling thread's own, reused by later calls (no
+// allocation, no page faults, per call).
 struct Tiles {
   int64_t steps, S, cols, ld;
   float* data;
 
-  Tiles(int64_t k, int64_t s, int64_t c, std::vector<float>& storage, bool zero)
-      : steps(k), S(s), cols(c), ld((s + kLanes - 1) / kLanes * kLanes) {
-    const size_t size = static_cast<size_t>(k) * c * ld;
+  Tiles(int64_t ring, int64_t s, int64_t c, std::vector<float>& storage)
+      : steps(ring), S(s), cols(c), ld((s + kLanes - 1) / kLanes * kLanes) {
+    const size_t size = static_cast<size_t>(ring) * c * ld;
     if (storage.size() < size) storage.resize(size);
     data = storage.data();
-    if (zero) std::fill(data, data + size, 0.0f);
   }
 
   // Column c of step k (S floats).
-  const float* at(int64_t k, int64_t c) const { return data + (k * cols + c) * ld; }
-  float* at(int64_t k, int64_t c) { return data + (k * cols + c) * ld; }
+  const float* at(int64_t k, int64_t c) const { return data + ((k % steps) * cols + c) * ld; }
+  float* at(int64_t k, int64_t c) { return data + ((k % steps) * cols + c) * ld; }
 
-  // Steps [first, first + count) from m (count · S × cols, row-major).
-  void fill(const float* m, int64_t first, int64_t count) {
-    for (int64_t k = 0; k < count; ++k)
-      for (int64_t i = 0; i < S; i += kLanes)
-        for (int64_t j = 0; j < cols; j += kLanes)
-          transpose_block(m + (k * S + i) * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, S - i)),
-                          static_cast<int>(std::min<int64_t>(kLanes, cols - j)), at(first + k, j) + i, ld);
+  void zero(int64_t k) { std::fill(at(k, 0), at(k, 0) + cols * ld, 0.0f); }
+
+  // Step k from m (S × cols, row-major).
+  void fill(const float* m, int64_t k) {
+    for (int64_t i = 0; i < S; i += kLanes)
+      for (int64_t j = 0; j < cols; j += kLanes)
+        transpose_block(m + i * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, S - i)),
+                        static_cast<int>(std::min<int64_t>(kLanes, cols - j)), at(k, j) + i, ld);
   }
 
-  // Steps [first, first + count) to m (count · S × cols, row-major).
-  void write(float* m, int64_t first, int64_t count) const {
-    for (int64_t k = 0; k < count; ++k)
-      for (int64_t i = 0; i < S; i += kLanes)
-        for (int64_t j = 0; j < cols; j += kLanes)
-          transpose_block(at(first + k, j) + i, ld, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
-                          static_cast<int>(std::min<int64_t>(kLanes, S - i)), m + (k * S + i) * cols + j, cols);
+  // Step k to m (S × cols, row-major).
+  void write(float* m, int64_t k) const {
+    for (int64_t i = 0; i < S; i += kLanes)
+      for (int64_t j = 0; j < cols; j += kLanes)
+        transpose_block(at(k, j) + i, ld, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
+                        static_cast<int>(std::min<int64_t>(kLanes, S - i)), m + i * cols + j, cols);
   }
 };
 
@@ -107,26 +108,49 @@ Scratch& scratch() {
   return s;
 }
 
-// One network's operands as tiles: hist (step k + 2 holds hist_k), the adaptive
-// variables and the targets (step t).
+// Step k of hist (k = 0: start, 1: d0, k ≥ 2: ds_{k−2}) holds d_{k−2} of every area's loop state.
+constexpr int64_t kHistRing = 3;  // a step reads hist steps t, t + 1 and t + 2
+
+// One network's operands; ``prepare(t)`` transposes what step t reads: hist step
+// t + 2 going forward, t going back (the ring holds the other two), the adaptive
+// variables and the targets of step t.
 struct Network {
   const Shape& z;
+  const float *ds, *d0, *start, *post, *x;
   const float *mmu, *msig, *mx;
   Tiles hist, adaptive, target;
   std::vector<vf> prev, cur;  // (D,) vectors of a block of rows: d_{t−1} of every area, d_t of the sensory areas
 
-  Network(const Shape& shape, int64_t b, const float* ds, const float* d0, const float* start, const float* post,
-          const float* x, const float* mmu_, const float* msig_, const float* mx_)
-      : z(shape), mmu(mmu_ + b * shape.D * shape.Z), msig(msig_ + b * shape.D * shape.Z),
-        mx(mx_ + b * shape.D * shape.X), hist(shape.T + 2, shape.S, shape.D, scratch().hist, false),
-        adaptive(shape.T, shape.S, 2 * shape.Z, scratch().adaptive, false),
-        target(shape.T, shape.S, shape.X, scratch().target, false), prev(shape.D), cur(shape.D) {
-    const int64_t S = shape.S, D = shape.D, seq = shape.T * S;
-    hist.fill(start + b * S * D, 0, 1);
-    hist.fill(d0 + b * S * D, 1, 1);
-    hist.fill(ds + b * seq * D, 2, shape.T);
-    adaptive.fill(post + b * seq * 2 * shape.Z, 0, shape.T);
-    target.fill(x + b * seq * shape.X, 0, shape.T);
+  Network(const Shape& shape, int64_t b, const float* ds_, const float* d0_, const float* start_, const float* post_,
+          const float* x_, const float* mmu_, const float* msig_, const float* mx_)
+      : z(shape), ds(ds_ + b * shape.T * shape.S * shape.D), d0(d0_ + b * shape.S * shape.D),
+        start(start_ + b * shape.S * shape.D), post(post_ + b * shape.T * shape.S * 2 * shape.Z),
+        x(x_ + b * shape.T * shape.S * shape.X), mmu(mmu_ + b * shape.D * shape.Z),
+        msig(msig_ + b * shape.D * shape.Z), mx(mx_ + b * shape.D * shape.X),
+        hist(kHistRing, shape.S, shape.D, scratch().hist), adaptive(1, shape.S, 2 * shape.Z, scratch().adaptive),
+        target(1, shape.S, shape.X, scratch().target), prev(shape.D), cur(shape.D) {}
+
+  void fill_hist(int64_t k) {
+    const int64_t state = z.S * z.D;
+    hist.fill(k == 0 ? start : k == 1 ? d0 : ds + (k - 2) * state, k);
+  }
+
+  void prepare(int64_t t, bool forward) {
+    if (forward) {
+      if (t == 0) {
+        fill_hist(0);
+        fill_hist(1);
+      }
+      fill_hist(t + 2);
+    } else {
+      if (t == z.T - 1) {
+        fill_hist(t + 2);
+        fill_hist(t + 1);
+      }
+      fill_hist(t);
+    }
+    adaptive.fill(post + t * z.S * 2 * z.Z, t);
+    target.fill(x + t * z.S * z.X, t);
   }
 
   // prev and cur of rows s .. s + n − 1 of step t.
@@ -177,30 +201,28 @@ struct Sensed {
   }
 };
 
-// Blocks of rows: fn(t, s, n) for every step t and every run of n ≤ kLanes
-// sequences from s.
-template <typename F>
-void for_blocks(const Shape& z, F fn) {
-  for (int64_t t = 0; t < z.T; ++t)
-    for (int64_t s = 0; s < z.S; s += kLanes) fn(t, s, static_cast<int>(std::min<int64_t>(kLanes, z.S - s)));
-}
-
 void forward_one(const Shape& z, Network& net, float* kl, float* pe) {
-  Tiles kl_cols(z.T, z.S, z.A, scratch().out_a, true), pe_cols(z.T, z.S, z.K, scratch().out_b, true);
-  for_blocks(z, [&](int64_t t, int64_t s, int n) {
-    net.load_block(t, s, n);
-    for (int64_t q = 0; q < z.Z; ++q) {
-      float* out = kl_cols.at(t, z.latent_area[q]) + s;
-      store_mask(out, load_mask(out, n) + Latent(net, q, t, s, n).kl(), n);
+  Tiles kl_cols(1, z.S, z.A, scratch().out_a), pe_cols(1, z.S, z.K, scratch().out_b);
+  for (int64_t t = 0; t < z.T; ++t) {
+    net.prepare(t, true);
+    kl_cols.zero(t);
+    pe_cols.zero(t);
+    for (int64_t s = 0; s < z.S; s += kLanes) {
+      const int n = static_cast<int>(std::min<int64_t>(kLanes, z.S - s));
+      net.load_block(t, s, n);
+      for (int64_t q = 0; q < z.Z; ++q) {
+        float* out = kl_cols.at(t, z.latent_area[q]) + s;
+        store_mask(out, load_mask(out, n) + Latent(net, q, t, s, n).kl(), n);
+      }
+      for (int64_t c = 0; c < z.X; ++c) {
+        const vf e = Sensed(net, c, t, s, n).error;
+        float* out = pe_cols.at(t, z.sense_area[c]) + s;
+        store_mask(out, load_mask(out, n) + e * e, n);
+      }
     }
-    for (int64_t c = 0; c < z.X; ++c) {
-      const vf e = Sensed(net, c, t, s, n).error;
-      float* out = pe_cols.at(t, z.sense_area[c]) + s;
-      store_mask(out, load_mask(out, n) + e * e, n);
-    }
-  });
-  kl_cols.write(kl, 0, z.T);
-  pe_cols.write(pe, 0, z.T);
+    kl_cols.write(kl + t * z.S * z.A, t);
+    pe_cols.write(pe + t * z.S * z.K, t);
+  }
 }
 
 // A weight gradient (D, width) as vectors of lane sums, one per entry of the areas'
@@ -256,24 +278,33 @@ struct LaneSums {
 };
 
 // The reverse pass of one network: the weight gradients, and the cotangents of hist
-// and of the adaptive variables, as tiles.
+// (a ring like the network's: step k gets its last share at step k, which is when it
+// is written out) and of the adaptive variables.
 struct Reverse {
   const Shape& z;
   Network& net;
+  const float *gkl, *gpe;
   LaneSums gmu, gsig, gx;
   Tiles g_hist, g_adaptive, g_kl, g_pe;
   std::vector<vf> g_prev, g_cur;  // (D,) the block's cotangents of prev and cur
 
-  Reverse(const Shape& shape, Network& n, const float* gkl, const float* gpe)
-      : z(shape), net(n), gmu(shape, shape.Z, shape.latent_area, 0, scratch().sums_mu),
+  Reverse(const Shape& shape, Network& n, const float* gkl_, const float* gpe_)
+      : z(shape), net(n), gkl(gkl_), gpe(gpe_), gmu(shape, shape.Z, shape.latent_area, 0, scratch().sums_mu),
         gsig(shape, shape.Z, shape.latent_area, 0, scratch().sums_sigma),
         gx(shape, shape.X, shape.sense_area, 1, scratch().sums_x),
-        g_hist(shape.T + 2, shape.S, shape.D, scratch().g_hist, true),
-        g_adaptive(shape.T, shape.S, 2 * shape.Z, scratch().g_adaptive, false),
-        g_kl(shape.T, shape.S, shape.A, scratch().g_kl, false), g_pe(shape.T, shape.S, shape.K, scratch().g_pe, false),
-        g_prev(shape.D), g_cur(shape.D) {
-    g_kl.fill(gkl, 0, shape.T);
-    g_pe.fill(gpe, 0, shape.T);
+        g_hist(kHistRing, shape.S, shape.D, scratch().g_hist), g_adaptive(1, shape.S, 2 * shape.Z, scratch().g_adaptive),
+        g_kl(1, shape.S, shape.A, scratch().g_kl), g_pe(1, shape.S, shape.K, scratch().g_pe), g_prev(shape.D),
+        g_cur(shape.D) {
+    g_hist.zero(z.T + 1);
+    g_hist.zero(z.T);
+  }
+
+  // Before step t (the steps run backwards): its cotangents of the terms, and a zero
+  // hist step t, which step t is the first to add to.
+  void prepare(int64_t t) {
+    g_kl.fill(gkl + t * z.S * z.A, t);
+    g_pe.fill(gpe + t * z.S * z.K, t);
+    g_hist.zero(t);
   }
 
   void latent(int64_t q, int64_t t, int64_t s, int n) {
@@ -319,9 +350,16 @@ struct Reverse {
 
 constexpr int64_t kStepsPerSum = 8;
 
+// Where the cotangents of hist step k go (k = 0: start, 1: d0, k ≥ 2: ds_{k−2}).
+struct HistCotangents {
+  float *g_start, *g_d0, *g_ds;
+  int64_t state;  // S · D
+  float* step(int64_t k) const { return k == 0 ? g_start : k == 1 ? g_d0 : g_ds + (k - 2) * state; }
+};
+
 // Steps run from the last to the first, as a reverse pass fused into the
 // recurrence's own would run them: the weight gradients' sums then come out the same.
-void backward_one(const Shape& z, Network& net, Reverse& r) {
+void backward_one(const Shape& z, Network& net, Reverse& r, const HistCotangents& out, float* g_post) {
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t back = z.T - 1 - t;  // steps done before this one
     if (back % kStepsPerSum == 0) {
@@ -329,6 +367,8 @@ void backward_one(const Shape& z, Network& net, Reverse& r) {
       r.gsig.begin();
       r.gx.begin();
     }
+    net.prepare(t, false);
+    r.prepare(t);
     for (int64_t s = 0; s < z.S; s += kLanes) {
       const int n = static_cast<int>(std::min<int64_t>(kLanes, z.S - s));
       net.load_block(t, s, n);
@@ -343,7 +383,11 @@ void backward_one(const Shape& z, Network& net, Reverse& r) {
       r.gsig.end();
       r.gx.end();
     }
+    r.g_adaptive.write(g_post + t * z.S * 2 * z.Z, t);
+    r.g_hist.write(out.step(t + 2), t + 2);  // hist step t + 2 got its last share now
   }
+  r.g_hist.write(out.step(1), 1);
+  r.g_hist.write(out.step(0), 0);
 }
 
 ffi::Error shape_of(ffi::Span<const int64_t> ds, ffi::Span<const int64_t> post, ffi::Span<const int64_t> x,
@@ -433,11 +477,8 @@ ffi::Error Backward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msi
     const int64_t seq = z.T * z.S, state = z.S * z.D;
     Network net(z, b, p_ds, p_d0, p_start, p_post, p_x, p_mmu, p_msig, p_mx);
     Reverse r(z, net, p_gkl + b * seq * z.A, p_gpe + b * seq * z.K);
-    backward_one(z, net, r);
-    r.g_hist.write(p_gstart + b * state, 0, 1);
-    r.g_hist.write(p_gd0 + b * state, 1, 1);
-    r.g_hist.write(p_gds + b * seq * z.D, 2, z.T);
-    r.g_adaptive.write(p_gpost + b * seq * 2 * z.Z, 0, z.T);
+    const HistCotangents out{p_gstart + b * state, p_gd0 + b * state, p_gds + b * seq * z.D, state};
+    backward_one(z, net, r, out, p_gpost + b * seq * 2 * z.Z);
     r.gmu.write(p_gmmu + b * z.D * z.Z);
     r.gsig.write(p_gmsig + b * z.D * z.Z);
     r.gx.write(p_gmx + b * z.D * z.X);
