@@ -55,9 +55,9 @@ struct Shape {
 // column's arithmetic then fills whole vectors, and a product touches only the
 // weights of its own area. So every operand is transposed, step by step, just
 // before the step that reads it (and every result just after the step that
-// completes it): the few steps in use stay in the first-level caches. Transposing
-// whole sequences first (megabytes per network) left the reverse pass waiting on
-// memory for every state it read back and every cotangent it added to.
+// completes it): a thread's scratch holds a few steps (tens of kilobytes), not
+// whole sequences (megabytes at 200 steps × 48 sequences), and the steps in use
+// stay in the first-level cache.
 
 // A ring of ``steps`` (S, cols) matrices, each transposed into ``cols`` columns of S
 // floats (``ld`` apart: S rounded up to whole vectors); step k lives in slot
