@@ -110,8 +110,8 @@ def test_native_terms_equal_the_reference(name, T, S):
     ):
         _close(a, b)
     # every gradient is really there: no leaf of the reference is all zeros where ours is too by accident
-    # (with one or two steps some weights, e.g. the association's recurrence, reach no term at all)
-    if T > 2:
+    # (with one step some weights, e.g. the association's recurrence, reach no term at all)
+    if T > 1:
         assert all(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(ref[2]) if g.size)
 
 
