@@ -108,7 +108,14 @@ Scratch& scratch() {
   return s;
 }
 
-// Step k of hist (k = 0: start, 1: d0, k ≥ 2: ds_{k−2}) holds d_{k−2} of every area's loop state.
+// Step k of hist holds d_{k−2} of every area's loop state: k = 0 is start, 1 is d0,
+// k ≥ 2 is ds_{k−2}. The (S, D) matrix of step k among those three arrays (or among
+// their cotangents); ``state`` = S · D.
+template <typename T>
+T* hist_step(T* start, T* d0, T* ds, int64_t state, int64_t k) {
+  return k == 0 ? start : k == 1 ? d0 : ds + (k - 2) * state;
+}
+
 constexpr int64_t kHistRing = 3;  // a step reads hist steps t, t + 1 and t + 2
 
 // One network's operands; ``prepare(t)`` transposes what step t reads: hist step
@@ -130,10 +137,7 @@ struct Network {
         hist(kHistRing, shape.S, shape.D, scratch().hist), adaptive(1, shape.S, 2 * shape.Z, scratch().adaptive),
         target(1, shape.S, shape.X, scratch().target), prev(shape.D), cur(shape.D) {}
 
-  void fill_hist(int64_t k) {
-    const int64_t state = z.S * z.D;
-    hist.fill(k == 0 ? start : k == 1 ? d0 : ds + (k - 2) * state, k);
-  }
+  void fill_hist(int64_t k) { hist.fill(hist_step(start, d0, ds, z.S * z.D, k), k); }
 
   void prepare(int64_t t, bool forward) {
     if (forward) {
@@ -350,11 +354,11 @@ struct Reverse {
 
 constexpr int64_t kStepsPerSum = 8;
 
-// Where the cotangents of hist step k go (k = 0: start, 1: d0, k ≥ 2: ds_{k−2}).
+// Where the cotangents of hist's steps go.
 struct HistCotangents {
   float *g_start, *g_d0, *g_ds;
   int64_t state;  // S · D
-  float* step(int64_t k) const { return k == 0 ? g_start : k == 1 ? g_d0 : g_ds + (k - 2) * state; }
+  float* step(int64_t k) const { return hist_step(g_start, g_d0, g_ds, state, k); }
 };
 
 // Steps run from the last to the first, as a reverse pass fused into the
