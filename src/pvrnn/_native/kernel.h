@@ -160,6 +160,19 @@ inline void transpose_tile(vf r[kLanes]) {
 // out (cols, ·) rows ldo apart = the transpose of in (rows, cols) rows ldi apart, for
 // rows, cols ≤ kLanes; reads and writes only the tile's own floats.
 inline void transpose_block(const float* in, int64_t ldi, int rows, int cols, float* out, int64_t ldo) {
+#if defined(__AVX512F__)
+  // Branch-free: a row or column outside the block is a masked load (zeros) or store
+  // (nothing) with an empty mask, so the tile stays in registers. With a branch per
+  // row GCC kept it in a stack array, and the block cost about three times as much.
+  auto lanes = [](int m) { return static_cast<__mmask16>(m >= kLanes ? 0xffffu : (1u << m) - 1u); };
+  const __mmask16 in_cols = lanes(cols), out_cols = lanes(rows);
+  vf r[kLanes];
+  for (int i = 0; i < kLanes; ++i)
+    r[i] = reinterpret_cast<vf>(_mm512_maskz_loadu_ps(i < rows ? in_cols : 0, in + (i < rows ? i : 0) * ldi));
+  transpose_tile(r);
+  for (int j = 0; j < kLanes; ++j)
+    _mm512_mask_storeu_ps(out + (j < cols ? j : 0) * ldo, j < cols ? out_cols : 0, reinterpret_cast<__m512>(r[j]));
+#else
   // Loops over all kLanes rows: with a constant trip count the tile stays in registers.
   // A loop to ``rows`` kept it in a stack array that every call first cleared (memset).
   vf r[kLanes];
@@ -167,6 +180,7 @@ inline void transpose_block(const float* in, int64_t ldi, int rows, int cols, fl
   transpose_tile(r);
   for (int j = 0; j < kLanes; ++j)
     if (j < cols) store_mask(out + j * ldo, r[j], rows);
+#endif
 }
 
 // e^y for any float y: y is clamped to [−87, 88] (e^y then stays a normal float;
@@ -180,6 +194,22 @@ inline vf exp_v(vf y) {
   n = select(n > scaled, n - 1.0f, n);                                       // the floor
   n = select(scaled - n >= 0.5f, n + 1.0f, n);                               // the nearest integer
   return exp_split(y, n);
+}
+
+// Asks for the cache lines of [p, p + bytes) ahead of their use (no-op for null p): a
+// reverse pass walks its steps from the last, which the hardware's prefetcher, trained on
+// ascending addresses, does not foresee, and a step's operands come from main memory.
+inline void prefetch(const void* p, int64_t bytes) {
+  if (!p) return;
+  const char* c = static_cast<const char*>(p);
+  for (int64_t i = 0; i < bytes; i += 64) __builtin_prefetch(c + i);
+}
+
+// The same for lines about to be written (a store to a line not in the cache first
+// waits for it).
+inline void prefetch_for_write(void* p, int64_t bytes) {
+  char* c = static_cast<char*>(p);
+  for (int64_t i = 0; i < bytes; i += 64) __builtin_prefetch(c + i, 1);
 }
 
 // Success, or an InvalidArgument error "pvrnn KERNEL: wrong shape of WHAT".

@@ -168,7 +168,9 @@ struct LoopScratch {
   std::vector<double> gc;
 };
 
-LoopScratch& loop_scratch() {
+// Not inlined: the caller then holds plain references, not a thread-local address that
+// the compiler would look up again (a call in a shared library) inside its loops.
+__attribute__((noinline)) LoopScratch& loop_scratch() {
   static thread_local LoopScratch s;
   return s;
 }
@@ -222,6 +224,10 @@ void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, co
     }
     h_prev = h;
     d_prev = d;
+    if (t + 1 < z.T) {
+      prefetch_for_write(h + n, n * sizeof(float));
+      prefetch_for_write(d + n, n * sizeof(float));
+    }
   }
 }
 
@@ -335,12 +341,14 @@ struct Reverse {
   }
 
   // δ_t = keep ⊙ δ_{t+1} + gh_t + (gd_t + δ_{t+1} Wb) ⊙ (1 − d_t²), gu_t = gain ⊙ δ_t, and
-  // the step's share of gc. gh, gd, d: rows of D floats (gh, gd may be null).
-  void state_step(const float* gh, const float* gd, const float* d) {
+  // the step's share of gc. gh, gd, d: rows of D floats (gh, gd may be null). ``ahead``:
+  // (S, D) matrices that later steps read (or null), fetched into the cache row by row.
+  void state_step(const float* gh, const float* gd, const float* d, const float* const (&ahead)[3]) {
     for (auto& v : gc_step) v = vf{};
     const int tail = D - (nv - 1) * kLanes;
     for (int s = 0; s < S; ++s) {
       const int64_t row = static_cast<int64_t>(s) * D;
+      for (const float* a : ahead) prefetch(a ? a + row : nullptr, D * sizeof(float));
       for (int v = 0; v < nv; ++v) {
         const int m = v + 1 < nv ? kLanes : tail;
         const int at = s * P + v * kLanes;
@@ -389,7 +397,9 @@ void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, 
   Reverse r(z, wb + b * D * D, lat + b * D * Z, keep + b * D, gain + b * D, loop_scratch());
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t at = (b * z.T + t) * n;
-    r.state_step(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at);
+    const float* const ahead[3] = {gh && t > 0 ? gh + at - n : nullptr, gd && t > 0 ? gd + at - n : nullptr,
+                                   t > 1 ? ds + at - 2 * n : nullptr};  // step t − 1's, and its gather's
+    r.state_step(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at, ahead);
     if (gu_out)
       for (int s = 0; s < S; ++s)
         std::memcpy(gu_out + at + static_cast<int64_t>(s) * D, &r.gu[static_cast<size_t>(s) * r.P], D * sizeof(float));

@@ -103,7 +103,9 @@ struct Scratch {
   std::vector<vf> sums_mu, sums_sigma, sums_x;
 };
 
-Scratch& scratch() {
+// Not inlined: the caller then holds plain references, not a thread-local address that
+// the compiler would look up again (a call in a shared library) inside its loops.
+__attribute__((noinline)) Scratch& scratch() {
   static thread_local Scratch s;
   return s;
 }
@@ -155,6 +157,15 @@ struct Network {
     }
     adaptive.fill(post + t * z.S * 2 * z.Z, t);
     target.fill(x + t * z.S * z.X, t);
+    prefetch_step(forward ? t + 1 : t - 1, forward);
+  }
+
+  // Fetches into the cache what prepare(t, forward) will read; called a step early.
+  void prefetch_step(int64_t t, bool forward) const {
+    if (t < 0 || t >= z.T) return;
+    prefetch(hist_step(start, d0, ds, z.S * z.D, forward ? t + 2 : t), z.S * z.D * sizeof(float));
+    prefetch(post + t * z.S * 2 * z.Z, z.S * 2 * z.Z * sizeof(float));
+    prefetch(x + t * z.S * z.X, z.S * z.X * sizeof(float));
   }
 
   // prev and cur of rows s .. s + n − 1 of step t.
@@ -304,11 +315,15 @@ struct Reverse {
   }
 
   // Before step t (the steps run backwards): its cotangents of the terms, and a zero
-  // hist step t, which step t is the first to add to.
+  // hist step t, which step t is the first to add to; those of step t − 1 are asked for.
   void prepare(int64_t t) {
     g_kl.fill(gkl + t * z.S * z.A, t);
     g_pe.fill(gpe + t * z.S * z.K, t);
     g_hist.zero(t);
+    if (t > 0) {
+      prefetch(gkl + (t - 1) * z.S * z.A, z.S * z.A * sizeof(float));
+      prefetch(gpe + (t - 1) * z.S * z.K, z.S * z.K * sizeof(float));
+    }
   }
 
   void latent(int64_t q, int64_t t, int64_t s, int n) {
@@ -389,6 +404,10 @@ void backward_one(const Shape& z, Network& net, Reverse& r, const HistCotangents
     }
     r.g_adaptive.write(g_post + t * z.S * 2 * z.Z, t);
     r.g_hist.write(out.step(t + 2), t + 2);  // hist step t + 2 got its last share now
+    if (t > 0) {
+      prefetch_for_write(g_post + (t - 1) * z.S * 2 * z.Z, z.S * 2 * z.Z * sizeof(float));
+      prefetch_for_write(out.step(t + 1), out.state * sizeof(float));
+    }
   }
   r.g_hist.write(out.step(1), 1);
   r.g_hist.write(out.step(0), 0);
