@@ -427,11 +427,17 @@ void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, 
 // The kernels' own worker threads. fn(b) runs for b in [0, B) on the calling thread
 // and on up to threads − 1 workers. Batch elements are independent and each is
 // computed by one thread from start to end, so the split changes no result: the
-// numbers are the same for any thread count. Waiting threads spin briefly (calls of
-// the test phase follow each other within microseconds) and then sleep: the workers
-// between jobs, and the caller for the workers' last elements. A thread that spun
-// for as long as it waited would hold a core that another process's (or another
-// pvrnn run's) working thread needs whenever there are more threads than cores.
+// numbers are the same for any thread count.
+//
+// Each element is claimed by one thread (a counter tagged with the call's number), and
+// the caller waits only for elements that a worker has claimed and not finished, never
+// for a worker to wake up: a worker whose core is busy elsewhere (another process,
+// another pvrnn run, a host that gives this machine less than its cores) simply
+// claims nothing, and the caller does the work itself. Waiting for every worker to
+// join each call made the test phase (about 50,000 short calls) several times slower
+// whenever the machine was shared. Waiting threads spin briefly (calls follow each
+// other within microseconds) and then sleep, so that they do not hold a core that
+// another process's working thread needs.
 class Workers {
  public:
   static Workers& instance() {
@@ -451,18 +457,18 @@ class Workers {
     grow(helpers);
     parallel_calls_.fetch_add(1, std::memory_order_relaxed);
     std::function<void(int64_t)> job = fn;
-    job_ = &job;
-    size_ = B;
-    next_.store(0);
-    left_.store(helpers);
+    const uint64_t call = ++calls_;
+    job_.store(&job, std::memory_order_relaxed);
+    size_.store(B, std::memory_order_relaxed);
+    helpers_.store(helpers, std::memory_order_relaxed);
+    done_.store(0, std::memory_order_relaxed);
     {
       std::lock_guard<std::mutex> lock(mu_);
-      for (int i = 0; i < helpers; ++i) todo_[i].store(1, std::memory_order_release);
+      claim_.store(call << 32, std::memory_order_release);  // publishes the fields above
     }
     cv_.notify_all();
-    drain();
-    await_helpers();
-    job_ = nullptr;
+    drain(call);
+    await_done(B);
   }
 
   int64_t parallel_calls() const { return parallel_calls_.load(); }
@@ -488,15 +494,34 @@ class Workers {
     return true;
   }
 
-  void await_helpers() {
-    auto done = [this] { return left_.load(std::memory_order_acquire) == 0; };
+  uint64_t current_call() const { return claim_.load(std::memory_order_acquire) >> 32; }
+
+  // Claims and runs elements of call ``call`` until none is left (or a later call has
+  // begun, for a worker that woke up late).
+  void drain(uint64_t call) {
+    for (;;) {
+      uint64_t c = claim_.load(std::memory_order_acquire);
+      if ((c >> 32) != call) return;
+      const int64_t size = size_.load(std::memory_order_relaxed), b = static_cast<int64_t>(c & 0xffffffffu);
+      if (b >= size) return;
+      // the exchange fails if another call began since the load, so size was this call's
+      if (!claim_.compare_exchange_weak(c, c + 1, std::memory_order_acq_rel)) continue;
+      // claimed: the call cannot end before this element is done, so its job is current
+      (*job_.load(std::memory_order_relaxed))(b);
+      if (done_.fetch_add(1, std::memory_order_acq_rel) + 1 == size) {
+        // under the caller's mutex: a caller between its test of done_ and its wait
+        // holds it, so this notification cannot fall into that gap
+        std::lock_guard<std::mutex> lock(done_mu_);
+        done_cv_.notify_one();
+      }
+    }
+  }
+
+  void await_done(int64_t B) {
+    auto done = [this, B] { return done_.load(std::memory_order_acquire) == B; };
     if (spin_until(std::chrono::steady_clock::now() + kSpin, done)) return;
     std::unique_lock<std::mutex> lock(done_mu_);
     done_cv_.wait(lock, done);
-  }
-
-  void drain() {
-    for (int64_t b; (b = next_.fetch_add(1)) < size_;) (*job_)(b);
   }
 
   void grow(int helpers) {
@@ -507,32 +532,27 @@ class Workers {
   }
 
   void work(int id) {
-    auto given = [&] { return todo_[id].load(std::memory_order_acquire) != 0; };
+    uint64_t seen = current_call();
+    auto fresh = [&] { return current_call() != seen; };
     for (;;) {
-      if (!spin_until(std::chrono::steady_clock::now() + kSpin, given)) {
+      if (!spin_until(std::chrono::steady_clock::now() + kSpin, fresh)) {
         std::unique_lock<std::mutex> lock(mu_);
-        cv_.wait(lock, given);
+        cv_.wait(lock, fresh);
       }
-      drain();
-      todo_[id].store(0, std::memory_order_relaxed);
-      if (left_.fetch_sub(1, std::memory_order_acq_rel) == 1) {
-        // under the caller's mutex: a caller between its test of left_ and its wait
-        // holds it, so this notification cannot fall into that gap
-        std::lock_guard<std::mutex> lock(done_mu_);
-        done_cv_.notify_one();
-      }
+      seen = current_call();
+      if (id < helpers_.load(std::memory_order_relaxed)) drain(seen);  // the call's thread count
     }
   }
 
   std::mutex run_mu_, mu_, done_mu_;
   std::condition_variable cv_, done_cv_;
-  std::atomic<int> todo_[kMaxWorkers] = {};
-  std::atomic<int64_t> next_{0};
-  std::atomic<int> left_{0};
+  std::atomic<uint64_t> claim_{0};  // (the call's number << 32) | its next unclaimed element
+  std::atomic<const std::function<void(int64_t)>*> job_{nullptr};
+  std::atomic<int64_t> size_{0}, done_{0};
+  std::atomic<int> helpers_{0};
   std::atomic<int64_t> parallel_calls_{0};
-  int64_t size_ = 0;
+  uint64_t calls_ = 0;  // under run_mu_
   int started_ = 0;
-  std::function<void(int64_t)>* job_ = nullptr;
 };
 
 // How many threads a call may use (PvrnnSetThreads; 0 = one per core this process may run on).
