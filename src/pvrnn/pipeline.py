@@ -35,11 +35,13 @@ _log = logging.getLogger(__name__)
 
 #: Rough costs on a 2-core CPU with the native kernel on its own threads
 #: (pvrnn.parallel), for the estimates shown: learning per network, sequence and step of
-#: an epoch (3.4 ms per network-epoch of 48 × 200: the paper-scale run alone on the
-#: machine, 2026-12-20; about twice that on a busy one); the test phase per
-#: trial-step-iteration (5.3–5.8 s for 80 trials). ``--full``: about 1.9 h of learning.
-_SECONDS_PER_SEQUENCE_STEP = 3.5e-7
-_SECONDS_PER_TEST_ITERATION = 6.7e-6
+#: an epoch (3.1 ms per network-epoch of 48 × 200: the paper-scale run's 3.4 ms, alone on
+#: the machine on 2026-12-20, times 0.91, the engine of 2026-12-21 against that one in
+#: the same hour; about twice that on a busy host); the test phase per
+#: trial-step-iteration (5.3–5.8 s for 80 trials, times 0.87 likewise). ``--full``:
+#: about 1.7 h of learning.
+_SECONDS_PER_SEQUENCE_STEP = 3.2e-7
+_SECONDS_PER_TEST_ITERATION = 5.8e-6
 
 
 def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:

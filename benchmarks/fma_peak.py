@@ -1,0 +1,80 @@
+"""This CPU's clock and its peak rate of 16-float fused multiply-adds, per core.
+
+Usage: python benchmarks/fma_peak.py [--repeats 5]
+
+Compiles (g++, ``-O3 -march=native``, into a temporary directory) and runs two loops:
+a chain of dependent integer additions (one per cycle: the clock), and 12 independent
+chains of vector multiply-adds (enough to keep every multiply-add unit busy: the
+peak). The speed section of the README compares the native kernels' products with
+this peak: at the baseline sizes the recurrence needs about 25,000 vector
+multiply-adds per step, forward and reverse.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+SOURCE = r"""
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+typedef float vf __attribute__((vector_size(64)));
+static double seconds_since(std::chrono::steady_clock::time_point t) {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now() - t).count();
+}
+int main(int argc, char** argv) {
+  const long n = std::atol(argv[1]);
+  long x = 0;
+  auto t = std::chrono::steady_clock::now();
+  for (long i = 0; i < n; ++i) asm volatile("add $1, %0\n\tadd $1, %0\n\tadd $1, %0\n\tadd $1, %0" : "+r"(x));
+  const double clock = 4.0 * n / seconds_since(t);
+  const float k = static_cast<float>(argc);  // unknown to the compiler: 12 distinct chains
+  vf a[12];
+  for (int c = 0; c < 12; ++c) a[c] = vf{} + k * (c + 1);
+  const vf b = vf{} + 0.999f, d = vf{} + 0.001f;
+  t = std::chrono::steady_clock::now();
+  for (long i = 0; i < n / 4; ++i) {
+#pragma GCC unroll 12
+    for (int c = 0; c < 12; ++c) a[c] = a[c] * b + d;
+  }
+  const double fma = 12.0 * (n / 4) / seconds_since(t);
+  float sum = 0;
+  for (int c = 0; c < 12; ++c) sum += a[c][0];
+  std::printf("%.4g %.4g %g\n", clock, fma, sum);
+}
+"""
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    if compiler is None:
+        raise SystemExit("fma_peak: no C++ compiler found ($CXX, g++, c++)")
+    with tempfile.TemporaryDirectory() as tmp:
+        source, binary = Path(tmp) / "peak.cc", Path(tmp) / "peak"
+        source.write_text(SOURCE)
+        subprocess.run([compiler, "-O3", "-march=native", str(source), "-o", str(binary)], check=True)
+        command = [str(binary), "400000000"]
+        runs = [
+            subprocess.run(command, check=True, capture_output=True, text=True).stdout.split()
+            for _ in range(args.repeats)
+        ]
+    clock = max(float(r[0]) for r in runs)
+    fma = max(float(r[1]) for r in runs)
+    print(f"load average {os.getloadavg()[0]:.2f}; best of {args.repeats} runs, one core:")
+    print(f"clock (dependent integer additions): {clock / 1e9:.2f} GHz")
+    print(
+        f"16-float multiply-adds: {fma / 1e9:.2f} G/s = {fma / clock:.2f} per cycle "
+        f"({fma * 32 / 1e9:.0f} GFLOP/s per core)"
+    )
+
+
+if __name__ == "__main__":
+    main()
