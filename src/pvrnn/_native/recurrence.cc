@@ -455,7 +455,6 @@ class Workers {
       return;
     }
     grow(helpers);
-    parallel_calls_.fetch_add(1, std::memory_order_relaxed);
     std::function<void(int64_t)> job = fn;
     const uint64_t call = ++calls_;
     job_.store(&job, std::memory_order_relaxed);
@@ -467,7 +466,7 @@ class Workers {
       claim_.store(call << 32, std::memory_order_release);  // publishes the fields above
     }
     cv_.notify_all();
-    drain(call);
+    drain(call, false);
     await_done(B);
   }
 
@@ -497,8 +496,8 @@ class Workers {
   uint64_t current_call() const { return claim_.load(std::memory_order_acquire) >> 32; }
 
   // Claims and runs elements of call ``call`` until none is left (or a later call has
-  // begun, for a worker that woke up late).
-  void drain(uint64_t call) {
+  // begun, for a worker that woke up late). ``worker``: a worker thread, not the caller.
+  void drain(uint64_t call, bool worker) {
     for (;;) {
       uint64_t c = claim_.load(std::memory_order_acquire);
       if ((c >> 32) != call) return;
@@ -507,6 +506,8 @@ class Workers {
       // the exchange fails if another call began since the load, so size was this call's
       if (!claim_.compare_exchange_weak(c, c + 1, std::memory_order_acq_rel)) continue;
       // claimed: the call cannot end before this element is done, so its job is current
+      if (worker && shared_.exchange(call, std::memory_order_relaxed) != call)
+        parallel_calls_.fetch_add(1, std::memory_order_relaxed);  // the call's first element on a worker
       (*job_.load(std::memory_order_relaxed))(b);
       if (done_.fetch_add(1, std::memory_order_acq_rel) + 1 == size) {
         // under the caller's mutex: a caller between its test of done_ and its wait
@@ -540,7 +541,7 @@ class Workers {
         cv_.wait(lock, fresh);
       }
       seen = current_call();
-      if (id < helpers_.load(std::memory_order_relaxed)) drain(seen);  // the call's thread count
+      if (id < helpers_.load(std::memory_order_relaxed)) drain(seen, true);  // the call's thread count
     }
   }
 
@@ -550,8 +551,9 @@ class Workers {
   std::atomic<const std::function<void(int64_t)>*> job_{nullptr};
   std::atomic<int64_t> size_{0}, done_{0};
   std::atomic<int> helpers_{0};
-  std::atomic<int64_t> parallel_calls_{0};
-  uint64_t calls_ = 0;  // under run_mu_
+  std::atomic<uint64_t> shared_{0};        // the last call that a worker ran an element of
+  std::atomic<int64_t> parallel_calls_{0};  // calls that a worker ran at least one element of
+  uint64_t calls_ = 0;                      // under run_mu_
   int started_ = 0;
 };
 
@@ -650,7 +652,8 @@ void pvrnn::parallel_for_each(int64_t B, double work, const std::function<void(i
 // gives the same numbers; it only changes the speed.
 extern "C" void PvrnnSetThreads(int n) { g_threads.store(n < 0 ? 0 : n); }
 extern "C" int PvrnnThreads() { return thread_count(); }
-// How many calls so far ran on more than one thread (for tests).
+// How many calls so far ran on more than one thread: a worker ran at least one of their
+// batch elements (for tests).
 extern "C" int64_t PvrnnParallelCalls() { return Workers::instance().parallel_calls(); }
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLeakyForward, Forward,
