@@ -223,6 +223,14 @@ def test_reproduce_reports_its_stages_through_logging(tmp_path, caplog, capsys):
     assert captured.out == "" and captured.err == ""
 
 
+def test_stage_estimates_read_in_seconds_minutes_or_hours():
+    """A test phase of seconds is not announced as "roughly 0.0 min", nor --full's
+    learning as a hundred minutes."""
+    from pvrnn.pipeline import _duration
+
+    assert [_duration(x) for x in (2.3, 59.4, 150.0, 5399.0, 6144.0)] == ["2 s", "59 s", "2.5 min", "90.0 min", "1.7 h"]
+
+
 def test_bad_input_gives_one_clear_line(tmp_path):
     res = run(["train", "--out", str(tmp_path / "r"), "--set", "train.epochz=3"], ok=False)
     assert res.exit_code == 1 and "train.epochz: unknown key" in res.output and "Traceback" not in res.output
