@@ -224,11 +224,13 @@ def test_reproduce_reports_its_stages_through_logging(tmp_path, caplog, capsys):
 
 
 def test_stage_estimates_read_in_seconds_minutes_or_hours():
-    """A test phase of seconds is not announced as "roughly 0.0 min", nor --full's
-    learning as a hundred minutes."""
-    from pvrnn.pipeline import _duration
+    """``pvrnn reproduce``'s stage estimates (and a sweep's progress lines): a test phase
+    of seconds is not announced as "roughly 0.0 min", nor --full's learning as a hundred
+    minutes."""
+    from pvrnn.sweep.progress import duration
 
-    assert [_duration(x) for x in (2.3, 59.4, 150.0, 5399.0, 6144.0)] == ["2 s", "59 s", "2.5 min", "90.0 min", "1.7 h"]
+    seconds = (2.3, 59.4, 150.0, 5399.0, 6144.0, float("nan"))
+    assert [duration(x) for x in seconds] == ["2 s", "59 s", "2 min", "90 min", "1.7 h", "–"]
 
 
 def test_bad_input_gives_one_clear_line(tmp_path):

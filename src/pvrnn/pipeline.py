@@ -44,16 +44,6 @@ _SECONDS_PER_SEQUENCE_STEP = 3.2e-7
 _SECONDS_PER_TEST_ITERATION = 5.8e-6
 
 
-def _duration(seconds: float) -> str:
-    """A rough duration for a person to read: seconds under a minute, minutes under
-    an hour and a half, hours above."""
-    if seconds < 60:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.1f} min"
-    return f"{seconds / 3600:.1f} h"
-
-
 def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:
     """The config ``pvrnn reproduce`` starts from: a profile of [`pvrnn.config.PROFILES`][pvrnn.config.PROFILES].
 
@@ -241,6 +231,7 @@ def _learn(
     """Announce learning with its estimated duration, record the provenance and learn
     (resuming from ``ckpt`` when there is one); returns the epoch reached."""
     from .summary import PROVENANCE_FILE, provenance
+    from .sweep.progress import duration
     from .training import train
 
     S, T, _ = data.targets.shape
@@ -249,7 +240,7 @@ def _learn(
     already = int(ckpt.stem.split("_")[-1]) if ckpt is not None else 0
     estimate = (E - already) * n * S * T * _SECONDS_PER_SEQUENCE_STEP
     _log.info(
-        f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {_duration(estimate)} "
+        f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {duration(estimate)} "
         "on a 2-core CPU"
     )
     write_text(run_dir / PROVENANCE_FILE, json.dumps(provenance(command), indent=2))
@@ -266,6 +257,7 @@ def _test_stage(
 ) -> None:
     """Stage 3: the test phase into ``test_results.npz``, skipped without test trajectories or when done."""
     from .experiment import test_phase
+    from .sweep.progress import duration
 
     results = run_dir / "test_results.npz"
     checkpoint_digest = file_digest(ckpt)
@@ -281,7 +273,7 @@ def _test_stage(
     estimate = max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80 * _SECONDS_PER_TEST_ITERATION
     _log.info(
         f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
-        f"{_duration(estimate)} plus compilation"
+        f"{duration(estimate)} plus compilation"
     )
     t0 = time.perf_counter()
     test_phase(ckpt, config, objects, results, progress=progress)
