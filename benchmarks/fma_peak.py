@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import subprocess
 import tempfile
 from pathlib import Path
+
+from pvrnn import _native
 
 SOURCE = r"""
 #include <chrono>
@@ -54,7 +55,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    compiler = _native._compiler()  # the one the native kernels are built with
     if compiler is None:
         raise SystemExit("fma_peak: no C++ compiler found ($CXX, g++, c++)")
     with tempfile.TemporaryDirectory() as tmp:
