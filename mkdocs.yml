@@ -81,6 +81,7 @@ nav:
       - arm: api/arm.md
       - arm_data: api/arm_data.md
       - inference: api/inference.md
+      - window_inference: api/window_inference.md
       - closed_loop: api/closed_loop.md
       - results: api/results.md
       - data: api/data.md

@@ -29,6 +29,7 @@ __all__ = [
     "split_sensations",
     "free_energy_terms",
     "terms_from_sums",
+    "scale_sums",
     "weighted_kl",
     "executive_weight_once",
     "window_executive_weight",
@@ -119,14 +120,31 @@ def terms_from_sums(
       executive_posterior: the executive latent's posterior, μ and σ (S, z_C).
       config: the model (pe_factor, the areas' dim and z).
     """
-    pe = tuple(config.pe_factor * e / area.dim for e, area in zip(squared_errors, config.sensory))
-    kl = tuple(k / area.z_units for k, area in zip(kls, config.areas))
     q = executive_posterior
     if config.executive_z_units:
-        kl_exe = kl_divergence(q, standard_normal_like(q)) / config.executive_z_units
+        kl_exe = kl_divergence(q, standard_normal_like(q))
     else:
         kl_exe = jnp.zeros(q.mu.shape[:-1])
-    return FreeEnergyTerms(pe, kl, kl_exe)
+    return scale_sums(squared_errors, kls, kl_exe, config)
+
+
+def scale_sums(
+    squared_errors: tuple[Array, ...], kls: tuple[Array, ...], kl_executive: Array, config: ModelConfig
+) -> FreeEnergyTerms:
+    """The unweighted terms from the sums of [`terms_from_sums`][pvrnn.free_energy.terms_from_sums], the executive's
+    given as its KL summed over its latents (S,): the one place where the terms are
+    scaled (pe_factor / dim, 1 / z, 1 / z_C).
+
+    Args:
+      squared_errors: per sensory area (T, S) Σ over its columns of (x − x̂)².
+      kls: per area (T, S) KL(q ‖ p) summed over its latents.
+      kl_executive: (S,) KL of the executive posterior to N(0, 1), summed over its latents
+        (zeros without an executive area).
+      config: the model.
+    """
+    pe = tuple(config.pe_factor * e / area.dim for e, area in zip(squared_errors, config.sensory))
+    kl = tuple(k / area.z_units for k, area in zip(kls, config.areas))
+    return FreeEnergyTerms(pe, kl, kl_executive / max(config.executive_z_units, 1))
 
 
 def weighted_kl(terms: FreeEnergyTerms, config: ModelConfig) -> Array:

@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from . import window_inference
 from .config import ConfigError, ModelConfig, TestConfig
 from .free_energy import (
     free_energy,
@@ -75,6 +76,7 @@ __all__ = [
     "observe",
     "TRIAL_STREAM",
     "RECORD_STREAM",
+    "ADAM",
 ]
 
 Array = jax.Array
@@ -370,9 +372,18 @@ def window_free_energy(
     return free_energy(terms, model, mask=valid[:, None], executive_weight=exe_w)
 
 
+#: Adam's settings of the inference besides ``test.learning_rate`` (optax.adam's
+#: defaults); the native path ([`pvrnn.window_inference`][pvrnn.window_inference]) applies the same.
+ADAM = {"b1": 0.9, "b2": 0.999, "eps": 1e-8}
+
+
 def infer(net: Network, model: ModelConfig, test: TestConfig, state: LoopState) -> LoopState:
     """``test.iterations`` Adam steps on the window's and the executive's adaptive
     variables (a fresh optimiser every call).
+
+    On the CPU with the native kernels all of them run in one call
+    ([`pvrnn.window_inference`][pvrnn.window_inference]), elsewhere as a ``fori_loop`` of JAX operations;
+    the two agree to float32 rounding.
 
     Args:
       net: the network.
@@ -380,7 +391,18 @@ def infer(net: Network, model: ModelConfig, test: TestConfig, state: LoopState) 
       test: the test section (iterations, learning rate, window).
       state: the loop state of step ``state.t``, its sensation taken in.
     """
-    opt = optax.adam(test.learning_rate)
+    # The first window is generated open loop: no inference until it is full.
+    n = jnp.where(state.t >= test.window - 1, test.iterations, 0)
+    run = lambda native: lambda: native(net, model, test, state, n)
+    if test.iterations and window_inference.applies(model):
+        params = jax.lax.platform_dependent(cpu=run(_infer_native), default=run(_infer_jax))
+    else:
+        params = _infer_jax(net, model, test, state, n)
+    return dataclasses.replace(state, window=params[0], executive=params[1])
+
+
+def _infer_jax(net: Network, model: ModelConfig, test: TestConfig, state: LoopState, n: Array):
+    opt = optax.adam(test.learning_rate, **ADAM)
     area_mask, exe_mask = _inferred_mask(model, test)
     grad = jax.grad(lambda params, noise: window_free_energy(net, model, test, state, params[0], params[1], noise))
 
@@ -393,10 +415,37 @@ def infer(net: Network, model: ModelConfig, test: TestConfig, state: LoopState) 
         return optax.apply_updates(params, updates), opt_state
 
     params = (state.window, state.executive)
-    # The first window is generated open loop: no inference until it is full.
-    n = jnp.where(state.t >= test.window - 1, test.iterations, 0)
     params, _ = jax.lax.fori_loop(0, n, body, (params, opt.init(params)))
-    return dataclasses.replace(state, window=params[0], executive=params[1])
+    return params
+
+
+def _infer_native(net: Network, model: ModelConfig, test: TestConfig, state: LoopState, n: Array):
+    """The same iterations in one call of the native kernel."""
+    H, K = test.window, _trials(state)
+    draws = jax.vmap(lambda i: iteration_noise(model, test, state, i))(jnp.arange(test.iterations))
+    noise = jnp.concatenate([draws.executive, *draws.areas], axis=-1)  # (N, H, K, z_C + Σz)
+    valid = _valid_steps(test, state).astype(jnp.float32)
+    exe_w = window_executive_weight(test, state.start, test.window) * valid
+    coefficients = window_inference.sum_coefficients(model, H, K, valid[:, None], exe_w)
+    area_mask, exe_mask = _inferred_mask(model, test)
+    mask = np.concatenate(
+        [np.full(model.executive_z_units, exe_mask)] + [np.full(a.z_units, m) for a, m in zip(model.areas, area_mask)]
+    ).astype(np.float32)
+    adam = {"learning_rate": test.learning_rate, **ADAM}
+    return window_inference.infer_window(
+        net.weights,
+        net.biases,
+        model,
+        state.window,
+        state.executive,
+        state.carried,
+        state.targets,
+        noise,
+        coefficients,
+        jnp.asarray(mask),
+        n,
+        adam,
+    )
 
 
 def _write(full: Array, window_values: Array, start_: Array, valid: Array) -> Array:

@@ -1,13 +1,13 @@
-"""The native CPU kernels (the recurrence, the free energy's per-step terms, normal
-draws): built on first use, cached, optional.
+"""The native CPU kernels (the recurrence, the free energy's per-step terms, the test
+phase's inference iterations, normal draws): built on first use, cached, optional.
 
-``recurrence.cc``, ``terms.cc`` and ``normal.cc`` (beside this file, with their shared
+``recurrence.cc``, ``terms.cc``, ``inference.cc`` and ``normal.cc`` (beside this file, with their shared
 ``kernel.h``) are compiled with the system's C++ compiler
 (``$CXX``, else ``g++``, else ``c++``) against the XLA FFI headers that ship with
 jaxlib, into a cache directory (``$PVRNN_NATIVE_CACHE``, else
 ``$XDG_CACHE_HOME/pvrnn``, else ``~/.cache/pvrnn``), and registered with JAX as
 the custom calls ``pvrnn_leaky_forward`` / ``pvrnn_leaky_backward``,
-``pvrnn_terms_forward`` / ``pvrnn_terms_backward`` and ``pvrnn_normal``. It is built
+``pvrnn_terms_forward`` / ``pvrnn_terms_backward``, ``pvrnn_window_inference`` and ``pvrnn_normal``. It is built
 for the machine it runs on (``-march=native``).
 
 The cache:
@@ -50,6 +50,7 @@ __all__ = [
     "NORMAL",
     "TERMS_FORWARD",
     "TERMS_BACKWARD",
+    "WINDOW_INFERENCE",
     "PRUNE_AFTER_DAYS",
     "cache_dir",
     "available",
@@ -65,10 +66,11 @@ BACKWARD = "pvrnn_leaky_backward"
 NORMAL = "pvrnn_normal"
 TERMS_FORWARD = "pvrnn_terms_forward"
 TERMS_BACKWARD = "pvrnn_terms_backward"
+WINDOW_INFERENCE = "pvrnn_window_inference"
 #: Cached libraries unused for this many days are removed after a new build.
 PRUNE_AFTER_DAYS = 30
 
-_SOURCES = [Path(__file__).with_name(name) for name in ("recurrence.cc", "terms.cc", "normal.cc")]
+_SOURCES = [Path(__file__).with_name(name) for name in ("recurrence.cc", "terms.cc", "inference.cc", "normal.cc")]
 _HEADERS = [Path(__file__).with_name("kernel.h")]
 # -w: the FFI headers warn
 _FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-pthread", "-w"]
@@ -218,6 +220,7 @@ def _load() -> None:
     jax.ffi.register_ffi_target(NORMAL, jax.ffi.pycapsule(lib.PvrnnNormal), platform="cpu")
     jax.ffi.register_ffi_target(TERMS_FORWARD, jax.ffi.pycapsule(lib.PvrnnTermsForward), platform="cpu")
     jax.ffi.register_ffi_target(TERMS_BACKWARD, jax.ffi.pycapsule(lib.PvrnnTermsBackward), platform="cpu")
+    jax.ffi.register_ffi_target(WINDOW_INFERENCE, jax.ffi.pycapsule(lib.PvrnnWindowInference), platform="cpu")
     lib.PvrnnSetThreads.argtypes = [ctypes.c_int]
     lib.PvrnnThreads.restype = ctypes.c_int
     lib.PvrnnParallelCalls.restype = ctypes.c_int64

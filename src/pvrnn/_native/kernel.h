@@ -228,6 +228,39 @@ inline xla::ffi::Error expect_shape(bool ok, const char* kernel, const char* wha
 using F32 = xla::ffi::Buffer<xla::ffi::F32>;
 using R32 = xla::ffi::ResultBuffer<xla::ffi::F32>;
 
+// The recurrence of one network (recurrence.cc), for kernels that run whole passes
+// themselves (inference.cc): T steps of S sequences, D units, Z latent inputs.
+struct LoopSizes {
+  int64_t T, S, D, Z;
+};
+
+// hs, ds (T, S, D) of h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c), d_t = tanh h_t;
+// w (D, D) and lat (D, Z) [out, in], zs (T, S, Z), c, keep, gain (D,), h0, d0 (S, D).
+void leaky_forward(const LoopSizes& z, const float* w, const float* lat, const float* zs, const float* c,
+                   const float* h0, const float* d0, const float* keep, const float* gain, float* hs, float* ds);
+
+// The reverse pass of leaky_forward for the cotangent gd (T, S, D) of ds, without the
+// weight gradients: gz (T, S, Z), gh0 and gd0 (S, D); wb = diag(gain) W.
+void leaky_backward(const LoopSizes& z, const float* wb, const float* lat, const float* zs, const float* keep,
+                    const float* gain, const float* gd, const float* ds, const float* d0, float* gz, float* gh0,
+                    float* gd0);
+
+// The free energy's per-step terms (terms.cc): B networks of T steps × S sequences, D
+// state units, Z latents, X sensed columns, A areas, K = A − 1 sensory areas.
+struct TermsShape {
+  int64_t B, T, S, D, Z, X, A, K;
+  const int64_t* unit_offsets;  // (A + 1,): area a holds the state columns [unit_offsets[a], unit_offsets[a + 1])
+  const int64_t* latent_area;   // (Z,)
+  const int64_t* sense_area;    // (X,): sensory area k is area k + 1
+};
+
+// The terms' reverse pass of one network (z.B is ignored), without the weight gradients:
+// the cotangents gds (T, S, D), gd0 and gstart (S, D) and gpost (T, S, 2, Z) for the
+// terms' cotangents gkl (T, S, A) and gpe (T, S, K); operands as the terms kernel's.
+void terms_backward(const TermsShape& z, const float* ds, const float* d0, const float* start, const float* post,
+                    const float* x, const float* mmu, const float* msig, const float* mx, const float* gkl,
+                    const float* gpe, float* gds, float* gd0, float* gstart, float* gpost);
+
 // fn(b) for every b in [0, B) on the kernels' worker threads, each b on one thread
 // from start to end (the split never changes a result); ``work`` (multiply-adds)
 // below a threshold runs everything on the calling thread.

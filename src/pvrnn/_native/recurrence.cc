@@ -387,7 +387,8 @@ struct Reverse {
 // One batch element of the reverse loop. Per step t (from the last): the state
 // cotangent δ_t, the drive cotangent gu_t = gain ⊙ δ_t, the weight gradients' share
 // gu_tᵀ [d_{t−1} | z_t], and one product δ_t [Wb | gain L] that gives both the
-// cotangent passed to step t − 1 and the latents' cotangent gu_t L.
+// cotangent passed to step t − 1 and the latents' cotangent gu_t L. A null gw skips
+// the weight gradients (gw, glat and gc are then not written).
 void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, const float* zs,
                   const float* keep, const float* gain, const float* gh, const float* gd, const float* ds,
                   const float* d0, float* gu_out, float* gw, float* glat, float* gz, float* gc, float* gh0,
@@ -404,19 +405,23 @@ void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, 
       for (int s = 0; s < S; ++s)
         std::memcpy(gu_out + at + static_cast<int64_t>(s) * D, &r.gu[static_cast<size_t>(s) * r.P], D * sizeof(float));
     const float* z_t = zs + (b * z.T + t) * S * Z;
-    r.gather_inputs(t > 0 ? ds + at - n : d0 + b * n, z_t);
-    r.G.begin();
-    outer(r.gu.data(), r.P, r.x.data(), S, D, r.nvc, r.G.step.data());
-    r.G.end();
+    if (gw) {  // the weight gradients' share of the step
+      r.gather_inputs(t > 0 ? ds + at - n : d0 + b * n, z_t);
+      r.G.begin();
+      outer(r.gu.data(), r.P, r.x.data(), S, D, r.nvc, r.G.step.data());
+      r.G.end();
+    }
     product2(r.total.data(), S, D, r.P, r.M.data(), nullptr, 0, 0, nullptr, r.back.data(), r.PC, r.nvc);
     if (Z > 0)
       for (int s = 0; s < S; ++s)
         std::memcpy(gz + (b * z.T + t) * S * Z + static_cast<int64_t>(s) * Z, &r.back[static_cast<size_t>(s) * r.PC + D],
                     Z * sizeof(float));
   }
-  unpad_columns(r.G.total, D, r.nvc, 0, D, gw + b * D * D);
-  if (Z > 0) unpad_columns(r.G.total, D, r.nvc, D, Z, glat + b * D * Z);
-  for (int i = 0; i < D; ++i) gc[b * D + i] = static_cast<float>(r.gc[i]);
+  if (gw) {
+    unpad_columns(r.G.total, D, r.nvc, 0, D, gw + b * D * D);
+    if (Z > 0) unpad_columns(r.G.total, D, r.nvc, D, Z, glat + b * D * Z);
+    for (int i = 0; i < D; ++i) gc[b * D + i] = static_cast<float>(r.gc[i]);
+  }
   for (int s = 0; s < S; ++s)
     for (int i = 0; i < D; ++i) {
       gh0[b * n + s * D + i] = r.keep[i] * r.total[static_cast<size_t>(s) * r.P + i];
@@ -643,6 +648,19 @@ ffi::Error Backward(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd,
 }
 
 }  // namespace
+
+void pvrnn::leaky_forward(const LoopSizes& z, const float* w, const float* lat, const float* zs, const float* c,
+                          const float* h0, const float* d0, const float* keep, const float* gain, float* hs,
+                          float* ds) {
+  forward_one(Sizes{1, z.T, z.S, z.D, z.Z}, 0, w, lat, zs, c, nullptr, h0, d0, keep, gain, hs, ds);
+}
+
+void pvrnn::leaky_backward(const LoopSizes& z, const float* wb, const float* lat, const float* zs, const float* keep,
+                           const float* gain, const float* gd, const float* ds, const float* d0, float* gz,
+                           float* gh0, float* gd0) {
+  backward_one(Sizes{1, z.T, z.S, z.D, z.Z}, 0, wb, lat, zs, keep, gain, nullptr, gd, ds, d0, nullptr, nullptr,
+               nullptr, gz, nullptr, gh0, gd0);
+}
 
 void pvrnn::parallel_for_each(int64_t B, double work, const std::function<void(int64_t)>& fn) {
   parallel_for(B, work, fn);

@@ -44,12 +44,7 @@ namespace {
 
 using namespace pvrnn;
 
-struct Shape {
-  int64_t B, T, S, D, Z, X, A, K;
-  const int64_t* unit_offsets;  // (A + 1,): area a holds the state columns [unit_offsets[a], unit_offsets[a + 1])
-  const int64_t* latent_area;   // (Z,)
-  const int64_t* sense_area;    // (X,): sensory area k is area k + 1
-};
+using Shape = TermsShape;
 
 // Rows run 16 to a vector (one sequence per lane): each latent's and each sensed
 // column's arithmetic then fills whole vectors, and a product touches only the
@@ -302,14 +297,15 @@ struct Reverse {
   LaneSums gmu, gsig, gx;
   Tiles g_hist, g_adaptive, g_kl, g_pe;
   std::vector<vf> g_prev, g_cur;  // (D,) the block's cotangents of prev and cur
+  bool weights;                   // whether the weight gradients are summed
 
-  Reverse(const Shape& shape, Network& n, const float* gkl_, const float* gpe_)
+  Reverse(const Shape& shape, Network& n, const float* gkl_, const float* gpe_, bool with_weights = true)
       : z(shape), net(n), gkl(gkl_), gpe(gpe_), gmu(shape, shape.Z, shape.latent_area, 0, scratch().sums_mu),
         gsig(shape, shape.Z, shape.latent_area, 0, scratch().sums_sigma),
         gx(shape, shape.X, shape.sense_area, 1, scratch().sums_x),
         g_hist(kHistRing, shape.S, shape.D, scratch().g_hist), g_adaptive(1, shape.S, 2 * shape.Z, scratch().g_adaptive),
         g_kl(1, shape.S, shape.A, scratch().g_kl), g_pe(1, shape.S, shape.K, scratch().g_pe), g_prev(shape.D),
-        g_cur(shape.D) {
+        g_cur(shape.D), weights(with_weights) {
     g_hist.zero(z.T + 1);
     g_hist.zero(z.T);
   }
@@ -336,8 +332,10 @@ struct Reverse {
     store_mask(g_adaptive.at(t, q) + s, gk * scaled * (1.0f - v.mu_q * v.mu_q), n);
     store_mask(g_adaptive.at(t, z.Z + q) + s, gk * (v.sq2 * v.inv - 1.0f), n);
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
-      gmu.at(j, q) += gm * net.prev[j];
-      gsig.at(j, q) += gl * net.prev[j];
+      if (weights) {
+        gmu.at(j, q) += gm * net.prev[j];
+        gsig.at(j, q) += gl * net.prev[j];
+      }
       g_prev[j] += net.mmu[j * z.Z + q] * gm + net.msig[j * z.Z + q] * gl;
     }
   }
@@ -348,7 +346,7 @@ struct Reverse {
     const vf gy = gp * -2.0f * v.error * (1.0f - v.prediction * v.prediction);
     const int64_t a = z.sense_area[c] + 1;
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
-      gx.at(j, c) += gy * net.cur[j];
+      if (weights) gx.at(j, c) += gy * net.cur[j];
       g_cur[j] += net.mx[j * z.X + c] * gy;
     }
   }
@@ -381,7 +379,7 @@ struct HistCotangents {
 void backward_one(const Shape& z, Network& net, Reverse& r, const HistCotangents& out, float* g_post) {
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t back = z.T - 1 - t;  // steps done before this one
-    if (back % kStepsPerSum == 0) {
+    if (r.weights && back % kStepsPerSum == 0) {
       r.gmu.begin();
       r.gsig.begin();
       r.gx.begin();
@@ -397,7 +395,7 @@ void backward_one(const Shape& z, Network& net, Reverse& r, const HistCotangents
       for (int64_t c = 0; c < z.X; ++c) r.sensed(c, t, s, n);
       r.spread(t, s, n);
     }
-    if (back % kStepsPerSum == kStepsPerSum - 1 || t == 0) {
+    if (r.weights && (back % kStepsPerSum == kStepsPerSum - 1 || t == 0)) {
       r.gmu.end();
       r.gsig.end();
       r.gx.end();
@@ -510,6 +508,14 @@ ffi::Error Backward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msi
 }
 
 }  // namespace
+
+void pvrnn::terms_backward(const TermsShape& z, const float* ds, const float* d0, const float* start,
+                           const float* post, const float* x, const float* mmu, const float* msig, const float* mx,
+                           const float* gkl, const float* gpe, float* gds, float* gd0, float* gstart, float* gpost) {
+  Network net(z, 0, ds, d0, start, post, x, mmu, msig, mx);
+  Reverse r(z, net, gkl, gpe, false);
+  backward_one(z, net, r, HistCotangents{gstart, gd0, gds, z.S * z.D}, gpost);
+}
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsForward, Forward,
                               ffi::Ffi::Bind()

@@ -1,0 +1,186 @@
+"""The test phase's inference of one step — ``test.iterations`` Adam steps on the
+window's free energy ([`pvrnn.inference.infer`][pvrnn.inference.infer]) — in one native call.
+
+Why a path of its own: an iteration is a sampled pass over the window, its reverse and
+an Adam step, a few microseconds of arithmetic per network. As JAX operations and
+per-pass kernel calls every iteration paid for dozens of dispatches, and the test phase
+runs 10,000 iterations per trial. On the CPU the kernel (``_native/inference.cc``)
+runs all of a step's iterations, for every network and trial, in one call, with the
+formulas of the JAX path (the samples μ + σε, the staggered loop of
+[`pvrnn.model.staggered_states`][pvrnn.model.staggered_states], the terms of
+[`pvrnn.step_terms`][pvrnn.step_terms], optax's Adam), to float32 rounding.
+
+The weighting of the free energy stays in [`pvrnn.free_energy`][pvrnn.free_energy]. F is a linear
+function of the per-step sums of every area's KL and every sensory area's squared
+error (and of the executive's KL), so its derivatives with respect to those sums
+([`sum_coefficients`][pvrnn.window_inference.sum_coefficients]) are the same at every iteration: JAX takes them
+from ``free_energy`` once per step, and the kernel multiplies by them. Whether F is
+linear in them is checked when the program is traced
+([`weighting_is_linear`][pvrnn.window_inference.weighting_is_linear]); a weighting that is not (a research edit of
+``free_energy.py``) runs the JAX path instead, with one warning.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _native
+from .config import ModelConfig
+from .free_energy import free_energy, scale_sums
+from .model import State, Weights, _block_matrix, _latent_matrix, _leak, native_selected, recurrence_impl
+from .step_terms import _layout, term_matrices
+
+__all__ = ["applies", "infer_window", "sum_coefficients", "weighting_is_linear"]
+
+Array = jax.Array
+_warned: set[str] = set()
+
+
+def sum_coefficients(
+    config: ModelConfig, steps: int, sequences: int, mask: Array, executive_weight: Array
+) -> tuple[Array, Array, Array]:
+    """∂F/∂ of the per-step sums that a pass computes, for F of
+    [`pvrnn.free_energy.free_energy`][pvrnn.free_energy.free_energy] with ``mask`` and ``executive_weight``.
+
+    Args:
+      config: the model.
+      steps: T.
+      sequences: S.
+      mask: (T, S) or (T, 1) which steps count.
+      executive_weight: (T,) e_t.
+    Returns:
+      gkl: (T, S, areas) by every area's KL summed over its latents;
+      gpe: (T, S, sensory areas) by every sensory area's ‖x − x̂‖²;
+      gexe: (S,) by the executive's KL summed over its latents.
+    Exact when F is linear in these sums ([`weighting_is_linear`][pvrnn.window_inference.weighting_is_linear]).
+    """
+    per_step = jnp.zeros((steps, sequences))
+    se = tuple(per_step for _ in config.sensory)
+    kls = tuple(per_step for _ in config.areas)
+
+    def total(se, kls, kl_exe):
+        return free_energy(scale_sums(se, kls, kl_exe, config), config, mask=mask, executive_weight=executive_weight)
+
+    g_se, g_kl, g_exe = jax.grad(total, argnums=(0, 1, 2))(se, kls, jnp.zeros(sequences))
+    return jnp.stack(g_kl, axis=-1), jnp.stack(g_se, axis=-1), g_exe
+
+
+def weighting_is_linear(config: ModelConfig) -> bool:
+    """Whether F's derivatives by the sums are the same at two random points (so F is
+    linear in them, as the native path assumes), evaluated eagerly even while a program
+    is traced.
+
+    Args:
+      config: the model (the areas, meta-priors and scalings F uses).
+    """
+    steps, sequences = 3, 2
+
+    def grads_at(k):
+        ones = jnp.ones((steps, 1))
+        se = tuple(jax.random.uniform(jax.random.fold_in(k, i), (steps, sequences)) for i in range(len(config.sensory)))
+        kls = tuple(
+            jax.random.uniform(jax.random.fold_in(k, 50 + i), (steps, sequences)) for i in range(len(config.areas))
+        )
+        kl_exe = jax.random.uniform(jax.random.fold_in(k, 99), (sequences,))
+
+        def total(se, kls, kl_exe):
+            return free_energy(scale_sums(se, kls, kl_exe, config), config, mask=ones, executive_weight=jnp.ones(steps))
+
+        return jax.tree_util.tree_leaves(jax.grad(total, argnums=(0, 1, 2))(se, kls, kl_exe))
+
+    with jax.ensure_compile_time_eval():  # concrete values even while a program is traced
+        key = jax.random.key(0)
+        a, b = grads_at(jax.random.fold_in(key, 1)), grads_at(jax.random.fold_in(key, 2))
+        return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
+
+
+def applies(config: ModelConfig, impl: str | None = None) -> bool:
+    """Whether the test phase's inference runs natively: the recurrence runs its native
+    kernel (``config.recurrence``, float32) and F is linear in the pass's sums (else one
+    warning, and the JAX path).
+
+    Args:
+      config: the model.
+      impl: an explicit ``impl`` of [`pvrnn.recurrence`][pvrnn.recurrence], or None for ``config.recurrence``.
+    """
+    if not native_selected(recurrence_impl(config, impl), jnp.float32):
+        return False
+    if weighting_is_linear(config):
+        return True
+    reason = "the free energy is not linear in the per-step KL and prediction-error sums"
+    if reason not in _warned:
+        _warned.add(reason)
+        warnings.warn(
+            f"pvrnn: {reason}; the test phase's inference runs as JAX operations", RuntimeWarning, stacklevel=3
+        )
+    return False
+
+
+def infer_window(
+    weights: Weights,
+    biases: tuple[Array, ...],
+    config: ModelConfig,
+    window: tuple[Array, ...],
+    executive: Array,
+    carried: State,
+    targets: Array,
+    noise: Array,
+    coefficients: tuple[Array, Array, Array],
+    mask: Array,
+    iterations: Array,
+    adam: dict[str, float],
+) -> tuple[tuple[Array, ...], Array]:
+    """``iterations`` Adam steps on the window's free energy, natively (CPU only).
+
+    Args:
+      weights: the network's weights.
+      biases: per area (d,) fixed biases.
+      config: the model.
+      window: per area (H, K, 2, z) adaptive variables.
+      executive: (K, 2, z_C) executive adaptive variables.
+      carried: the state before the window, per area (K, d).
+      targets: (H, K, Σdim) the window's sensations.
+      noise: (N, H, K, z_C + Σz) ε of every iteration, executive first (N ≥ iterations).
+      coefficients: (gkl, gpe, gexe) of [`sum_coefficients`][pvrnn.window_inference.sum_coefficients].
+      mask: (z_C + Σz,) 1 for the latents being inferred, 0 for those left at their values.
+      iterations: int32 scalar, how many Adam steps.
+      adam: optax.adam's ``learning_rate``, ``b1``, ``b2`` and ``eps``.
+    Returns:
+      the window per area and the executive after the iterations.
+    """
+    zc = executive.shape[-1]
+    keep, gain = _leak(config)
+    mu, sigma, readout = term_matrices(weights, config)
+    unit_offsets, latent_area, sense_area = _layout(config)[:3]
+    post = jnp.concatenate(window, axis=-1)
+    like = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
+    call = jax.ffi.ffi_call(_native.WINDOW_INFERENCE, (like(post), like(executive)), vmap_method="broadcast_all")
+    post, executive = call(
+        _block_matrix(weights, config),
+        _latent_matrix(weights, config, zc),
+        jnp.concatenate(biases, axis=-1),
+        keep,
+        gain,
+        mu,
+        sigma,
+        readout,
+        jnp.concatenate(carried.h, axis=-1),
+        jnp.concatenate(carried.d, axis=-1),
+        post,
+        executive,
+        noise,
+        targets,
+        *coefficients,
+        mask,
+        jnp.asarray(iterations, jnp.int32),
+        unit_offsets=np.asarray(unit_offsets, np.int64),
+        latent_area=np.asarray(latent_area, np.int64),
+        sense_area=np.asarray(sense_area, np.int64),
+        **{k: float(v) for k, v in adam.items()},
+    )
+    splits = np.cumsum([a.z_units for a in config.areas])[:-1]
+    return tuple(jnp.split(post, splits, axis=-1)), executive
