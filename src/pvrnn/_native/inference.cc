@@ -73,8 +73,9 @@ struct Operands {
 
 // Each thread's storage, reused by later calls.
 struct Scratch {
-  std::vector<float> wb, act, is_mean, exe_is_mean, recurrent, z, z_in, h0, d0, hs, ds, gds, gd0, gstart, gpost, gz_in,
-      gh0, gd0_loop, gz, grad_win, grad_exe, m_win, v_win, m_exe, v_exe, exe_act;
+  std::vector<float> wb, act, is_mean, exe_is_mean, recurrent, z, z_in, h0, hist, hs, g_cur, g_sensory, g_lead, g_ds,
+      gd0, gpost, gz_in, gh0, gd0_loop, gz, grad_win, grad_exe, m_win, v_win, m_exe, v_exe, exe_act;
+  LeakyPlan plan;
 };
 
 __attribute__((noinline)) Scratch& scratch() {
@@ -124,11 +125,12 @@ void adam_step(const Adam& a, int count, int64_t n, const float* __restrict g, f
 class Window {
  public:
   Window(const Sizes& z, const TermsShape& terms, const Operands& o, Scratch& mem)
-      : z_(z), terms_(terms), o_(o), mem_(mem), loop_{z.H, z.S, z.D, z.zall()} {
+      : z_(z), terms_(terms), o_(o), mem_(mem) {
     const int64_t D = z.D, seq = z.H * z.S;
     float* wb = sized(mem.wb, D * D);
     for (int64_t i = 0; i < D; ++i)
       for (int64_t j = 0; j < D; ++j) wb[i * D + j] = o.gain[i] * o.w[i * D + j];
+    plan_leaky(LoopSizes{z.H, z.S, z.D, z.zall()}, o.w, wb, o.lat, o.c, o.keep, o.gain, &mem.plan);
     mean_pattern(seq, z.Z, sized(mem.is_mean, seq * 2 * z.Z));
     mean_pattern(z.S, z.zc, sized(mem.exe_is_mean, z.S * 2 * z.zc));
     // the association's recurrent input at its step 0, W_AA d (the carried state's: the same every iteration)
@@ -141,8 +143,10 @@ class Window {
       }
     for (auto* v : {&mem.act, &mem.gpost, &mem.grad_win, &mem.m_win, &mem.v_win}) sized(*v, seq * 2 * z.Z);
     for (auto* v : {&mem.z, &mem.z_in, &mem.gz_in, &mem.gz}) sized(*v, seq * z.zall());
-    for (auto* v : {&mem.hs, &mem.ds, &mem.gds}) sized(*v, seq * D);
-    for (auto* v : {&mem.h0, &mem.d0, &mem.gd0, &mem.gstart, &mem.gh0, &mem.gd0_loop}) sized(*v, z.S * D);
+    for (auto* v : {&mem.hs, &mem.g_cur, &mem.g_sensory, &mem.g_lead, &mem.g_ds}) sized(*v, seq * D);
+    sized(mem.hist, (z.H + 2) * z.S * D);
+    std::memcpy(mem.hist.data(), o.d_start, z.S * D * sizeof(float));
+    for (auto* v : {&mem.h0, &mem.gd0, &mem.gh0, &mem.gd0_loop}) sized(*v, z.S * D);
     for (auto* v : {&mem.grad_exe, &mem.m_exe, &mem.v_exe, &mem.exe_act}) sized(*v, z.S * 2 * z.zc);
   }
 
@@ -171,7 +175,7 @@ class Window {
         for (int64_t k = 0; k < Z; ++k) zs[row + zc + k] = q[k] + q[Z + k] * eps[row + zc + k];
       }
     // the association's step 0 from the carried state: keep ⊙ h + gain ⊙ (W_AA d + L z_0 + c)
-    float *h0 = mem_.h0.data(), *d0 = mem_.d0.data();
+    float *h0 = mem_.h0.data(), *d0 = loop_start();
     std::memcpy(h0, o_.h_start, S * D * sizeof(float));
     std::memcpy(d0, o_.d_start, S * D * sizeof(float));
     for (int64_t s = 0; s < S; ++s) {
@@ -193,19 +197,17 @@ class Window {
         for (int64_t q = 0; q < all; ++q)
           z_in[row + q] = q >= z_.lead_latents ? zs[row + q] : t + 1 < H ? zs[row + S * all + q] : 0.0f;
       }
-    leaky_forward(loop_, o_.w, o_.lat, z_in, o_.c, h0, d0, o_.keep, o_.gain, mem_.hs.data(), mem_.ds.data());
+    leaky_forward(mem_.plan, z_in, h0, d0, mem_.hs.data(), loop_states());
   }
 
   // The gradient of F with respect to the window's and the executive's adaptive
   // variables, masked, into grad_win and grad_exe.
   void reverse(const float* win, const float* eps) {
     const int64_t H = z_.H, S = z_.S, D = z_.D, Z = z_.Z, zc = z_.zc, all = z_.zall(), lead = z_.lead;
-    float *gds = mem_.gds.data(), *gd0 = mem_.gd0.data(), *gpost = mem_.gpost.data(), *gz_in = mem_.gz_in.data();
-    const float* d0 = mem_.d0.data();
-    terms_backward(terms_, mem_.ds.data(), d0, o_.d_start, win, o_.x, o_.mmu, o_.msig, o_.mx, o_.gkl, o_.gpe, gds,
-                   gd0, mem_.gstart.data(), gpost);
-    leaky_backward(loop_, mem_.wb.data(), o_.lat, mem_.z_in.data(), o_.keep, o_.gain, gds, mem_.ds.data(), d0, gz_in,
-                   mem_.gh0.data(), mem_.gd0_loop.data());
+    float *gds = mem_.g_ds.data(), *gd0 = mem_.gd0.data(), *gpost = mem_.gpost.data(), *gz_in = mem_.gz_in.data();
+    const float* d0 = loop_start();
+    terms_reverse(win, gpost);
+    leaky_backward(mem_.plan, mem_.z_in.data(), gds, loop_states(), d0, gz_in, mem_.gh0.data(), mem_.gd0_loop.data());
     // the latents' cotangent per step: undo the association's shift, add its step 0's share
     float* gz = mem_.gz.data();
     std::fill(gz, gz + H * S * all, 0.0f);
@@ -253,11 +255,39 @@ class Window {
       }
   }
 
+  // The loop's states, oldest first (as the terms kernel's hist): the carried state, the
+  // loop's start d0, then its H steps ds_t, (H + 2, S, D).
+  float* loop_start() { return mem_.hist.data() + z_.S * z_.D; }
+  float* loop_states() { return mem_.hist.data() + 2 * z_.S * z_.D; }
+
+  // The terms' reverse pass into gpost (H, S, 2, Z) and the states' cotangents g_ds
+  // (H, S, D) and gd0 (S, D). Its steps are independent but for the states they share, so
+  // it runs as one step of H·S sequences: step t's operands are hist steps t, t + 1 and
+  // t + 2, the three consecutive (H, S, D) blocks of hist from t, and the window's
+  // variables, targets and coefficients are already (H·S, ·). Sequences run 16 to a
+  // vector, which a window of 8 trials would fill only half.
+  void terms_reverse(const float* win, float* gpost) {
+    const int64_t H = z_.H, n = z_.S * z_.D;
+    const float* hist = mem_.hist.data();
+    float *g_lead = mem_.g_lead.data(), *g_sensory = mem_.g_sensory.data(), *g_cur = mem_.g_cur.data();
+    terms_backward(terms_, hist + 2 * n, hist + n, hist, win, o_.x, o_.mmu, o_.msig, o_.mx, o_.gkl, o_.gpe, g_cur,
+                   g_sensory, g_lead, gpost);
+    // hist step k's cotangent: g_lead of step k, g_sensory of step k − 1, g_cur of step k − 2
+    float *gds = mem_.g_ds.data(), *gd0 = mem_.gd0.data();
+    for (int64_t t = 0; t < H; ++t)
+      for (int64_t i = 0; i < n; ++i) {
+        float g = g_cur[t * n + i];
+        if (t + 1 < H) g += g_sensory[(t + 1) * n + i];
+        if (t + 2 < H) g += g_lead[(t + 2) * n + i];
+        gds[t * n + i] = g;
+      }
+    for (int64_t i = 0; i < n; ++i) gd0[i] = g_sensory[i] + (H > 1 ? g_lead[n + i] : 0.0f);
+  }
+
   const Sizes& z_;
   const TermsShape& terms_;
   const Operands& o_;
   Scratch& mem_;
-  LoopSizes loop_;
 };
 
 ffi::Error sizes_of(ffi::Span<const int64_t> win, ffi::Span<const int64_t> exe, ffi::Span<const int64_t> noise,
@@ -307,8 +337,8 @@ ffi::Error Infer(F32 w, F32 lat, F32 c, F32 keep, F32 gain, F32 mmu, F32 msig, F
   PVRNN_CHECK(iterations.element_count() == B, "the iteration counts");
   for (size_t b = 0; b < B; ++b)
     PVRNN_CHECK(iterations.typed_data()[b] >= 0 && iterations.typed_data()[b] <= z.N, "the iteration counts");
-  const TermsShape terms{1, z.H, z.S, z.D, z.Z, z.X, z.A, z.K, unit_offsets.begin(), latent_area.begin(),
-                         sense_area.begin()};
+  const TermsShape terms{1, 1, z.H * z.S, z.D, z.Z, z.X, z.A, z.K, unit_offsets.begin(), latent_area.begin(),
+                         sense_area.begin()};  // the window's steps side by side (Window::terms_reverse)
   const Adam adam{learning_rate, b1, b2, eps};
   float *win_out = window_out->typed_data(), *ex_out = exe_out->typed_data();
   std::memcpy(win_out, window.typed_data(), window.element_count() * sizeof(float));

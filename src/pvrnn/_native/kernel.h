@@ -6,6 +6,7 @@
 #include <cstring>
 #include <functional>
 #include <string>
+#include <vector>
 
 #include "xla/ffi/api/ffi.h"
 
@@ -234,16 +235,28 @@ struct LoopSizes {
   int64_t T, S, D, Z;
 };
 
+// A network's recurrence weights laid out for its loops, built once (plan_leaky) for
+// any number of passes with those weights.
+struct LeakyPlan {
+  LoopSizes size;
+  std::vector<vf> forward, forward_latent;   // Wᵀdiag(gain), Lᵀdiag(gain): rows of padded vectors
+  std::vector<float> bias, keep_t, gain_t, bias_t;  // gain ⊙ c; keep, gain and gain ⊙ c tiled S times
+  std::vector<vf> reverse;                   // [Wb | diag(gain) L] rows of padded vectors
+  std::vector<float> keep, gain, row;        // padded to whole vectors; row: scratch of the build
+};
+
+// w (D, D) and lat (D, Z) [out, in], wb = diag(gain) w, c, keep, gain (D,).
+void plan_leaky(const LoopSizes& z, const float* w, const float* wb, const float* lat, const float* c,
+                const float* keep, const float* gain, LeakyPlan* plan);
+
 // hs, ds (T, S, D) of h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c), d_t = tanh h_t;
-// w (D, D) and lat (D, Z) [out, in], zs (T, S, Z), c, keep, gain (D,), h0, d0 (S, D).
-void leaky_forward(const LoopSizes& z, const float* w, const float* lat, const float* zs, const float* c,
-                   const float* h0, const float* d0, const float* keep, const float* gain, float* hs, float* ds);
+// zs (T, S, Z), h0, d0 (S, D).
+void leaky_forward(const LeakyPlan& plan, const float* zs, const float* h0, const float* d0, float* hs, float* ds);
 
 // The reverse pass of leaky_forward for the cotangent gd (T, S, D) of ds, without the
-// weight gradients: gz (T, S, Z), gh0 and gd0 (S, D); wb = diag(gain) W.
-void leaky_backward(const LoopSizes& z, const float* wb, const float* lat, const float* zs, const float* keep,
-                    const float* gain, const float* gd, const float* ds, const float* d0, float* gz, float* gh0,
-                    float* gd0);
+// weight gradients: gz (T, S, Z), gh0 and gd0 (S, D).
+void leaky_backward(const LeakyPlan& plan, const float* zs, const float* gd, const float* ds, const float* d0,
+                    float* gz, float* gh0, float* gd0);
 
 // The free energy's per-step terms (terms.cc): B networks of T steps × S sequences, D
 // state units, Z latents, X sensed columns, A areas, K = A − 1 sensory areas.

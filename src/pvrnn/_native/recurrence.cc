@@ -163,8 +163,9 @@ T* reused(std::vector<T>& storage, size_t n) {
 
 // Each thread's storage for the loops of one batch element.
 struct LoopScratch {
-  std::vector<vf> M, ML, x, G_total, G_step, gc_step;
-  std::vector<float> bias, keep_t, gain_t, bias_t, acc, keep, gain, total, gu, back;
+  LeakyPlan plan;  // the FFI handlers' element's weights, laid out again by every call
+  std::vector<vf> x, G_total, G_step, gc_step;
+  std::vector<float> acc, total, gu, back;
   std::vector<double> gc;
 };
 
@@ -182,29 +183,36 @@ float* tiled(const float* row, int S, int D, std::vector<float>& storage) {
   return out;
 }
 
-// One batch element of the forward loop:
+// The forward loop's operands that depend only on the weights, for S sequences: Wᵀdiag(gain)
+// and Lᵀdiag(gain) as padded rows, and keep, gain and gain ⊙ c tiled S times.
+void plan_forward(int S, int D, int Z, const float* w, const float* lat, const float* c, const float* keep,
+                  const float* g, LeakyPlan& p) {
+  const int nv = vectors(D);
+  vf* M = reused(p.forward, static_cast<size_t>(D) * nv);
+  vf* ML = reused(p.forward_latent, static_cast<size_t>(Z) * nv);
+  pad_scaled_transpose(w, g, D, D, nv, M);
+  pad_scaled_transpose(lat, g, D, Z, nv, ML);
+  float* bias = reused(p.bias, D);
+  for (int i = 0; i < D; ++i) bias[i] = g[i] * c[i];
+  tiled(keep, S, D, p.keep_t);
+  tiled(g, S, D, p.gain_t);
+  tiled(bias, S, D, p.bias_t);
+}
+
+// The forward loop of one batch element (its operands at the pointers):
 //   h_t = keep ⊙ h_{t−1} + d_{t−1} Wᵀdiag(gain) + z_t Lᵀdiag(gain) + gain ⊙ c [+ gain ⊙ u_t].
-void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, const float* zs, const float* c,
-                 const float* us, const float* h0, const float* d0, const float* keep, const float* gain,
-                 float* hs, float* ds) {
+void forward_loop(const Sizes& z, const LeakyPlan& p, const float* zs, const float* us, const float* h0,
+                  const float* d0, float* hs, float* ds) {
   const int S = z.S, D = z.D, Z = z.Z, nv = vectors(D);
   const int64_t n = static_cast<int64_t>(S) * D;
-  const float* g = gain + b * D;
-  LoopScratch& mem = loop_scratch();
-  vf* M = reused(mem.M, static_cast<size_t>(D) * nv);
-  vf* ML = reused(mem.ML, static_cast<size_t>(Z) * nv);
-  pad_scaled_transpose(w + b * D * D, g, D, D, nv, M);
-  pad_scaled_transpose(lat + b * D * Z, g, D, Z, nv, ML);
-  float* bias = reused(mem.bias, D);
-  for (int i = 0; i < D; ++i) bias[i] = g[i] * c[b * D + i];
-  const float *keep_t = tiled(keep + b * D, S, D, mem.keep_t), *gain_t = tiled(g, S, D, mem.gain_t),
-              *bias_t = tiled(bias, S, D, mem.bias_t);
-  float* acc = reused(mem.acc, n + kLanes);  // every float read is first written by the product
-  const float* h_prev = h0 + b * n;
-  const float* d_prev = d0 + b * n;
+  const vf *M = p.forward.data(), *ML = p.forward_latent.data();
+  const float *keep_t = p.keep_t.data(), *gain_t = p.gain_t.data(), *bias_t = p.bias_t.data();
+  float* acc = reused(loop_scratch().acc, n + kLanes);  // every float read is first written by the product
+  const float* h_prev = h0;
+  const float* d_prev = d0;
   for (int64_t t = 0; t < z.T; ++t) {
-    const int64_t at = (b * z.T + t) * n;
-    product2(d_prev, S, D, D, M, zs + (b * z.T + t) * S * Z, Z, Z, ML, acc, D, nv);
+    const int64_t at = t * n;
+    product2(d_prev, S, D, D, M, zs + t * S * Z, Z, Z, ML, acc, D, nv);
     const float* u = us ? us + at : nullptr;
     float* h = hs + at;
     float* d = ds + at;
@@ -229,6 +237,16 @@ void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, co
       prefetch_for_write(d + n, n * sizeof(float));
     }
   }
+}
+
+void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, const float* zs, const float* c,
+                 const float* us, const float* h0, const float* d0, const float* keep, const float* gain,
+                 float* hs, float* ds) {
+  const int64_t D = z.D, Z = z.Z, n = z.S * z.D;
+  LeakyPlan& p = loop_scratch().plan;
+  plan_forward(z.S, z.D, z.Z, w + b * D * D, lat + b * D * Z, c + b * D, keep + b * D, gain + b * D, p);
+  forward_loop(z, p, zs + b * z.T * z.S * Z, us ? us + b * z.T * n : nullptr, h0 + b * n, d0 + b * n, hs + b * z.T * n,
+               ds + b * z.T * n);
 }
 
 // Rows i .. i+R−1 of G (rows of NV vectors) += g (S rows, ldg apart)ᵀ × x (S rows of
@@ -304,10 +322,28 @@ void unpad_columns(const std::vector<vf>& G, int rows, int nv, int first, int wi
 // storage (LoopScratch; ``assign`` keeps its capacity, so a later call allocates
 // nothing). Rows are padded to whole vectors (P floats for D units, PC for the D + Z
 // columns of the combined products); padded lanes hold zeros.
+// The reverse loop's operands that depend only on the weights: D rows of nvc vectors
+// [Wb_j | gain_j L_j] (the step back and the latents' share), keep and gain padded.
+void plan_reverse(int D, int Z, const float* wb, const float* lat, const float* k, const float* g, LeakyPlan& p) {
+  const int nv = vectors(D), nvc = vectors(D + Z), P = nv * kLanes, PC = nvc * kLanes;
+  p.reverse.assign(static_cast<size_t>(D) * nvc, vf{});
+  p.keep.assign(P, 0.0f);
+  p.gain.assign(P, 0.0f);
+  std::vector<float>& row = p.row;
+  for (int j = 0; j < D; ++j) {
+    row.assign(PC, 0.0f);
+    for (int i = 0; i < D; ++i) row[i] = wb[static_cast<int64_t>(j) * D + i];
+    for (int q = 0; q < Z; ++q) row[D + q] = g[j] * lat[static_cast<int64_t>(j) * Z + q];
+    for (int v = 0; v < nvc; ++v) p.reverse[static_cast<size_t>(j) * nvc + v] = load(&row[v * kLanes]);
+  }
+  std::memcpy(p.keep.data(), k, D * sizeof(float));
+  std::memcpy(p.gain.data(), g, D * sizeof(float));
+}
+
 struct Reverse {
   int S, D, Z, nv, nvc, P, PC;
-  std::vector<vf>& M;                // D rows of nvc vectors: [Wb_j | gain_j L_j], the step back and the latents' share
-  std::vector<float>&keep, &gain;    // (P,) with zero padding
+  const std::vector<vf>& M;          // plan_reverse's matrix
+  const std::vector<float>&keep, &gain;  // (P,) with zero padding
   std::vector<float>& total;         // δ_t (S × P)
   std::vector<float>& gu;            // gain ⊙ δ_t (S × P)
   std::vector<float>& back;          // δ_t [Wb | gain L] (S × PC, + slack): from_next and gz
@@ -316,28 +352,16 @@ struct Reverse {
   std::vector<vf>& gc_step;
   std::vector<double>& gc;
 
-  Reverse(const Sizes& z, const float* wb, const float* lat, const float* k, const float* g, LoopScratch& mem)
+  Reverse(const Sizes& z, const LeakyPlan& plan, LoopScratch& mem)
       : S(z.S), D(z.D), Z(z.Z), nv(vectors(z.D)), nvc(vectors(z.D + z.Z)), P(nv * kLanes), PC(nvc * kLanes),
-        M(mem.M), keep(mem.keep), gain(mem.gain), total(mem.total), gu(mem.gu), back(mem.back), x(mem.x),
+        M(plan.reverse), keep(plan.keep), gain(plan.gain), total(mem.total), gu(mem.gu), back(mem.back), x(mem.x),
         G(static_cast<size_t>(D) * nvc, mem.G_total, mem.G_step), gc_step(mem.gc_step), gc(mem.gc) {
-    M.assign(static_cast<size_t>(D) * nvc, vf{});
-    keep.assign(P, 0.0f);
-    gain.assign(P, 0.0f);
     total.assign(static_cast<size_t>(S) * P, 0.0f);
     gu.assign(static_cast<size_t>(S) * P, 0.0f);
     back.assign(static_cast<size_t>(S) * PC + kLanes, 0.0f);
     x.assign(static_cast<size_t>(S) * nvc + 1, vf{});
     gc_step.assign(nv, vf{});
     gc.assign(D, 0.0);
-    std::vector<float>& row = mem.acc;  // the forward loop's storage, unused here
-    for (int j = 0; j < D; ++j) {
-      row.assign(PC, 0.0f);
-      for (int i = 0; i < D; ++i) row[i] = wb[static_cast<int64_t>(j) * D + i];
-      for (int q = 0; q < Z; ++q) row[D + q] = g[j] * lat[static_cast<int64_t>(j) * Z + q];
-      for (int v = 0; v < nvc; ++v) M[static_cast<size_t>(j) * nvc + v] = load(&row[v * kLanes]);
-    }
-    std::memcpy(keep.data(), k, D * sizeof(float));
-    std::memcpy(gain.data(), g, D * sizeof(float));
   }
 
   // δ_t = keep ⊙ δ_{t+1} + gh_t + (gd_t + δ_{t+1} Wb) ⊙ (1 − d_t²), gu_t = gain ⊙ δ_t, and
@@ -389,13 +413,12 @@ struct Reverse {
 // gu_tᵀ [d_{t−1} | z_t], and one product δ_t [Wb | gain L] that gives both the
 // cotangent passed to step t − 1 and the latents' cotangent gu_t L. A null gw skips
 // the weight gradients (gw, glat and gc are then not written).
-void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, const float* zs,
-                  const float* keep, const float* gain, const float* gh, const float* gd, const float* ds,
-                  const float* d0, float* gu_out, float* gw, float* glat, float* gz, float* gc, float* gh0,
-                  float* gd0) {
+void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float* zs, const float* gh,
+                   const float* gd, const float* ds, const float* d0, float* gu_out, float* gw, float* glat, float* gz,
+                   float* gc, float* gh0, float* gd0) {
   const int S = z.S, D = z.D, Z = z.Z;
   const int64_t n = static_cast<int64_t>(S) * D;
-  Reverse r(z, wb + b * D * D, lat + b * D * Z, keep + b * D, gain + b * D, loop_scratch());
+  Reverse r(z, plan, loop_scratch());
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t at = (b * z.T + t) * n;
     const float* const ahead[3] = {gh && t > 0 ? gh + at - n : nullptr, gd && t > 0 ? gd + at - n : nullptr,
@@ -427,6 +450,16 @@ void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, 
       gh0[b * n + s * D + i] = r.keep[i] * r.total[static_cast<size_t>(s) * r.P + i];
       gd0[b * n + s * D + i] = r.back[static_cast<size_t>(s) * r.PC + i];
     }
+}
+
+void backward_one(const Sizes& z, int64_t b, const float* wb, const float* lat, const float* zs,
+                  const float* keep, const float* gain, const float* gh, const float* gd, const float* ds,
+                  const float* d0, float* gu_out, float* gw, float* glat, float* gz, float* gc, float* gh0,
+                  float* gd0) {
+  const int64_t D = z.D, Z = z.Z;
+  LeakyPlan& p = loop_scratch().plan;
+  plan_reverse(z.D, z.Z, wb + b * D * D, lat + b * D * Z, keep + b * D, gain + b * D, p);
+  backward_loop(z, b, p, zs, gh, gd, ds, d0, gu_out, gw, glat, gz, gc, gh0, gd0);
 }
 
 // The kernels' own worker threads. fn(b) runs for b in [0, B) on the calling thread
@@ -649,17 +682,22 @@ ffi::Error Backward(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd,
 
 }  // namespace
 
-void pvrnn::leaky_forward(const LoopSizes& z, const float* w, const float* lat, const float* zs, const float* c,
-                          const float* h0, const float* d0, const float* keep, const float* gain, float* hs,
-                          float* ds) {
-  forward_one(Sizes{1, z.T, z.S, z.D, z.Z}, 0, w, lat, zs, c, nullptr, h0, d0, keep, gain, hs, ds);
+void pvrnn::plan_leaky(const LoopSizes& z, const float* w, const float* wb, const float* lat, const float* c,
+                       const float* keep, const float* gain, LeakyPlan* plan) {
+  plan->size = z;
+  plan_forward(z.S, z.D, z.Z, w, lat, c, keep, gain, *plan);
+  plan_reverse(z.D, z.Z, wb, lat, keep, gain, *plan);
 }
 
-void pvrnn::leaky_backward(const LoopSizes& z, const float* wb, const float* lat, const float* zs, const float* keep,
-                           const float* gain, const float* gd, const float* ds, const float* d0, float* gz,
-                           float* gh0, float* gd0) {
-  backward_one(Sizes{1, z.T, z.S, z.D, z.Z}, 0, wb, lat, zs, keep, gain, nullptr, gd, ds, d0, nullptr, nullptr,
-               nullptr, gz, nullptr, gh0, gd0);
+void pvrnn::leaky_forward(const LeakyPlan& p, const float* zs, const float* h0, const float* d0, float* hs,
+                          float* ds) {
+  forward_loop(Sizes{1, p.size.T, p.size.S, p.size.D, p.size.Z}, p, zs, nullptr, h0, d0, hs, ds);
+}
+
+void pvrnn::leaky_backward(const LeakyPlan& p, const float* zs, const float* gd, const float* ds, const float* d0,
+                           float* gz, float* gh0, float* gd0) {
+  backward_loop(Sizes{1, p.size.T, p.size.S, p.size.D, p.size.Z}, 0, p, zs, nullptr, gd, ds, d0, nullptr, nullptr,
+                nullptr, gz, nullptr, gh0, gd0);
 }
 
 void pvrnn::parallel_for_each(int64_t B, double work, const std::function<void(int64_t)>& fn) {
