@@ -191,11 +191,15 @@ class Window {
     }
     // the loop's inputs: the association's one step ahead (none after the last)
     float* z_in = mem_.z_in.data();
+    const int64_t ahead = z_.lead_latents;
     for (int64_t t = 0; t < H; ++t)
       for (int64_t s = 0; s < S; ++s) {
         const int64_t row = (t * S + s) * all;
-        for (int64_t q = 0; q < all; ++q)
-          z_in[row + q] = q >= z_.lead_latents ? zs[row + q] : t + 1 < H ? zs[row + S * all + q] : 0.0f;
+        if (t + 1 < H)
+          std::memcpy(z_in + row, zs + row + S * all, ahead * sizeof(float));
+        else
+          std::fill(z_in + row, z_in + row + ahead, 0.0f);
+        std::memcpy(z_in + row + ahead, zs + row + ahead, (all - ahead) * sizeof(float));
       }
     leaky_forward(mem_.plan, z_in, h0, d0, mem_.hs.data(), loop_states());
   }
@@ -210,16 +214,16 @@ class Window {
     leaky_backward(mem_.plan, mem_.z_in.data(), gds, loop_states(), d0, gz_in, mem_.gh0.data(), mem_.gd0_loop.data());
     // the latents' cotangent per step: undo the association's shift, add its step 0's share
     float* gz = mem_.gz.data();
-    std::fill(gz, gz + H * S * all, 0.0f);
+    const int64_t ahead = z_.lead_latents;
     for (int64_t t = 0; t < H; ++t)
       for (int64_t s = 0; s < S; ++s) {
         const int64_t row = (t * S + s) * all;
-        for (int64_t q = 0; q < all; ++q) {
-          if (q >= z_.lead_latents)
-            gz[row + q] = gz_in[row + q];
-          else if (t + 1 < H)
-            gz[row + S * all + q] += gz_in[row + q];
-        }
+        // step t's association latents entered the loop at iteration t − 1 (step 0's: before it, below)
+        if (t > 0)
+          std::memcpy(gz + row, gz_in + row - S * all, ahead * sizeof(float));
+        else
+          std::fill(gz + row, gz + row + ahead, 0.0f);
+        std::memcpy(gz + row + ahead, gz_in + row + ahead, (all - ahead) * sizeof(float));
       }
     for (int64_t s = 0; s < S; ++s)
       for (int64_t i = 0; i < lead; ++i) {
@@ -274,13 +278,16 @@ class Window {
                    g_sensory, g_lead, gpost);
     // hist step k's cotangent: g_lead of step k, g_sensory of step k − 1, g_cur of step k − 2
     float *gds = mem_.g_ds.data(), *gd0 = mem_.gd0.data();
-    for (int64_t t = 0; t < H; ++t)
-      for (int64_t i = 0; i < n; ++i) {
-        float g = g_cur[t * n + i];
-        if (t + 1 < H) g += g_sensory[(t + 1) * n + i];
-        if (t + 2 < H) g += g_lead[(t + 2) * n + i];
-        gds[t * n + i] = g;
-      }
+    for (int64_t t = 0; t < H; ++t) {
+      const float *cur = g_cur + t * n, *sensory = g_sensory + (t + 1) * n, *lead = g_lead + (t + 2) * n;
+      float* out = gds + t * n;
+      if (t + 2 < H)
+        for (int64_t i = 0; i < n; ++i) out[i] = (cur[i] + sensory[i]) + lead[i];
+      else if (t + 1 < H)
+        for (int64_t i = 0; i < n; ++i) out[i] = cur[i] + sensory[i];
+      else
+        std::memcpy(out, cur, n * sizeof(float));
+    }
     for (int64_t i = 0; i < n; ++i) gd0[i] = g_sensory[i] + (H > 1 ? g_lead[n + i] : 0.0f);
   }
 
