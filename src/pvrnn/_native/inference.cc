@@ -145,8 +145,11 @@ class Window {
     for (auto* v : {&mem.z, &mem.z_in, &mem.gz_in, &mem.gz}) sized(*v, seq * z.zall());
     for (auto* v : {&mem.hs, &mem.g_cur, &mem.g_sensory, &mem.g_lead, &mem.g_ds}) sized(*v, seq * D);
     sized(mem.hist, (z.H + 2) * z.S * D);
-    std::memcpy(mem.hist.data(), o.d_start, z.S * D * sizeof(float));
     for (auto* v : {&mem.h0, &mem.gd0, &mem.gh0, &mem.gd0_loop}) sized(*v, z.S * D);
+    // the carried state, and the loop's start before its association part is computed
+    std::memcpy(mem.hist.data(), o.d_start, z.S * D * sizeof(float));
+    std::memcpy(loop_start(), o.d_start, z.S * D * sizeof(float));
+    std::memcpy(mem.h0.data(), o.h_start, z.S * D * sizeof(float));
     for (auto* v : {&mem.grad_exe, &mem.m_exe, &mem.v_exe, &mem.exe_act}) sized(*v, z.S * 2 * z.zc);
   }
 
@@ -175,9 +178,8 @@ class Window {
         for (int64_t k = 0; k < Z; ++k) zs[row + zc + k] = q[k] + q[Z + k] * eps[row + zc + k];
       }
     // the association's step 0 from the carried state: keep ⊙ h + gain ⊙ (W_AA d + L z_0 + c)
+    // (the sensory areas' columns of h0 and d0 hold the carried state, from the constructor)
     float *h0 = mem_.h0.data(), *d0 = loop_start();
-    std::memcpy(h0, o_.h_start, S * D * sizeof(float));
-    std::memcpy(d0, o_.d_start, S * D * sizeof(float));
     for (int64_t s = 0; s < S; ++s) {
       for (int64_t i = 0; i < lead; ++i) {
         float latent = o_.c[i];
