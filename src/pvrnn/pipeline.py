@@ -38,10 +38,11 @@ _log = logging.getLogger(__name__)
 #: an epoch (3.1 ms per network-epoch of 48 × 200: the paper-scale run's 3.4 ms, alone on
 #: the machine on 2026-12-20, times 0.91, the engine of 2026-12-21 against that one in
 #: the same hour; about twice that on a busy host); the test phase per
-#: trial-step-iteration (5.3–5.8 s for 80 trials, times 0.87 likewise). ``--full``:
-#: about 1.7 h of learning.
+#: trial-step-iteration (5.3–5.8 s for 80 trials, times 0.87 likewise, times 0.53 for the
+#: native inference of 2026-12-21 against the engine before it in the same minutes).
+#: ``--full``: about 1.7 h of learning.
 _SECONDS_PER_SEQUENCE_STEP = 3.2e-7
-_SECONDS_PER_TEST_ITERATION = 5.8e-6
+_SECONDS_PER_TEST_ITERATION = 3.1e-6
 
 
 def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:
