@@ -32,7 +32,7 @@ from . import _native
 from .config import ModelConfig
 from .free_energy import free_energy, scale_sums
 from .model import State, Weights, _block_matrix, _latent_matrix, _leak, native_selected, recurrence_impl
-from .step_terms import _layout, term_matrices
+from .step_terms import _attrs, _layout, term_matrices
 
 __all__ = ["applies", "infer_window", "sum_coefficients", "weighting_is_linear"]
 
@@ -155,7 +155,6 @@ def infer_window(
     zc = executive.shape[-1]
     keep, gain = _leak(config)
     mu, sigma, readout = term_matrices(weights, config)
-    unit_offsets, latent_area, sense_area = _layout(config)[:3]
     post = jnp.concatenate(window, axis=-1)
     like = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
     call = jax.ffi.ffi_call(_native.WINDOW_INFERENCE, (like(post), like(executive)), vmap_method="broadcast_all")
@@ -177,9 +176,7 @@ def infer_window(
         *coefficients,
         mask,
         jnp.asarray(iterations, jnp.int32),
-        unit_offsets=np.asarray(unit_offsets, np.int64),
-        latent_area=np.asarray(latent_area, np.int64),
-        sense_area=np.asarray(sense_area, np.int64),
+        **_attrs(_layout(config)),
         **{k: float(v) for k, v in adam.items()},
     )
     splits = np.cumsum([a.z_units for a in config.areas])[:-1]
