@@ -158,3 +158,20 @@ def test_a_weighting_that_is_not_linear_runs_the_jax_loop(monkeypatch):
 
 def test_the_scan_choice_runs_the_jax_loop():
     assert not window_inference.applies(dataclasses.replace(ModelConfig(), recurrence="scan"))
+
+
+def test_float64_runs_the_jax_loop_with_one_warning(monkeypatch):
+    from pvrnn import recurrence
+
+    monkeypatch.setattr(recurrence, "_warned", set())
+    model, test = ModelConfig(), PhaseConfig(iterations=3)
+    with jax.enable_x64(True):
+        wide = lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a
+        net, state = jax.tree.map(wide, _step(model, test, t=test.window + 1))
+        with pytest.warns(RuntimeWarning, match="computes in float32, these arrays are float64"):
+            got = inference.infer(net, model, test, state)
+        n = jnp.int32(test.iterations)
+        want = inference._infer_jax(net, model, test, state, n)
+        for a, b in zip(jax.tree.leaves((got.window, got.executive)), jax.tree.leaves(want)):
+            assert a.dtype == jnp.float64
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

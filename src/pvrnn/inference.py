@@ -394,7 +394,8 @@ def infer(net: Network, model: ModelConfig, test: TestConfig, state: LoopState) 
     # The first window is generated open loop: no inference until it is full.
     n = jnp.where(state.t >= test.window - 1, test.iterations, 0)
     run = lambda native: lambda: native(net, model, test, state, n)
-    if test.iterations and window_inference.applies(model):
+    dtype = jnp.result_type(*jax.tree.leaves((net, state.window, state.executive, state.targets, state.carried)))
+    if test.iterations and window_inference.applies(model, dtype):
         params = jax.lax.platform_dependent(cpu=run(_infer_native), default=run(_infer_jax))
     else:
         params = _infer_jax(net, model, test, state, n)

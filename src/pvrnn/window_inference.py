@@ -98,16 +98,17 @@ def weighting_is_linear(config: ModelConfig) -> bool:
         return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
 
 
-def applies(config: ModelConfig, impl: str | None = None) -> bool:
+def applies(config: ModelConfig, dtype=jnp.float32, impl: str | None = None) -> bool:
     """Whether the test phase's inference runs natively: the recurrence runs its native
-    kernel (``config.recurrence``, float32) and F is linear in the pass's sums (else one
-    warning, and the JAX path).
+    kernel (``config.recurrence``, float32 arrays; else [`pvrnn.recurrence`][pvrnn.recurrence]'s one warning)
+    and F is linear in the pass's sums (else one warning); otherwise the JAX path.
 
     Args:
       config: the model.
+      dtype: the dtype that the arrays of the network and the window promote to.
       impl: an explicit ``impl`` of [`pvrnn.recurrence`][pvrnn.recurrence], or None for ``config.recurrence``.
     """
-    if not native_selected(recurrence_impl(config, impl), jnp.float32):
+    if not native_selected(recurrence_impl(config, impl), dtype):
         return False
     if weighting_is_linear(config):
         return True

@@ -64,5 +64,6 @@ def standard_normal(key: jax.Array, shape: tuple[int, ...], method: str = "auto"
         default=lambda k: jax.random.normal(
             jax.random.wrap_key_data(k, impl="threefry2x32") if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else k,
             shape,
+            jnp.float32,  # the kernel's dtype, also when JAX defaults to float64
         ),
     )
