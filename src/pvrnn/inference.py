@@ -367,9 +367,15 @@ def window_free_energy(
     terms = pass_terms(
         net.weights, net.biases, model, Posterior(executive, window), noise, state.targets, start=state.carried
     )
+    mask, exe_w = _window_weighting(test, state)
+    return free_energy(terms, model, mask=mask, executive_weight=exe_w)
+
+
+def _window_weighting(test: TestConfig, state: LoopState) -> tuple[Array, Array]:
+    """``free_energy``'s mask (H, 1) and executive weight (H,) over the window: its valid
+    steps, the executive KL per [`window_executive_weight`][pvrnn.free_energy.window_executive_weight]."""
     valid = _valid_steps(test, state).astype(jnp.float32)
-    exe_w = window_executive_weight(test, state.start, test.window) * valid
-    return free_energy(terms, model, mask=valid[:, None], executive_weight=exe_w)
+    return valid[:, None], window_executive_weight(test, state.start, test.window) * valid
 
 
 #: Adam's settings of the inference besides ``test.learning_rate`` (optax.adam's
@@ -425,9 +431,7 @@ def _infer_native(net: Network, model: ModelConfig, test: TestConfig, state: Loo
     H, K = test.window, _trials(state)
     draws = jax.vmap(lambda i: iteration_noise(model, test, state, i))(jnp.arange(test.iterations))
     noise = jnp.concatenate([draws.executive, *draws.areas], axis=-1)  # (N, H, K, z_C + Σz)
-    valid = _valid_steps(test, state).astype(jnp.float32)
-    exe_w = window_executive_weight(test, state.start, test.window) * valid
-    coefficients = window_inference.sum_coefficients(model, H, K, valid[:, None], exe_w)
+    coefficients = window_inference.sum_coefficients(model, H, K, *_window_weighting(test, state))
     area_mask, exe_mask = _inferred_mask(model, test)
     mask = np.concatenate(
         [np.full(model.executive_z_units, exe_mask)] + [np.full(a.z_units, m) for a, m in zip(model.areas, area_mask)]
