@@ -61,12 +61,17 @@ def sum_coefficients(
     per_step = jnp.zeros((steps, sequences))
     se = tuple(per_step for _ in config.sensory)
     kls = tuple(per_step for _ in config.areas)
+    g_se, g_kl, g_exe = _gradient_by_sums(config, mask, executive_weight, se, kls, jnp.zeros(sequences))
+    return jnp.stack(g_kl, axis=-1), jnp.stack(g_se, axis=-1), g_exe
+
+
+def _gradient_by_sums(config: ModelConfig, mask: Array, executive_weight: Array, se, kls, kl_exe):
+    """∂F/∂(se, kls, kl_exe) at the sums given, F through ``scale_sums`` and ``free_energy``."""
 
     def total(se, kls, kl_exe):
         return free_energy(scale_sums(se, kls, kl_exe, config), config, mask=mask, executive_weight=executive_weight)
 
-    g_se, g_kl, g_exe = jax.grad(total, argnums=(0, 1, 2))(se, kls, jnp.zeros(sequences))
-    return jnp.stack(g_kl, axis=-1), jnp.stack(g_se, axis=-1), g_exe
+    return jax.grad(total, argnums=(0, 1, 2))(se, kls, kl_exe)
 
 
 def weighting_is_linear(config: ModelConfig) -> bool:
@@ -80,17 +85,13 @@ def weighting_is_linear(config: ModelConfig) -> bool:
     steps, sequences = 3, 2
 
     def grads_at(k):
-        ones = jnp.ones((steps, 1))
         se = tuple(jax.random.uniform(jax.random.fold_in(k, i), (steps, sequences)) for i in range(len(config.sensory)))
         kls = tuple(
             jax.random.uniform(jax.random.fold_in(k, 50 + i), (steps, sequences)) for i in range(len(config.areas))
         )
         kl_exe = jax.random.uniform(jax.random.fold_in(k, 99), (sequences,))
-
-        def total(se, kls, kl_exe):
-            return free_energy(scale_sums(se, kls, kl_exe, config), config, mask=ones, executive_weight=jnp.ones(steps))
-
-        return jax.tree_util.tree_leaves(jax.grad(total, argnums=(0, 1, 2))(se, kls, kl_exe))
+        grads = _gradient_by_sums(config, jnp.ones((steps, 1)), jnp.ones(steps), se, kls, kl_exe)
+        return jax.tree_util.tree_leaves(grads)
 
     with jax.ensure_compile_time_eval():  # concrete values even while a program is traced
         key = jax.random.key(0)

@@ -73,7 +73,7 @@ struct Operands {
 
 // Each thread's storage, reused by later calls.
 struct Scratch {
-  std::vector<float> wb, act, is_mean, exe_is_mean, recurrent, z, z_in, h0, hist, hs, g_cur, g_sensory, g_lead, g_ds,
+  std::vector<float> act, is_mean, exe_is_mean, recurrent, z, z_in, h0, hist, hs, g_cur, g_sensory, g_lead, g_ds,
       gd0, gpost, gz_in, gh0, gd0_loop, gz, grad_win, grad_exe, m_win, v_win, m_exe, v_exe, exe_act;
   LeakyPlan plan;
 };
@@ -127,10 +127,7 @@ class Window {
   Window(const Sizes& z, const TermsShape& terms, const Operands& o, Scratch& mem)
       : z_(z), terms_(terms), o_(o), mem_(mem) {
     const int64_t D = z.D, seq = z.H * z.S;
-    float* wb = sized(mem.wb, D * D);
-    for (int64_t i = 0; i < D; ++i)
-      for (int64_t j = 0; j < D; ++j) wb[i * D + j] = o.gain[i] * o.w[i * D + j];
-    plan_leaky(LoopSizes{z.H, z.S, z.D, z.zall()}, o.w, wb, o.lat, o.c, o.keep, o.gain, &mem.plan);
+    plan_leaky(LoopSizes{z.H, z.S, z.D, z.zall()}, o.w, o.lat, o.c, o.keep, o.gain, &mem.plan);
     mean_pattern(seq, z.Z, sized(mem.is_mean, seq * 2 * z.Z));
     mean_pattern(z.S, z.zc, sized(mem.exe_is_mean, z.S * 2 * z.zc));
     // the association's recurrent input at its step 0, W_AA d (the carried state's: the same every iteration)

@@ -242,12 +242,12 @@ struct LeakyPlan {
   std::vector<vf> forward, forward_latent;   // Wᵀdiag(gain), Lᵀdiag(gain): rows of padded vectors
   std::vector<float> bias, keep_t, gain_t, bias_t;  // gain ⊙ c; keep, gain and gain ⊙ c tiled S times
   std::vector<vf> reverse;                   // [Wb | diag(gain) L] rows of padded vectors
-  std::vector<float> keep, gain, row;        // padded to whole vectors; row: scratch of the build
+  std::vector<float> keep, gain, row, wb;    // padded to whole vectors; row, wb: scratch of the build
 };
 
-// w (D, D) and lat (D, Z) [out, in], wb = diag(gain) w, c, keep, gain (D,).
-void plan_leaky(const LoopSizes& z, const float* w, const float* wb, const float* lat, const float* c,
-                const float* keep, const float* gain, LeakyPlan* plan);
+// w (D, D) and lat (D, Z) [out, in], c, keep, gain (D,).
+void plan_leaky(const LoopSizes& z, const float* w, const float* lat, const float* c, const float* keep,
+                const float* gain, LeakyPlan* plan);
 
 // hs, ds (T, S, D) of h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c), d_t = tanh h_t;
 // zs (T, S, Z), h0, d0 (S, D).

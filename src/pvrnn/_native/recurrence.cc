@@ -318,10 +318,6 @@ void unpad_columns(const std::vector<vf>& G, int rows, int nv, int first, int wi
   }
 }
 
-// The reverse pass's per-element state of one batch element, in the calling thread's
-// storage (LoopScratch; ``assign`` keeps its capacity, so a later call allocates
-// nothing). Rows are padded to whole vectors (P floats for D units, PC for the D + Z
-// columns of the combined products); padded lanes hold zeros.
 // The reverse loop's operands that depend only on the weights: D rows of nvc vectors
 // [Wb_j | gain_j L_j] (the step back and the latents' share), keep and gain padded.
 void plan_reverse(int D, int Z, const float* wb, const float* lat, const float* k, const float* g, LeakyPlan& p) {
@@ -340,6 +336,10 @@ void plan_reverse(int D, int Z, const float* wb, const float* lat, const float* 
   std::memcpy(p.gain.data(), g, D * sizeof(float));
 }
 
+// The reverse pass's per-element state of one batch element, in the calling thread's
+// storage (LoopScratch; ``assign`` keeps its capacity, so a later call allocates
+// nothing). Rows are padded to whole vectors (P floats for D units, PC for the D + Z
+// columns of the combined products); padded lanes hold zeros.
 struct Reverse {
   int S, D, Z, nv, nvc, P, PC;
   const std::vector<vf>& M;          // plan_reverse's matrix
@@ -682,11 +682,16 @@ ffi::Error Backward(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd,
 
 }  // namespace
 
-void pvrnn::plan_leaky(const LoopSizes& z, const float* w, const float* wb, const float* lat, const float* c,
-                       const float* keep, const float* gain, LeakyPlan* plan) {
+void pvrnn::plan_leaky(const LoopSizes& z, const float* w, const float* lat, const float* c, const float* keep,
+                       const float* gain, LeakyPlan* plan) {
   plan->size = z;
   plan_forward(z.S, z.D, z.Z, w, lat, c, keep, gain, *plan);
-  plan_reverse(z.D, z.Z, wb, lat, keep, gain, *plan);
+  // Wb = diag(gain) W, as the FFI reverse pass receives it (the same float products)
+  std::vector<float>& wb = plan->wb;
+  wb.resize(static_cast<size_t>(z.D) * z.D);
+  for (int64_t i = 0; i < z.D; ++i)
+    for (int64_t j = 0; j < z.D; ++j) wb[i * z.D + j] = gain[i] * w[i * z.D + j];
+  plan_reverse(z.D, z.Z, wb.data(), lat, keep, gain, *plan);
 }
 
 void pvrnn::leaky_forward(const LeakyPlan& p, const float* zs, const float* h0, const float* d0, float* hs,
