@@ -13,6 +13,7 @@ import pytest
 
 from helpers import NATIVE_REQUIRED
 from pvrnn import _native, inference, window_inference
+from pvrnn import free_energy as free_energy_module
 from pvrnn import model as M
 from pvrnn.config import ModelConfig
 from pvrnn.config import TestConfig as PhaseConfig
@@ -132,7 +133,7 @@ def test_sum_coefficients_are_the_free_energy_weights():
     model = ModelConfig()
     mask = jnp.asarray([1.0, 1.0, 0.0])[:, None]
     exe_w = jnp.asarray([1.0, 0.0, 1.0])
-    gkl, gpe, gexe = window_inference.sum_coefficients(model, 3, 2, mask, exe_w)
+    gkl, gpe, gexe = free_energy_module.sum_coefficients(model, 3, 2, mask, exe_w)
     for a, area in enumerate(model.areas):
         np.testing.assert_allclose(gkl[..., a], mask * np.ones((3, 2)) * area.meta_prior / area.z_units, rtol=1e-6)
     for k, area in enumerate(model.sensory):
@@ -143,12 +144,12 @@ def test_sum_coefficients_are_the_free_energy_weights():
 
 def test_a_weighting_that_is_not_linear_runs_the_jax_loop(monkeypatch):
     window_inference._warned.clear()
-    assert window_inference.weighting_is_linear(ModelConfig())
+    assert free_energy_module.weighting_is_linear(ModelConfig())
     squared = lambda terms, config, mask=None, executive_weight=None: jnp.sum(
         jnp.stack([jnp.sum(k**2) for k in terms.kl])
     )
-    monkeypatch.setattr(window_inference, "free_energy", squared)
-    assert not window_inference.weighting_is_linear(ModelConfig())
+    monkeypatch.setattr(free_energy_module, "free_energy", squared)
+    assert not free_energy_module.weighting_is_linear(ModelConfig())
     with pytest.warns(RuntimeWarning, match="not linear"):
         assert not window_inference.applies(ModelConfig())
     with warnings.catch_warnings():

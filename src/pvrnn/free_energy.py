@@ -9,6 +9,13 @@ phase over its sliding window ([docs/model.md#test-phase](../model.md#test-phase
 e_t, where the executive KL counts: [`executive_weight_once`][pvrnn.free_energy.executive_weight_once] in learning (at
 t = 0, once per sequence), [`window_executive_weight`][pvrnn.free_energy.window_executive_weight] in the test phase (per
 ``test.executive_kl`` and the published code's variant, [docs/semantics.md](../semantics.md)).
+
+F is linear in the per-step sums a pass computes (every area's KL, every sensory area's
+squared error, the executive's KL):
+[`sum_coefficients`][pvrnn.free_energy.sum_coefficients] gives its derivatives by them,
+which the native paths of both phases multiply by, and
+[`weighting_is_linear`][pvrnn.free_energy.weighting_is_linear] checks that an edited
+weighting still is (else those paths differentiate F as JAX operations).
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import operator
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .config import ModelConfig, TestConfig
 from .model import Gaussian, Trajectory, pytree_dataclass
@@ -35,6 +43,8 @@ __all__ = [
     "window_executive_weight",
     "free_energy_per_step",
     "free_energy",
+    "sum_coefficients",
+    "weighting_is_linear",
 ]
 
 Array = jax.Array
@@ -224,3 +234,64 @@ def free_energy(
     if mask is not None:
         per_step = per_step * mask
     return jnp.sum(per_step)
+
+
+def sum_coefficients(
+    config: ModelConfig, steps: int, sequences: int, mask: Array, executive_weight: Array
+) -> tuple[Array, Array, Array]:
+    """∂F/∂ of the per-step sums that a pass computes, for F of
+    [`pvrnn.free_energy.free_energy`][pvrnn.free_energy.free_energy] with ``mask`` and ``executive_weight``.
+
+    Args:
+      config: the model.
+      steps: T.
+      sequences: S.
+      mask: (T, S) or (T, 1) which steps count.
+      executive_weight: (T,) e_t.
+    Returns:
+      gkl: (T, S, areas) by every area's KL summed over its latents;
+      gpe: (T, S, sensory areas) by every sensory area's ‖x − x̂‖²;
+      gexe: (S,) by the executive's KL summed over its latents.
+    Exact when F is linear in these sums ([`weighting_is_linear`][pvrnn.free_energy.weighting_is_linear]).
+    """
+    per_step = jnp.zeros((steps, sequences))
+    se = tuple(per_step for _ in config.sensory)
+    kls = tuple(per_step for _ in config.areas)
+    g_se, g_kl, g_exe = _gradient_by_sums(config, mask, executive_weight, se, kls, jnp.zeros(sequences))
+    return jnp.stack(g_kl, axis=-1), jnp.stack(g_se, axis=-1), g_exe
+
+
+def _gradient_by_sums(config: ModelConfig, mask: Array, executive_weight: Array, se, kls, kl_exe):
+    """∂F/∂(se, kls, kl_exe) at the sums given, F through ``scale_sums`` and ``free_energy``."""
+
+    def total(se, kls, kl_exe):
+        return free_energy(scale_sums(se, kls, kl_exe, config), config, mask=mask, executive_weight=executive_weight)
+
+    return jax.grad(total, argnums=(0, 1, 2))(se, kls, kl_exe)
+
+
+def weighting_is_linear(config: ModelConfig) -> bool:
+    """Whether F's derivatives by the sums are the same at two random points (so F is
+    linear in them, as the native path assumes), evaluated eagerly even while a program
+    is traced.
+
+    Args:
+      config: the model (the areas, meta-priors and scalings F uses).
+    """
+    steps, sequences = 3, 2
+
+    def grads_at(k):
+        se = tuple(jax.random.uniform(jax.random.fold_in(k, i), (steps, sequences)) for i in range(len(config.sensory)))
+        kls = tuple(
+            jax.random.uniform(jax.random.fold_in(k, 50 + i), (steps, sequences)) for i in range(len(config.areas))
+        )
+        kl_exe = jax.random.uniform(jax.random.fold_in(k, 99), (sequences,))
+        grads = _gradient_by_sums(config, jnp.ones((steps, 1)), jnp.ones(steps), se, kls, kl_exe)
+        return jax.tree_util.tree_leaves(grads)
+
+    # one compiled program (about 0.2 s) rather than its operations one by one (about 1.5 s,
+    # each compiled on first use), evaluated even while a program is traced
+    both = jax.jit(lambda key: (grads_at(jax.random.fold_in(key, 1)), grads_at(jax.random.fold_in(key, 2))))
+    with jax.ensure_compile_time_eval():
+        a, b = both(jax.random.key(0))
+        return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))

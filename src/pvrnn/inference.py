@@ -46,6 +46,7 @@ from .free_energy import (
     free_energy_terms,
     kl_divergence,
     standard_normal_like,
+    sum_coefficients,
     window_executive_weight,
 )
 from .model import (
@@ -431,7 +432,7 @@ def _infer_native(net: Network, model: ModelConfig, test: TestConfig, state: Loo
     H, K = test.window, _trials(state)
     draws = jax.vmap(lambda i: iteration_noise(model, test, state, i))(jnp.arange(test.iterations))
     noise = jnp.concatenate([draws.executive, *draws.areas], axis=-1)  # (N, H, K, z_C + Σz)
-    coefficients = window_inference.sum_coefficients(model, H, K, *_window_weighting(test, state))
+    coefficients = sum_coefficients(model, H, K, *_window_weighting(test, state))
     area_mask, exe_mask = _inferred_mask(model, test)
     mask = np.concatenate(
         [np.full(model.executive_z_units, exe_mask)] + [np.full(a.z_units, m) for a, m in zip(model.areas, area_mask)]

@@ -28,7 +28,6 @@ import optax
 
 from .config import ExperimentConfig, ModelConfig
 from .ensemble import NOISE_TAG, LearningState, optimizer
-from .free_energy import free_energy
 from .model import (
     Noise,
     Posterior,
@@ -41,7 +40,7 @@ from .model import (
     zero_noise,
 )
 from .parallel import use_threads
-from .step_terms import pass_terms
+from .step_terms import pass_free_energy
 
 __all__ = [
     "network_free_energy",
@@ -72,8 +71,7 @@ def network_free_energy(
       model: the model section.
     """
     weights, posterior = trainable
-    terms = pass_terms(weights, biases, model, posterior, noise, targets)
-    F = free_energy(terms, model)
+    F, terms = pass_free_energy(weights, biases, model, posterior, noise, targets)
     pe = functools.reduce(operator.add, (jnp.sum(p) for p in terms.prediction_error))
     return F, (pe, F - pe)
 

@@ -3,11 +3,13 @@ prediction error and every area's KL of posterior to prior
 ([docs/model.md#free-energy](../model.md#free-energy)), straight from the latents, without a
 [`Trajectory`][pvrnn.model.Trajectory] in between.
 
-[`pass_terms`][pvrnn.step_terms.pass_terms] is what learning and the test phase's inference
-minimise. It returns the same [`FreeEnergyTerms`][pvrnn.free_energy.FreeEnergyTerms] as
+[`pass_terms`][pvrnn.step_terms.pass_terms] is what the test phase's inference minimises. It returns
+the same [`FreeEnergyTerms`][pvrnn.free_energy.FreeEnergyTerms] as
 [`pvrnn.free_energy.free_energy_terms`][pvrnn.free_energy.free_energy_terms] of
 [`pvrnn.model.generate`][pvrnn.model.generate]'s trajectory, the reference (to float32
 rounding), and the weighting stays in [`pvrnn.free_energy`][pvrnn.free_energy].
+[`pass_free_energy`][pvrnn.step_terms.pass_free_energy], F of those terms, is what learning differentiates; on the
+native path it runs the terms' reverse pass only, which gives their values too.
 
 Why a path of its own: priors, predictions, errors and KL are a few multiply-adds per
 unit, but over (T, S, D) arrays, and as separate XLA operations each reads and writes
@@ -30,7 +32,15 @@ import numpy as np
 
 from . import _native
 from .config import ModelConfig
-from .free_energy import FreeEnergyTerms, free_energy_terms, terms_from_sums
+from .free_energy import (
+    FreeEnergyTerms,
+    executive_weight_once,
+    free_energy,
+    free_energy_terms,
+    sum_coefficients,
+    terms_from_sums,
+    weighting_is_linear,
+)
 from .model import (
     Noise,
     Posterior,
@@ -44,7 +54,7 @@ from .model import (
     staggered_states,
 )
 
-__all__ = ["pass_terms", "term_matrices", "step_sums"]
+__all__ = ["pass_terms", "pass_free_energy", "term_matrices", "step_sums"]
 
 Array = jax.Array
 
@@ -82,10 +92,76 @@ def pass_terms(
     if not native_selected(impl, posterior.areas[0].dtype):
         traj = generate(weights, biases, config, posterior, noise, start=start, impl=impl)
         return free_energy_terms(traj, targets, config)
+    operands, exe_q = _sum_operands(weights, biases, config, posterior, noise, targets, start, impl)
+    kl, pe = step_sums(config, *operands)
+    return _terms(kl, pe, exe_q, config)
+
+
+def pass_free_energy(
+    weights: Weights,
+    biases: tuple[Array, ...],
+    config: ModelConfig,
+    posterior: Posterior,
+    noise: Noise,
+    targets: Array,
+    mask: Array | None = None,
+    executive_weight: Array | None = None,
+    start: State | None = None,
+    impl: str | None = None,
+) -> tuple[Array, FreeEnergyTerms]:
+    """F of a pass with latents drawn from the posterior
+    ([`pvrnn.free_energy.free_energy`][pvrnn.free_energy.free_energy] of
+    [`pass_terms`][pvrnn.step_terms.pass_terms]), and its terms; what learning differentiates.
+
+    The value is ``free_energy(pass_terms(...))``'s, and so is the gradient, to float32
+    rounding. On the native path F's derivatives by the pass's per-step sums are known
+    before the pass ([`pvrnn.free_energy.sum_coefficients`][pvrnn.free_energy.sum_coefficients],
+    when [`pvrnn.free_energy.weighting_is_linear`][pvrnn.free_energy.weighting_is_linear]),
+    so the terms' reverse pass, which computes every term anyway, gives their values too,
+    and the terms' forward pass is never run. The terms returned are values only: F's
+    gradient reaches the network through F, not through them.
+
+    Args:
+      weights: the network's weights.
+      biases: per area (d,) fixed biases.
+      config: the model.
+      posterior: the adaptive variables (executive (S, 2, z_C), per area (T, S, 2, z)).
+      noise: ε of the latents ([`pvrnn.model.draw_noise`][pvrnn.model.draw_noise]).
+      targets: (T, S, Σdim) the sensations to predict.
+      mask: (T, S) or (T, 1) which steps count; default all.
+      executive_weight: (T,) e_t; default
+        [`pvrnn.free_energy.executive_weight_once`][pvrnn.free_energy.executive_weight_once].
+      start: the state before the first step; default h = d = 0.
+      impl: an explicit ``impl`` of [`pvrnn.recurrence`][pvrnn.recurrence], or None.
+    Returns:
+      F (a scalar) and the pass's [`FreeEnergyTerms`][pvrnn.free_energy.FreeEnergyTerms].
+    """
+    impl = recurrence_impl(config, impl)
+    T, S = posterior.areas[0].shape[:2]
+    native = native_selected(impl, posterior.areas[0].dtype) and _native.available()
+    start = initial_state(config, S) if start is None else start
+    if not (native and weighting_is_linear(config)):
+        terms = pass_terms(weights, biases, config, posterior, noise, targets, start, impl)
+        return free_energy(terms, config, mask, executive_weight), terms
+    operands, exe_q = _sum_operands(weights, biases, config, posterior, noise, targets, start, impl)
+    weighting = (
+        jnp.ones((T, 1)) if mask is None else mask,
+        executive_weight_once(T) if executive_weight is None else executive_weight,
+    )
+    g_kl, g_pe, _ = sum_coefficients(config, T, S, *weighting)
+    zero, kl, pe = _sums_with_slope(_layout(config) + (True,), g_kl, g_pe, *operands)
+    terms = _terms(jax.lax.stop_gradient(kl), jax.lax.stop_gradient(pe), exe_q, config)
+    # zero's gradient is Σ g·∂sums, the sums' share of F's (F is linear in them); F's
+    # value and the executive's share come from free_energy as everywhere
+    return free_energy(terms, config, mask, executive_weight) + zero, terms
+
+
+def _sum_operands(weights, biases, config, posterior, noise, targets, start, impl):
+    """The operands of [`step_sums`][pvrnn.step_terms.step_sums] for a pass, and the executive's posterior."""
     z_exe, zs, exe_q, _ = posterior_samples(posterior, noise)
     _, ds, _, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl)
-    kl, pe = step_sums(
-        config,
+    targets = jnp.broadcast_to(targets, ds.shape[:-1] + targets.shape[-1:])
+    operands = (
         ds,
         d0,
         jnp.concatenate(start.d, axis=-1),
@@ -93,6 +169,10 @@ def pass_terms(
         targets,
         *term_matrices(weights, config),
     )
+    return operands, exe_q
+
+
+def _terms(kl, pe, exe_q, config):
     return terms_from_sums(tuple(jnp.moveaxis(pe, -1, 0)), tuple(jnp.moveaxis(kl, -1, 0)), exe_q, config)
 
 
@@ -254,3 +334,51 @@ def _step_sums_bwd(layout, operands, cotangents):
 
 
 _step_sums.defvjp(_step_sums_fwd, _step_sums_bwd)
+
+
+# The sums with their reverse pass for known cotangents (g_kl, g_pe), in one call:
+# (zero, kl, pe), where only zero carries a gradient, g_zero · Σ g·∂sums. kl and pe are
+# values; their one caller (pass_free_energy) stops their gradient.
+def _slope_primal(layout, g_kl, g_pe, *operands):
+    kl, pe = _step_sums_primal(layout, *operands)
+    return jnp.zeros((), kl.dtype), kl, pe
+
+
+_sums_with_slope = jax.custom_vjp(_slope_primal, nondiff_argnums=(0,))
+
+
+def _reverse_with_sums_native(layout, operands, g_kl, g_pe):
+    like = [jax.ShapeDtypeStruct(x.shape, x.dtype) for i, x in enumerate(operands) if i != 4]
+    like += [jax.ShapeDtypeStruct(g_kl.shape, g_kl.dtype), jax.ShapeDtypeStruct(g_pe.shape, g_pe.dtype)]
+    call = jax.ffi.ffi_call(_native.TERMS_BACKWARD_SUMS, tuple(like), vmap_method="broadcast_all")
+    *grads, kl, pe = call(*operands, g_kl, g_pe, **_attrs(layout))
+    return tuple(grads), kl, pe
+
+
+def _reverse_with_sums_equivalent(layout, operands, g_kl, g_pe):
+    kl, pe = _sums_equivalent(layout, *operands)
+    return _reverse_equivalent(layout, operands, g_kl, g_pe), kl, pe
+
+
+def _slope_fwd(layout, g_kl, g_pe, *operands):
+    g_kl = jnp.broadcast_to(g_kl, operands[0].shape[:-1] + g_kl.shape[-1:])
+    g_pe = jnp.broadcast_to(g_pe, operands[0].shape[:-1] + g_pe.shape[-1:])
+    grads, kl, pe = jax.lax.platform_dependent(
+        operands,
+        g_kl,
+        g_pe,
+        cpu=lambda ops, a, b: _reverse_with_sums_native(layout, ops, a, b),
+        default=lambda ops, a, b: _reverse_with_sums_equivalent(layout, ops, a, b),
+    )
+    return (jnp.zeros((), kl.dtype), kl, pe), (grads, operands[4])
+
+
+def _slope_bwd(layout, residuals, cotangents):
+    (g_ds, g_d0, g_start, g_post, g_mu, g_sigma, g_readout), targets = residuals
+    g_zero = cotangents[0]
+    scaled = tuple(g_zero * g for g in (g_ds, g_d0, g_start, g_post))
+    matrices = tuple(g_zero * g for g in (g_mu, g_sigma, g_readout))
+    return (None, None, *scaled, jnp.zeros_like(targets), *matrices)
+
+
+_sums_with_slope.defvjp(_slope_fwd, _slope_bwd)

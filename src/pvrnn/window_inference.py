@@ -13,10 +13,10 @@ formulas of the JAX path (the samples μ + σε, the staggered loop of
 The weighting of the free energy stays in [`pvrnn.free_energy`][pvrnn.free_energy]. F is a linear
 function of the per-step sums of every area's KL and every sensory area's squared
 error (and of the executive's KL), so its derivatives with respect to those sums
-([`sum_coefficients`][pvrnn.window_inference.sum_coefficients]) are the same at every iteration: JAX takes them
-from ``free_energy`` once per step, and the kernel multiplies by them. Whether F is
-linear in them is checked when the program is traced
-([`weighting_is_linear`][pvrnn.window_inference.weighting_is_linear]); a weighting that is not (a research edit of
+([`sum_coefficients`][pvrnn.free_energy.sum_coefficients]) are the same at every iteration: JAX
+takes them from ``free_energy`` once per step, and the kernel multiplies by them.
+Whether F is linear in them is checked when the program is traced
+([`weighting_is_linear`][pvrnn.free_energy.weighting_is_linear]); a weighting that is not (a research edit of
 ``free_energy.py``) runs the JAX path instead, with one warning.
 """
 
@@ -30,73 +30,14 @@ import numpy as np
 
 from . import _native
 from .config import ModelConfig
-from .free_energy import free_energy, scale_sums
+from .free_energy import weighting_is_linear
 from .model import State, Weights, _block_matrix, _latent_matrix, _leak, native_selected, recurrence_impl
 from .step_terms import _attrs, _layout, term_matrices
 
-__all__ = ["applies", "infer_window", "sum_coefficients", "weighting_is_linear"]
+__all__ = ["applies", "infer_window"]
 
 Array = jax.Array
 _warned: set[str] = set()
-
-
-def sum_coefficients(
-    config: ModelConfig, steps: int, sequences: int, mask: Array, executive_weight: Array
-) -> tuple[Array, Array, Array]:
-    """∂F/∂ of the per-step sums that a pass computes, for F of
-    [`pvrnn.free_energy.free_energy`][pvrnn.free_energy.free_energy] with ``mask`` and ``executive_weight``.
-
-    Args:
-      config: the model.
-      steps: T.
-      sequences: S.
-      mask: (T, S) or (T, 1) which steps count.
-      executive_weight: (T,) e_t.
-    Returns:
-      gkl: (T, S, areas) by every area's KL summed over its latents;
-      gpe: (T, S, sensory areas) by every sensory area's ‖x − x̂‖²;
-      gexe: (S,) by the executive's KL summed over its latents.
-    Exact when F is linear in these sums ([`weighting_is_linear`][pvrnn.window_inference.weighting_is_linear]).
-    """
-    per_step = jnp.zeros((steps, sequences))
-    se = tuple(per_step for _ in config.sensory)
-    kls = tuple(per_step for _ in config.areas)
-    g_se, g_kl, g_exe = _gradient_by_sums(config, mask, executive_weight, se, kls, jnp.zeros(sequences))
-    return jnp.stack(g_kl, axis=-1), jnp.stack(g_se, axis=-1), g_exe
-
-
-def _gradient_by_sums(config: ModelConfig, mask: Array, executive_weight: Array, se, kls, kl_exe):
-    """∂F/∂(se, kls, kl_exe) at the sums given, F through ``scale_sums`` and ``free_energy``."""
-
-    def total(se, kls, kl_exe):
-        return free_energy(scale_sums(se, kls, kl_exe, config), config, mask=mask, executive_weight=executive_weight)
-
-    return jax.grad(total, argnums=(0, 1, 2))(se, kls, kl_exe)
-
-
-def weighting_is_linear(config: ModelConfig) -> bool:
-    """Whether F's derivatives by the sums are the same at two random points (so F is
-    linear in them, as the native path assumes), evaluated eagerly even while a program
-    is traced.
-
-    Args:
-      config: the model (the areas, meta-priors and scalings F uses).
-    """
-    steps, sequences = 3, 2
-
-    def grads_at(k):
-        se = tuple(jax.random.uniform(jax.random.fold_in(k, i), (steps, sequences)) for i in range(len(config.sensory)))
-        kls = tuple(
-            jax.random.uniform(jax.random.fold_in(k, 50 + i), (steps, sequences)) for i in range(len(config.areas))
-        )
-        kl_exe = jax.random.uniform(jax.random.fold_in(k, 99), (sequences,))
-        grads = _gradient_by_sums(config, jnp.ones((steps, 1)), jnp.ones(steps), se, kls, kl_exe)
-        return jax.tree_util.tree_leaves(grads)
-
-    with jax.ensure_compile_time_eval():  # concrete values even while a program is traced
-        key = jax.random.key(0)
-        a, b = grads_at(jax.random.fold_in(key, 1)), grads_at(jax.random.fold_in(key, 2))
-        return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
 
 
 def applies(config: ModelConfig, dtype=jnp.float32, impl: str | None = None) -> bool:
@@ -147,7 +88,7 @@ def infer_window(
       carried: the state before the window, per area (K, d).
       targets: (H, K, Σdim) the window's sensations.
       noise: (N, H, K, z_C + Σz) ε of every iteration, executive first (N ≥ iterations).
-      coefficients: (gkl, gpe, gexe) of [`sum_coefficients`][pvrnn.window_inference.sum_coefficients].
+      coefficients: (gkl, gpe, gexe) of [`sum_coefficients`][pvrnn.free_energy.sum_coefficients].
       mask: (z_C + Σz,) 1 for the latents being inferred, 0 for those left at their values.
       iterations: int32 scalar, how many Adam steps.
       adam: optax.adam's ``learning_rate``, ``b1``, ``b2`` and ``eps``.

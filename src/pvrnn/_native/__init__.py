@@ -50,6 +50,7 @@ __all__ = [
     "NORMAL",
     "TERMS_FORWARD",
     "TERMS_BACKWARD",
+    "TERMS_BACKWARD_SUMS",
     "WINDOW_INFERENCE",
     "PRUNE_AFTER_DAYS",
     "cache_dir",
@@ -66,6 +67,7 @@ BACKWARD = "pvrnn_leaky_backward"
 NORMAL = "pvrnn_normal"
 TERMS_FORWARD = "pvrnn_terms_forward"
 TERMS_BACKWARD = "pvrnn_terms_backward"
+TERMS_BACKWARD_SUMS = "pvrnn_terms_backward_sums"
 WINDOW_INFERENCE = "pvrnn_window_inference"
 #: Cached libraries unused for this many days are removed after a new build.
 PRUNE_AFTER_DAYS = 30
@@ -220,6 +222,7 @@ def _load() -> None:
     jax.ffi.register_ffi_target(NORMAL, jax.ffi.pycapsule(lib.PvrnnNormal), platform="cpu")
     jax.ffi.register_ffi_target(TERMS_FORWARD, jax.ffi.pycapsule(lib.PvrnnTermsForward), platform="cpu")
     jax.ffi.register_ffi_target(TERMS_BACKWARD, jax.ffi.pycapsule(lib.PvrnnTermsBackward), platform="cpu")
+    jax.ffi.register_ffi_target(TERMS_BACKWARD_SUMS, jax.ffi.pycapsule(lib.PvrnnTermsBackwardSums), platform="cpu")
     jax.ffi.register_ffi_target(WINDOW_INFERENCE, jax.ffi.pycapsule(lib.PvrnnWindowInference), platform="cpu")
     lib.PvrnnSetThreads.argtypes = [ctypes.c_int]
     lib.PvrnnThreads.restype = ctypes.c_int

@@ -24,6 +24,9 @@
 //       -> kl (B,T,S,A), pe (B,T,S,K)
 //   Bwd(the same operands, gkl (B,T,S,A), gpe (B,T,S,K))
 //       -> gds, gd0, gstart, gpost, gmmu, gmsig, gmx (the operands' cotangents; x gets none)
+//   BwdSums(the same as Bwd) -> Bwd's results, then kl and pe as Fwd computes them:
+//       the reverse pass recomputes every lane anyway, so where the cotangents are
+//       known before the pass (F linear in the sums, pvrnn.step_terms) one call gives both.
 // Area a holds the state columns [unit_offsets[a], unit_offsets[a + 1]); area 0 is the
 // association area, sensory area k is area k + 1. Mμ, Mσ and Mx are zero outside
 // their areas' blocks, which the kernel never reads.
@@ -298,14 +301,18 @@ struct Reverse {
   Tiles g_hist, g_adaptive, g_kl, g_pe;
   std::vector<vf> g_prev, g_cur;  // (D,) the block's cotangents of prev and cur
   bool weights;                   // whether the weight gradients are summed
+  float *kl, *pe;                 // where the terms' values go (B = 1's layout), or null: not computed
+  Tiles kl_cols, pe_cols;         // step t's values, summed as forward_one sums them
 
-  Reverse(const Shape& shape, Network& n, const float* gkl_, const float* gpe_, bool with_weights = true)
+  Reverse(const Shape& shape, Network& n, const float* gkl_, const float* gpe_, bool with_weights = true,
+          float* kl_ = nullptr, float* pe_ = nullptr)
       : z(shape), net(n), gkl(gkl_), gpe(gpe_), gmu(shape, shape.Z, shape.latent_area, 0, scratch().sums_mu),
         gsig(shape, shape.Z, shape.latent_area, 0, scratch().sums_sigma),
         gx(shape, shape.X, shape.sense_area, 1, scratch().sums_x),
         g_hist(kHistRing, shape.S, shape.D, scratch().g_hist), g_adaptive(1, shape.S, 2 * shape.Z, scratch().g_adaptive),
         g_kl(1, shape.S, shape.A, scratch().g_kl), g_pe(1, shape.S, shape.K, scratch().g_pe), g_prev(shape.D),
-        g_cur(shape.D), weights(with_weights) {
+        g_cur(shape.D), weights(with_weights), kl(kl_), pe(pe_), kl_cols(1, shape.S, shape.A, scratch().out_a),
+        pe_cols(1, shape.S, shape.K, scratch().out_b) {
     g_hist.zero(z.T + 1);
     g_hist.zero(z.T);
   }
@@ -316,12 +323,19 @@ struct Reverse {
     g_kl.fill(gkl + t * z.S * z.A, t);
     g_pe.fill(gpe + t * z.S * z.K, t);
     g_hist.zero(t);
+    if (kl) {  // only with kSums
+      kl_cols.zero(t);
+      pe_cols.zero(t);
+    }
     if (t > 0) {
       prefetch(gkl + (t - 1) * z.S * z.A, z.S * z.A * sizeof(float));
       prefetch(gpe + (t - 1) * z.S * z.K, z.S * z.K * sizeof(float));
     }
   }
 
+  // kSums: whether the terms' values are summed too (a template parameter, so that the
+  // pass without them compiles as it did before they existed)
+  template <bool kSums>
   void latent(int64_t q, int64_t t, int64_t s, int n) {
     const int64_t a = z.latent_area[q];
     const vf gk = load_mask(g_kl.at(t, a) + s, n);
@@ -331,6 +345,10 @@ struct Reverse {
     const vf gl = gk * (1.0f - (v.diff * v.diff + v.sq2) * v.inv);
     store_mask(g_adaptive.at(t, q) + s, gk * scaled * (1.0f - v.mu_q * v.mu_q), n);
     store_mask(g_adaptive.at(t, z.Z + q) + s, gk * (v.sq2 * v.inv - 1.0f), n);
+    if constexpr (kSums) {
+      float* out = kl_cols.at(t, a) + s;
+      store_mask(out, load_mask(out, n) + v.kl(), n);
+    }
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
       if (weights) {
         gmu.at(j, q) += gm * net.prev[j];
@@ -340,10 +358,15 @@ struct Reverse {
     }
   }
 
+  template <bool kSums>
   void sensed(int64_t c, int64_t t, int64_t s, int n) {
     const vf gp = load_mask(g_pe.at(t, z.sense_area[c]) + s, n);
     const Sensed v(net, c, t, s, n);
     const vf gy = gp * -2.0f * v.error * (1.0f - v.prediction * v.prediction);
+    if constexpr (kSums) {
+      float* out = pe_cols.at(t, z.sense_area[c]) + s;
+      store_mask(out, load_mask(out, n) + v.error * v.error, n);
+    }
     const int64_t a = z.sense_area[c] + 1;
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
       if (weights) gx.at(j, c) += gy * net.cur[j];
@@ -376,6 +399,7 @@ struct HistCotangents {
 
 // Steps run from the last to the first, as a reverse pass fused into the
 // recurrence's own would run them: the weight gradients' sums then come out the same.
+template <bool kSums>
 void backward_one(const Shape& z, Network& net, Reverse& r, const HistCotangents& out, float* g_post) {
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t back = z.T - 1 - t;  // steps done before this one
@@ -391,8 +415,8 @@ void backward_one(const Shape& z, Network& net, Reverse& r, const HistCotangents
       net.load_block(t, s, n);
       std::fill(r.g_prev.begin(), r.g_prev.end(), vf{});
       std::fill(r.g_cur.begin(), r.g_cur.end(), vf{});
-      for (int64_t q = 0; q < z.Z; ++q) r.latent(q, t, s, n);
-      for (int64_t c = 0; c < z.X; ++c) r.sensed(c, t, s, n);
+      for (int64_t q = 0; q < z.Z; ++q) r.latent<kSums>(q, t, s, n);
+      for (int64_t c = 0; c < z.X; ++c) r.sensed<kSums>(c, t, s, n);
       r.spread(t, s, n);
     }
     if (r.weights && (back % kStepsPerSum == kStepsPerSum - 1 || t == 0)) {
@@ -401,6 +425,10 @@ void backward_one(const Shape& z, Network& net, Reverse& r, const HistCotangents
       r.gx.end();
     }
     r.g_adaptive.write(g_post + t * z.S * 2 * z.Z, t);
+    if constexpr (kSums) {
+      r.kl_cols.write(r.kl + t * z.S * z.A, t);
+      r.pe_cols.write(r.pe + t * z.S * z.K, t);
+    }
     r.g_hist.write(out.step(t + 2), t + 2);  // hist step t + 2 got its last share now
     if (t > 0) {
       prefetch_for_write(g_post + (t - 1) * z.S * 2 * z.Z, z.S * 2 * z.Z * sizeof(float));
@@ -472,9 +500,10 @@ ffi::Error Forward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msig
   return ffi::Error::Success();
 }
 
-ffi::Error Backward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msig, F32 mx, F32 gkl, F32 gpe,
-                    R32 gds, R32 gd0, R32 gstart, R32 gpost, R32 gmmu, R32 gmsig, R32 gmx,
-                    Ints unit_offsets, Ints latent_area, Ints sense_area) {
+// The reverse pass of every network; kl and pe null or where the terms' values go.
+ffi::Error reverse_all(F32& ds, F32& d0, F32& start, F32& post, F32& x, F32& mmu, F32& msig, F32& mx, F32& gkl,
+                       F32& gpe, R32& gds, R32& gd0, R32& gstart, R32& gpost, R32& gmmu, R32& gmsig, R32& gmx,
+                       float* p_kl, float* p_pe, Ints unit_offsets, Ints latent_area, Ints sense_area) {
   Shape z;
   ffi::Error err = shape_of(ds.dimensions(), post.dimensions(), x.dimensions(), gkl.dimensions(), gpe.dimensions(),
                             unit_offsets, latent_area, sense_area, &z);
@@ -497,14 +526,34 @@ ffi::Error Backward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msi
   parallel_for_each(z.B, 2.0 * work_of(z), [&](int64_t b) {
     const int64_t seq = z.T * z.S, state = z.S * z.D;
     Network net(z, b, p_ds, p_d0, p_start, p_post, p_x, p_mmu, p_msig, p_mx);
-    Reverse r(z, net, p_gkl + b * seq * z.A, p_gpe + b * seq * z.K);
+    Reverse r(z, net, p_gkl + b * seq * z.A, p_gpe + b * seq * z.K, true, p_kl ? p_kl + b * seq * z.A : nullptr,
+              p_pe ? p_pe + b * seq * z.K : nullptr);
     const HistCotangents out{p_gstart + b * state, p_gd0 + b * state, p_gds + b * seq * z.D, state};
-    backward_one(z, net, r, out, p_gpost + b * seq * 2 * z.Z);
+    if (p_kl)
+      backward_one<true>(z, net, r, out, p_gpost + b * seq * 2 * z.Z);
+    else
+      backward_one<false>(z, net, r, out, p_gpost + b * seq * 2 * z.Z);
     r.gmu.write(p_gmmu + b * z.D * z.Z);
     r.gsig.write(p_gmsig + b * z.D * z.Z);
     r.gx.write(p_gmx + b * z.D * z.X);
   });
   return ffi::Error::Success();
+}
+
+ffi::Error Backward(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msig, F32 mx, F32 gkl, F32 gpe,
+                    R32 gds, R32 gd0, R32 gstart, R32 gpost, R32 gmmu, R32 gmsig, R32 gmx,
+                    Ints unit_offsets, Ints latent_area, Ints sense_area) {
+  return reverse_all(ds, d0, start, post, x, mmu, msig, mx, gkl, gpe, gds, gd0, gstart, gpost, gmmu, gmsig, gmx,
+                     nullptr, nullptr, unit_offsets, latent_area, sense_area);
+}
+
+ffi::Error BackwardSums(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32 msig, F32 mx, F32 gkl, F32 gpe,
+                        R32 gds, R32 gd0, R32 gstart, R32 gpost, R32 gmmu, R32 gmsig, R32 gmx, R32 kl, R32 pe,
+                        Ints unit_offsets, Ints latent_area, Ints sense_area) {
+  PVRNN_CHECK(kl->element_count() == gkl.element_count() && pe->element_count() == gpe.element_count(),
+              "the terms");
+  return reverse_all(ds, d0, start, post, x, mmu, msig, mx, gkl, gpe, gds, gd0, gstart, gpost, gmmu, gmsig, gmx,
+                     kl->typed_data(), pe->typed_data(), unit_offsets, latent_area, sense_area);
 }
 
 }  // namespace
@@ -514,7 +563,7 @@ void pvrnn::terms_backward(const TermsShape& z, const float* ds, const float* d0
                            const float* gkl, const float* gpe, float* gds, float* gd0, float* gstart, float* gpost) {
   Network net(z, 0, ds, d0, start, post, x, mmu, msig, mx);
   Reverse r(z, net, gkl, gpe, false);
-  backward_one(z, net, r, HistCotangents{gstart, gd0, gds, z.S * z.D}, gpost);
+  backward_one<false>(z, net, r, HistCotangents{gstart, gd0, gds, z.S * z.D}, gpost);
 }
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsForward, Forward,
@@ -552,6 +601,31 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackward, Backward,
                                   .Ret<F32>()  // gmmu
                                   .Ret<F32>()  // gmsig
                                   .Ret<F32>()  // gmx
+                                  .Attr<Ints>("unit_offsets")
+                                  .Attr<Ints>("latent_area")
+                                  .Attr<Ints>("sense_area"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackwardSums, BackwardSums,
+                              ffi::Ffi::Bind()
+                                  .Arg<F32>()  // ds
+                                  .Arg<F32>()  // d0
+                                  .Arg<F32>()  // start
+                                  .Arg<F32>()  // post
+                                  .Arg<F32>()  // x
+                                  .Arg<F32>()  // mmu
+                                  .Arg<F32>()  // msig
+                                  .Arg<F32>()  // mx
+                                  .Arg<F32>()  // gkl (B,T,S,A)
+                                  .Arg<F32>()  // gpe (B,T,S,K)
+                                  .Ret<F32>()  // gds
+                                  .Ret<F32>()  // gd0
+                                  .Ret<F32>()  // gstart
+                                  .Ret<F32>()  // gpost
+                                  .Ret<F32>()  // gmmu
+                                  .Ret<F32>()  // gmsig
+                                  .Ret<F32>()  // gmx
+                                  .Ret<F32>()  // kl (B,T,S,A)
+                                  .Ret<F32>()  // pe (B,T,S,K)
                                   .Attr<Ints>("unit_offsets")
                                   .Attr<Ints>("latent_area")
                                   .Attr<Ints>("sense_area"));
