@@ -582,48 +582,40 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsForward, Forward,
                                   .Attr<Ints>("latent_area")
                                   .Attr<Ints>("sense_area"));
 
+namespace {
+
+// What both reverse handlers take and the cotangents they return.
+auto reverse_binding() {
+  return ffi::Ffi::Bind()
+      .Arg<F32>()   // ds
+      .Arg<F32>()   // d0
+      .Arg<F32>()   // start
+      .Arg<F32>()   // post
+      .Arg<F32>()   // x
+      .Arg<F32>()   // mmu
+      .Arg<F32>()   // msig
+      .Arg<F32>()   // mx
+      .Arg<F32>()   // gkl (B,T,S,A)
+      .Arg<F32>()   // gpe (B,T,S,K)
+      .Ret<F32>()   // gds
+      .Ret<F32>()   // gd0
+      .Ret<F32>()   // gstart
+      .Ret<F32>()   // gpost
+      .Ret<F32>()   // gmmu
+      .Ret<F32>()   // gmsig
+      .Ret<F32>();  // gmx
+}
+
+}  // namespace
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackward, Backward,
-                              ffi::Ffi::Bind()
-                                  .Arg<F32>()  // ds
-                                  .Arg<F32>()  // d0
-                                  .Arg<F32>()  // start
-                                  .Arg<F32>()  // post
-                                  .Arg<F32>()  // x
-                                  .Arg<F32>()  // mmu
-                                  .Arg<F32>()  // msig
-                                  .Arg<F32>()  // mx
-                                  .Arg<F32>()  // gkl (B,T,S,A)
-                                  .Arg<F32>()  // gpe (B,T,S,K)
-                                  .Ret<F32>()  // gds
-                                  .Ret<F32>()  // gd0
-                                  .Ret<F32>()  // gstart
-                                  .Ret<F32>()  // gpost
-                                  .Ret<F32>()  // gmmu
-                                  .Ret<F32>()  // gmsig
-                                  .Ret<F32>()  // gmx
+                              reverse_binding()
                                   .Attr<Ints>("unit_offsets")
                                   .Attr<Ints>("latent_area")
                                   .Attr<Ints>("sense_area"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackwardSums, BackwardSums,
-                              ffi::Ffi::Bind()
-                                  .Arg<F32>()  // ds
-                                  .Arg<F32>()  // d0
-                                  .Arg<F32>()  // start
-                                  .Arg<F32>()  // post
-                                  .Arg<F32>()  // x
-                                  .Arg<F32>()  // mmu
-                                  .Arg<F32>()  // msig
-                                  .Arg<F32>()  // mx
-                                  .Arg<F32>()  // gkl (B,T,S,A)
-                                  .Arg<F32>()  // gpe (B,T,S,K)
-                                  .Ret<F32>()  // gds
-                                  .Ret<F32>()  // gd0
-                                  .Ret<F32>()  // gstart
-                                  .Ret<F32>()  // gpost
-                                  .Ret<F32>()  // gmmu
-                                  .Ret<F32>()  // gmsig
-                                  .Ret<F32>()  // gmx
+                              reverse_binding()
                                   .Ret<F32>()  // kl (B,T,S,A)
                                   .Ret<F32>()  // pe (B,T,S,K)
                                   .Attr<Ints>("unit_offsets")
