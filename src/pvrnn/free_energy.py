@@ -272,8 +272,8 @@ def _gradient_by_sums(config: ModelConfig, mask: Array, executive_weight: Array,
 
 def weighting_is_linear(config: ModelConfig) -> bool:
     """Whether F's derivatives by the sums are the same at two random points (so F is
-    linear in them, as the native path assumes), evaluated eagerly even while a program
-    is traced.
+    linear in them, as the native paths assume), computed from concrete values even
+    while a program is traced.
 
     Args:
       config: the model (the areas, meta-priors and scalings F uses).

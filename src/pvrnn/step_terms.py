@@ -361,8 +361,6 @@ def _reverse_with_sums_equivalent(layout, operands, g_kl, g_pe):
 
 
 def _slope_fwd(layout, g_kl, g_pe, *operands):
-    g_kl = jnp.broadcast_to(g_kl, operands[0].shape[:-1] + g_kl.shape[-1:])
-    g_pe = jnp.broadcast_to(g_pe, operands[0].shape[:-1] + g_pe.shape[-1:])
     grads, kl, pe = jax.lax.platform_dependent(
         operands,
         g_kl,
@@ -370,15 +368,13 @@ def _slope_fwd(layout, g_kl, g_pe, *operands):
         cpu=lambda ops, a, b: _reverse_with_sums_native(layout, ops, a, b),
         default=lambda ops, a, b: _reverse_with_sums_equivalent(layout, ops, a, b),
     )
-    return (jnp.zeros((), kl.dtype), kl, pe), (grads, operands[4])
+    return (jnp.zeros((), kl.dtype), kl, pe), grads
 
 
 def _slope_bwd(layout, residuals, cotangents):
-    (g_ds, g_d0, g_start, g_post, g_mu, g_sigma, g_readout), targets = residuals
-    g_zero = cotangents[0]
-    scaled = tuple(g_zero * g for g in (g_ds, g_d0, g_start, g_post))
-    matrices = tuple(g_zero * g for g in (g_mu, g_sigma, g_readout))
-    return (None, None, *scaled, jnp.zeros_like(targets), *matrices)
+    # residuals: the cotangents of ds, d0, start, posterior, Mμ, Mσ, Mx for g_zero = 1
+    g = tuple(cotangents[0] * r for r in residuals)
+    return (None, None, *g[:4], None, *g[4:])  # none for g_kl, g_pe and the targets
 
 
 _sums_with_slope.defvjp(_slope_fwd, _slope_bwd)
