@@ -13,12 +13,15 @@
 // they are a small fraction of it.
 //
 // Normal(key (B, 2) uint32, out (B, ...) float32): B independent keys, each
-// filling its share of ``out`` as jax.random.normal(key, shape) would.
+// filling its share of ``out`` as jax.random.normal(key, shape) would. The keys
+// (networks) run on the kernels' worker threads (recurrence.cc), each on one thread:
+// the draws do not depend on the thread count.
 
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 
+#include "kernel.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -132,7 +135,8 @@ ffi::Error Normal(ffi::Buffer<ffi::U32> key, ffi::ResultBuffer<ffi::F32> out) {
   const int64_t n = static_cast<int64_t>(out->element_count()) / B;
   const uint32_t* k = key.typed_data();
   float* o = out->typed_data();
-  for (int64_t b = 0; b < B; ++b) fill(k[2 * b], k[2 * b + 1], n, o + b * n);
+  // work in multiply-adds, as the other kernels count it: about 150 operations a draw
+  pvrnn::parallel_for_each(B, 150.0 * B * n, [=](int64_t b) { fill(k[2 * b], k[2 * b + 1], n, o + b * n); });
   return ffi::Error::Success();
 }
 

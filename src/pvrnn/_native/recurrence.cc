@@ -80,11 +80,15 @@ inline void rows_times_matrix(const float* x, int s, int K, int ldx, const vf* M
     for (int v = 0; v < NV; ++v) store(out + static_cast<int64_t>(s + r) * ldo + v * kLanes, acc[r][v]);
 }
 
-// Rows per register block: four rows of up to four vectors stay in registers
-// (blocks of eight rows measured slower with GCC 12 on AVX-512).
+// Rows per register block. Six rows of three or four vectors (18 or 24 accumulators)
+// still fit AVX-512's 32 registers with the matrix's row and a broadcast, and each
+// vector of the matrix loaded serves six multiply-adds: at the baseline sizes the
+// forward loop took 0.90 and the reverse loop 0.92 of their time with four rows (GCC 12,
+// Zen 5); eight rows spill. Narrower matrices keep four rows. Any block size gives
+// the same numbers: a row's sums do not depend on the rows beside it.
 template <int NV>
 constexpr int big_block() {
-  return 4;
+  return NV >= 3 ? 6 : 4;
 }
 
 // out (S, ·) = x (S, K) × M (K, ·) + x2 (S, K2) × M2 (K2, ·), with M and M2 given

@@ -57,17 +57,21 @@ using Shape = TermsShape;
 // whole sequences (megabytes at 200 steps × 48 sequences), and the steps in use
 // stay in the first-level cache.
 
-// A ring of ``steps`` (S, cols) matrices, each transposed into ``cols`` columns of S
+// A ring of ``kSteps`` (S, cols) matrices, each transposed into ``cols`` columns of S
 // floats (``ld`` apart: S rounded up to whole vectors); step k lives in slot
-// k mod steps. Storage is the calling thread's own, reused by later calls (no
-// allocation, no page faults, per call).
+// k mod kSteps. Storage is the calling thread's own, reused by later calls (no
+// allocation, no page faults, per call). The ring's size is a constant so that the
+// slot costs no division: at() runs for every unit of every block of rows, and a
+// division there took about a tenth of the reverse pass.
+template <int64_t kSteps>
 struct Tiles {
-  int64_t steps, S, cols, ld;
+  static constexpr int64_t steps = kSteps;
+  int64_t S, cols, ld;
   float* data;
 
-  Tiles(int64_t ring, int64_t s, int64_t c, std::vector<float>& storage)
-      : steps(ring), S(s), cols(c), ld((s + kLanes - 1) / kLanes * kLanes) {
-    const size_t size = static_cast<size_t>(ring) * c * ld;
+  Tiles(int64_t s, int64_t c, std::vector<float>& storage)
+      : S(s), cols(c), ld((s + kLanes - 1) / kLanes * kLanes) {
+    const size_t size = static_cast<size_t>(kSteps) * c * ld;
     if (storage.size() < size) storage.resize(size);
     data = storage.data();
   }
@@ -95,6 +99,10 @@ struct Tiles {
   }
 };
 
+constexpr int64_t kHistRing = 3;  // a step reads hist steps t, t + 1 and t + 2
+using Ring = Tiles<kHistRing>;
+using Step = Tiles<1>;  // one step at a time
+
 // Each thread's reusable storage for the columns of one network.
 struct Scratch {
   std::vector<float> hist, adaptive, target, out_a, out_b, g_hist, g_adaptive, g_kl, g_pe;
@@ -116,7 +124,6 @@ T* hist_step(T* start, T* d0, T* ds, int64_t state, int64_t k) {
   return k == 0 ? start : k == 1 ? d0 : ds + (k - 2) * state;
 }
 
-constexpr int64_t kHistRing = 3;  // a step reads hist steps t, t + 1 and t + 2
 
 // One network's operands; ``prepare(t)`` transposes what step t reads: hist step
 // t + 2 going forward, t going back (the ring holds the other two), the adaptive
@@ -125,7 +132,8 @@ struct Network {
   const Shape& z;
   const float *ds, *d0, *start, *post, *x;
   const float *mmu, *msig, *mx;
-  Tiles hist, adaptive, target;
+  Ring hist;
+  Step adaptive, target;
   std::vector<vf> prev, cur;  // (D,) vectors of a block of rows: d_{t−1} of every area, d_t of the sensory areas
 
   Network(const Shape& shape, int64_t b, const float* ds_, const float* d0_, const float* start_, const float* post_,
@@ -134,8 +142,8 @@ struct Network {
         start(start_ + b * shape.S * shape.D), post(post_ + b * shape.T * shape.S * 2 * shape.Z),
         x(x_ + b * shape.T * shape.S * shape.X), mmu(mmu_ + b * shape.D * shape.Z),
         msig(msig_ + b * shape.D * shape.Z), mx(mx_ + b * shape.D * shape.X),
-        hist(kHistRing, shape.S, shape.D, scratch().hist), adaptive(1, shape.S, 2 * shape.Z, scratch().adaptive),
-        target(1, shape.S, shape.X, scratch().target), prev(shape.D), cur(shape.D) {}
+        hist(shape.S, shape.D, scratch().hist), adaptive(shape.S, 2 * shape.Z, scratch().adaptive),
+        target(shape.S, shape.X, scratch().target), prev(shape.D), cur(shape.D) {}
 
   void fill_hist(int64_t k) { hist.fill(hist_step(start, d0, ds, z.S * z.D, k), k); }
 
@@ -168,10 +176,15 @@ struct Network {
 
   // prev and cur of rows s .. s + n − 1 of step t.
   void load_block(int64_t t, int64_t s, int n) {
-    const int64_t lead = z.unit_offsets[1];
-    for (int64_t j = 0; j < z.D; ++j) {
-      prev[j] = load_mask(hist.at(j < lead ? t : t + 1, j) + s, n);
-      cur[j] = j < lead ? vf{} : load_mask(hist.at(t + 2, j) + s, n);
+    const int64_t lead = z.unit_offsets[1], ld = hist.ld;
+    const float *older = hist.at(t, 0) + s, *old = hist.at(t + 1, 0) + s, *now = hist.at(t + 2, 0) + s;
+    for (int64_t j = 0; j < lead; ++j) {
+      prev[j] = load_mask(older + j * ld, n);
+      cur[j] = vf{};
+    }
+    for (int64_t j = lead; j < z.D; ++j) {
+      prev[j] = load_mask(old + j * ld, n);
+      cur[j] = load_mask(now + j * ld, n);
     }
   }
 
@@ -181,6 +194,19 @@ struct Network {
     for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) acc += M[j * width + col] * v[j];
     return acc;
   }
+
+  // The same for two matrices at once, each sum in the same order: two independent
+  // chains of additions in one loop, so that each waits less for the other's latency.
+  void area_products(const float* M, const float* N, int64_t width, int64_t col, int64_t a, const std::vector<vf>& v,
+                     vf* m, vf* n) const {
+    vf acc_m = {}, acc_n = {};
+    for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
+      acc_m += M[j * width + col] * v[j];
+      acc_n += N[j * width + col] * v[j];
+    }
+    *m = acc_m;
+    *n = acc_n;
+  }
 };
 
 // The KL lanes of latent q and their pieces, for the block of rows s .. s + n − 1 of step t.
@@ -189,8 +215,8 @@ struct Latent {
 
   Latent(const Network& net, int64_t q, int64_t t, int64_t s, int n) {
     const int64_t a = net.z.latent_area[q];
-    const vf m = net.area_product(net.mmu, net.z.Z, q, a, net.prev);
-    l = net.area_product(net.msig, net.z.Z, q, a, net.prev);
+    vf m;
+    net.area_products(net.mmu, net.msig, net.z.Z, q, a, net.prev, &m, &l);
     const vf a0 = load_mask(net.adaptive.at(t, q) + s, n);
     a1 = load_mask(net.adaptive.at(t, net.z.Z + q) + s, n);
     mu_p = tanh_v(m);
@@ -215,7 +241,7 @@ struct Sensed {
 };
 
 void forward_one(const Shape& z, Network& net, float* kl, float* pe) {
-  Tiles kl_cols(1, z.S, z.A, scratch().out_a), pe_cols(1, z.S, z.K, scratch().out_b);
+  Step kl_cols(z.S, z.A, scratch().out_a), pe_cols(z.S, z.K, scratch().out_b);
   for (int64_t t = 0; t < z.T; ++t) {
     net.prepare(t, true);
     kl_cols.zero(t);
@@ -269,6 +295,9 @@ struct LaneSums {
   // The vector of entry (j, q); j is one of the units of q's area.
   vf& at(int64_t j, int64_t q) { return step[first[q] + j - z.unit_offsets[area_of[q] + shift]]; }
 
+  // Output q's entries, for its area's units in order.
+  vf* entries(int64_t q) { return step + first[q]; }
+
   void begin() { std::fill(step, step + size, vf{}); }
   void end() {
     for (int64_t i = 0; i < size; ++i) total[i] += step[i];
@@ -298,21 +327,22 @@ struct Reverse {
   Network& net;
   const float *gkl, *gpe;
   LaneSums gmu, gsig, gx;
-  Tiles g_hist, g_adaptive, g_kl, g_pe;
+  Ring g_hist;
+  Step g_adaptive, g_kl, g_pe;
   std::vector<vf> g_prev, g_cur;  // (D,) the block's cotangents of prev and cur
   bool weights;                   // whether the weight gradients are summed
   float *kl, *pe;                 // where the terms' values go (B = 1's layout), or null: not computed
-  Tiles kl_cols, pe_cols;         // step t's values, summed as forward_one sums them
+  Step kl_cols, pe_cols;          // step t's values, summed as forward_one sums them
 
   Reverse(const Shape& shape, Network& n, const float* gkl_, const float* gpe_, bool with_weights = true,
           float* kl_ = nullptr, float* pe_ = nullptr)
       : z(shape), net(n), gkl(gkl_), gpe(gpe_), gmu(shape, shape.Z, shape.latent_area, 0, scratch().sums_mu),
         gsig(shape, shape.Z, shape.latent_area, 0, scratch().sums_sigma),
         gx(shape, shape.X, shape.sense_area, 1, scratch().sums_x),
-        g_hist(kHistRing, shape.S, shape.D, scratch().g_hist), g_adaptive(1, shape.S, 2 * shape.Z, scratch().g_adaptive),
-        g_kl(1, shape.S, shape.A, scratch().g_kl), g_pe(1, shape.S, shape.K, scratch().g_pe), g_prev(shape.D),
-        g_cur(shape.D), weights(with_weights), kl(kl_), pe(pe_), kl_cols(1, shape.S, shape.A, scratch().out_a),
-        pe_cols(1, shape.S, shape.K, scratch().out_b) {
+        g_hist(shape.S, shape.D, scratch().g_hist), g_adaptive(shape.S, 2 * shape.Z, scratch().g_adaptive),
+        g_kl(shape.S, shape.A, scratch().g_kl), g_pe(shape.S, shape.K, scratch().g_pe), g_prev(shape.D),
+        g_cur(shape.D), weights(with_weights), kl(kl_), pe(pe_), kl_cols(shape.S, shape.A, scratch().out_a),
+        pe_cols(shape.S, shape.K, scratch().out_b) {
     g_hist.zero(z.T + 1);
     g_hist.zero(z.T);
   }
@@ -349,13 +379,18 @@ struct Reverse {
       float* out = kl_cols.at(t, a) + s;
       store_mask(out, load_mask(out, n) + v.kl(), n);
     }
-    for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
-      if (weights) {
-        gmu.at(j, q) += gm * net.prev[j];
-        gsig.at(j, q) += gl * net.prev[j];
+    const int64_t first = z.unit_offsets[a], units = z.unit_offsets[a + 1] - first;
+    const vf* prev = net.prev.data() + first;
+    const float *mu_col = net.mmu + first * z.Z + q, *sigma_col = net.msig + first * z.Z + q;
+    vf* g = g_prev.data() + first;
+    if (weights) {
+      vf *g_mu = gmu.entries(q), *g_sigma = gsig.entries(q);
+      for (int64_t i = 0; i < units; ++i) {
+        g_mu[i] += gm * prev[i];
+        g_sigma[i] += gl * prev[i];
       }
-      g_prev[j] += net.mmu[j * z.Z + q] * gm + net.msig[j * z.Z + q] * gl;
     }
+    for (int64_t i = 0; i < units; ++i) g[i] += mu_col[i * z.Z] * gm + sigma_col[i * z.Z] * gl;
   }
 
   template <bool kSums>
@@ -368,22 +403,25 @@ struct Reverse {
       store_mask(out, load_mask(out, n) + v.error * v.error, n);
     }
     const int64_t a = z.sense_area[c] + 1;
-    for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
-      if (weights) gx.at(j, c) += gy * net.cur[j];
-      g_cur[j] += net.mx[j * z.X + c] * gy;
+    const int64_t first = z.unit_offsets[a], units = z.unit_offsets[a + 1] - first;
+    const vf* cur = net.cur.data() + first;
+    const float* x_col = net.mx + first * z.X + c;
+    vf* g = g_cur.data() + first;
+    if (weights) {
+      vf* g_x = gx.entries(c);
+      for (int64_t i = 0; i < units; ++i) g_x[i] += gy * cur[i];
     }
+    for (int64_t i = 0; i < units; ++i) g[i] += x_col[i * z.X] * gy;
   }
 
   // Adds the block's g_prev and g_cur to the rows of hist they came from.
   void spread(int64_t t, int64_t s, int n) {
-    const int64_t lead = z.unit_offsets[1];
-    for (int64_t j = 0; j < z.D; ++j) {
-      float* p = g_hist.at(j < lead ? t : t + 1, j) + s;
-      store_mask(p, load_mask(p, n) + g_prev[j], n);
-      if (j >= lead) {
-        float* c = g_hist.at(t + 2, j) + s;
-        store_mask(c, load_mask(c, n) + g_cur[j], n);
-      }
+    const int64_t lead = z.unit_offsets[1], ld = g_hist.ld;
+    float *older = g_hist.at(t, 0) + s, *old = g_hist.at(t + 1, 0) + s, *now = g_hist.at(t + 2, 0) + s;
+    for (int64_t j = 0; j < lead; ++j) store_mask(older + j * ld, load_mask(older + j * ld, n) + g_prev[j], n);
+    for (int64_t j = lead; j < z.D; ++j) {
+      store_mask(old + j * ld, load_mask(old + j * ld, n) + g_prev[j], n);
+      store_mask(now + j * ld, load_mask(now + j * ld, n) + g_cur[j], n);
     }
   }
 };
