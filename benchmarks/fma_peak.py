@@ -2,12 +2,15 @@
 
 Usage: python benchmarks/fma_peak.py [--repeats 5]
 
-Compiles (g++, ``-O3 -march=native``, into a temporary directory) and runs two loops:
-a chain of dependent integer additions (one per cycle: the clock), and 12 independent
-chains of vector multiply-adds (enough to keep every multiply-add unit busy: the
-peak). The speed section of the README compares the native kernels' products with
-this peak: at the baseline sizes the recurrence needs about 25,000 vector
-multiply-adds per step, forward and reverse.
+Compiles (g++ with the native kernels' flags, ``-O3 -march=native`` among them, into a
+temporary directory) and runs two loops: a chain of dependent integer additions (one
+per cycle: the clock), and 12 independent chains of multiply-adds of the kernels' own
+16-float vectors (``src/pvrnn/_native/kernel.h``: one AVX-512 register, or a pair of
+AVX2 ones), enough to keep every multiply-add unit busy: the peak (with AVX2 the 24
+registers they need spill a little, so it is a lower bound there). The speed section
+of the README compares the native kernels' products with this peak: at the baseline
+sizes the recurrence needs about 25,000 vector multiply-adds per step, forward and
+reverse.
 """
 
 from __future__ import annotations
@@ -18,13 +21,17 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+import jax
+
 from pvrnn import _native
 
 SOURCE = r"""
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
-typedef float vf __attribute__((vector_size(64)));
+
+#include "kernel.h"
+using pvrnn::vf;
 static double seconds_since(std::chrono::steady_clock::time_point t) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t).count();
 }
@@ -36,7 +43,8 @@ int main(int argc, char** argv) {
   const double clock = 4.0 * n / seconds_since(t);
   const float k = static_cast<float>(argc);  // unknown to the compiler: 12 distinct chains
   vf a[12];
-  for (int c = 0; c < 12; ++c) a[c] = vf{} + k * (c + 1);
+  for (int c = 0; c < 12; ++c)  // lanes differ, so that no half of a vector repeats another
+    for (int l = 0; l < pvrnn::kLanes; ++l) a[c][l] = k * (c + 1) + 0.01f * l;
   const vf b = vf{} + 0.999f, d = vf{} + 0.001f;
   t = std::chrono::steady_clock::now();
   for (long i = 0; i < n / 4; ++i) {
@@ -45,7 +53,8 @@ int main(int argc, char** argv) {
   }
   const double fma = 12.0 * (n / 4) / seconds_since(t);
   float sum = 0;
-  for (int c = 0; c < 12; ++c) sum += a[c][0];
+  for (int c = 0; c < 12; ++c)  // every lane is used, so that none is left out as dead code
+    for (int l = 0; l < pvrnn::kLanes; ++l) sum += a[c][l];
   std::printf("%.4g %.4g %g\n", clock, fma, sum);
 }
 """
@@ -61,7 +70,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         source, binary = Path(tmp) / "peak.cc", Path(tmp) / "peak"
         source.write_text(SOURCE)
-        subprocess.run([compiler, "-O3", "-march=native", str(source), "-o", str(binary)], check=True)
+        flags = [f for f in _native._FLAGS if f not in ("-shared", "-fPIC")]
+        includes = ["-I", str(Path(_native.__file__).parent), "-I", jax.ffi.include_dir()]
+        subprocess.run([compiler, *flags, *includes, str(source), "-o", str(binary)], check=True)
         command = [str(binary), "400000000"]
         runs = [
             subprocess.run(command, check=True, capture_output=True, text=True).stdout.split()

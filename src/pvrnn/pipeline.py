@@ -35,14 +35,13 @@ _log = logging.getLogger(__name__)
 
 #: Rough costs on a 2-core CPU with the native kernel on its own threads
 #: (pvrnn.parallel), for the estimates shown: learning per network, sequence and step of
-#: an epoch (2.8 ms per network-epoch of 48 × 200: the paper-scale run's 3.4 ms, alone on
-#: the machine on 2026-12-20, times 0.91 and 0.89, two engines of 2026-12-21 each against
-#: the one before it in the same hour; about twice that on a busy host); the test phase per
-#: trial-step-iteration (5.3–5.8 s for 80 trials, times 0.87 likewise, times 0.53 for the
-#: native inference of 2026-12-21 against the engine before it in the same minutes).
-#: ``--full``: about 1.5 h of learning.
-_SECONDS_PER_SEQUENCE_STEP = 2.9e-7
-_SECONDS_PER_TEST_ITERATION = 3.1e-6
+#: an epoch (5.65 ms per network-epoch of 48 × 200), the test phase per
+#: trial-step-iteration (4.1 s for 80 trials); benchmarks/learning_speed.py and
+#: test_phase_speed.py on this project's 2-core Zen 3 (AVX2) machine, quiet, 2026-12-24.
+#: An AVX-512 machine of that size takes about half; a busy host about twice.
+#: ``--full``: about 3.1 h of learning.
+_SECONDS_PER_SEQUENCE_STEP = 5.9e-7
+_SECONDS_PER_TEST_ITERATION = 5.1e-6
 
 
 def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:

@@ -74,8 +74,21 @@ PRUNE_AFTER_DAYS = 30
 
 _SOURCES = [Path(__file__).with_name(name) for name in ("recurrence.cc", "terms.cc", "inference.cc", "normal.cc")]
 _HEADERS = [Path(__file__).with_name("kernel.h")]
-# -w: the FFI headers warn
-_FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-pthread", "-w"]
+# -w: the FFI headers warn. avoid-fma-max-bits=0: every multiply-add that GCC can fuse
+# is fused, whatever -march=native's tuning; some tunings (Zen 2 and 3) otherwise
+# leave a loop's multiply-add chains of vectors up to 256 bits unfused, and the numbers
+# would then depend on the machine.
+_FLAGS = [
+    "-O3",
+    "-march=native",
+    "--param=avoid-fma-max-bits=0",
+    "-std=c++17",
+    "-shared",
+    "-fPIC",
+    "-fno-math-errno",
+    "-pthread",
+    "-w",
+]
 _PREFIX = "pvrnn_recurrence_"
 _ELF = b"\x7fELF"
 _lock = threading.Lock()

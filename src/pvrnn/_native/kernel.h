@@ -10,45 +10,162 @@
 
 #include "xla/ffi/api/ffi.h"
 
-#if defined(__AVX512F__)
+#include <type_traits>
+
+#if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
+#endif
+
+// Without AVX-512, GCC keeps a 64-byte vector type in memory and moves each
+// operation's operands through the stack: on an AVX2 machine (Zen 3) the kernels ran
+// about fifteen times slower than their arithmetic. There a 16-float vector is a pair
+// of 8-float registers instead (Pair below): lane for lane the same operations, so
+// the same numbers.
+#if defined(__AVX2__) && !defined(__AVX512F__)
+#define PVRNN_VECTOR_PAIRS 1
+// A Pair passed to a function that is not inlined goes through memory.
+#define PVRNN_VECTOR_INLINE inline __attribute__((always_inline))
+#else
+#define PVRNN_VECTOR_PAIRS 0
+#define PVRNN_VECTOR_INLINE inline
 #endif
 
 namespace pvrnn {
 
-// 16 floats: one AVX-512 register; GCC lowers it to two AVX2 registers (or four
-// SSE ones) on machines without AVX-512, so the code stays portable.
+// 16 floats: one AVX-512 register, a Pair of AVX2 registers, or (elsewhere) GCC's
+// lowering of a 64-byte vector to what the machine has, so the code stays portable.
 constexpr int kLanes = 16;
+
+#if PVRNN_VECTOR_PAIRS
+typedef float vf8 __attribute__((vector_size(32)));
+typedef int32_t vi8 __attribute__((vector_size(32)));
+typedef uint32_t vu8 __attribute__((vector_size(32)));
+
+// Two vectors V used as one of twice the lanes: lanes [0, half) in lo, the rest in hi.
+// Its operators apply V's to both halves, and GCC keeps both in registers.
+template <class V>
+struct Pair {
+  using Scalar = std::decay_t<decltype(V{}[0])>;
+  static constexpr int kHalf = static_cast<int>(sizeof(V) / sizeof(Scalar));
+  V lo, hi;
+  Scalar operator[](int i) const { return i < kHalf ? lo[i] : hi[i - kHalf]; }
+  Scalar& operator[](int i) { return i < kHalf ? lo[i] : hi[i - kHalf]; }
+};
+
+#define PVRNN_PAIR_OPERATOR(op)                                                   \
+  template <class V>                                                              \
+  PVRNN_VECTOR_INLINE auto operator op(Pair<V> a, Pair<V> b) {                    \
+    return Pair<decltype(a.lo op b.lo)>{a.lo op b.lo, a.hi op b.hi};              \
+  }                                                                               \
+  template <class V, class S, std::enable_if_t<std::is_arithmetic_v<S>, int> = 0> \
+  PVRNN_VECTOR_INLINE auto operator op(Pair<V> a, S s) {                          \
+    return Pair<decltype(a.lo op s)>{a.lo op s, a.hi op s};                       \
+  }                                                                               \
+  template <class V, class S, std::enable_if_t<std::is_arithmetic_v<S>, int> = 0> \
+  PVRNN_VECTOR_INLINE auto operator op(S s, Pair<V> a) {                          \
+    return Pair<decltype(s op a.lo)>{s op a.lo, s op a.hi};                       \
+  }
+#define PVRNN_PAIR_ASSIGNMENT(op)                                \
+  template <class V, class T>                                    \
+  PVRNN_VECTOR_INLINE Pair<V>& operator op##=(Pair<V>& a, T b) { \
+    a = a op b;                                                  \
+    return a;                                                    \
+  }
+PVRNN_PAIR_OPERATOR(+)
+PVRNN_PAIR_OPERATOR(-)
+PVRNN_PAIR_OPERATOR(*)
+PVRNN_PAIR_OPERATOR(/)
+PVRNN_PAIR_OPERATOR(&)
+PVRNN_PAIR_OPERATOR(|)
+PVRNN_PAIR_OPERATOR(^)
+PVRNN_PAIR_OPERATOR(<<)
+PVRNN_PAIR_OPERATOR(>>)
+PVRNN_PAIR_OPERATOR(<)
+PVRNN_PAIR_OPERATOR(>)
+PVRNN_PAIR_OPERATOR(<=)
+PVRNN_PAIR_OPERATOR(>=)
+PVRNN_PAIR_OPERATOR(==)
+PVRNN_PAIR_OPERATOR(!=)
+PVRNN_PAIR_ASSIGNMENT(+)
+PVRNN_PAIR_ASSIGNMENT(-)
+PVRNN_PAIR_ASSIGNMENT(*)
+PVRNN_PAIR_ASSIGNMENT(/)
+PVRNN_PAIR_ASSIGNMENT(&)
+PVRNN_PAIR_ASSIGNMENT(|)
+PVRNN_PAIR_ASSIGNMENT(^)
+#undef PVRNN_PAIR_OPERATOR
+#undef PVRNN_PAIR_ASSIGNMENT
+
+template <class V>
+PVRNN_VECTOR_INLINE Pair<V> operator-(Pair<V> a) {
+  return {-a.lo, -a.hi};
+}
+
+// Lane by lane: a where mask ≠ 0, else b.
+template <class M, class V>
+PVRNN_VECTOR_INLINE Pair<V> select(Pair<M> mask, Pair<V> a, Pair<V> b) {
+  return {mask.lo ? a.lo : b.lo, mask.hi ? a.hi : b.hi};
+}
+
+using vf = Pair<vf8>;
+using vi = Pair<vi8>;
+using vu = Pair<vu8>;
+
+// Lane by lane float → int32 (towards zero) and int32 → float.
+PVRNN_VECTOR_INLINE vi to_int(vf x) { return {__builtin_convertvector(x.lo, vi8), __builtin_convertvector(x.hi, vi8)}; }
+PVRNN_VECTOR_INLINE vf to_float(vi x) { return {__builtin_convertvector(x.lo, vf8), __builtin_convertvector(x.hi, vf8)}; }
+#else
 typedef float vf __attribute__((vector_size(kLanes * sizeof(float))));
 typedef int32_t vi __attribute__((vector_size(kLanes * sizeof(int32_t))));
+typedef uint32_t vu __attribute__((vector_size(kLanes * sizeof(uint32_t))));
 
-inline vf splat(float x) { return vf{} + x; }
+// Lane by lane: a where mask ≠ 0, else b.
+template <class M, class V>
+inline V select(M mask, V a, V b) {
+  return mask ? a : b;
+}
 
-inline vf load(const float* p) {
+// Lane by lane float → int32 (towards zero) and int32 → float.
+inline vi to_int(vf x) { return __builtin_convertvector(x, vi); }
+inline vf to_float(vi x) { return __builtin_convertvector(x, vf); }
+#endif
+
+PVRNN_VECTOR_INLINE vf splat(float x) { return vf{} + x; }
+
+PVRNN_VECTOR_INLINE vf load(const float* p) {
   vf v;
   std::memcpy(&v, p, sizeof v);
   return v;
 }
 
-inline void store(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
+PVRNN_VECTOR_INLINE void store(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
 
 // The first n (< kLanes) floats; the other lanes are zero.
-inline vf load_part(const float* p, int n) {
+PVRNN_VECTOR_INLINE vf load_part(const float* p, int n) {
   vf v = {};
   std::memcpy(&v, p, n * sizeof(float));
   return v;
 }
 
-inline void store_part(float* p, vf v, int n) { std::memcpy(p, &v, n * sizeof(float)); }
+PVRNN_VECTOR_INLINE void store_part(float* p, vf v, int n) { std::memcpy(p, &v, n * sizeof(float)); }
 
-inline vf select(vi mask, vf a, vf b) { return mask ? a : b; }
+#if PVRNN_VECTOR_PAIRS
+// The mask of an 8-float register's first m lanes (none for m ≤ 0, all for m ≥ 8).
+PVRNN_VECTOR_INLINE __m256i first_lanes(int m) {
+  return _mm256_cmpgt_epi32(_mm256_set1_epi32(m), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+}
+#endif
 
 // The first m (1 ≤ m ≤ kLanes) floats at p, the other lanes zero; never reads past
-// p + m (AVX-512's masked load, else a byte copy).
-inline vf load_mask(const float* p, int m) {
+// p + m (AVX-512's or AVX2's masked loads, else a byte copy).
+PVRNN_VECTOR_INLINE vf load_mask(const float* p, int m) {
 #if defined(__AVX512F__)
   if (m == kLanes) return load(p);
   return reinterpret_cast<vf>(_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << m) - 1u), p));
+#elif PVRNN_VECTOR_PAIRS
+  if (m == kLanes) return load(p);
+  return {reinterpret_cast<vf8>(_mm256_maskload_ps(p, first_lanes(m))),
+          reinterpret_cast<vf8>(_mm256_maskload_ps(p + 8, first_lanes(m - 8)))};
 #else
   return m == kLanes ? load(p) : load_part(p, m);
 #endif
@@ -58,7 +175,7 @@ inline vf load_mask(const float* p, int m) {
 // polynomial to r^7 (truncation ≈ 5e-9 relative), 2^n through the exponent bits.
 // e^y = 2^n e^r for y = n ln2 + r (n a whole number in a vector of floats, |r| small):
 // e^r by its Taylor polynomial to r^7, 2^n through the exponent bits.
-inline vf exp_split(vf y, vf n) {
+PVRNN_VECTOR_INLINE vf exp_split(vf y, vf n) {
   const vf r = (y - n * 0.693145751953125f) - n * 1.42860682030941723212e-6f;  // ln 2 in two parts
   vf p = splat(1.0f / 5040.0f);
   p = p * r + 1.0f / 720.0f;
@@ -68,21 +185,21 @@ inline vf exp_split(vf y, vf n) {
   p = p * r + 0.5f;
   p = p * r + 1.0f;
   p = p * r + 1.0f;
-  const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+  const vi bits = (to_int(n) + 127) << 23;
   vf scale;
   std::memcpy(&scale, &bits, sizeof scale);
   return p * scale;
 }
 
-inline vf exp_small(vf y) {
-  return exp_split(y, __builtin_convertvector(__builtin_convertvector(y * 1.44269504088896341f + 0.5f, vi), vf));
+PVRNN_VECTOR_INLINE vf exp_small(vf y) {
+  return exp_split(y, to_float(to_int(y * 1.44269504088896341f + 0.5f)));
 }
 
 // tanh, accurate to a few float32 ulp, branch-free so that it runs 16 lanes at a
 // time. |x| < 0.55: the odd Taylor series to x^17 (the next term is < 6e-9
 // relative there). Otherwise 1 − 2/(e^{2|x|} + 1) with the sign of x; |x| is capped
 // at 10 (tanh rounds to 1 in float32 from 9.01 on). NaN stays NaN (the divergence check needs it).
-inline vf tanh_v(vf x) {
+PVRNN_VECTOR_INLINE vf tanh_v(vf x) {
   vi bits;
   std::memcpy(&bits, &x, sizeof bits);
   const vi sign = bits & static_cast<int32_t>(0x80000000u);
@@ -113,17 +230,42 @@ inline vf tanh_v(vf x) {
 }
 
 // The first m (0 ≤ m ≤ kLanes) lanes of v to p; never writes past p + m.
-inline void store_mask(float* p, vf v, int m) {
+PVRNN_VECTOR_INLINE void store_mask(float* p, vf v, int m) {
 #if defined(__AVX512F__)
   _mm512_mask_storeu_ps(p, static_cast<__mmask16>(m == kLanes ? 0xffffu : (1u << m) - 1u), reinterpret_cast<__m512>(v));
+#elif PVRNN_VECTOR_PAIRS
+  _mm256_maskstore_ps(p, first_lanes(m), reinterpret_cast<__m256>(v.lo));
+  _mm256_maskstore_ps(p + 8, first_lanes(m - 8), reinterpret_cast<__m256>(v.hi));
 #else
   std::memcpy(p, &v, m * sizeof(float));
 #endif
 }
 
+#if PVRNN_VECTOR_PAIRS
+// An 8 × 8 tile in registers, transposed in place: pairs of rows interleaved, then
+// pairs of pairs, then the 128-bit halves exchanged.
+PVRNN_VECTOR_INLINE void transpose8(__m256 x[8]) {
+  __m256 a[8], b[8];
+  for (int i = 0; i < 4; ++i) {
+    a[2 * i] = _mm256_unpacklo_ps(x[2 * i], x[2 * i + 1]);
+    a[2 * i + 1] = _mm256_unpackhi_ps(x[2 * i], x[2 * i + 1]);
+  }
+  for (int i = 0; i < 2; ++i) {
+    b[4 * i] = _mm256_shuffle_ps(a[4 * i], a[4 * i + 2], 0x44);
+    b[4 * i + 1] = _mm256_shuffle_ps(a[4 * i], a[4 * i + 2], 0xee);
+    b[4 * i + 2] = _mm256_shuffle_ps(a[4 * i + 1], a[4 * i + 3], 0x44);
+    b[4 * i + 3] = _mm256_shuffle_ps(a[4 * i + 1], a[4 * i + 3], 0xee);
+  }
+  for (int i = 0; i < 4; ++i) {
+    x[i] = _mm256_permute2f128_ps(b[i], b[i + 4], 0x20);
+    x[i + 4] = _mm256_permute2f128_ps(b[i], b[i + 4], 0x31);
+  }
+}
+#endif
+
 // A 16 × 16 tile in registers, transposed in place: r[i] holds row i before and
 // column i after.
-inline void transpose_tile(vf r[kLanes]) {
+PVRNN_VECTOR_INLINE void transpose_tile(vf r[kLanes]) {
 #if defined(__AVX512F__)
   __m512 a[16], b[16];
   auto ps = [](vf v) { return reinterpret_cast<__m512>(v); };
@@ -150,6 +292,24 @@ inline void transpose_tile(vf r[kLanes]) {
     r[i + 4] = reinterpret_cast<vf>(_mm512_shuffle_f32x4(a[i + 4], a[i + 12], 0x88));
     r[i + 12] = reinterpret_cast<vf>(_mm512_shuffle_f32x4(a[i + 4], a[i + 12], 0xdd));
   }
+#elif PVRNN_VECTOR_PAIRS
+  // Four 8 × 8 transposes: rows 0–7 of the result hold the transposes of the upper-left
+  // and lower-left blocks, rows 8–15 those of the upper-right and lower-right ones.
+  __m256 ul[8], ur[8], ll[8], lr[8];
+  for (int i = 0; i < 8; ++i) {
+    ul[i] = reinterpret_cast<__m256>(r[i].lo);
+    ur[i] = reinterpret_cast<__m256>(r[i].hi);
+    ll[i] = reinterpret_cast<__m256>(r[i + 8].lo);
+    lr[i] = reinterpret_cast<__m256>(r[i + 8].hi);
+  }
+  transpose8(ul);
+  transpose8(ur);
+  transpose8(ll);
+  transpose8(lr);
+  for (int i = 0; i < 8; ++i) {
+    r[i] = {reinterpret_cast<vf8>(ul[i]), reinterpret_cast<vf8>(ll[i])};
+    r[i + 8] = {reinterpret_cast<vf8>(ur[i]), reinterpret_cast<vf8>(lr[i])};
+  }
 #else
   float m[kLanes][kLanes];
   for (int i = 0; i < kLanes; ++i) std::memcpy(m[i], &r[i], sizeof m[i]);
@@ -160,7 +320,7 @@ inline void transpose_tile(vf r[kLanes]) {
 
 // out (cols, ·) rows ldo apart = the transpose of in (rows, cols) rows ldi apart, for
 // rows, cols ≤ kLanes; reads and writes only the tile's own floats.
-inline void transpose_block(const float* in, int64_t ldi, int rows, int cols, float* out, int64_t ldo) {
+PVRNN_VECTOR_INLINE void transpose_block(const float* in, int64_t ldi, int rows, int cols, float* out, int64_t ldo) {
 #if defined(__AVX512F__)
   // Branch-free: a row or column outside the block is a masked load (zeros) or store
   // (nothing) with an empty mask, so the tile stays in registers. With a branch per
@@ -187,13 +347,13 @@ inline void transpose_block(const float* in, int64_t ldi, int rows, int cols, fl
 // e^y for any float y: y is clamped to [−87, 88] (e^y then stays a normal float;
 // NaN stays NaN), y = n ln2 + r with n the nearest integer, |r| ≤ ln2/2, and e^r by
 // its Taylor polynomial to r^7 (truncation ≈ 5e-9 relative).
-inline vf exp_v(vf y) {
+PVRNN_VECTOR_INLINE vf exp_v(vf y) {
   y = select(y < -87.0f, splat(-87.0f), y);
   y = select(y > 88.0f, splat(88.0f), y);
   const vf scaled = y * 1.44269504088896341f;
-  vf n = __builtin_convertvector(__builtin_convertvector(scaled, vi), vf);  // rounds towards zero
-  n = select(n > scaled, n - 1.0f, n);                                       // the floor
-  n = select(scaled - n >= 0.5f, n + 1.0f, n);                               // the nearest integer
+  vf n = to_float(to_int(scaled));              // rounds towards zero
+  n = select(n > scaled, n - 1.0f, n);          // the floor
+  n = select(scaled - n >= 0.5f, n + 1.0f, n);  // the nearest integer
   return exp_split(y, n);
 }
 

@@ -31,10 +31,11 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int kLanes = 16;
-typedef uint32_t vu __attribute__((vector_size(kLanes * sizeof(uint32_t))));
-typedef int32_t vi __attribute__((vector_size(kLanes * sizeof(int32_t))));
-typedef float vf __attribute__((vector_size(kLanes * sizeof(float))));
+using pvrnn::kLanes;
+using pvrnn::select;
+using pvrnn::vf;
+using pvrnn::vi;
+using pvrnn::vu;
 
 inline vu rotl(vu x, int r) { return (x << r) | (x >> (32 - r)); }
 
@@ -69,8 +70,8 @@ inline vf log_positive(vf y) {
   vi e = ((b >> 23) & 0xff) - 127;
   vf m = bits_as<vf>((b & 0x007fffff) | 0x3f800000);
   const vi big = m > 1.41421356f;
-  m = big ? m * 0.5f : m;
-  e = big ? e + 1 : e;
+  m = select(big, m * 0.5f, m);
+  e = select(big, e + 1, e);
   const vf s = (m - 1.0f) / (m + 1.0f);
   const vf s2 = s * s;
   vf p = vf{} + 1.0f / 11.0f;
@@ -79,7 +80,7 @@ inline vf log_positive(vf y) {
   p = p * s2 + 1.0f / 5.0f;
   p = p * s2 + 1.0f / 3.0f;
   p = p * s2 + 1.0f;
-  const vf ef = __builtin_convertvector(e, vf);
+  const vf ef = pvrnn::to_float(e);
   return ef * 0.693145751953125f + (ef * 1.42860682030941723212e-6f + 2.0f * s * p);
 }
 
@@ -97,14 +98,14 @@ inline vf sqrt2_erfinv(vf u) {
     // |u| > 0.9966: rare, so the square root is taken lane by lane
     for (int l = 0; l < kLanes; ++l) tail_w[l] = std::sqrt(w[l]) - 3.0f;
   }
-  const vf x = central ? w - 2.5f : tail_w;
+  const vf x = select(central, w - 2.5f, tail_w);
   // Giles (2010), "Approximating the erfinv function", single precision.
   const float c[9] = {2.81022636e-08f, 3.43273939e-07f, -3.5233877e-06f, -4.39150654e-06f, 0.00021858087f,
                       -0.00125372503f, -0.00417768164f, 0.246640727f, 1.50140941f};
   const float t[9] = {-0.000200214257f, 0.000100950558f, 0.00134934322f, -0.00367342844f, 0.00573950773f,
                       -0.0076224613f, 0.00943887047f, 1.00167406f, 2.83297682f};
-  vf p = central ? vf{} + c[0] : vf{} + t[0];
-  for (int i = 1; i < 9; ++i) p = p * x + (central ? vf{} + c[i] : vf{} + t[i]);
+  vf p = select(central, vf{} + c[0], vf{} + t[0]);
+  for (int i = 1; i < 9; ++i) p = p * x + select(central, vf{} + c[i], vf{} + t[i]);
   return 1.41421354f * (p * u);
 }
 
@@ -121,7 +122,7 @@ void fill(uint32_t k0, uint32_t k1, int64_t n, float* out) {
     const vu bits = x0 ^ x1;
     const vf f = bits_as<vf>((bits >> 9) | 0x3f800000u) - 1.0f;
     vf u = f * range + lo;
-    u = u < lo ? vf{} + lo : u;
+    u = select(u < lo, vf{} + lo, u);
     const vf eps = sqrt2_erfinv(u);
     const int64_t m = n - i < kLanes ? n - i : kLanes;
     std::memcpy(out + i, &eps, m * sizeof(float));

@@ -85,10 +85,23 @@ inline void rows_times_matrix(const float* x, int s, int K, int ldx, const vf* M
 // vector of the matrix loaded serves six multiply-adds: at the baseline sizes the
 // forward loop took 0.90 and the reverse loop 0.92 of their time with four rows (GCC 12,
 // Zen 5); eight rows spill. Narrower matrices keep four rows. Any block size gives
-// the same numbers: a row's sums do not depend on the rows beside it.
+// the same numbers: a row's sums do not depend on the rows beside it. With AVX2's 16
+// registers, where a vector takes two (kernel.h's Pair), the rows are as many as keep
+// the accumulators within 14 of them.
 template <int NV>
 constexpr int big_block() {
+#if PVRNN_VECTOR_PAIRS
+  constexpr int rows = 7 / NV;  // 2 · rows · NV registers of accumulators ≤ 14
+  return rows > 6 ? 6 : rows < 1 ? 1 : rows;
+#else
   return NV >= 3 ? 6 : 4;
+#endif
+}
+
+// The rows of the blocks after the big ones: four, or fewer where those spill.
+template <int NV>
+constexpr int small_block() {
+  return big_block<NV>() < 4 ? big_block<NV>() : 4;
 }
 
 // out (S, ·) = x (S, K) × M (K, ·) + x2 (S, K2) × M2 (K2, ·), with M and M2 given
@@ -99,10 +112,10 @@ constexpr int big_block() {
 template <int NV>
 void times_matrix(const float* x, int S, int K, int ldx, const vf* M, const float* x2, int K2, int ldx2,
                   const vf* M2, float* out, int ldo) {
-  constexpr int R = big_block<NV>();
+  constexpr int R = big_block<NV>(), R2 = small_block<NV>();
   int s = 0;
   for (; s + R <= S; s += R) rows_times_matrix<R, NV>(x, s, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
-  for (; s + 4 <= S; s += 4) rows_times_matrix<4, NV>(x, s, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
+  for (; s + R2 <= S; s += R2) rows_times_matrix<R2, NV>(x, s, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
   for (; s < S; ++s) rows_times_matrix<1, NV>(x, s, K, ldx, M, x2, K2, ldx2, M2, out, ldo);
 }
 
@@ -274,10 +287,10 @@ inline void rows_add_outer(const float* g, int ldg, const vf* x, int S, int i, v
 
 template <int NV>
 void add_outer(const float* g, int ldg, const vf* x, int S, int D, vf* G) {
-  constexpr int R = big_block<NV>();
+  constexpr int R = big_block<NV>(), R2 = small_block<NV>();
   int i = 0;
   for (; i + R <= D; i += R) rows_add_outer<R, NV>(g, ldg, x, S, i, G);
-  for (; i + 4 <= D; i += 4) rows_add_outer<4, NV>(g, ldg, x, S, i, G);
+  for (; i + R2 <= D; i += R2) rows_add_outer<R2, NV>(g, ldg, x, S, i, G);
   for (; i < D; ++i) rows_add_outer<1, NV>(g, ldg, x, S, i, G);
 }
 
@@ -492,15 +505,25 @@ class Workers {
     const int64_t wanted = work < kParallelWork ? 0 : std::min<int64_t>({threads - 1, B - 1, kMaxWorkers});
     const int helpers = static_cast<int>(std::max<int64_t>(wanted, 0));
     std::unique_lock<std::mutex> busy(run_mu_, std::try_to_lock);
-    if (helpers == 0 || !busy.owns_lock()) {  // a concurrent call runs on its own thread
+    // a concurrent call runs on its own thread, and so does a batch too big for the claim word
+    if (helpers == 0 || B >= static_cast<int64_t>(kNoElement) || !busy.owns_lock()) {
       for (int64_t b = 0; b < B; ++b) fn(b);
       return;
     }
     grow(helpers);
     std::function<void(int64_t)> job = fn;
-    const uint64_t call = ++calls_;
+    // Two numbers per call. The first closes the previous call's claims before its
+    // fields change: a worker that read the previous call's claim word late (all its
+    // elements claimed) and this call's larger size could otherwise still claim a
+    // "next" element of the previous word, and run and count an element of this call
+    // twice: done_ then passes B (the caller waits forever) or reaches it with an
+    // element unfinished. A test phase was once seen to hang so, the caller waiting for
+    // done_ and the worker asleep.
+    calls_ += 2;
+    const uint64_t call = calls_;
+    claim_.store(((call - 1) << 32) | kNoElement, std::memory_order_release);
     job_.store(&job, std::memory_order_relaxed);
-    size_.store(B, std::memory_order_relaxed);
+    size_.store(B, std::memory_order_release);  // a worker that sees it sees the closed word too
     helpers_.store(helpers, std::memory_order_relaxed);
     done_.store(0, std::memory_order_relaxed);
     {
@@ -518,6 +541,7 @@ class Workers {
   static constexpr double kParallelWork = 2e5;  // multiply-adds below which one thread is quicker
   static constexpr int64_t kMaxWorkers = 255;
   static constexpr std::chrono::microseconds kSpin{200};  // how long a waiting thread spins before it sleeps
+  static constexpr uint64_t kNoElement = 0xffffffffu;     // a claim word's element part that no call has
 
   static void pause() {
 #if defined(__x86_64__) || defined(__i386__)
@@ -543,7 +567,7 @@ class Workers {
     for (;;) {
       uint64_t c = claim_.load(std::memory_order_acquire);
       if ((c >> 32) != call) return;
-      const int64_t size = size_.load(std::memory_order_relaxed), b = static_cast<int64_t>(c & 0xffffffffu);
+      const int64_t size = size_.load(std::memory_order_acquire), b = static_cast<int64_t>(c & 0xffffffffu);
       if (b >= size) return;
       // the exchange fails if another call began since the load, so size was this call's
       if (!claim_.compare_exchange_weak(c, c + 1, std::memory_order_acq_rel)) continue;
