@@ -3,6 +3,7 @@ fallback, and the model's two paths."""
 
 import dataclasses
 import warnings
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -152,6 +153,28 @@ def test_float64_uses_scan_with_one_warning(monkeypatch):
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # the second time: no warning
             leaky_recurrence(W, u, h0, h0, half, half)
+
+
+def _cpu_flags() -> set[str] | None:
+    """The CPU's feature flags from /proc/cpuinfo (x86 Linux), else None."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    lines = [line for line in text.splitlines() if line.startswith("flags")]
+    return set(lines[0].split(":", 1)[1].split()) if lines else None
+
+
+@needs_native
+def test_vectors_are_held_as_the_cpu_allows():
+    # with AVX2 but no AVX-512, a 16-lane vector must be a register pair: GCC's own
+    # lowering of 64-byte vectors made the kernels slower than the plain-JAX path
+    flags = _cpu_flags()
+    if flags is None:
+        pytest.skip("no x86 CPU flags in /proc/cpuinfo")
+    expected = "AVX-512" if "avx512f" in flags else "AVX2-pair" if "avx2" in flags else "generic"
+    assert _native.vector_kind() == expected
+    assert f"({expected} vectors)" in _native.status()
 
 
 def test_missing_compiler_falls_back_with_a_warning(monkeypatch, tmp_path):

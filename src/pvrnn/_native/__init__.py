@@ -60,6 +60,7 @@ __all__ = [
     "set_threads",
     "threads",
     "parallel_calls",
+    "vector_kind",
 ]
 
 FORWARD = "pvrnn_leaky_forward"
@@ -240,6 +241,7 @@ def _load() -> None:
     lib.PvrnnSetThreads.argtypes = [ctypes.c_int]
     lib.PvrnnThreads.restype = ctypes.c_int
     lib.PvrnnParallelCalls.restype = ctypes.c_int64
+    lib.PvrnnVectorKind.restype = ctypes.c_int
     _state["library"] = target
     _state["lib"] = lib
 
@@ -269,7 +271,19 @@ def status() -> str:
     """One line: where the library is, or why it is not used."""
     if not available():
         return f"native kernel unavailable: {_state.get('error')}"
-    return f"native kernel {_state['library']}"
+    return f"native kernel {_state['library']} ({vector_kind()} vectors)"
+
+
+#: What `vector_kind` returns for each value of the library's PvrnnVectorKind.
+_VECTOR_KINDS = {1: "AVX-512", 2: "AVX2-pair", 0: "generic"}
+
+
+def vector_kind() -> str:
+    """How the kernels hold their 16-lane vectors on this machine: ``"AVX-512"`` (one
+    register), ``"AVX2-pair"`` (two 8-float registers, on AVX2 machines without
+    AVX-512) or ``"generic"`` (GCC's own lowering, much slower: other machines);
+    ``"unavailable"`` without the kernel."""
+    return _VECTOR_KINDS[int(_state["lib"].PvrnnVectorKind())] if available() else "unavailable"
 
 
 def set_threads(count: int | None) -> None:

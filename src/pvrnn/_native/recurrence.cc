@@ -741,6 +741,17 @@ void pvrnn::parallel_for_each(int64_t B, double work, const std::function<void(i
 // gives the same numbers; it only changes the speed.
 extern "C" void PvrnnSetThreads(int n) { g_threads.store(n < 0 ? 0 : n); }
 extern "C" int PvrnnThreads() { return thread_count(); }
+// How the kernels hold a 16-lane vector (kernel.h): 1 in one AVX-512 register, 2 in a
+// pair of AVX2 registers, 0 as GCC's lowering of a 64-byte vector (other machines).
+extern "C" int PvrnnVectorKind() {
+#if defined(__AVX512F__)
+  return 1;
+#elif PVRNN_VECTOR_PAIRS
+  return 2;
+#else
+  return 0;
+#endif
+}
 // How many calls so far ran on more than one thread: a worker ran at least one of their
 // batch elements (for tests).
 extern "C" int64_t PvrnnParallelCalls() { return Workers::instance().parallel_calls(); }
