@@ -17,10 +17,11 @@
 #endif
 
 // Without AVX-512, GCC keeps a 64-byte vector type in memory and moves each
-// operation's operands through the stack: on an AVX2 machine (Zen 3) the kernels ran
-// about fifteen times slower than their arithmetic. There a 16-float vector is a pair
-// of 8-float registers instead (Pair below): lane for lane the same operations, so
-// the same numbers.
+// operation's operands through the stack: on a 2-core AVX2 machine (Zen 3) the kernels
+// ran 2–7 times slower than the plain-JAX path (learning 32.6 ms per network-epoch at
+// 10 networks, 5.65 ms with pairs). There a 16-float vector is a pair of 8-float
+// registers instead (Pair below): lane for lane the operations of one AVX-512
+// register.
 #if defined(__AVX2__) && !defined(__AVX512F__)
 #define PVRNN_VECTOR_PAIRS 1
 // A Pair passed to a function that is not inlined goes through memory.
@@ -171,8 +172,6 @@ PVRNN_VECTOR_INLINE vf load_mask(const float* p, int m) {
 #endif
 }
 
-// e^y for 0 ≤ y ≤ 20 (or NaN): y = n ln2 + r, |r| ≤ ln2/2, e^r by its Taylor
-// polynomial to r^7 (truncation ≈ 5e-9 relative), 2^n through the exponent bits.
 // e^y = 2^n e^r for y = n ln2 + r (n a whole number in a vector of floats, |r| small):
 // e^r by its Taylor polynomial to r^7, 2^n through the exponent bits.
 PVRNN_VECTOR_INLINE vf exp_split(vf y, vf n) {
@@ -191,6 +190,8 @@ PVRNN_VECTOR_INLINE vf exp_split(vf y, vf n) {
   return p * scale;
 }
 
+// e^y for 0 ≤ y ≤ 20 (or NaN): y = n ln2 + r, |r| ≤ ln2/2, e^r by its Taylor
+// polynomial to r^7 (truncation ≈ 5e-9 relative), 2^n through the exponent bits.
 PVRNN_VECTOR_INLINE vf exp_small(vf y) {
   return exp_split(y, to_float(to_int(y * 1.44269504088896341f + 0.5f)));
 }
