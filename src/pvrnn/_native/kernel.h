@@ -2,6 +2,7 @@
 // loads and stores, branch-free exp and tanh, and the kernels' worker threads.
 #pragma once
 
+#include <algorithm>
 #include <cstdint>
 #include <cstring>
 #include <functional>
@@ -48,6 +49,7 @@ template <class V>
 struct Pair {
   using Scalar = std::decay_t<decltype(V{}[0])>;
   static constexpr int kHalf = static_cast<int>(sizeof(V) / sizeof(Scalar));
+  using Half = V;
   V lo, hi;
   Scalar operator[](int i) const { return i < kHalf ? lo[i] : hi[i - kHalf]; }
   Scalar& operator[](int i) { return i < kHalf ? lo[i] : hi[i - kHalf]; }
@@ -133,6 +135,27 @@ inline vf to_float(vi x) { return __builtin_convertvector(x, vf); }
 
 PVRNN_VECTOR_INLINE vf splat(float x) { return vf{} + x; }
 
+// Pairs are loaded, stored and reinterpreted half by half, in registers: GCC copied a
+// 64-byte memcpy through the stack in 16-byte pieces, which the 32-byte loads that
+// read them back cannot take from the stores (a store-forwarding stall). On the Zen 3
+// learning went from 5.1 to 4.0 ms per network-epoch (10 networks) with this.
+#if PVRNN_VECTOR_PAIRS
+PVRNN_VECTOR_INLINE vf load(const float* p) {
+  return {reinterpret_cast<vf8>(_mm256_loadu_ps(p)), reinterpret_cast<vf8>(_mm256_loadu_ps(p + 8))};
+}
+
+PVRNN_VECTOR_INLINE void store(float* p, vf v) {
+  _mm256_storeu_ps(p, reinterpret_cast<__m256>(v.lo));
+  _mm256_storeu_ps(p + 8, reinterpret_cast<__m256>(v.hi));
+}
+
+// The bits of x as a To of the same size (vf, vi, vu).
+template <class To, class From>
+PVRNN_VECTOR_INLINE To bit_cast(From x) {
+  using Half = typename To::Half;
+  return {reinterpret_cast<Half>(x.lo), reinterpret_cast<Half>(x.hi)};
+}
+#else
 PVRNN_VECTOR_INLINE vf load(const float* p) {
   vf v;
   std::memcpy(&v, p, sizeof v);
@@ -141,7 +164,16 @@ PVRNN_VECTOR_INLINE vf load(const float* p) {
 
 PVRNN_VECTOR_INLINE void store(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
 
-// The first n (< kLanes) floats; the other lanes are zero.
+template <class To, class From>
+PVRNN_VECTOR_INLINE To bit_cast(From x) {
+  To y;
+  std::memcpy(&y, &x, sizeof y);
+  return y;
+}
+#endif
+
+#if !PVRNN_VECTOR_PAIRS
+// The first n (≤ kLanes) floats; the other lanes are zero.
 PVRNN_VECTOR_INLINE vf load_part(const float* p, int n) {
   vf v = {};
   std::memcpy(&v, p, n * sizeof(float));
@@ -149,6 +181,7 @@ PVRNN_VECTOR_INLINE vf load_part(const float* p, int n) {
 }
 
 PVRNN_VECTOR_INLINE void store_part(float* p, vf v, int n) { std::memcpy(p, &v, n * sizeof(float)); }
+#endif
 
 #if PVRNN_VECTOR_PAIRS
 // The mask of an 8-float register's first m lanes (none for m ≤ 0, all for m ≥ 8).
@@ -185,9 +218,7 @@ PVRNN_VECTOR_INLINE vf exp_split(vf y, vf n) {
   p = p * r + 1.0f;
   p = p * r + 1.0f;
   const vi bits = (to_int(n) + 127) << 23;
-  vf scale;
-  std::memcpy(&scale, &bits, sizeof scale);
-  return p * scale;
+  return p * bit_cast<vf>(bits);
 }
 
 // e^y for 0 ≤ y ≤ 20 (or NaN): y = n ln2 + r, |r| ≤ ln2/2, e^r by its Taylor
@@ -201,12 +232,10 @@ PVRNN_VECTOR_INLINE vf exp_small(vf y) {
 // relative there). Otherwise 1 − 2/(e^{2|x|} + 1) with the sign of x; |x| is capped
 // at 10 (tanh rounds to 1 in float32 from 9.01 on). NaN stays NaN (the divergence check needs it).
 PVRNN_VECTOR_INLINE vf tanh_v(vf x) {
-  vi bits;
-  std::memcpy(&bits, &x, sizeof bits);
+  const vi bits = bit_cast<vi>(x);
   const vi sign = bits & static_cast<int32_t>(0x80000000u);
   const vi abs_bits = bits & 0x7fffffff;
-  vf a;
-  std::memcpy(&a, &abs_bits, sizeof a);
+  const vf a = bit_cast<vf>(abs_bits);
 
   const vf x2 = x * x;
   vf p = splat(6404582.0f / 10854718875.0f);
@@ -222,25 +251,56 @@ PVRNN_VECTOR_INLINE vf tanh_v(vf x) {
   const vf capped = select(a > 10.0f, splat(10.0f), a);  // NaN > 10 is false: NaN stays
   const vf e = exp_small(capped + capped);
   const vf big_abs = 1.0f - 2.0f / (e + 1.0f);
-  vi big_bits;
-  std::memcpy(&big_bits, &big_abs, sizeof big_bits);
-  big_bits |= sign;
-  vf big;
-  std::memcpy(&big, &big_bits, sizeof big);
+  const vf big = bit_cast<vf>(bit_cast<vi>(big_abs) | sign);
   return select(a < 0.55f, small, big);
 }
+
+#if PVRNN_VECTOR_PAIRS
+// The first m (0 ≤ m ≤ 8) lanes of x to p, as one store of 8, 4, 2 or 1 floats per
+// set bit of m: AVX2's masked store (vmaskmovps) takes about 16 cycles on the Zen 3
+// against a plain store's 1.4 (measured in a loop of each), and learning went from
+// 5.9 to 5.1 ms per network-epoch (10 networks) without it.
+PVRNN_VECTOR_INLINE void store_first8(float* p, __m256 x, int m) {
+  if (m >= 8) {
+    _mm256_storeu_ps(p, x);
+    return;
+  }
+  __m128 part = _mm256_castps256_ps128(x);
+  if (m & 4) {
+    _mm_storeu_ps(p, part);
+    p += 4;
+    part = _mm256_extractf128_ps(x, 1);
+  }
+  if (m & 2) {
+    _mm_storel_pi(reinterpret_cast<__m64*>(p), part);
+    p += 2;
+    part = _mm_movehl_ps(part, part);
+  }
+  if (m & 1) _mm_store_ss(p, part);
+}
+#endif
 
 // The first m (0 ≤ m ≤ kLanes) lanes of v to p; never writes past p + m.
 PVRNN_VECTOR_INLINE void store_mask(float* p, vf v, int m) {
 #if defined(__AVX512F__)
   _mm512_mask_storeu_ps(p, static_cast<__mmask16>(m == kLanes ? 0xffffu : (1u << m) - 1u), reinterpret_cast<__m512>(v));
 #elif PVRNN_VECTOR_PAIRS
-  _mm256_maskstore_ps(p, first_lanes(m), reinterpret_cast<__m256>(v.lo));
-  _mm256_maskstore_ps(p + 8, first_lanes(m - 8), reinterpret_cast<__m256>(v.hi));
+  if (m >= 8) {
+    _mm256_storeu_ps(p, reinterpret_cast<__m256>(v.lo));
+    store_first8(p + 8, reinterpret_cast<__m256>(v.hi), m - 8);
+  } else {
+    store_first8(p, reinterpret_cast<__m256>(v.lo), m);
+  }
 #else
   std::memcpy(p, &v, m * sizeof(float));
 #endif
 }
+
+#if PVRNN_VECTOR_PAIRS
+// The first n (≤ kLanes) floats, the other lanes zero; and their store.
+PVRNN_VECTOR_INLINE vf load_part(const float* p, int n) { return load_mask(p, n); }
+PVRNN_VECTOR_INLINE void store_part(float* p, vf v, int n) { store_mask(p, v, n); }
+#endif
 
 #if PVRNN_VECTOR_PAIRS
 // An 8 × 8 tile in registers, transposed in place: pairs of rows interleaved, then
@@ -334,6 +394,29 @@ PVRNN_VECTOR_INLINE void transpose_block(const float* in, int64_t ldi, int rows,
   transpose_tile(r);
   for (int j = 0; j < kLanes; ++j)
     _mm512_mask_storeu_ps(out + (j < cols ? j : 0) * ldo, j < cols ? out_cols : 0, reinterpret_cast<__m512>(r[j]));
+#elif PVRNN_VECTOR_PAIRS
+  // As four 8 × 8 tiles, each from memory to memory: a 16 × 16 tile takes 32 of AVX2's
+  // 16 registers, and GCC moved it through the stack (learning 4.0 → 3.65 ms per
+  // network-epoch on the Zen 3 with the tiles).
+  for (int bi = 0; bi < 2; ++bi) {
+    const int tile_rows = std::min(8, rows - 8 * bi);
+    if (tile_rows <= 0) break;
+    for (int bj = 0; bj < 2; ++bj) {
+      const int tile_cols = std::min(8, cols - 8 * bj);
+      if (tile_cols <= 0) break;
+      const float* from = in + 8 * bi * ldi + 8 * bj;
+      const __m256i mask = first_lanes(tile_cols);
+      __m256 x[8];
+      for (int i = 0; i < 8; ++i)
+        x[i] = i >= tile_rows    ? _mm256_setzero_ps()
+               : tile_cols == 8 ? _mm256_loadu_ps(from + i * ldi)
+                                : _mm256_maskload_ps(from + i * ldi, mask);
+      transpose8(x);
+      float* to = out + 8 * bj * ldo + 8 * bi;
+      for (int j = 0; j < 8; ++j)
+        if (j < tile_cols) store_first8(to + j * ldo, x[j], tile_rows);
+    }
+  }
 #else
   // Loops over all kLanes rows: with a constant trip count the tile stays in registers.
   // A loop to ``rows`` kept it in a stack array that every call first cleared (memset).

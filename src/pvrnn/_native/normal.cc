@@ -31,8 +31,10 @@ namespace ffi = xla::ffi;
 
 namespace {
 
+using pvrnn::bit_cast;
 using pvrnn::kLanes;
 using pvrnn::select;
+using pvrnn::store_part;
 using pvrnn::vf;
 using pvrnn::vi;
 using pvrnn::vu;
@@ -56,19 +58,12 @@ inline void threefry(uint32_t k0, uint32_t k1, vu& x0, vu& x1) {
   }
 }
 
-template <typename To, typename From>
-inline To bits_as(From x) {
-  To y;
-  std::memcpy(&y, &x, sizeof y);
-  return y;
-}
-
 // Natural logarithm of normal positive floats: y = m 2^e with m ∈ [√½, √2), and
 // log m = 2 atanh(s), s = (m − 1)/(m + 1), by its series to s^11 (|s| ≤ 0.172).
 inline vf log_positive(vf y) {
-  const vi b = bits_as<vi>(y);
+  const vi b = bit_cast<vi>(y);
   vi e = ((b >> 23) & 0xff) - 127;
-  vf m = bits_as<vf>((b & 0x007fffff) | 0x3f800000);
+  vf m = bit_cast<vf>((b & 0x007fffff) | 0x3f800000);
   const vi big = m > 1.41421356f;
   m = select(big, m * 0.5f, m);
   e = select(big, e + 1, e);
@@ -120,12 +115,12 @@ void fill(uint32_t k0, uint32_t k1, int64_t n, float* out) {
     vu x1 = lane + static_cast<uint32_t>(i);
     threefry(k0, k1, x0, x1);
     const vu bits = x0 ^ x1;
-    const vf f = bits_as<vf>((bits >> 9) | 0x3f800000u) - 1.0f;
+    const vf f = bit_cast<vf>((bits >> 9) | 0x3f800000u) - 1.0f;
     vf u = f * range + lo;
     u = select(u < lo, vf{} + lo, u);
     const vf eps = sqrt2_erfinv(u);
     const int64_t m = n - i < kLanes ? n - i : kLanes;
-    std::memcpy(out + i, &eps, m * sizeof(float));
+    store_part(out + i, eps, static_cast<int>(m));
   }
 }
 
