@@ -20,9 +20,9 @@
 // Without AVX-512, GCC keeps a 64-byte vector type in memory and moves each
 // operation's operands through the stack: on a 2-core AVX2 machine (Zen 3) the kernels
 // ran 2–7 times slower than the plain-JAX path (learning 32.6 ms per network-epoch at
-// 10 networks, 5.65 ms with pairs). There a 16-float vector is a pair of 8-float
-// registers instead (Pair below): lane for lane the operations of one AVX-512
-// register.
+// 10 networks, 5.65 ms with pairs, 3.8 ms with their loads, stores and transposes in
+// registers as below). There a 16-float vector is a pair of 8-float registers instead
+// (Pair below): lane for lane the operations of one AVX-512 register.
 #if defined(__AVX2__) && !defined(__AVX512F__)
 #define PVRNN_VECTOR_PAIRS 1
 // A Pair passed to a function that is not inlined goes through memory.
