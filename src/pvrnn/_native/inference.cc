@@ -7,7 +7,7 @@
 // XLA operations and kernel calls (the samples, the staggered loop's inputs, the
 // recurrence, the terms, their reverse passes, Adam) every iteration paid for dozens
 // of dispatches. Here the passes are those of recurrence.cc (leaky_forward,
-// leaky_backward) and terms.cc (terms_backward); this file adds what JAX did between
+// leaky_backward) and terms.cc (window_terms_backward); this file adds what JAX did between
 // them.
 //
 // Iteration i (count = i + 1), for every sequence s of the window's H steps:
@@ -73,9 +73,10 @@ struct Operands {
 
 // Each thread's storage, reused by later calls.
 struct Scratch {
-  std::vector<float> act, is_mean, exe_is_mean, recurrent, z, z_in, h0, hist, hs, g_cur, g_sensory, g_lead, g_ds,
-      gd0, gpost, gz_in, gh0, gd0_loop, gz, grad_win, grad_exe, m_win, v_win, m_exe, v_exe, exe_act;
+  std::vector<float> act, is_mean, exe_is_mean, recurrent, z, z_in, h0, hist, hs, g_hist, gpost, gz_in, gh0, gd0_loop,
+      gz, grad_win, grad_exe, m_win, v_win, m_exe, v_exe, exe_act;
   LeakyPlan plan;
+  WindowTerms terms;
 };
 
 __attribute__((noinline)) Scratch& scratch() {
@@ -124,10 +125,10 @@ void adam_step(const Adam& a, int count, int64_t n, const float* __restrict g, f
 // updated in place.
 class Window {
  public:
-  Window(const Sizes& z, const TermsShape& terms, const Operands& o, Scratch& mem)
-      : z_(z), terms_(terms), o_(o), mem_(mem) {
+  Window(const Sizes& z, const TermsShape& terms, const Operands& o, Scratch& mem) : z_(z), o_(o), mem_(mem) {
     const int64_t D = z.D, seq = z.H * z.S;
     plan_leaky(LoopSizes{z.H, z.S, z.D, z.zall()}, o.w, o.lat, o.c, o.keep, o.gain, &mem.plan);
+    plan_window_terms(terms, z.S, o.x, o.mmu, o.msig, o.mx, o.gkl, o.gpe, &mem.terms);
     mean_pattern(seq, z.Z, sized(mem.is_mean, seq * 2 * z.Z));
     mean_pattern(z.S, z.zc, sized(mem.exe_is_mean, z.S * 2 * z.zc));
     // the association's recurrent input at its step 0, W_AA d (the carried state's: the same every iteration)
@@ -140,9 +141,9 @@ class Window {
       }
     for (auto* v : {&mem.act, &mem.gpost, &mem.grad_win, &mem.m_win, &mem.v_win}) sized(*v, seq * 2 * z.Z);
     for (auto* v : {&mem.z, &mem.z_in, &mem.gz_in, &mem.gz}) sized(*v, seq * z.zall());
-    for (auto* v : {&mem.hs, &mem.g_cur, &mem.g_sensory, &mem.g_lead, &mem.g_ds}) sized(*v, seq * D);
-    sized(mem.hist, (z.H + 2) * z.S * D);
-    for (auto* v : {&mem.h0, &mem.gd0, &mem.gh0, &mem.gd0_loop}) sized(*v, z.S * D);
+    sized(mem.hs, seq * D);
+    for (auto* v : {&mem.hist, &mem.g_hist}) sized(*v, (z.H + 2) * z.S * D);
+    for (auto* v : {&mem.h0, &mem.gh0, &mem.gd0_loop}) sized(*v, z.S * D);
     // the carried state, and the loop's start before its association part is computed
     std::memcpy(mem.hist.data(), o.d_start, z.S * D * sizeof(float));
     std::memcpy(loop_start(), o.d_start, z.S * D * sizeof(float));
@@ -188,17 +189,15 @@ class Window {
         store_mask(d0 + s * D + i, tanh_v(load_mask(h0 + s * D + i, m)), m);
       }
     }
-    // the loop's inputs: the association's one step ahead (none after the last)
+    // the loop's inputs: the association's one step ahead (none after the last); rows of a
+    // few floats, so plain loops (a memcpy call per row cost more than the copy)
     float* z_in = mem_.z_in.data();
     const int64_t ahead = z_.lead_latents;
     for (int64_t t = 0; t < H; ++t)
       for (int64_t s = 0; s < S; ++s) {
         const int64_t row = (t * S + s) * all;
-        if (t + 1 < H)
-          std::memcpy(z_in + row, zs + row + S * all, ahead * sizeof(float));
-        else
-          std::fill(z_in + row, z_in + row + ahead, 0.0f);
-        std::memcpy(z_in + row + ahead, zs + row + ahead, (all - ahead) * sizeof(float));
+        for (int64_t q = 0; q < ahead; ++q) z_in[row + q] = t + 1 < H ? zs[row + S * all + q] : 0.0f;
+        for (int64_t q = ahead; q < all; ++q) z_in[row + q] = zs[row + q];
       }
     leaky_forward(mem_.plan, z_in, h0, d0, mem_.hs.data(), loop_states());
   }
@@ -207,9 +206,11 @@ class Window {
   // variables, masked, into grad_win and grad_exe.
   void reverse(const float* win, const float* eps) {
     const int64_t H = z_.H, S = z_.S, D = z_.D, Z = z_.Z, zc = z_.zc, all = z_.zall(), lead = z_.lead;
-    float *gds = mem_.g_ds.data(), *gd0 = mem_.gd0.data(), *gpost = mem_.gpost.data(), *gz_in = mem_.gz_in.data();
+    // the terms' cotangents of the loop's states, oldest first as hist (the carried state's unused)
+    float *gds = mem_.g_hist.data() + 2 * S * D, *gd0 = mem_.g_hist.data() + S * D, *gpost = mem_.gpost.data(),
+          *gz_in = mem_.gz_in.data();
     const float* d0 = loop_start();
-    terms_reverse(win, gpost);
+    window_terms_backward(mem_.terms, mem_.hist.data(), win, mem_.g_hist.data(), gpost);
     leaky_backward(mem_.plan, mem_.z_in.data(), gds, loop_states(), d0, gz_in, mem_.gh0.data(), mem_.gd0_loop.data());
     // the latents' cotangent per step: undo the association's shift, add its step 0's share
     float* gz = mem_.gz.data();
@@ -218,11 +219,8 @@ class Window {
       for (int64_t s = 0; s < S; ++s) {
         const int64_t row = (t * S + s) * all;
         // step t's association latents entered the loop at iteration t − 1 (step 0's: before it, below)
-        if (t > 0)
-          std::memcpy(gz + row, gz_in + row - S * all, ahead * sizeof(float));
-        else
-          std::fill(gz + row, gz + row + ahead, 0.0f);
-        std::memcpy(gz + row + ahead, gz_in + row + ahead, (all - ahead) * sizeof(float));
+        for (int64_t q = 0; q < ahead; ++q) gz[row + q] = t > 0 ? gz_in[row - S * all + q] : 0.0f;
+        for (int64_t q = ahead; q < all; ++q) gz[row + q] = gz_in[row + q];
       }
     for (int64_t s = 0; s < S; ++s)
       for (int64_t i = 0; i < lead; ++i) {
@@ -263,35 +261,7 @@ class Window {
   float* loop_start() { return mem_.hist.data() + z_.S * z_.D; }
   float* loop_states() { return mem_.hist.data() + 2 * z_.S * z_.D; }
 
-  // The terms' reverse pass into gpost (H, S, 2, Z) and the states' cotangents g_ds
-  // (H, S, D) and gd0 (S, D). Its steps are independent but for the states they share, so
-  // it runs as one step of H·S sequences: step t's operands are hist steps t, t + 1 and
-  // t + 2, the three consecutive (H, S, D) blocks of hist from t, and the window's
-  // variables, targets and coefficients are already (H·S, ·). Sequences run 16 to a
-  // vector, which a window of 8 trials would fill only half.
-  void terms_reverse(const float* win, float* gpost) {
-    const int64_t H = z_.H, n = z_.S * z_.D;
-    const float* hist = mem_.hist.data();
-    float *g_lead = mem_.g_lead.data(), *g_sensory = mem_.g_sensory.data(), *g_cur = mem_.g_cur.data();
-    terms_backward(terms_, hist + 2 * n, hist + n, hist, win, o_.x, o_.mmu, o_.msig, o_.mx, o_.gkl, o_.gpe, g_cur,
-                   g_sensory, g_lead, gpost);
-    // hist step k's cotangent: g_lead of step k, g_sensory of step k − 1, g_cur of step k − 2
-    float *gds = mem_.g_ds.data(), *gd0 = mem_.gd0.data();
-    for (int64_t t = 0; t < H; ++t) {
-      const float *cur = g_cur + t * n, *sensory = g_sensory + (t + 1) * n, *lead = g_lead + (t + 2) * n;
-      float* out = gds + t * n;
-      if (t + 2 < H)
-        for (int64_t i = 0; i < n; ++i) out[i] = (cur[i] + sensory[i]) + lead[i];
-      else if (t + 1 < H)
-        for (int64_t i = 0; i < n; ++i) out[i] = cur[i] + sensory[i];
-      else
-        std::memcpy(out, cur, n * sizeof(float));
-    }
-    for (int64_t i = 0; i < n; ++i) gd0[i] = g_sensory[i] + (H > 1 ? g_lead[n + i] : 0.0f);
-  }
-
   const Sizes& z_;
-  const TermsShape& terms_;
   const Operands& o_;
   Scratch& mem_;
 };
@@ -344,7 +314,7 @@ ffi::Error Infer(F32 w, F32 lat, F32 c, F32 keep, F32 gain, F32 mmu, F32 msig, F
   for (size_t b = 0; b < B; ++b)
     PVRNN_CHECK(iterations.typed_data()[b] >= 0 && iterations.typed_data()[b] <= z.N, "the iteration counts");
   const TermsShape terms{1, 1, z.H * z.S, z.D, z.Z, z.X, z.A, z.K, unit_offsets.begin(), latent_area.begin(),
-                         sense_area.begin()};  // the window's steps side by side (Window::terms_reverse)
+                         sense_area.begin()};  // the window's steps side by side (kernel.h, WindowTerms)
   const Adam adam{learning_rate, b1, b2, eps};
   float *win_out = window_out->typed_data(), *ex_out = exe_out->typed_data();
   std::memcpy(win_out, window.typed_data(), window.element_count() * sizeof(float));

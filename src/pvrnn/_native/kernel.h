@@ -473,6 +473,15 @@ inline xla::ffi::Error expect_shape(bool ok, const char* kernel, const char* wha
 using F32 = xla::ffi::Buffer<xla::ffi::F32>;
 using R32 = xla::ffi::ResultBuffer<xla::ffi::F32>;
 
+// n elements of storage the calling thread keeps for later calls (contents
+// undefined): one call of the test phase's window is a few microseconds of
+// arithmetic, and fresh buffers (allocation, zeroing) cost a sizeable share of it.
+template <typename T>
+T* reused(std::vector<T>& storage, size_t n) {
+  if (storage.size() < n) storage.resize(n);
+  return storage.data();
+}
+
 // The recurrence of one network (recurrence.cc), for kernels that run whole passes
 // themselves (inference.cc): T steps of S sequences, D units, Z latent inputs.
 struct LoopSizes {
@@ -511,12 +520,29 @@ struct TermsShape {
   const int64_t* sense_area;    // (X,): sensory area k is area k + 1
 };
 
-// The terms' reverse pass of one network (z.B is ignored), without the weight gradients:
-// the cotangents gds (T, S, D), gd0 and gstart (S, D) and gpost (T, S, 2, Z) for the
-// terms' cotangents gkl (T, S, A) and gpe (T, S, K); operands as the terms kernel's.
-void terms_backward(const TermsShape& z, const float* ds, const float* d0, const float* start, const float* post,
-                    const float* x, const float* mmu, const float* msig, const float* mx, const float* gkl,
-                    const float* gpe, float* gds, float* gd0, float* gstart, float* gpost);
+// The test phase's window (inference.cc) as the terms' one step of R rows (its H steps
+// of S sequences side by side, so z.S = R and z.T = 1): the states are views of one
+// array hist ((R + 2·shift) rows of D, oldest first, shift = S): row r's d_{t−1} is the
+// association part of hist row r and the sensory parts of row r + shift, its d_t row
+// r + 2·shift. hist is then laid out in lanes once per iteration, not once per view, and
+// the views' cotangents add up in one array. Built once per step (plan_window_terms):
+// the targets and the terms' cotangents stay the same over its iterations.
+struct WindowTerms {
+  TermsShape shape;
+  int64_t shift;
+  const float *mmu, *msig, *mx;                    // (D, Z), (D, Z), (D, X)
+  std::vector<float> target, g_kl, g_pe;           // x (R, X), gkl (R, A), gpe (R, K) in lanes
+  std::vector<float> hist, g_hist, post, g_post;   // an iteration's, in lanes
+};
+
+// x (R, X), gkl (R, A), gpe (R, K); the matrices as the terms kernel's (kept by pointer).
+void plan_window_terms(const TermsShape& z, int64_t shift, const float* x, const float* mmu, const float* msig,
+                       const float* mx, const float* gkl, const float* gpe, WindowTerms* plan);
+
+// The terms' reverse pass of one iteration, without the weight gradients: g_hist
+// ((R + 2·shift), D), the cotangent of hist (its first shift rows: of the carried state),
+// and gpost (R, 2, Z) for the adaptive variables post (R, 2, Z).
+void window_terms_backward(WindowTerms& plan, const float* hist, const float* post, float* g_hist, float* gpost);
 
 // fn(b) for every b in [0, B) on the kernels' worker threads, each b on one thread
 // from start to end (the split never changes a result); ``work`` (multiply-adds)

@@ -169,15 +169,6 @@ void pad_scaled_transpose(const float* m, const float* scale, int D, int K, int 
 
 int vectors(int64_t width) { return static_cast<int>((width + kLanes - 1) / kLanes); }
 
-// n elements of storage the calling thread keeps for later calls (contents
-// undefined): one call of the test phase's window is a few microseconds of
-// arithmetic, and fresh buffers (allocation, zeroing) cost a sizeable share of it.
-template <typename T>
-T* reused(std::vector<T>& storage, size_t n) {
-  if (storage.size() < n) storage.resize(n);
-  return storage.data();
-}
-
 // Each thread's storage for the loops of one batch element.
 struct LoopScratch {
   LeakyPlan plan;  // the FFI handlers' element's weights, laid out again by every call
@@ -369,13 +360,17 @@ struct Reverse {
   std::vector<vf>& gc_step;
   std::vector<double>& gc;
 
-  Reverse(const Sizes& z, const LeakyPlan& plan, LoopScratch& mem)
+  // weights: whether the pass keeps gu_t and sums the weight gradients (otherwise the
+  // storage only they use is left as it is: the test phase's window runs this pass 50
+  // times a step, and zeroing that storage took about 1 % of its time).
+  Reverse(const Sizes& z, const LeakyPlan& plan, LoopScratch& mem, bool weights)
       : S(z.S), D(z.D), Z(z.Z), nv(vectors(z.D)), nvc(vectors(z.D + z.Z)), P(nv * kLanes), PC(nvc * kLanes),
         M(plan.reverse), keep(plan.keep), gain(plan.gain), total(mem.total), gu(mem.gu), back(mem.back), x(mem.x),
-        G(static_cast<size_t>(D) * nvc, mem.G_total, mem.G_step), gc_step(mem.gc_step), gc(mem.gc) {
+        G(weights ? static_cast<size_t>(D) * nvc : 0, mem.G_total, mem.G_step), gc_step(mem.gc_step), gc(mem.gc) {
     total.assign(static_cast<size_t>(S) * P, 0.0f);
-    gu.assign(static_cast<size_t>(S) * P, 0.0f);
     back.assign(static_cast<size_t>(S) * PC + kLanes, 0.0f);
+    if (!weights) return;
+    gu.assign(static_cast<size_t>(S) * P, 0.0f);
     x.assign(static_cast<size_t>(S) * nvc + 1, vf{});
     gc_step.assign(nv, vf{});
     gc.assign(D, 0.0);
@@ -384,8 +379,12 @@ struct Reverse {
   // δ_t = keep ⊙ δ_{t+1} + gh_t + (gd_t + δ_{t+1} Wb) ⊙ (1 − d_t²), gu_t = gain ⊙ δ_t, and
   // the step's share of gc. gh, gd, d: rows of D floats (gh, gd may be null). ``ahead``:
   // (S, D) matrices that later steps read (or null), fetched into the cache row by row.
+  // kWeights: whether gu_t and the step's share of gc are kept (for the weight
+  // gradients, or gu_out); the test phase's window needs neither.
+  template <bool kWeights>
   void state_step(const float* gh, const float* gd, const float* d, const float* const (&ahead)[3]) {
-    for (auto& v : gc_step) v = vf{};
+    if constexpr (kWeights)
+      for (auto& v : gc_step) v = vf{};
     const int tail = D - (nv - 1) * kLanes;
     for (int s = 0; s < S; ++s) {
       const int64_t row = static_cast<int64_t>(s) * D;
@@ -399,13 +398,16 @@ struct Reverse {
         vf next = load(&keep[v * kLanes]) * load(&total[at]);
         if (gh) next += load_mask(gh + row + v * kLanes, m);
         next += rest * (1.0f - dk * dk);
-        const vf scaled = next * load(&gain[v * kLanes]);
         store(&total[at], next);
-        store(&gu[at], scaled);
-        gc_step[v] += scaled;
+        if constexpr (kWeights) {
+          const vf scaled = next * load(&gain[v * kLanes]);
+          store(&gu[at], scaled);
+          gc_step[v] += scaled;
+        }
       }
     }
-    for (int i = 0; i < D; ++i) gc[i] += gc_step[i / kLanes][i % kLanes];
+    if constexpr (kWeights)
+      for (int i = 0; i < D; ++i) gc[i] += gc_step[i / kLanes][i % kLanes];
   }
 
   // x = [d_{t−1} | z_t] row by row (d_prev rows of D floats, z rows of Z floats).
@@ -435,12 +437,15 @@ void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float
                    float* gc, float* gh0, float* gd0) {
   const int S = z.S, D = z.D, Z = z.Z;
   const int64_t n = static_cast<int64_t>(S) * D;
-  Reverse r(z, plan, loop_scratch());
+  Reverse r(z, plan, loop_scratch(), gw || gu_out);
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t at = (b * z.T + t) * n;
     const float* const ahead[3] = {gh && t > 0 ? gh + at - n : nullptr, gd && t > 0 ? gd + at - n : nullptr,
                                    t > 1 ? ds + at - 2 * n : nullptr};  // step t − 1's, and its gather's
-    r.state_step(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at, ahead);
+    if (gw || gu_out)
+      r.state_step<true>(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at, ahead);
+    else
+      r.state_step<false>(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at, ahead);
     if (gu_out)
       for (int s = 0; s < S; ++s)
         std::memcpy(gu_out + at + static_cast<int64_t>(s) * D, &r.gu[static_cast<size_t>(s) * r.P], D * sizeof(float));
@@ -452,10 +457,9 @@ void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float
       r.G.end();
     }
     product2(r.total.data(), S, D, r.P, r.M.data(), nullptr, 0, 0, nullptr, r.back.data(), r.PC, r.nvc);
-    if (Z > 0)
-      for (int s = 0; s < S; ++s)
-        std::memcpy(gz + (b * z.T + t) * S * Z + static_cast<int64_t>(s) * Z, &r.back[static_cast<size_t>(s) * r.PC + D],
-                    Z * sizeof(float));
+    float* gz_t = gz + (b * z.T + t) * S * Z;
+    for (int s = 0; s < S; ++s)  // a few floats a row: a loop, not a memcpy call per row
+      for (int q = 0; q < Z; ++q) gz_t[s * Z + q] = r.back[static_cast<size_t>(s) * r.PC + D + q];
   }
   if (gw) {
     unpad_columns(r.G.total, D, r.nvc, 0, D, gw + b * D * D);

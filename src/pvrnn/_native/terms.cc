@@ -31,6 +31,12 @@
 // association area, sensory area k is area k + 1. Mμ, Mσ and Mx are zero outside
 // their areas' blocks, which the kernel never reads.
 // Deterministic: each network runs on one thread, its sums in a fixed order.
+//
+// The test phase's window (inference.cc) calls window_terms_backward instead, with the
+// same arithmetic per lane (Latent, Sensed): its H steps are one step of H·S rows whose
+// states are shifted views of one array (kernel.h, WindowTerms), so that array is
+// transposed once per iteration, and the targets and the terms' cotangents once per
+// step; its results are bit for bit those of the reverse pass on the three views.
 
 #include <algorithm>
 #include <cstdint>
@@ -57,6 +63,26 @@ using Shape = TermsShape;
 // whole sequences (megabytes at 200 steps × 48 sequences), and the steps in use
 // stay in the first-level cache.
 
+// The rows of m (rows × cols, row-major) as cols columns of ``ld`` floats (≥ rows), in
+// 16 × 16 tiles: row i becomes lane i of every column.
+void to_columns(const float* m, int64_t rows, int64_t cols, int64_t ld, float* out) {
+  for (int64_t i = 0; i < rows; i += kLanes)
+    for (int64_t j = 0; j < cols; j += kLanes)
+      transpose_block(m + i * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, rows - i)),
+                      static_cast<int>(std::min<int64_t>(kLanes, cols - j)), out + j * ld + i, ld);
+}
+
+// The inverse of to_columns: m (rows × cols, row-major) from the columns.
+void from_columns(const float* in, int64_t rows, int64_t cols, int64_t ld, float* m) {
+  for (int64_t i = 0; i < rows; i += kLanes)
+    for (int64_t j = 0; j < cols; j += kLanes)
+      transpose_block(in + j * ld + i, ld, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
+                      static_cast<int>(std::min<int64_t>(kLanes, rows - i)), m + i * cols + j, cols);
+}
+
+// Floats per column for ``rows`` lanes: rows rounded up to whole vectors.
+int64_t lanes_for(int64_t rows) { return (rows + kLanes - 1) / kLanes * kLanes; }
+
 // A ring of ``kSteps`` (S, cols) matrices, each transposed into ``cols`` columns of S
 // floats (``ld`` apart: S rounded up to whole vectors); step k lives in slot
 // k mod kSteps. Storage is the calling thread's own, reused by later calls (no
@@ -70,7 +96,7 @@ struct Tiles {
   float* data;
 
   Tiles(int64_t s, int64_t c, std::vector<float>& storage)
-      : S(s), cols(c), ld((s + kLanes - 1) / kLanes * kLanes) {
+      : S(s), cols(c), ld(lanes_for(s)) {
     const size_t size = static_cast<size_t>(kSteps) * c * ld;
     if (storage.size() < size) storage.resize(size);
     data = storage.data();
@@ -83,20 +109,10 @@ struct Tiles {
   void zero(int64_t k) { std::fill(at(k, 0), at(k, 0) + cols * ld, 0.0f); }
 
   // Step k from m (S × cols, row-major).
-  void fill(const float* m, int64_t k) {
-    for (int64_t i = 0; i < S; i += kLanes)
-      for (int64_t j = 0; j < cols; j += kLanes)
-        transpose_block(m + i * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, S - i)),
-                        static_cast<int>(std::min<int64_t>(kLanes, cols - j)), at(k, j) + i, ld);
-  }
+  void fill(const float* m, int64_t k) { to_columns(m, S, cols, ld, at(k, 0)); }
 
   // Step k to m (S × cols, row-major).
-  void write(float* m, int64_t k) const {
-    for (int64_t i = 0; i < S; i += kLanes)
-      for (int64_t j = 0; j < cols; j += kLanes)
-        transpose_block(at(k, j) + i, ld, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
-                        static_cast<int>(std::min<int64_t>(kLanes, S - i)), m + i * cols + j, cols);
-  }
+  void write(float* m, int64_t k) const { from_columns(at(k, 0), S, cols, ld, m); }
 };
 
 constexpr int64_t kHistRing = 3;  // a step reads hist steps t, t + 1 and t + 2
@@ -107,6 +123,7 @@ using Step = Tiles<1>;  // one step at a time
 struct Scratch {
   std::vector<float> hist, adaptive, target, out_a, out_b, g_hist, g_adaptive, g_kl, g_pe;
   std::vector<vf> sums_mu, sums_sigma, sums_x;
+  std::vector<vf> prev, cur, g_prev, g_cur;  // the window's (window_terms_backward)
 };
 
 // Not inlined: the caller then holds plain references, not a thread-local address that
@@ -124,6 +141,26 @@ T* hist_step(T* start, T* d0, T* ds, int64_t state, int64_t k) {
   return k == 0 ? start : k == 1 ? d0 : ds + (k - 2) * state;
 }
 
+
+// Σ_j M[j, col] v[j] over the units [first, last) of an area; M is (D, width) row-major.
+inline vf units_product(const float* M, int64_t width, int64_t col, int64_t first, int64_t last, const vf* v) {
+  vf acc = {};
+  for (int64_t j = first; j < last; ++j) acc += M[j * width + col] * v[j];
+  return acc;
+}
+
+// The same for two matrices at once, each sum in the same order: two independent
+// chains of additions in one loop, so that each waits less for the other's latency.
+inline void units_products(const float* M, const float* N, int64_t width, int64_t col, int64_t first, int64_t last,
+                           const vf* v, vf* m, vf* n) {
+  vf acc_m = {}, acc_n = {};
+  for (int64_t j = first; j < last; ++j) {
+    acc_m += M[j * width + col] * v[j];
+    acc_n += N[j * width + col] * v[j];
+  }
+  *m = acc_m;
+  *n = acc_n;
+}
 
 // One network's operands; ``prepare(t)`` transposes what step t reads: hist step
 // t + 2 going forward, t going back (the ring holds the other two), the adaptive
@@ -188,57 +225,80 @@ struct Network {
     }
   }
 
-  // Σ_j M[j, col] v[j] over the units of area a; M is (D, width) row-major.
   vf area_product(const float* M, int64_t width, int64_t col, int64_t a, const std::vector<vf>& v) const {
-    vf acc = {};
-    for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) acc += M[j * width + col] * v[j];
-    return acc;
+    return units_product(M, width, col, z.unit_offsets[a], z.unit_offsets[a + 1], v.data());
   }
 
-  // The same for two matrices at once, each sum in the same order: two independent
-  // chains of additions in one loop, so that each waits less for the other's latency.
   void area_products(const float* M, const float* N, int64_t width, int64_t col, int64_t a, const std::vector<vf>& v,
                      vf* m, vf* n) const {
-    vf acc_m = {}, acc_n = {};
-    for (int64_t j = z.unit_offsets[a]; j < z.unit_offsets[a + 1]; ++j) {
-      acc_m += M[j * width + col] * v[j];
-      acc_n += N[j * width + col] * v[j];
-    }
-    *m = acc_m;
-    *n = acc_n;
+    units_products(M, N, width, col, z.unit_offsets[a], z.unit_offsets[a + 1], v.data(), m, n);
   }
 };
 
-// The KL lanes of latent q and their pieces, for the block of rows s .. s + n − 1 of step t.
+// The cotangents of one latent's lanes of gk · KL: of the prior's pre-activations m
+// (mean) and l (log σ_p) and of the posterior's adaptive variables a0, a1.
+struct LatentCotangents {
+  vf m, l, a0, a1;
+};
+
+// The KL lanes of one latent and their pieces, from the prior's pre-activations m, l
+// and the posterior's adaptive variables a0, a1 of the same lanes.
 struct Latent {
   vf l, a1, mu_p, mu_q, inv, sq2, diff;  // log σ_p, a1, μ_p, μ_q, 1/σ_p², σ_q², μ_q − μ_p
 
-  Latent(const Network& net, int64_t q, int64_t t, int64_t s, int n) {
-    const int64_t a = net.z.latent_area[q];
-    vf m;
-    net.area_products(net.mmu, net.msig, net.z.Z, q, a, net.prev, &m, &l);
-    const vf a0 = load_mask(net.adaptive.at(t, q) + s, n);
-    a1 = load_mask(net.adaptive.at(t, net.z.Z + q) + s, n);
-    mu_p = tanh_v(m);
-    mu_q = tanh_v(a0);
-    inv = exp_v(-2.0f * l);
-    sq2 = exp_v(a1 + a1);
-    diff = mu_q - mu_p;
+  Latent(vf m, vf l_, vf a0, vf a1_)
+      : l(l_), a1(a1_), mu_p(tanh_v(m)), mu_q(tanh_v(a0)), inv(exp_v(-2.0f * l_)), sq2(exp_v(a1_ + a1_)),
+        diff(mu_q - mu_p) {}
+
+  // Latent q for the block of rows s .. s + n − 1 of step t.
+  static Latent of(const Network& net, int64_t q, int64_t t, int64_t s, int n) {
+    vf m, l;
+    net.area_products(net.mmu, net.msig, net.z.Z, q, net.z.latent_area[q], net.prev, &m, &l);
+    return Latent(m, l, load_mask(net.adaptive.at(t, q) + s, n), load_mask(net.adaptive.at(t, net.z.Z + q) + s, n));
   }
 
   vf kl() const { return l - a1 + (diff * diff + sq2) * inv * 0.5f - 0.5f; }
-};
 
-// The prediction error lanes of sensed column c: x − x̂ and x̂.
-struct Sensed {
-  vf error, prediction;
-
-  Sensed(const Network& net, int64_t c, int64_t t, int64_t s, int n) {
-    const vf y = net.area_product(net.mx, net.z.X, c, net.z.sense_area[c] + 1, net.cur);
-    prediction = tanh_v(y);
-    error = load_mask(net.target.at(t, c) + s, n) - prediction;
+  LatentCotangents cotangents(vf gk) const {
+    const vf scaled = diff * inv;
+    return {gk * -scaled * (1.0f - mu_p * mu_p), gk * (1.0f - (diff * diff + sq2) * inv),
+            gk * scaled * (1.0f - mu_q * mu_q), gk * (sq2 * inv - 1.0f)};
   }
 };
+
+// The prediction error lanes of one sensed column: x − x̂ and x̂, from the
+// prediction's pre-activation y and the target x.
+struct Sensed {
+  vf prediction, error;  // in this order: error is computed from prediction
+
+  Sensed(vf y, vf x) : prediction(tanh_v(y)), error(x - prediction) {}
+
+  // Sensed column c for the block of rows s .. s + n − 1 of step t.
+  static Sensed of(const Network& net, int64_t c, int64_t t, int64_t s, int n) {
+    return Sensed(net.area_product(net.mx, net.z.X, c, net.z.sense_area[c] + 1, net.cur),
+                  load_mask(net.target.at(t, c) + s, n));
+  }
+
+  // The cotangent of y for gp · (x − x̂)².
+  vf cotangent(vf gp) const { return gp * -2.0f * error * (1.0f - prediction * prediction); }
+};
+
+// g[i] += the prior's share of latent q's cotangents for the units [first, first + units)
+// of its area: Mμ[i, q] ∂/∂m + Mσ[i, q] ∂/∂l.
+inline void add_prior_cotangent(const float* mmu, const float* msig, int64_t Z, int64_t q, int64_t first,
+                                int64_t units, const LatentCotangents& g, vf* out) {
+  const float *mu_col = mmu + first * Z + q, *sigma_col = msig + first * Z + q;
+  vf* o = out + first;
+  for (int64_t i = 0; i < units; ++i) o[i] += mu_col[i * Z] * g.m + sigma_col[i * Z] * g.l;
+}
+
+// The same for the readout of sensed column c: Mx[i, c] gy.
+inline void add_readout_cotangent(const float* mx, int64_t X, int64_t c, int64_t first, int64_t units, vf gy,
+                                  vf* out) {
+  const float* x_col = mx + first * X + c;
+  vf* o = out + first;
+  for (int64_t i = 0; i < units; ++i) o[i] += x_col[i * X] * gy;
+}
 
 void forward_one(const Shape& z, Network& net, float* kl, float* pe) {
   Step kl_cols(z.S, z.A, scratch().out_a), pe_cols(z.S, z.K, scratch().out_b);
@@ -251,10 +311,10 @@ void forward_one(const Shape& z, Network& net, float* kl, float* pe) {
       net.load_block(t, s, n);
       for (int64_t q = 0; q < z.Z; ++q) {
         float* out = kl_cols.at(t, z.latent_area[q]) + s;
-        store_mask(out, load_mask(out, n) + Latent(net, q, t, s, n).kl(), n);
+        store_mask(out, load_mask(out, n) + Latent::of(net, q, t, s, n).kl(), n);
       }
       for (int64_t c = 0; c < z.X; ++c) {
-        const vf e = Sensed(net, c, t, s, n).error;
+        const vf e = Sensed::of(net, c, t, s, n).error;
         float* out = pe_cols.at(t, z.sense_area[c]) + s;
         store_mask(out, load_mask(out, n) + e * e, n);
       }
@@ -368,36 +428,30 @@ struct Reverse {
   template <bool kSums>
   void latent(int64_t q, int64_t t, int64_t s, int n) {
     const int64_t a = z.latent_area[q];
-    const vf gk = load_mask(g_kl.at(t, a) + s, n);
-    const Latent v(net, q, t, s, n);
-    const vf scaled = v.diff * v.inv;
-    const vf gm = gk * -scaled * (1.0f - v.mu_p * v.mu_p);
-    const vf gl = gk * (1.0f - (v.diff * v.diff + v.sq2) * v.inv);
-    store_mask(g_adaptive.at(t, q) + s, gk * scaled * (1.0f - v.mu_q * v.mu_q), n);
-    store_mask(g_adaptive.at(t, z.Z + q) + s, gk * (v.sq2 * v.inv - 1.0f), n);
+    const Latent v = Latent::of(net, q, t, s, n);
+    const LatentCotangents g = v.cotangents(load_mask(g_kl.at(t, a) + s, n));
+    store_mask(g_adaptive.at(t, q) + s, g.a0, n);
+    store_mask(g_adaptive.at(t, z.Z + q) + s, g.a1, n);
     if constexpr (kSums) {
       float* out = kl_cols.at(t, a) + s;
       store_mask(out, load_mask(out, n) + v.kl(), n);
     }
     const int64_t first = z.unit_offsets[a], units = z.unit_offsets[a + 1] - first;
     const vf* prev = net.prev.data() + first;
-    const float *mu_col = net.mmu + first * z.Z + q, *sigma_col = net.msig + first * z.Z + q;
-    vf* g = g_prev.data() + first;
     if (weights) {
       vf *g_mu = gmu.entries(q), *g_sigma = gsig.entries(q);
       for (int64_t i = 0; i < units; ++i) {
-        g_mu[i] += gm * prev[i];
-        g_sigma[i] += gl * prev[i];
+        g_mu[i] += g.m * prev[i];
+        g_sigma[i] += g.l * prev[i];
       }
     }
-    for (int64_t i = 0; i < units; ++i) g[i] += mu_col[i * z.Z] * gm + sigma_col[i * z.Z] * gl;
+    add_prior_cotangent(net.mmu, net.msig, z.Z, q, first, units, g, g_prev.data());
   }
 
   template <bool kSums>
   void sensed(int64_t c, int64_t t, int64_t s, int n) {
-    const vf gp = load_mask(g_pe.at(t, z.sense_area[c]) + s, n);
-    const Sensed v(net, c, t, s, n);
-    const vf gy = gp * -2.0f * v.error * (1.0f - v.prediction * v.prediction);
+    const Sensed v = Sensed::of(net, c, t, s, n);
+    const vf gy = v.cotangent(load_mask(g_pe.at(t, z.sense_area[c]) + s, n));
     if constexpr (kSums) {
       float* out = pe_cols.at(t, z.sense_area[c]) + s;
       store_mask(out, load_mask(out, n) + v.error * v.error, n);
@@ -405,13 +459,11 @@ struct Reverse {
     const int64_t a = z.sense_area[c] + 1;
     const int64_t first = z.unit_offsets[a], units = z.unit_offsets[a + 1] - first;
     const vf* cur = net.cur.data() + first;
-    const float* x_col = net.mx + first * z.X + c;
-    vf* g = g_cur.data() + first;
     if (weights) {
       vf* g_x = gx.entries(c);
       for (int64_t i = 0; i < units; ++i) g_x[i] += gy * cur[i];
     }
-    for (int64_t i = 0; i < units; ++i) g[i] += x_col[i * z.X] * gy;
+    add_readout_cotangent(net.mx, z.X, c, first, units, gy, g_cur.data());
   }
 
   // Adds the block's g_prev and g_cur to the rows of hist they came from.
@@ -596,12 +648,105 @@ ffi::Error BackwardSums(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32
 
 }  // namespace
 
-void pvrnn::terms_backward(const TermsShape& z, const float* ds, const float* d0, const float* start,
-                           const float* post, const float* x, const float* mmu, const float* msig, const float* mx,
-                           const float* gkl, const float* gpe, float* gds, float* gd0, float* gstart, float* gpost) {
-  Network net(z, 0, ds, d0, start, post, x, mmu, msig, mx);
-  Reverse r(z, net, gkl, gpe, false);
-  backward_one<false>(z, net, r, HistCotangents{gstart, gd0, gds, z.S * z.D}, gpost);
+void pvrnn::plan_window_terms(const TermsShape& z, int64_t shift, const float* x, const float* mmu,
+                              const float* msig, const float* mx, const float* gkl, const float* gpe,
+                              WindowTerms* plan) {
+  plan->shape = z;
+  plan->shift = shift;
+  plan->mmu = mmu;
+  plan->msig = msig;
+  plan->mx = mx;
+  const int64_t R = z.S, ld = lanes_for(R);
+  to_columns(x, R, z.X, ld, reused(plan->target, z.X * ld));
+  to_columns(gkl, R, z.A, ld, reused(plan->g_kl, z.A * ld));
+  to_columns(gpe, R, z.K, ld, reused(plan->g_pe, z.K * ld));
+  reused(plan->post, 2 * z.Z * ld);
+  reused(plan->g_post, 2 * z.Z * ld);
+  reused(plan->hist, z.D * lanes_for(R + 2 * shift));
+  reused(plan->g_hist, z.D * lanes_for(R + 2 * shift));
+}
+
+namespace {
+
+// The window's block of rows s .. s + n − 1: d_{t−1} (prev) and d_t (cur) from the
+// columns of hist, ``ld`` floats apart (prev's association part at lane s, its sensory
+// parts at s + shift, cur at s + 2·shift).
+void load_window_block(const TermsShape& z, const float* hist, int64_t ld, int64_t shift, int64_t s, int n, vf* prev,
+                       vf* cur) {
+  const int64_t lead = z.unit_offsets[1];
+  for (int64_t j = 0; j < lead; ++j) {
+    prev[j] = load_mask(hist + j * ld + s, n);
+    cur[j] = vf{};
+  }
+  for (int64_t j = lead; j < z.D; ++j) {
+    prev[j] = load_mask(hist + j * ld + s + shift, n);
+    cur[j] = load_mask(hist + j * ld + s + 2 * shift, n);
+  }
+}
+
+// Adds the block's cotangents of prev and cur to the columns of hist's cotangent
+// they came from (the views overlap, and each lane of a unit gets at most two shares).
+void spread_window_block(const TermsShape& z, const vf* g_prev, const vf* g_cur, int64_t ld, int64_t shift, int64_t s,
+                         int n, float* g_hist) {
+  const int64_t lead = z.unit_offsets[1];
+  for (int64_t j = 0; j < lead; ++j) {
+    float* at = g_hist + j * ld + s;
+    store_mask(at, load_mask(at, n) + g_prev[j], n);
+  }
+  for (int64_t j = lead; j < z.D; ++j) {
+    float *old = g_hist + j * ld + s + shift, *now = g_hist + j * ld + s + 2 * shift;
+    store_mask(old, load_mask(old, n) + g_prev[j], n);
+    store_mask(now, load_mask(now, n) + g_cur[j], n);
+  }
+}
+
+// The terms' reverse pass for the window's rows s .. s + n − 1, from their d_{t−1}
+// (prev) and d_t (cur): the cotangents of their adaptive variables into the columns
+// g_post (2Z of them, ``ld`` floats apart, as post's), and of prev and cur (zeroed here).
+void window_block(const WindowTerms& p, const float* post, int64_t ld, int64_t s, int n, const vf* prev, const vf* cur,
+                  float* g_post, vf* g_prev, vf* g_cur) {
+  const TermsShape& z = p.shape;
+  const int64_t Z = z.Z, *off = z.unit_offsets;
+  std::fill(g_prev, g_prev + z.D, vf{});
+  std::fill(g_cur, g_cur + z.D, vf{});
+  for (int64_t q = 0; q < Z; ++q) {
+    const int64_t area = z.latent_area[q], first = off[area], units = off[area + 1] - first;
+    vf m, l;
+    units_products(p.mmu, p.msig, Z, q, first, first + units, prev, &m, &l);
+    const Latent v(m, l, load_mask(post + q * ld + s, n), load_mask(post + (Z + q) * ld + s, n));
+    const LatentCotangents g = v.cotangents(load_mask(p.g_kl.data() + area * ld + s, n));
+    store_mask(g_post + q * ld + s, g.a0, n);
+    store_mask(g_post + (Z + q) * ld + s, g.a1, n);
+    add_prior_cotangent(p.mmu, p.msig, Z, q, first, units, g, g_prev);
+  }
+  for (int64_t c = 0; c < z.X; ++c) {
+    const int64_t sense = z.sense_area[c], first = off[sense + 1], units = off[sense + 2] - first;
+    const Sensed v(units_product(p.mx, z.X, c, first, first + units, cur), load_mask(p.target.data() + c * ld + s, n));
+    const vf gy = v.cotangent(load_mask(p.g_pe.data() + sense * ld + s, n));
+    add_readout_cotangent(p.mx, z.X, c, first, units, gy, g_cur);
+  }
+}
+
+}  // namespace
+
+void pvrnn::window_terms_backward(WindowTerms& p, const float* hist, const float* post, float* g_hist, float* gpost) {
+  const TermsShape& z = p.shape;
+  const int64_t R = z.S, ld = lanes_for(R), rows = R + 2 * p.shift, ldh = lanes_for(rows);
+  float *h = p.hist.data(), *g_h = p.g_hist.data(), *a = p.post.data(), *g_a = p.g_post.data();
+  to_columns(hist, rows, z.D, ldh, h);
+  to_columns(post, R, 2 * z.Z, ld, a);
+  std::fill(g_h, g_h + z.D * ldh, 0.0f);
+  Scratch& mem = scratch();
+  vf *prev = reused(mem.prev, z.D), *cur = reused(mem.cur, z.D), *g_prev = reused(mem.g_prev, z.D),
+     *g_cur = reused(mem.g_cur, z.D);
+  for (int64_t s = 0; s < R; s += kLanes) {
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, R - s));
+    load_window_block(z, h, ldh, p.shift, s, n, prev, cur);
+    window_block(p, a, ld, s, n, prev, cur, g_a, g_prev, g_cur);
+    spread_window_block(z, g_prev, g_cur, ldh, p.shift, s, n, g_h);
+  }
+  from_columns(g_h, rows, z.D, ldh, g_hist);
+  from_columns(g_a, R, 2 * z.Z, ld, gpost);
 }
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsForward, Forward,
