@@ -437,12 +437,13 @@ void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float
                    float* gc, float* gh0, float* gd0) {
   const int S = z.S, D = z.D, Z = z.Z;
   const int64_t n = static_cast<int64_t>(S) * D;
-  Reverse r(z, plan, loop_scratch(), gw || gu_out);
+  const bool keep_gu = gw || gu_out;
+  Reverse r(z, plan, loop_scratch(), keep_gu);
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t at = (b * z.T + t) * n;
     const float* const ahead[3] = {gh && t > 0 ? gh + at - n : nullptr, gd && t > 0 ? gd + at - n : nullptr,
                                    t > 1 ? ds + at - 2 * n : nullptr};  // step t − 1's, and its gather's
-    if (gw || gu_out)
+    if (keep_gu)
       r.state_step<true>(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at, ahead);
     else
       r.state_step<false>(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at, ahead);

@@ -162,6 +162,35 @@ inline void units_products(const float* M, const float* N, int64_t width, int64_
   *n = acc_n;
 }
 
+// A block of n rows of the loop's states, from columns ``ld`` floats apart: prev
+// (d_{t−1} of every area: the association's from the columns at older, the sensory
+// areas' from those at old) and cur (d_t of the sensory areas, from now; zero for the
+// association).
+inline void load_prev_cur(const TermsShape& z, const float* older, const float* old, const float* now, int64_t ld,
+                          int n, vf* prev, vf* cur) {
+  const int64_t lead = z.unit_offsets[1];
+  for (int64_t j = 0; j < lead; ++j) {
+    prev[j] = load_mask(older + j * ld, n);
+    cur[j] = vf{};
+  }
+  for (int64_t j = lead; j < z.D; ++j) {
+    prev[j] = load_mask(old + j * ld, n);
+    cur[j] = load_mask(now + j * ld, n);
+  }
+}
+
+// The reverse of load_prev_cur: adds the block's cotangents of prev and cur to the
+// columns they came from.
+inline void spread_prev_cur(const TermsShape& z, const vf* g_prev, const vf* g_cur, float* older, float* old,
+                            float* now, int64_t ld, int n) {
+  const int64_t lead = z.unit_offsets[1];
+  for (int64_t j = 0; j < lead; ++j) store_mask(older + j * ld, load_mask(older + j * ld, n) + g_prev[j], n);
+  for (int64_t j = lead; j < z.D; ++j) {
+    store_mask(old + j * ld, load_mask(old + j * ld, n) + g_prev[j], n);
+    store_mask(now + j * ld, load_mask(now + j * ld, n) + g_cur[j], n);
+  }
+}
+
 // One network's operands; ``prepare(t)`` transposes what step t reads: hist step
 // t + 2 going forward, t going back (the ring holds the other two), the adaptive
 // variables and the targets of step t.
@@ -213,16 +242,8 @@ struct Network {
 
   // prev and cur of rows s .. s + n − 1 of step t.
   void load_block(int64_t t, int64_t s, int n) {
-    const int64_t lead = z.unit_offsets[1], ld = hist.ld;
-    const float *older = hist.at(t, 0) + s, *old = hist.at(t + 1, 0) + s, *now = hist.at(t + 2, 0) + s;
-    for (int64_t j = 0; j < lead; ++j) {
-      prev[j] = load_mask(older + j * ld, n);
-      cur[j] = vf{};
-    }
-    for (int64_t j = lead; j < z.D; ++j) {
-      prev[j] = load_mask(old + j * ld, n);
-      cur[j] = load_mask(now + j * ld, n);
-    }
+    load_prev_cur(z, hist.at(t, 0) + s, hist.at(t + 1, 0) + s, hist.at(t + 2, 0) + s, hist.ld, n, prev.data(),
+                  cur.data());
   }
 
   vf area_product(const float* M, int64_t width, int64_t col, int64_t a, const std::vector<vf>& v) const {
@@ -468,13 +489,8 @@ struct Reverse {
 
   // Adds the block's g_prev and g_cur to the rows of hist they came from.
   void spread(int64_t t, int64_t s, int n) {
-    const int64_t lead = z.unit_offsets[1], ld = g_hist.ld;
-    float *older = g_hist.at(t, 0) + s, *old = g_hist.at(t + 1, 0) + s, *now = g_hist.at(t + 2, 0) + s;
-    for (int64_t j = 0; j < lead; ++j) store_mask(older + j * ld, load_mask(older + j * ld, n) + g_prev[j], n);
-    for (int64_t j = lead; j < z.D; ++j) {
-      store_mask(old + j * ld, load_mask(old + j * ld, n) + g_prev[j], n);
-      store_mask(now + j * ld, load_mask(now + j * ld, n) + g_cur[j], n);
-    }
+    spread_prev_cur(z, g_prev.data(), g_cur.data(), g_hist.at(t, 0) + s, g_hist.at(t + 1, 0) + s,
+                    g_hist.at(t + 2, 0) + s, g_hist.ld, n);
   }
 };
 
@@ -668,38 +684,6 @@ void pvrnn::plan_window_terms(const TermsShape& z, int64_t shift, const float* x
 
 namespace {
 
-// The window's block of rows s .. s + n − 1: d_{t−1} (prev) and d_t (cur) from the
-// columns of hist, ``ld`` floats apart (prev's association part at lane s, its sensory
-// parts at s + shift, cur at s + 2·shift).
-void load_window_block(const TermsShape& z, const float* hist, int64_t ld, int64_t shift, int64_t s, int n, vf* prev,
-                       vf* cur) {
-  const int64_t lead = z.unit_offsets[1];
-  for (int64_t j = 0; j < lead; ++j) {
-    prev[j] = load_mask(hist + j * ld + s, n);
-    cur[j] = vf{};
-  }
-  for (int64_t j = lead; j < z.D; ++j) {
-    prev[j] = load_mask(hist + j * ld + s + shift, n);
-    cur[j] = load_mask(hist + j * ld + s + 2 * shift, n);
-  }
-}
-
-// Adds the block's cotangents of prev and cur to the columns of hist's cotangent
-// they came from (the views overlap, and each lane of a unit gets at most two shares).
-void spread_window_block(const TermsShape& z, const vf* g_prev, const vf* g_cur, int64_t ld, int64_t shift, int64_t s,
-                         int n, float* g_hist) {
-  const int64_t lead = z.unit_offsets[1];
-  for (int64_t j = 0; j < lead; ++j) {
-    float* at = g_hist + j * ld + s;
-    store_mask(at, load_mask(at, n) + g_prev[j], n);
-  }
-  for (int64_t j = lead; j < z.D; ++j) {
-    float *old = g_hist + j * ld + s + shift, *now = g_hist + j * ld + s + 2 * shift;
-    store_mask(old, load_mask(old, n) + g_prev[j], n);
-    store_mask(now, load_mask(now, n) + g_cur[j], n);
-  }
-}
-
 // The terms' reverse pass for the window's rows s .. s + n − 1, from their d_{t−1}
 // (prev) and d_t (cur): the cotangents of their adaptive variables into the columns
 // g_post (2Z of them, ``ld`` floats apart, as post's), and of prev and cur (zeroed here).
@@ -741,9 +725,11 @@ void pvrnn::window_terms_backward(WindowTerms& p, const float* hist, const float
      *g_cur = reused(mem.g_cur, z.D);
   for (int64_t s = 0; s < R; s += kLanes) {
     const int n = static_cast<int>(std::min<int64_t>(kLanes, R - s));
-    load_window_block(z, h, ldh, p.shift, s, n, prev, cur);
+    // the views of hist at lanes s, s + shift and s + 2·shift (their cotangents overlap
+    // too, and each lane of a unit gets at most two shares, so their order is no matter)
+    load_prev_cur(z, h + s, h + s + p.shift, h + s + 2 * p.shift, ldh, n, prev, cur);
     window_block(p, a, ld, s, n, prev, cur, g_a, g_prev, g_cur);
-    spread_window_block(z, g_prev, g_cur, ldh, p.shift, s, n, g_h);
+    spread_prev_cur(z, g_prev, g_cur, g_h + s, g_h + s + p.shift, g_h + s + 2 * p.shift, ldh, n);
   }
   from_columns(g_h, rows, z.D, ldh, g_hist);
   from_columns(g_a, R, 2 * z.Z, ld, gpost);
