@@ -80,6 +80,51 @@ def test_lowrank_native_equals_scan_and_skips_zero_cotangents(rng):
         _close(a, b)
 
 
+def _area_weights(rng, N, sizes, latents):
+    """Weights shaped like a model's areas: the first area (the association) drives every
+    area, each other area only itself, and each area's latents only that area; the rest
+    are exact zeros, which the kernel's products skip."""
+    offsets = np.r_[0, np.cumsum(sizes)]
+    D, Z = int(offsets[-1]), sum(latents)
+    z_offsets = np.r_[0, np.cumsum(latents)]
+    W = np.zeros((N, D, D), np.float32)
+    L = np.zeros((N, D, Z), np.float32)
+    for a in range(len(sizes)):
+        rows = slice(offsets[a], offsets[a + 1])
+        for b in {0, a}:
+            cols = slice(offsets[b], offsets[b + 1])
+            W[:, rows, cols] = rng.uniform(-1, 1, size=(N, sizes[a], sizes[b])) / np.sqrt(D)
+        L[:, rows, z_offsets[a] : z_offsets[a + 1]] = rng.uniform(-1, 1, size=(N, sizes[a], latents[a]))
+    return jnp.asarray(W), jnp.asarray(L)
+
+
+@needs_native
+@pytest.mark.parametrize(
+    "sizes,latents",
+    [((15, 15, 15), (4, 1, 1)), ((10, 20, 15), (3, 1, 1)), ((7, 33, 3, 17), (2, 0, 1, 3)), ((45,), (6,))],
+)
+def test_native_skips_zero_blocks_and_equals_scan(rng, sizes, latents):
+    """Block-structured weights (the paper's areas; areas wider than a vector; a one-area
+    network with no zero blocks) give the reference's values and gradients, the cotangents
+    of both hs and ds included."""
+    N, T, S = 2, 12, 8
+    W, L = _area_weights(rng, N, sizes, latents)
+    D, Z = L.shape[1:]
+    _, _, _, z, c, h0, d0, keep, gain, ch, cd = _problem(rng, N, T, S, D, Z)
+
+    def grads(impl):
+        def f(W, L, z, c, h0, d0):
+            hs, ds = leaky_recurrence_lowrank(W, L, z, c, h0, d0, keep, gain, impl)
+            return jnp.sum(hs * ch[0]) + jnp.sum(jnp.sin(ds) * cd[0])
+
+        return jax.jit(jax.vmap(jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4, 5))))(W, L, z, c, h0, d0)
+
+    (v1, g1), (v2, g2) = grads("native"), grads("scan")
+    _close(v1, v2)
+    for a, b in zip(g1, g2):
+        _close(a, b)
+
+
 @needs_native
 def test_native_tanh_is_accurate_and_keeps_nan():
     x = jnp.linspace(-12, 12, 100001, dtype=jnp.float32)

@@ -135,6 +135,33 @@ inline vf to_float(vi x) { return __builtin_convertvector(x, vf); }
 
 PVRNN_VECTOR_INLINE vf splat(float x) { return vf{} + x; }
 
+// v kept in registers from here on: GCC otherwise folds a vector used by several
+// multiply-adds into each of them as a memory operand, one load per use, and the loads
+// then bound a product whose broadcasts already take half the load slots.
+PVRNN_VECTOR_INLINE vf in_registers(vf v) {
+#if defined(__AVX512F__)
+  asm("" : "+v"(v));
+#elif PVRNN_VECTOR_PAIRS
+  asm("" : "+x"(v.lo), "+x"(v.hi));
+#endif
+  return v;
+}
+
+// *p in every lane, loaded straight into the register: the products' inner loops
+// broadcast one input per multiply-add pair, and splat's (0 + x) costs an addition and
+// a shuffle each. The two differ only for x = −0, which gives +0 here; a product that
+// adds either to a sum gets the same sum (kernels' sums never hold −0: they start at +0).
+PVRNN_VECTOR_INLINE vf broadcast(const float* p) {
+#if defined(__AVX512F__)
+  return reinterpret_cast<vf>(_mm512_set1_ps(*p));
+#elif PVRNN_VECTOR_PAIRS
+  const vf8 x = reinterpret_cast<vf8>(_mm256_broadcast_ss(p));
+  return {x, x};
+#else
+  return splat(*p);
+#endif
+}
+
 // Pairs are loaded, stored and reinterpreted half by half, in registers: GCC copied a
 // 64-byte memcpy through the stack in 16-byte pieces, which the 32-byte loads that
 // read them back cannot take from the stores (a store-forwarding stall). On the Zen 3
@@ -488,14 +515,35 @@ struct LoopSizes {
   int64_t T, S, D, Z;
 };
 
+// Units laid out as rows of vectors for a product's outputs (recurrence.cc): vector v
+// holds units [first[v], first[v] + width[v]) of one group of units whose weights
+// share their zero blocks (an area, say), its other lanes zero.
+struct VectorLayout {
+  std::vector<int> first, width;  // per vector
+  std::vector<int> lane;          // per unit: its lane in a row of the vectors
+  int vectors() const { return static_cast<int>(first.size()); }
+  int padded() const { return vectors() * kLanes; }
+};
+
+// Per output vector of a product, the ascending runs [begin, end) of the input rows
+// whose matrix entries there are not all zero: vector v's runs are [first[v], first[v + 1]).
+struct Runs {
+  std::vector<int> begin, end, first;
+  int common;  // ≥ 0 when every vector's one run is [0, common) (no zero blocks), else −1
+};
+
 // A network's recurrence weights laid out for its loops, built once (plan_leaky) for
 // any number of passes with those weights.
 struct LeakyPlan {
   LoopSizes size;
-  std::vector<vf> forward, forward_latent;   // Wᵀdiag(gain), Lᵀdiag(gain): rows of padded vectors
-  std::vector<float> bias, keep_t, gain_t, bias_t;  // gain ⊙ c; keep, gain and gain ⊙ c tiled S times
-  std::vector<vf> reverse;                   // [Wb | diag(gain) L] rows of padded vectors
-  std::vector<float> keep, gain, row, wb;    // padded to whole vectors; row, wb: scratch of the build
+  VectorLayout out;                          // the forward product's outputs (h_t's units)
+  std::vector<vf> forward, forward_latent;   // Wᵀdiag(gain), Lᵀdiag(gain): D and Z rows of out's vectors
+  Runs forward_runs, latent_runs;
+  std::vector<float> keep_f, gain_f, bias_f;  // keep, gain and gain ⊙ c in out's lanes
+  VectorLayout back;                         // the reverse pass's state cotangent
+  std::vector<vf> reverse;                   // [Wb | diag(gain) L]: a row per lane of back
+  Runs reverse_runs;
+  std::vector<float> keep, gain, row, wb;    // keep, gain in back's lanes; row, wb: scratch of the build
 };
 
 // w (D, D) and lat (D, Z) [out, in], c, keep, gain (D,).

@@ -12,6 +12,11 @@
 // axis (networks under vmap), with the product and the elementwise pass kept in
 // registers and L1.
 //
+// The products skip the weights' exact zeros a block at a time: the model's areas
+// leave nearly half of them zero (at the paper's sizes, 4 of the recurrent matrix's 9
+// blocks and two thirds of the latents' matrix; see "Products that skip the weights'
+// zero blocks" below), and skipping a zero changes no number.
+//
 // With low-rank inputs (the latents of every area, Z ≪ D) the drive is formed in
 // the loop, so that no (T, S, D) input array exists at all:
 //   h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c [+ u_t])
@@ -149,25 +154,190 @@ void product2(const float* x, int S, int K, int ldx, const vf* M, const float* x
   }
 }
 
+// Products that skip the weights' zero blocks. The areas' connections leave most of
+// the recurrent matrix zero (a sensory area hears only itself and the association
+// area; each area's latents drive only that area): a product's output vector is the
+// sum over only those inputs whose matrix entries there are not all zero (Runs), and
+// the output vectors follow the groups of units that share their zero blocks
+// (VectorLayout, chosen by plan_layout). Skipping an exact zero changes no sum: the
+// products still add in the same order, and adding x · 0 to a sum that starts at +0
+// leaves it as it was.
+
+// A product's operand: x (rows ldx apart) times M (rows of nv vectors), over runs.
+struct Factor {
+  const float* x;
+  int ldx;
+  const vf* M;
+  const Runs* runs;
+};
+
+// acc[r] += Σ over vector v's runs of x[s + r][j] M[j][v], j ascending.
+template <int R>
+PVRNN_VECTOR_INLINE void add_runs(const Factor& f, int nv, int s, int v, vf (&acc)[R]) {
+  const float* rows[R];
+  for (int r = 0; r < R; ++r) rows[r] = f.x + static_cast<int64_t>(s + r) * f.ldx;
+  const Runs& runs = *f.runs;
+  for (int k = runs.first[v]; k < runs.first[v + 1]; ++k) {
+    const vf* m = f.M + static_cast<int64_t>(runs.begin[k]) * nv + v;
+    for (int j = runs.begin[k], end = runs.end[k]; j < end; ++j, m += nv) {
+      const vf mj = in_registers(*m);
+      for (int r = 0; r < R; ++r) acc[r] += broadcast(rows[r] + j) * mj;
+    }
+  }
+}
+
+// Rows s .. s+R−1, one output vector at a time: R accumulators in registers.
+template <int R>
+void rows_times(const Factor& a, const Factor* b, int nv, int s, float* out, int ldo) {
+  for (int v = 0; v < nv; ++v) {
+    vf acc[R] = {};
+    add_runs<R>(a, nv, s, v, acc);
+    if (b) add_runs<R>(*b, nv, s, v, acc);
+    for (int r = 0; r < R; ++r) store(out + static_cast<int64_t>(s + r) * ldo + v * kLanes, acc[r]);
+  }
+}
+
+// Rows per register block: eight accumulators keep both multiply-add units busy
+// through their latency (four cycles), in one AVX-512 register each or in AVX2 pairs.
+// Any block size gives the same numbers: a row's sums do not depend on the rows beside it.
+constexpr int kRows = PVRNN_VECTOR_PAIRS ? 4 : 8;
+
+// out (S rows ldo apart, nv vectors each) = a.x a.M + b.x b.M (b may be null). Where
+// every vector needs the same inputs (no zero blocks), the row blocks of product2 are
+// quicker: each broadcast input serves all the vectors there.
+void times(const Factor& a, const Factor* b, int S, int nv, float* out, int ldo) {
+  if (a.runs->common >= 0 && (!b || b->runs->common >= 0))
+    return product2(a.x, S, a.runs->common, a.ldx, a.M, b ? b->x : nullptr, b ? b->runs->common : 0,
+                    b ? b->ldx : 0, b ? b->M : nullptr, out, ldo, nv);
+  int s = 0;
+  for (; s + kRows <= S; s += kRows) rows_times<kRows>(a, b, nv, s, out, ldo);
+  for (; s + 2 <= S; s += 2) rows_times<2>(a, b, nv, s, out, ldo);
+  for (; s < S; ++s) rows_times<1>(a, b, nv, s, out, ldo);
+}
+
+// Per vector of M (K rows of nv vectors), the ascending runs of rows whose vector there
+// is not all zero.
+void find_runs(const std::vector<vf>& M, int K, int nv, Runs* runs) {
+  runs->begin.clear();
+  runs->end.clear();
+  runs->first.assign(1, 0);
+  for (int v = 0; v < nv; ++v) {
+    bool open = false;
+    for (int j = 0; j < K; ++j) {
+      const vf m = M[static_cast<size_t>(j) * nv + v];
+      bool nonzero = false;
+      for (int l = 0; l < kLanes; ++l) nonzero |= m[l] != 0.0f;  // NaN counts as nonzero
+      if (nonzero && !open) runs->begin.push_back(j);
+      if (!nonzero && open) runs->end.push_back(j);
+      open = nonzero;
+    }
+    if (open) runs->end.push_back(K);
+    runs->first.push_back(static_cast<int>(runs->begin.size()));
+  }
+  // common: every vector's one run is the same [0, common) (no zero blocks; zero rows
+  // after it are skipped all the same), else −1; 0 for a matrix of zeros
+  runs->common = runs->begin.empty() ? 0 : runs->end[0];
+  for (int v = 0; v < nv && !runs->begin.empty(); ++v) {
+    const int k = runs->first[v];
+    if (runs->first[v + 1] != k + 1 || runs->begin[k] != 0 || runs->end[k] != runs->common) runs->common = -1;
+  }
+}
+
+// Units [0, D) in vectors of at most kLanes units, none spanning two groups; starts:
+// the groups' first units, ascending from 0.
+void lay_out(const std::vector<int>& starts, int D, VectorLayout* l) {
+  l->first.clear();
+  l->width.clear();
+  l->lane.assign(D, 0);
+  for (size_t g = 0; g < starts.size(); ++g) {
+    const int end = g + 1 < starts.size() ? starts[g + 1] : D;
+    for (int u = starts[g]; u < end; u += kLanes) {
+      const int v = l->vectors(), width = std::min(kLanes, end - u);
+      l->first.push_back(u);
+      l->width.push_back(width);
+      for (int i = u; i < u + width; ++i) l->lane[i] = v * kLanes + (i - u);
+    }
+  }
+}
+
+// Units' zero patterns: for each of D units a bitset over K inputs.
+struct Patterns {
+  int words;
+  std::vector<uint64_t> bits;  // unit i's words [i · words, (i + 1) · words)
+  template <class F>
+  Patterns(int D, int K, F nonzero) : words((K + 63) / 64), bits(static_cast<size_t>(D) * words, 0) {
+    for (int i = 0; i < D; ++i)
+      for (int j = 0; j < K; ++j)
+        if (nonzero(i, j)) bits[static_cast<size_t>(i) * words + j / 64] |= uint64_t{1} << (j % 64);
+  }
+  const uint64_t* of(int i) const { return &bits[static_cast<size_t>(i) * words]; }
+};
+
+// The groups of units: a unit starts a new group where its zero pattern differs from
+// the unit's before it.
+std::vector<int> pattern_groups(const Patterns& p, int D) {
+  std::vector<int> starts{0};
+  for (int i = 1; i < D; ++i)
+    if (!std::equal(p.of(i), p.of(i) + p.words, p.of(i - 1))) starts.push_back(i);
+  return starts;
+}
+
+// How many (input, vector) pairs a product over l's vectors multiplies: input j
+// counts for vector v when one of its units has a nonzero weight from j.
+int64_t active_pairs(const Patterns& p, const VectorLayout& l) {
+  int64_t pairs = 0;
+  for (int v = 0; v < l.vectors(); ++v)
+    for (int w = 0; w < p.words; ++w) {
+      uint64_t any = 0;
+      for (int i = l.first[v]; i < l.first[v] + l.width[v]; ++i) any |= p.of(i)[w];
+      pairs += __builtin_popcountll(any);
+    }
+  return pairs;
+}
+
+// The cheaper of two layouts of D units for a product over K inputs, where
+// nonzero(i, j) says whether unit i's weight from input j is: in vectors by the
+// units' zero patterns, or simply 16 units at a time. A vector costs its (input,
+// vector) pairs plus ``per_vector``; ties keep the plain layout.
+template <class F>
+void plan_layout(int D, int K, F nonzero, int64_t per_vector, VectorLayout* l) {
+  const Patterns patterns(D, K, nonzero);
+  VectorLayout grouped;
+  lay_out(pattern_groups(patterns, D), D, &grouped);
+  lay_out({0}, D, l);
+  if (grouped.vectors() > l->vectors() + 1) return;  // fragmented: not worth laying out
+  auto cost = [&](const VectorLayout& x) { return active_pairs(patterns, x) + per_vector * x.vectors(); };
+  if (cost(grouped) < cost(*l)) *l = std::move(grouped);
+}
+
 struct Sizes {
   int64_t B, T, S, D, Z;
 };
 
-// Mᵀ diag(scale) of a (D, K) [out, in] matrix as K rows of nv zero-padded vectors
-// (nv vectors cover the D outputs).
-void pad_scaled_transpose(const float* m, const float* scale, int D, int K, int nv, vf* out) {
+int vectors(int64_t width) { return static_cast<int>((width + kLanes - 1) / kLanes); }
+
+// What one output vector costs beyond its products' multiply-adds, in their units (a
+// (row, vector) pair of a product): the forward pass's tanh and the reverse pass's
+// elementwise step, measured roughly. They only choose a layout, never a number.
+constexpr int64_t kForwardVectorCost = 16, kReverseVectorCost = 8;
+
+// value(j, i) for input j and unit i as K rows of l's vectors (zero in the padding).
+template <class F>
+void lay_rows(const VectorLayout& l, int K, F value, std::vector<vf>& out) {
+  const int nv = l.vectors();
+  out.assign(static_cast<size_t>(K) * nv, vf{});
   for (int j = 0; j < K; ++j)
     for (int v = 0; v < nv; ++v) {
-      float row[kLanes] = {};
-      for (int l = 0; l < kLanes && v * kLanes + l < D; ++l) {
-        const int i = v * kLanes + l;
-        row[l] = m[static_cast<int64_t>(i) * K + j] * scale[i];
-      }
-      out[j * nv + v] = load(row);
+      vf& m = out[static_cast<size_t>(j) * nv + v];
+      for (int q = 0; q < l.width[v]; ++q) m[q] = value(j, l.first[v] + q);
     }
 }
 
-int vectors(int64_t width) { return static_cast<int>((width + kLanes - 1) / kLanes); }
+// (D,) per-unit values in l's lanes, zero in the padding.
+void lay_units(const VectorLayout& l, const float* units, int D, std::vector<float>& out) {
+  out.assign(static_cast<size_t>(l.padded()), 0.0f);
+  for (int i = 0; i < D; ++i) out[l.lane[i]] = units[i];
+}
 
 // Each thread's storage for the loops of one batch element.
 struct LoopScratch {
@@ -184,60 +354,69 @@ __attribute__((noinline)) LoopScratch& loop_scratch() {
   return s;
 }
 
-// Per-unit rows tiled S times: (S, D) copies of a (D,) vector, for flat passes.
-float* tiled(const float* row, int S, int D, std::vector<float>& storage) {
-  float* out = reused(storage, static_cast<size_t>(S) * D);
-  for (int s = 0; s < S; ++s) std::memcpy(out + static_cast<size_t>(s) * D, row, D * sizeof(float));
-  return out;
-}
-
-// The forward loop's operands that depend only on the weights, for S sequences: Wᵀdiag(gain)
-// and Lᵀdiag(gain) as padded rows, and keep, gain and gain ⊙ c tiled S times.
-void plan_forward(int S, int D, int Z, const float* w, const float* lat, const float* c, const float* keep,
+// The forward loop's operands that depend only on the weights: Wᵀdiag(gain) and
+// Lᵀdiag(gain) as rows of the output layout's vectors, their runs, and keep, gain and
+// gain ⊙ c in its lanes. Output unit i's inputs are row i of [W | L].
+void plan_forward(int D, int Z, const float* w, const float* lat, const float* c, const float* keep,
                   const float* g, LeakyPlan& p) {
-  const int nv = vectors(D);
-  vf* M = reused(p.forward, static_cast<size_t>(D) * nv);
-  vf* ML = reused(p.forward_latent, static_cast<size_t>(Z) * nv);
-  pad_scaled_transpose(w, g, D, D, nv, M);
-  pad_scaled_transpose(lat, g, D, Z, nv, ML);
-  float* bias = reused(p.bias, D);
+  auto nonzero = [=](int i, int j) {
+    return j < D ? w[static_cast<int64_t>(i) * D + j] != 0.0f : lat[static_cast<int64_t>(i) * Z + j - D] != 0.0f;
+  };
+  plan_layout(D, D + Z, nonzero, kForwardVectorCost, &p.out);
+  lay_rows(p.out, D, [=](int j, int i) { return w[static_cast<int64_t>(i) * D + j] * g[i]; }, p.forward);
+  lay_rows(p.out, Z, [=](int q, int i) { return lat[static_cast<int64_t>(i) * Z + q] * g[i]; }, p.forward_latent);
+  find_runs(p.forward, D, p.out.vectors(), &p.forward_runs);
+  find_runs(p.forward_latent, Z, p.out.vectors(), &p.latent_runs);
+  lay_units(p.out, keep, D, p.keep_f);
+  lay_units(p.out, g, D, p.gain_f);
+  std::vector<float>& bias = p.row;
+  bias.resize(D);
   for (int i = 0; i < D; ++i) bias[i] = g[i] * c[i];
-  tiled(keep, S, D, p.keep_t);
-  tiled(g, S, D, p.gain_t);
-  tiled(bias, S, D, p.bias_t);
+  lay_units(p.out, bias.data(), D, p.bias_f);
 }
 
 // The forward loop of one batch element (its operands at the pointers):
 //   h_t = keep ⊙ h_{t−1} + d_{t−1} Wᵀdiag(gain) + z_t Lᵀdiag(gain) + gain ⊙ c [+ gain ⊙ u_t].
+// The product's rows are the output layout's vectors; h_t and d_t are written unit by
+// unit as rows of D, each vector whole (its padding lands on the next vector's units,
+// which that vector then writes) except where it would pass the step's last row.
 void forward_loop(const Sizes& z, const LeakyPlan& p, const float* zs, const float* us, const float* h0,
                   const float* d0, float* hs, float* ds) {
-  const int S = z.S, D = z.D, Z = z.Z, nv = vectors(D);
+  const int S = z.S, D = z.D, Z = z.Z, nv = p.out.vectors(), ldo = p.out.padded();
   const int64_t n = static_cast<int64_t>(S) * D;
-  const vf *M = p.forward.data(), *ML = p.forward_latent.data();
-  const float *keep_t = p.keep_t.data(), *gain_t = p.gain_t.data(), *bias_t = p.bias_t.data();
-  float* acc = reused(loop_scratch().acc, n + kLanes);  // every float read is first written by the product
+  const Factor state{nullptr, D, p.forward.data(), &p.forward_runs};
+  const Factor latents{nullptr, Z, p.forward_latent.data(), &p.latent_runs};
+  const float *keep = p.keep_f.data(), *gain = p.gain_f.data(), *bias = p.bias_f.data();
+  float* acc = reused(loop_scratch().acc, static_cast<size_t>(S) * ldo);
   const float* h_prev = h0;
   const float* d_prev = d0;
   for (int64_t t = 0; t < z.T; ++t) {
     const int64_t at = t * n;
-    product2(d_prev, S, D, D, M, zs + t * S * Z, Z, Z, ML, acc, D, nv);
+    Factor x = state, x2 = latents;
+    x.x = d_prev;
+    x2.x = zs + t * S * Z;
+    times(x, Z > 0 ? &x2 : nullptr, S, nv, acc, ldo);
     const float* u = us ? us + at : nullptr;
     float* h = hs + at;
     float* d = ds + at;
-    for (int64_t k = 0; k < n; k += kLanes) {
-      const int r = static_cast<int>(std::min<int64_t>(kLanes, n - k));
-      auto ld = [r](const float* p) { return r == kLanes ? load(p) : load_part(p, r); };
-      vf hk = ld(&keep_t[k]) * ld(h_prev + k) + ld(&acc[k]) + ld(&bias_t[k]);
-      if (u) hk += ld(u + k) * ld(&gain_t[k]);
-      const vf dk = tanh_v(hk);
-      if (r == kLanes) {
-        store(h + k, hk);
-        store(d + k, dk);
-      } else {
-        store_part(h + k, hk, r);
-        store_part(d + k, dk, r);
+    for (int s = 0; s < S; ++s)
+      for (int v = 0; v < nv; ++v) {
+        const int64_t k = static_cast<int64_t>(s) * D + p.out.first[v];
+        const int m = p.out.width[v];
+        const bool whole = k + kLanes <= n;
+        auto ld = [whole, m](const float* q) { return whole ? load(q) : load_mask(q, m); };
+        vf hk = load(&keep[v * kLanes]) * ld(h_prev + k) + load(&acc[s * ldo + v * kLanes]) +
+                load(&bias[v * kLanes]);
+        if (u) hk += ld(u + k) * load(&gain[v * kLanes]);
+        const vf dk = tanh_v(hk);
+        if (whole) {
+          store(h + k, hk);
+          store(d + k, dk);
+        } else {
+          store_mask(h + k, hk, m);
+          store_mask(d + k, dk, m);
+        }
       }
-    }
     h_prev = h;
     d_prev = d;
     if (t + 1 < z.T) {
@@ -252,7 +431,7 @@ void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, co
                  float* hs, float* ds) {
   const int64_t D = z.D, Z = z.Z, n = z.S * z.D;
   LeakyPlan& p = loop_scratch().plan;
-  plan_forward(z.S, z.D, z.Z, w + b * D * D, lat + b * D * Z, c + b * D, keep + b * D, gain + b * D, p);
+  plan_forward(z.D, z.Z, w + b * D * D, lat + b * D * Z, c + b * D, keep + b * D, gain + b * D, p);
   forward_loop(z, p, zs + b * z.T * z.S * Z, us ? us + b * z.T * n : nullptr, h0 + b * n, d0 + b * n, hs + b * z.T * n,
                ds + b * z.T * n);
 }
@@ -318,45 +497,53 @@ struct StepSum {
   void end() { for (size_t i = 0; i < total.size(); ++i) total[i] += step[i]; }
 };
 
-// Columns [first, first + width) of rows of nv padded vectors, as a (rows, width) matrix.
-void unpad_columns(const std::vector<vf>& G, int rows, int nv, int first, int width, float* out) {
-  for (int i = 0; i < rows; ++i) {
-    const float* row = reinterpret_cast<const float*>(&G[static_cast<size_t>(i) * nv]);
+// Columns [first, first + width) of the rows of nv vectors at units' lanes (the rows
+// of G are in a layout's lanes), as a (D, width) matrix.
+void unpad_columns(const std::vector<vf>& G, const VectorLayout& l, int D, int nv, int first, int width, float* out) {
+  for (int i = 0; i < D; ++i) {
+    const float* row = reinterpret_cast<const float*>(&G[static_cast<size_t>(l.lane[i]) * nv]);
     std::memcpy(out + static_cast<int64_t>(i) * width, row + first, width * sizeof(float));
   }
 }
 
-// The reverse loop's operands that depend only on the weights: D rows of nvc vectors
-// [Wb_j | gain_j L_j] (the step back and the latents' share), keep and gain padded.
+// The reverse loop's operands that depend only on the weights. The state cotangent δ
+// lives in a layout of its own (plan.back: unit i's inputs there are column i of Wb),
+// and the product δ [Wb | diag(gain) L] has a row for each of its lanes (zero in the
+// padding): its columns are the layout's vectors (the step back) and then the Z
+// latents' (their share). keep and gain in the layout's lanes.
 void plan_reverse(int D, int Z, const float* wb, const float* lat, const float* k, const float* g, LeakyPlan& p) {
-  const int nv = vectors(D), nvc = vectors(D + Z), P = nv * kLanes, PC = nvc * kLanes;
-  p.reverse.assign(static_cast<size_t>(D) * nvc, vf{});
-  p.keep.assign(P, 0.0f);
-  p.gain.assign(P, 0.0f);
-  std::vector<float>& row = p.row;
+  plan_layout(D, D, [=](int i, int j) { return wb[static_cast<int64_t>(j) * D + i] != 0.0f; }, kReverseVectorCost,
+              &p.back);
+  const VectorLayout& l = p.back;
+  const int nv = l.vectors(), nvc = nv + vectors(Z);
+  p.reverse.assign(static_cast<size_t>(l.padded()) * nvc, vf{});
   for (int j = 0; j < D; ++j) {
-    row.assign(PC, 0.0f);
-    for (int i = 0; i < D; ++i) row[i] = wb[static_cast<int64_t>(j) * D + i];
-    for (int q = 0; q < Z; ++q) row[D + q] = g[j] * lat[static_cast<int64_t>(j) * Z + q];
-    for (int v = 0; v < nvc; ++v) p.reverse[static_cast<size_t>(j) * nvc + v] = load(&row[v * kLanes]);
+    vf* row = &p.reverse[static_cast<size_t>(l.lane[j]) * nvc];
+    for (int v = 0; v < nv; ++v)
+      for (int q = 0; q < l.width[v]; ++q) row[v][q] = wb[static_cast<int64_t>(j) * D + l.first[v] + q];
+    for (int q = 0; q < Z; ++q) row[nv + q / kLanes][q % kLanes] = g[j] * lat[static_cast<int64_t>(j) * Z + q];
   }
-  std::memcpy(p.keep.data(), k, D * sizeof(float));
-  std::memcpy(p.gain.data(), g, D * sizeof(float));
+  find_runs(p.reverse, l.padded(), nvc, &p.reverse_runs);
+  lay_units(l, k, D, p.keep);
+  lay_units(l, g, D, p.gain);
 }
 
 // The reverse pass's per-element state of one batch element, in the calling thread's
 // storage (LoopScratch; ``assign`` keeps its capacity, so a later call allocates
-// nothing). Rows are padded to whole vectors (P floats for D units, PC for the D + Z
-// columns of the combined products); padded lanes hold zeros.
+// nothing). δ's rows are in the plan's layout (nv vectors, P floats; padded lanes hold
+// zeros); the product's rows hold PC floats (its nvc vectors: the layout's, then the
+// latents'); the weight gradients' inputs [d_{t−1} | z_t] are nvx plain vectors.
 struct Reverse {
-  int S, D, Z, nv, nvc, P, PC;
+  int S, D, Z, nv, nvc, nvx, P, PC;
+  const VectorLayout& layout;
   const std::vector<vf>& M;          // plan_reverse's matrix
+  const Runs& runs;
   const std::vector<float>&keep, &gain;  // (P,) with zero padding
   std::vector<float>& total;         // δ_t (S × P)
   std::vector<float>& gu;            // gain ⊙ δ_t (S × P)
-  std::vector<float>& back;          // δ_t [Wb | gain L] (S × PC, + slack): from_next and gz
-  std::vector<vf>& x;                // [d_{t−1} | z_t] (S rows of nvc vectors, + slack)
-  StepSum G;                         // Σ_t gu_tᵀ [d_{t−1} | z_t] (D rows of nvc vectors)
+  std::vector<float>& back;          // δ_t [Wb | gain L] (S × PC): from_next and gz
+  std::vector<vf>& x;                // [d_{t−1} | z_t] (S rows of nvx vectors, + slack)
+  StepSum G;                         // Σ_t gu_tᵀ [d_{t−1} | z_t] (P rows of nvx vectors)
   std::vector<vf>& gc_step;
   std::vector<double>& gc;
 
@@ -364,14 +551,15 @@ struct Reverse {
   // storage only they use is left as it is: the test phase's window runs this pass 50
   // times a step, and zeroing that storage took about 1 % of its time).
   Reverse(const Sizes& z, const LeakyPlan& plan, LoopScratch& mem, bool weights)
-      : S(z.S), D(z.D), Z(z.Z), nv(vectors(z.D)), nvc(vectors(z.D + z.Z)), P(nv * kLanes), PC(nvc * kLanes),
-        M(plan.reverse), keep(plan.keep), gain(plan.gain), total(mem.total), gu(mem.gu), back(mem.back), x(mem.x),
-        G(weights ? static_cast<size_t>(D) * nvc : 0, mem.G_total, mem.G_step), gc_step(mem.gc_step), gc(mem.gc) {
+      : S(z.S), D(z.D), Z(z.Z), nv(plan.back.vectors()), nvc(nv + vectors(z.Z)), nvx(vectors(z.D + z.Z)),
+        P(nv * kLanes), PC(nvc * kLanes), layout(plan.back), M(plan.reverse), runs(plan.reverse_runs),
+        keep(plan.keep), gain(plan.gain), total(mem.total), gu(mem.gu), back(mem.back), x(mem.x),
+        G(weights ? static_cast<size_t>(P) * nvx : 0, mem.G_total, mem.G_step), gc_step(mem.gc_step), gc(mem.gc) {
     total.assign(static_cast<size_t>(S) * P, 0.0f);
-    back.assign(static_cast<size_t>(S) * PC + kLanes, 0.0f);
+    back.assign(static_cast<size_t>(S) * PC, 0.0f);
     if (!weights) return;
     gu.assign(static_cast<size_t>(S) * P, 0.0f);
-    x.assign(static_cast<size_t>(S) * nvc + 1, vf{});
+    x.assign(static_cast<size_t>(S) * nvx + 1, vf{});
     gc_step.assign(nv, vf{});
     gc.assign(D, 0.0);
   }
@@ -385,18 +573,18 @@ struct Reverse {
   void state_step(const float* gh, const float* gd, const float* d, const float* const (&ahead)[3]) {
     if constexpr (kWeights)
       for (auto& v : gc_step) v = vf{};
-    const int tail = D - (nv - 1) * kLanes;
     for (int s = 0; s < S; ++s) {
       const int64_t row = static_cast<int64_t>(s) * D;
       for (const float* a : ahead) prefetch(a ? a + row : nullptr, D * sizeof(float));
       for (int v = 0; v < nv; ++v) {
-        const int m = v + 1 < nv ? kLanes : tail;
+        const int m = layout.width[v];
+        const int64_t unit = row + layout.first[v];
         const int at = s * P + v * kLanes;
-        const vf dk = load_mask(d + row + v * kLanes, m);
-        vf rest = load_mask(&back[static_cast<size_t>(s) * PC + v * kLanes], m);
-        if (gd) rest += load_mask(gd + row + v * kLanes, m);
+        const vf dk = load_mask(d + unit, m);
+        vf rest = load(&back[static_cast<size_t>(s) * PC + v * kLanes]);
+        if (gd) rest += load_mask(gd + unit, m);
         vf next = load(&keep[v * kLanes]) * load(&total[at]);
-        if (gh) next += load_mask(gh + row + v * kLanes, m);
+        if (gh) next += load_mask(gh + unit, m);
         next += rest * (1.0f - dk * dk);
         store(&total[at], next);
         if constexpr (kWeights) {
@@ -407,23 +595,33 @@ struct Reverse {
       }
     }
     if constexpr (kWeights)
-      for (int i = 0; i < D; ++i) gc[i] += gc_step[i / kLanes][i % kLanes];
+      for (int i = 0; i < D; ++i) gc[i] += gc_step[layout.lane[i] / kLanes][layout.lane[i] % kLanes];
   }
 
   // x = [d_{t−1} | z_t] row by row (d_prev rows of D floats, z rows of Z floats).
   void gather_inputs(const float* d_prev, const float* z_t) {
     float* xf = reinterpret_cast<float*>(x.data());
-    const int tail = D - (nv - 1) * kLanes;
+    const int PX = nvx * kLanes, tail = D - (vectors(D) - 1) * kLanes;
     for (int s = 0; s < S; ++s) {
-      float* row = xf + static_cast<int64_t>(s) * PC;
-      for (int v = 0; v < nv; ++v)
-        store(row + v * kLanes, load_mask(d_prev + static_cast<int64_t>(s) * D + v * kLanes, v + 1 < nv ? kLanes : tail));
+      float* row = xf + static_cast<int64_t>(s) * PX;
+      for (int v = 0; v < vectors(D); ++v)
+        store(row + v * kLanes,
+              load_mask(d_prev + static_cast<int64_t>(s) * D + v * kLanes, v + 1 < vectors(D) ? kLanes : tail));
       // the latents' vector may reach into the next row, which its own stores then overwrite
       if (Z > 0) {
         for (int q = 0; q < Z; q += kLanes)
           store(row + D + q, load_mask(z_t + static_cast<int64_t>(s) * Z + q, std::min(kLanes, Z - q)));
       }
     }
+  }
+
+  // The weight gradients' share of the step, G += gu_tᵀ x: the rows of each of the
+  // layout's vectors (its padded rows would add nothing).
+  void add_weight_share() {
+    G.begin();
+    for (int v = 0; v < nv; ++v)
+      outer(gu.data() + v * kLanes, P, x.data(), S, layout.width[v], nvx, G.step.data() + v * kLanes * nvx);
+    G.end();
   }
 };
 
@@ -439,6 +637,8 @@ void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float
   const int64_t n = static_cast<int64_t>(S) * D;
   const bool keep_gu = gw || gu_out;
   Reverse r(z, plan, loop_scratch(), keep_gu);
+  const std::vector<int>& lane = r.layout.lane;
+  const Factor delta{r.total.data(), r.P, r.M.data(), &r.runs};
   for (int64_t t = z.T - 1; t >= 0; --t) {
     const int64_t at = (b * z.T + t) * n;
     const float* const ahead[3] = {gh && t > 0 ? gh + at - n : nullptr, gd && t > 0 ? gd + at - n : nullptr,
@@ -449,28 +649,26 @@ void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float
       r.state_step<false>(gh ? gh + at : nullptr, gd ? gd + at : nullptr, ds + at, ahead);
     if (gu_out)
       for (int s = 0; s < S; ++s)
-        std::memcpy(gu_out + at + static_cast<int64_t>(s) * D, &r.gu[static_cast<size_t>(s) * r.P], D * sizeof(float));
+        for (int i = 0; i < D; ++i) gu_out[at + s * D + i] = r.gu[static_cast<size_t>(s) * r.P + lane[i]];
     const float* z_t = zs + (b * z.T + t) * S * Z;
-    if (gw) {  // the weight gradients' share of the step
+    if (gw) {
       r.gather_inputs(t > 0 ? ds + at - n : d0 + b * n, z_t);
-      r.G.begin();
-      outer(r.gu.data(), r.P, r.x.data(), S, D, r.nvc, r.G.step.data());
-      r.G.end();
+      r.add_weight_share();
     }
-    product2(r.total.data(), S, D, r.P, r.M.data(), nullptr, 0, 0, nullptr, r.back.data(), r.PC, r.nvc);
+    times(delta, nullptr, S, r.nvc, r.back.data(), r.PC);
     float* gz_t = gz + (b * z.T + t) * S * Z;
     for (int s = 0; s < S; ++s)  // a few floats a row: a loop, not a memcpy call per row
-      for (int q = 0; q < Z; ++q) gz_t[s * Z + q] = r.back[static_cast<size_t>(s) * r.PC + D + q];
+      for (int q = 0; q < Z; ++q) gz_t[s * Z + q] = r.back[static_cast<size_t>(s) * r.PC + r.P + q];
   }
   if (gw) {
-    unpad_columns(r.G.total, D, r.nvc, 0, D, gw + b * D * D);
-    if (Z > 0) unpad_columns(r.G.total, D, r.nvc, D, Z, glat + b * D * Z);
+    unpad_columns(r.G.total, r.layout, D, r.nvx, 0, D, gw + b * D * D);
+    if (Z > 0) unpad_columns(r.G.total, r.layout, D, r.nvx, D, Z, glat + b * D * Z);
     for (int i = 0; i < D; ++i) gc[b * D + i] = static_cast<float>(r.gc[i]);
   }
   for (int s = 0; s < S; ++s)
     for (int i = 0; i < D; ++i) {
-      gh0[b * n + s * D + i] = r.keep[i] * r.total[static_cast<size_t>(s) * r.P + i];
-      gd0[b * n + s * D + i] = r.back[static_cast<size_t>(s) * r.PC + i];
+      gh0[b * n + s * D + i] = r.keep[lane[i]] * r.total[static_cast<size_t>(s) * r.P + lane[i]];
+      gd0[b * n + s * D + i] = r.back[static_cast<size_t>(s) * r.PC + lane[i]];
     }
 }
 
@@ -718,7 +916,7 @@ ffi::Error Backward(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd,
 void pvrnn::plan_leaky(const LoopSizes& z, const float* w, const float* lat, const float* c, const float* keep,
                        const float* gain, LeakyPlan* plan) {
   plan->size = z;
-  plan_forward(z.S, z.D, z.Z, w, lat, c, keep, gain, *plan);
+  plan_forward(z.D, z.Z, w, lat, c, keep, gain, *plan);
   // Wb = diag(gain) W, as the FFI reverse pass receives it (the same float products)
   std::vector<float>& wb = plan->wb;
   wb.resize(static_cast<size_t>(z.D) * z.D);
