@@ -69,7 +69,7 @@ inline void rows_times_matrix(const float* x, int s, int K, int ldx, const vf* M
   for (int j = 0; j < K; ++j) {
     const vf* m = M + j * NV;
     for (int r = 0; r < R; ++r) {
-      const vf xr = splat(xs[r * ldx + j]);
+      const vf xr = broadcast(&xs[r * ldx + j]);
       for (int v = 0; v < NV; ++v) acc[r][v] += xr * m[v];
     }
   }
@@ -77,7 +77,7 @@ inline void rows_times_matrix(const float* x, int s, int K, int ldx, const vf* M
   for (int j = 0; j < K2; ++j) {
     const vf* m = M2 + j * NV;
     for (int r = 0; r < R; ++r) {
-      const vf xr = splat(xs2[r * ldx2 + j]);
+      const vf xr = broadcast(&xs2[r * ldx2 + j]);
       for (int v = 0; v < NV; ++v) acc[r][v] += xr * m[v];
     }
   }
@@ -447,7 +447,7 @@ inline void rows_add_outer(const float* g, int ldg, const vf* x, int S, int i, v
   for (int s = 0; s < S; ++s) {
     const vf* xs = x + s * NV;
     for (int r = 0; r < R; ++r) {
-      const vf gr = splat(g[static_cast<int64_t>(s) * ldg + i + r]);
+      const vf gr = broadcast(&g[static_cast<int64_t>(s) * ldg + i + r]);
       for (int v = 0; v < NV; ++v) acc[r][v] += gr * xs[v];
     }
   }
