@@ -529,7 +529,7 @@ struct VectorLayout {
 // whose matrix entries there are not all zero: vector v's runs are [first[v], first[v + 1]).
 struct Runs {
   std::vector<int> begin, end, first;
-  int common;  // ≥ 0 when every vector's one run is [0, common) (no zero blocks), else −1
+  int common = -1;  // ≥ 0 when every vector's one run is [0, common) (no zero blocks), else −1
 };
 
 // A network's recurrence weights laid out for its loops, built once (plan_leaky) for
