@@ -207,7 +207,6 @@ PVRNN_VECTOR_INLINE vf load_part(const float* p, int n) {
   return v;
 }
 
-PVRNN_VECTOR_INLINE void store_part(float* p, vf v, int n) { std::memcpy(p, &v, n * sizeof(float)); }
 #endif
 
 #if PVRNN_VECTOR_PAIRS
@@ -322,12 +321,6 @@ PVRNN_VECTOR_INLINE void store_mask(float* p, vf v, int m) {
   std::memcpy(p, &v, m * sizeof(float));
 #endif
 }
-
-#if PVRNN_VECTOR_PAIRS
-// The first n (≤ kLanes) floats, the other lanes zero; and their store.
-PVRNN_VECTOR_INLINE vf load_part(const float* p, int n) { return load_mask(p, n); }
-PVRNN_VECTOR_INLINE void store_part(float* p, vf v, int n) { store_mask(p, v, n); }
-#endif
 
 #if PVRNN_VECTOR_PAIRS
 // An 8 × 8 tile in registers, transposed in place: pairs of rows interleaved, then

@@ -34,7 +34,7 @@ namespace {
 using pvrnn::bit_cast;
 using pvrnn::kLanes;
 using pvrnn::select;
-using pvrnn::store_part;
+using pvrnn::store_mask;
 using pvrnn::vf;
 using pvrnn::vi;
 using pvrnn::vu;
@@ -120,7 +120,7 @@ void fill(uint32_t k0, uint32_t k1, int64_t n, float* out) {
     u = select(u < lo, vf{} + lo, u);
     const vf eps = sqrt2_erfinv(u);
     const int64_t m = n - i < kLanes ? n - i : kLanes;
-    store_part(out + i, eps, static_cast<int>(m));
+    store_mask(out + i, eps, static_cast<int>(m));
   }
 }
 

@@ -601,12 +601,11 @@ struct Reverse {
   // x = [d_{t−1} | z_t] row by row (d_prev rows of D floats, z rows of Z floats).
   void gather_inputs(const float* d_prev, const float* z_t) {
     float* xf = reinterpret_cast<float*>(x.data());
-    const int PX = nvx * kLanes, tail = D - (vectors(D) - 1) * kLanes;
+    const int PX = nvx * kLanes, nd = vectors(D), tail = D - (nd - 1) * kLanes;
     for (int s = 0; s < S; ++s) {
       float* row = xf + static_cast<int64_t>(s) * PX;
-      for (int v = 0; v < vectors(D); ++v)
-        store(row + v * kLanes,
-              load_mask(d_prev + static_cast<int64_t>(s) * D + v * kLanes, v + 1 < vectors(D) ? kLanes : tail));
+      for (int v = 0; v < nd; ++v)
+        store(row + v * kLanes, load_mask(d_prev + static_cast<int64_t>(s) * D + v * kLanes, v + 1 < nd ? kLanes : tail));
       // the latents' vector may reach into the next row, which its own stores then overwrite
       if (Z > 0) {
         for (int q = 0; q < Z; q += kLanes)
