@@ -126,6 +126,25 @@ def test_native_skips_zero_blocks_and_equals_scan(rng, sizes, latents):
 
 
 @needs_native
+def test_native_plans_new_weights_anew(rng):
+    """The kernel keeps each batch element's plan of its weights between calls; other
+    weights of the same shapes (one entry changed, a block zeroed, all of them) are
+    planned again."""
+    N, T, S = 2, 6, 4
+    W, L = _area_weights(rng, N, (15, 15, 15), (4, 1, 1))
+    D, Z = L.shape[1:]
+    _, _, _, z, c, h0, d0, keep, gain, _, _ = _problem(rng, N, T, S, D, Z)
+    W2, L2 = _area_weights(rng, N, (15, 15, 15), (4, 1, 1))
+    run = jax.jit(jax.vmap(leaky_recurrence_lowrank, in_axes=(0, 0, 0, 0, 0, 0, None, None, None)), static_argnums=8)
+    variants = [(W, L), (W2, L2), (W, L), (W.at[:, 20, 3].add(0.5), L), (W.at[:, 15:30, :15].set(0.0), L), (W, L)]
+    for Wv, Lv in variants:
+        got = run(Wv, Lv, z, c, h0, d0, keep, gain, "native")
+        want = run(Wv, Lv, z, c, h0, d0, keep, gain, "scan")
+        for a, b in zip(got, want):
+            _close(a, b)
+
+
+@needs_native
 def test_native_tanh_is_accurate_and_keeps_nan():
     x = jnp.linspace(-12, 12, 100001, dtype=jnp.float32)
     one = jnp.ones(1)

@@ -127,6 +127,25 @@ def test_networks_vmapped_equal_each_network_alone():
             assert np.array_equal(np.asarray(got)[i], np.asarray(want))
 
 
+@needs_native
+def test_new_weights_are_planned_anew():
+    """The kernel keeps each network's plan of its weights between calls (the test phase
+    calls it with the same weights at every step); other weights in the same place, one
+    entry changed or all of them, get their own plan."""
+    model, test = ModelConfig(), PhaseConfig(iterations=5)
+    t = test.window + 1
+    net0, state = _step(model, test, t, seed=0)
+    net1, _ = _step(model, test, t, seed=1)
+    scaled = dataclasses.replace(net0, weights=jax.tree.map(lambda w: 1.5 * w, net0.weights))
+    leaves, tree = jax.tree.flatten(net0.weights)
+    one_entry = jax.tree.unflatten(tree, [leaves[0].at[(0,) * leaves[0].ndim].add(0.5)] + leaves[1:])
+    n = jnp.int32(test.iterations)
+    native = jax.jit(lambda net, s: inference._infer_native(net, model, test, s, n))
+    reference = jax.jit(lambda net, s: inference._infer_jax(net, model, test, s, n))
+    for net in (net0, net1, net0, scaled, dataclasses.replace(net0, weights=one_entry), net0):
+        _assert_close(native(net, state), reference(net, state))
+
+
 def test_sum_coefficients_are_the_free_energy_weights():
     """∂F/∂(per-step sums) = mask · meta-prior / z for the KL, mask · pe_factor / dim for
     the errors, and W_C Σ_t e_t mask_t / z_C for the executive."""

@@ -75,7 +75,6 @@ struct Operands {
 struct Scratch {
   std::vector<float> act, is_mean, exe_is_mean, recurrent, z, z_in, h0, hist, hs, g_hist, gpost, gz_in, gh0, gd0_loop,
       gz, grad_win, grad_exe, m_win, v_win, m_exe, v_exe, exe_act;
-  LeakyPlan plan;
   WindowTerms terms;
 };
 
@@ -125,9 +124,11 @@ void adam_step(const Adam& a, int count, int64_t n, const float* __restrict g, f
 // updated in place.
 class Window {
  public:
-  Window(const Sizes& z, const TermsShape& terms, const Operands& o, Scratch& mem) : z_(z), o_(o), mem_(mem) {
+  // network: the operands' batch index (the slot of its cached plan, kernel.h's leaky_plan)
+  Window(const Sizes& z, const TermsShape& terms, const Operands& o, int64_t network, Scratch& mem)
+      : z_(z), o_(o), mem_(mem),
+        plan_(leaky_plan(LoopSizes{z.H, z.S, z.D, z.zall()}, o.w, o.lat, o.c, o.keep, o.gain, network)) {
     const int64_t D = z.D, seq = z.H * z.S;
-    plan_leaky(LoopSizes{z.H, z.S, z.D, z.zall()}, o.w, o.lat, o.c, o.keep, o.gain, &mem.plan);
     plan_window_terms(terms, z.S, o.x, o.mmu, o.msig, o.mx, o.gkl, o.gpe, &mem.terms);
     mean_pattern(seq, z.Z, sized(mem.is_mean, seq * 2 * z.Z));
     mean_pattern(z.S, z.zc, sized(mem.exe_is_mean, z.S * 2 * z.zc));
@@ -199,7 +200,7 @@ class Window {
         for (int64_t q = 0; q < ahead; ++q) z_in[row + q] = t + 1 < H ? zs[row + S * all + q] : 0.0f;
         for (int64_t q = ahead; q < all; ++q) z_in[row + q] = zs[row + q];
       }
-    leaky_forward(mem_.plan, z_in, h0, d0, mem_.hs.data(), loop_states());
+    leaky_forward(plan_, z_in, h0, d0, mem_.hs.data(), loop_states());
   }
 
   // The gradient of F with respect to the window's and the executive's adaptive
@@ -211,7 +212,7 @@ class Window {
           *gz_in = mem_.gz_in.data();
     const float* d0 = loop_start();
     window_terms_backward(mem_.terms, mem_.hist.data(), win, mem_.g_hist.data(), gpost);
-    leaky_backward(mem_.plan, mem_.z_in.data(), gds, loop_states(), d0, gz_in, mem_.gh0.data(), mem_.gd0_loop.data());
+    leaky_backward(plan_, mem_.z_in.data(), gds, loop_states(), d0, gz_in, mem_.gh0.data(), mem_.gd0_loop.data());
     // the latents' cotangent per step: undo the association's shift, add its step 0's share
     float* gz = mem_.gz.data();
     const int64_t ahead = z_.lead_latents;
@@ -264,6 +265,7 @@ class Window {
   const Sizes& z_;
   const Operands& o_;
   Scratch& mem_;
+  const LeakyPlan& plan_;
 };
 
 ffi::Error sizes_of(ffi::Span<const int64_t> win, ffi::Span<const int64_t> exe, ffi::Span<const int64_t> noise,
@@ -330,7 +332,7 @@ ffi::Error Infer(F32 w, F32 lat, F32 c, F32 keep, F32 gain, F32 mmu, F32 msig, F
                      x.typed_data() + b * H * S * z.X,    gkl.typed_data() + b * H * S * z.A,
                      gpe.typed_data() + b * H * S * z.K,  gexe.typed_data() + b * S,
                      mask.typed_data() + b * all,         iterations.typed_data()[b]};
-    Window net(z, terms, o, scratch());
+    Window net(z, terms, o, b, scratch());
     net.run(adam, win_out + b * H * S * 2 * Z, ex_out + b * S * 2 * zc);
   });
   return ffi::Error::Success();

@@ -525,7 +525,7 @@ struct Runs {
   int common = -1;  // ≥ 0 when every vector's one run is [0, common) (no zero blocks), else −1
 };
 
-// A network's recurrence weights laid out for its loops, built once (plan_leaky) for
+// A network's recurrence weights laid out for its loops, built once (leaky_plan) for
 // any number of passes with those weights.
 struct LeakyPlan {
   LoopSizes size;
@@ -539,9 +539,12 @@ struct LeakyPlan {
   std::vector<float> keep, gain, row, wb;    // keep, gain in back's lanes; row, wb: scratch of the build
 };
 
-// w (D, D) and lat (D, Z) [out, in], c, keep, gain (D,).
-void plan_leaky(const LoopSizes& z, const float* w, const float* lat, const float* c, const float* keep,
-                const float* gain, LeakyPlan* plan);
+// The plan of w (D, D) and lat (D, Z) [out, in], c, keep, gain (D,) for passes of z.T
+// steps of z.S sequences, from the calling thread's cache: batch element ``slot``'s
+// weights are planned again only when they differ bit for bit from those it last
+// planned. The reference holds until the thread's next call.
+const LeakyPlan& leaky_plan(const LoopSizes& z, const float* w, const float* lat, const float* c, const float* keep,
+                            const float* gain, int64_t slot);
 
 // hs, ds (T, S, D) of h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c), d_t = tanh h_t;
 // zs (T, S, Z), h0, d0 (S, D).

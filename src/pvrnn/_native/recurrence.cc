@@ -341,7 +341,7 @@ void lay_units(const VectorLayout& l, const float* units, int D, std::vector<flo
 
 // Each thread's storage for the loops of one batch element.
 struct LoopScratch {
-  LeakyPlan plan;  // the FFI handlers' element's weights, laid out again by every call
+  LeakyPlan plan;  // the reverse handler's element's weights, laid out again by every call
   std::vector<vf> x, G_total, G_step, gc_step;
   std::vector<float> acc, total, gu, back;
   std::vector<double> gc;
@@ -426,12 +426,15 @@ void forward_loop(const Sizes& z, const LeakyPlan& p, const float* zs, const flo
   }
 }
 
+const LeakyPlan& cached_plan(const LoopSizes& z, const float* w, const float* lat, const float* c, const float* keep,
+                             const float* gain, int64_t slot, bool with_reverse);
+
 void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, const float* zs, const float* c,
                  const float* us, const float* h0, const float* d0, const float* keep, const float* gain,
                  float* hs, float* ds) {
   const int64_t D = z.D, Z = z.Z, n = z.S * z.D;
-  LeakyPlan& p = loop_scratch().plan;
-  plan_forward(z.D, z.Z, w + b * D * D, lat + b * D * Z, c + b * D, keep + b * D, gain + b * D, p);
+  const LeakyPlan& p = cached_plan(LoopSizes{z.T, z.S, D, Z}, w + b * D * D, lat + b * D * Z, c + b * D, keep + b * D,
+                                   gain + b * D, b, false);
   forward_loop(z, p, zs + b * z.T * z.S * Z, us ? us + b * z.T * n : nullptr, h0 + b * n, d0 + b * n, hs + b * z.T * n,
                ds + b * z.T * n);
 }
@@ -526,6 +529,66 @@ void plan_reverse(int D, int Z, const float* wb, const float* lat, const float* 
   find_runs(p.reverse, l.padded(), nvc, &p.reverse_runs);
   lay_units(l, k, D, p.keep);
   lay_units(l, g, D, p.gain);
+}
+
+// Plans of recent weights, a thread's own: batch element b's in slot b mod kPlanSlots.
+// The test phase plans each network's fixed weights a few times per step over its 200
+// steps; planning took about a tenth of its time outside the inference iterations.
+struct PlanSlot {
+  int64_t D = -1, Z = -1;
+  bool reverse = false;        // whether the reverse pass's part is planned too
+  std::vector<float> weights;  // w, lat, c, keep, gain as planned
+  LeakyPlan plan;
+};
+constexpr int64_t kPlanSlots = 32;
+
+__attribute__((noinline)) std::vector<PlanSlot>& plan_slots() {
+  static thread_local std::vector<PlanSlot> slots(kPlanSlots);
+  return slots;
+}
+
+// Whether ``slot`` planned these weights: the same sizes and the same bits (a plan is
+// a function of the bits alone, so an equal copy gives an equal plan).
+bool planned(const PlanSlot& slot, int64_t D, int64_t Z, const float* const (&parts)[5], const int64_t (&sizes)[5]) {
+  if (slot.D != D || slot.Z != Z) return false;
+  const float* k = slot.weights.data();
+  for (int i = 0; i < 5; ++i) {
+    if (std::memcmp(k, parts[i], sizes[i] * sizeof(float)) != 0) return false;
+    k += sizes[i];
+  }
+  return true;
+}
+
+// The plan of these weights (w (D, D), lat (D, Z) [out, in], c, keep, gain (D,)) for
+// passes of z.T steps of z.S sequences, with the reverse pass's part when asked: from
+// the calling thread's slot, planned again only when its weights differ. The reference
+// holds until the thread's next call.
+const LeakyPlan& cached_plan(const LoopSizes& z, const float* w, const float* lat, const float* c, const float* keep,
+                             const float* gain, int64_t slot, bool with_reverse) {
+  const int64_t D = z.D, Z = z.Z;
+  const float* const parts[5] = {w, lat, c, keep, gain};
+  const int64_t sizes[5] = {D * D, D * Z, D, D, D};
+  PlanSlot& s = plan_slots()[static_cast<size_t>(slot % kPlanSlots)];
+  const bool same = planned(s, D, Z, parts, sizes);
+  if (!same) {
+    s.weights.clear();
+    for (int i = 0; i < 5; ++i) s.weights.insert(s.weights.end(), parts[i], parts[i] + sizes[i]);
+    s.D = D;
+    s.Z = Z;
+    s.reverse = false;
+    plan_forward(static_cast<int>(D), static_cast<int>(Z), w, lat, c, keep, gain, s.plan);
+  }
+  if (with_reverse && !s.reverse) {
+    // Wb = diag(gain) W, as the FFI reverse pass receives it (the same float products)
+    std::vector<float>& wb = s.plan.wb;
+    wb.resize(static_cast<size_t>(D) * D);
+    for (int64_t i = 0; i < D; ++i)
+      for (int64_t j = 0; j < D; ++j) wb[i * D + j] = gain[i] * w[i * D + j];
+    plan_reverse(static_cast<int>(D), static_cast<int>(Z), wb.data(), lat, keep, gain, s.plan);
+    s.reverse = true;
+  }
+  s.plan.size = z;
+  return s.plan;
 }
 
 // The reverse pass's per-element state of one batch element, in the calling thread's
@@ -912,16 +975,9 @@ ffi::Error Backward(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 gh, F32 gd,
 
 }  // namespace
 
-void pvrnn::plan_leaky(const LoopSizes& z, const float* w, const float* lat, const float* c, const float* keep,
-                       const float* gain, LeakyPlan* plan) {
-  plan->size = z;
-  plan_forward(z.D, z.Z, w, lat, c, keep, gain, *plan);
-  // Wb = diag(gain) W, as the FFI reverse pass receives it (the same float products)
-  std::vector<float>& wb = plan->wb;
-  wb.resize(static_cast<size_t>(z.D) * z.D);
-  for (int64_t i = 0; i < z.D; ++i)
-    for (int64_t j = 0; j < z.D; ++j) wb[i * z.D + j] = gain[i] * w[i * z.D + j];
-  plan_reverse(z.D, z.Z, wb.data(), lat, keep, gain, *plan);
+const LeakyPlan& pvrnn::leaky_plan(const LoopSizes& z, const float* w, const float* lat, const float* c,
+                                   const float* keep, const float* gain, int64_t slot) {
+  return cached_plan(z, w, lat, c, keep, gain, slot, true);
 }
 
 void pvrnn::leaky_forward(const LeakyPlan& p, const float* zs, const float* h0, const float* d0, float* hs,
