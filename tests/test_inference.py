@@ -1,6 +1,7 @@
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -249,3 +250,24 @@ def test_published_network_reproduces_the_published_test_phase(published):
     assert np.all(exe[90:100] < 0)
     switched = (exe[100:116] > 0).any(axis=0)
     assert switched.sum() >= 7, np.argmax(exe[100:] > 0, axis=0)
+
+
+@pytest.mark.parametrize("lower", [False, True])
+def test_start_posterior_of_every_network_at_once_is_each_ones_own(lower):
+    # run_trials takes all networks' starts in one call; each must be the median of its
+    # own self-produced sequences, exactly as one network alone gets it
+    rng = np.random.default_rng(7)
+    N, S = 4, 9
+    is_self = np.zeros(S, bool)
+    is_self[[0, 2, 3, 7]] = True
+    areas = tuple(jnp.asarray(rng.normal(size=(N, S, 2, z)), jnp.float32) for z in (3, 1))
+    exe = jnp.asarray(rng.normal(size=(N, S, 2, 1)), jnp.float32)
+    all_areas, all_exe = I.start_posterior(areas, exe, is_self, lower)
+    for n in range(N):
+        one_areas, one_exe = I.start_posterior(tuple(a[n] for a in areas), exe[n], is_self, lower)
+        for got, own, a in zip(all_areas, one_areas, areas):
+            np.testing.assert_array_equal(got[n], own)
+            mine = np.asarray(a[n])[is_self]
+            expected = np.sort(mine, axis=0)[(len(mine) - 1) // 2] if lower else np.median(mine, axis=0)
+            np.testing.assert_allclose(own, expected, rtol=0, atol=1e-7)
+        np.testing.assert_array_equal(all_exe[n], one_exe)

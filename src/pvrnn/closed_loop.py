@@ -108,12 +108,7 @@ def trial_keys(test: TestConfig, seeds: tuple[int, ...]) -> Array:
 
 def _starts(posterior: Posterior, is_self: np.ndarray, lower: bool):
     """Start posteriors of every network: per area (N, 2, z) and the executive (N, 2, z_C)."""
-    N = posterior.executive.shape[0]
-    per = [
-        start_posterior(tuple(a[n, 0] for a in posterior.areas), posterior.executive[n], is_self, lower)
-        for n in range(N)
-    ]
-    return (tuple(jnp.stack([p[0][k] for p in per]) for k in range(len(per[0][0]))), jnp.stack([p[1] for p in per]))
+    return start_posterior(tuple(a[:, 0] for a in posterior.areas), posterior.executive, is_self, lower)
 
 
 def run_trials(

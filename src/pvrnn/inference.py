@@ -32,6 +32,7 @@ from a sampled pass under ``test.published_quirks`` ([docs/semantics.md](../sema
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -167,12 +168,15 @@ def start_posterior(
     """Element-wise median over the self-produced training sequences of the learned
     adaptive variables at t = 0.
 
+    Any leading axes (networks, say) are kept: every network's start comes from one
+    compiled call instead of a few dozen small operations per network.
+
     Args:
-      posterior_t0: per area (S, 2, z) learned a at t = 0.
-      executive: (S, 2, z_C).
+      posterior_t0: per area (..., S, 2, z) learned a at t = 0.
+      executive: (..., S, 2, z_C).
       is_self: (S,) bool, which training sequences are self-produced (the median is over these).
       lower_median: the published code's torch.median (lower of the two middle values).
-    Returns per area (2, z) and the executive (2, z_C).
+    Returns per area (..., 2, z) and the executive (..., 2, z_C).
     """
     is_self = np.asarray(is_self, bool)
     if not is_self.any():
@@ -180,12 +184,18 @@ def start_posterior(
             "the test phase starts from the self-produced training posteriors, "
             "but no training sequence is labelled self-produced"
         )
+    return _medians(tuple(posterior_t0), executive, jnp.asarray(np.flatnonzero(is_self)), lower_median)
+
+
+@partial(jax.jit, static_argnums=3)
+def _medians(posterior_t0, executive, rows, lower_median):
+    """[`start_posterior`][pvrnn.inference.start_posterior]'s medians over the sequences ``rows`` (axis −3)."""
 
     def med(x):
-        x = jnp.asarray(x)[is_self]
+        x = jnp.take(x, rows, axis=-3)
         if lower_median:
-            return jnp.sort(x, axis=0)[(x.shape[0] - 1) // 2]
-        return jnp.median(x, axis=0)
+            return jnp.take(jnp.sort(x, axis=-3), (x.shape[-3] - 1) // 2, axis=-3)
+        return jnp.median(x, axis=-3)
 
     return tuple(med(a) for a in posterior_t0), med(executive)
 

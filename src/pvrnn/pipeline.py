@@ -36,7 +36,7 @@ _log = logging.getLogger(__name__)
 #: Rough costs on a 2-core CPU with the native kernel on its own threads
 #: (pvrnn.parallel), for the estimates shown: learning per network, sequence and step of
 #: an epoch (3.2–3.7 ms per network-epoch of 48 × 200), the test phase per
-#: trial-step-iteration (1.7–2.1 s for 80 trials); benchmarks/learning_speed.py and
+#: trial-step-iteration (1.6–2.1 s for 80 trials); benchmarks/learning_speed.py and
 #: test_phase_speed.py on this project's 2-core Zen 3 (AVX2) machine, quiet, 2026-12-24.
 #: A busy host takes about twice as long.
 #: ``--full``: about 1.9 h of learning.
