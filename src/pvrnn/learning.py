@@ -4,7 +4,9 @@ and adaptive variables for an ensemble of networks at once, as pure compiled ste
 
 One epoch is one Adam step of every network of a [`LearningState`][pvrnn.ensemble.LearningState]
 on all sequences (full BPTT). Networks are independent: ``vmap`` runs them in one
-program, and network ``seed`` inside an ensemble computes what it computes alone.
+program, and network ``seed`` inside an ensemble computes what it computes alone, to
+float32 rounding (XLA may order a sum differently for another number of networks, so
+the two agree closely but not always bit for bit; the thread count never matters).
 
 Randomness is a pure function of (seed, epoch): the noise of epoch e for the network
 of seed s is drawn from ``fold_in(fold_in(PRNGKey(s), NOISE_TAG), e)``
