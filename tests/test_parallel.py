@@ -3,6 +3,7 @@ process-wide; the native build cache repairs itself."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -31,10 +32,11 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 
 def _config() -> ExperimentConfig:
     """The paper's model on small data: its kernel calls are large enough to run on
-    several threads (learning and the test phase)."""
+    several threads (learning and the test phase), and its 5 networks run as groups of
+    3 and 2 side by side on 2 threads, as one group on 1 or 4."""
     return ExperimentConfig(
         data=DataConfig(self_count=4, length=40, test_count=4),
-        train=TrainConfig(networks=3, epochs=4, chunk=2),
+        train=TrainConfig(networks=5, epochs=4, chunk=2),
         test=Protocol(length=24, switch_step=12, window=10, iterations=3, trials=4),
     )
 
@@ -70,10 +72,67 @@ def _learn_and_test(threads: int | None) -> tuple[str, str]:
 
 @needs_native
 def test_any_thread_count_gives_bit_identical_learning_and_test_phase():
+    networks = _config().train.networks
+    assert [len(parallel.network_groups(networks, t)) for t in (1, 2, 4)] == [1, 2, 1]
     before = _native.parallel_calls()
     runs = {threads: _learn_and_test(threads) for threads in (1, 2, 4)}
-    assert _native.parallel_calls() > before  # the 2- and 4-thread runs did split their calls
+    assert _native.parallel_calls() > before  # the 4-thread run did split its kernels' calls
     assert runs[1] == runs[2] == runs[4]
+
+
+@pytest.mark.parametrize(
+    ("networks", "threads", "sizes"),
+    [
+        (10, 2, [5, 5]),
+        (5, 2, [3, 2]),
+        (10, 4, [3, 3, 2, 2]),
+        (4, 2, [2, 2]),
+        (3, 2, [3]),
+        (7, 4, [7]),
+        (1, 8, [1]),
+        (9, 1, [9]),
+    ],
+)
+def test_network_groups_cover_the_networks_in_order_and_never_hold_one_alone(networks, threads, sizes):
+    groups = parallel.network_groups(networks, threads)
+    assert [g.stop - g.start for g in groups] == sizes
+    assert groups[0].start == 0 and groups[-1].stop == networks
+    assert all(a.stop == b.start for a, b in zip(groups, groups[1:]))
+
+
+def test_side_by_side_runs_every_call_on_its_own_thread_with_the_kernels_on_one():
+    together = threading.Barrier(3, timeout=60)  # broken unless the three calls run at once
+
+    def call(i: int):
+        together.wait()
+        return i, threading.get_ident(), parallel.threads()
+
+    parallel.set_threads(2)
+    try:
+        seen = parallel.side_by_side([functools.partial(call, i) for i in range(3)])
+        assert [s[0] for s in seen] == [0, 1, 2]  # in the order of the calls
+        assert len({s[1] for s in seen}) == 3 and seen[0][1] == threading.get_ident()
+        assert {s[2] for s in seen} == {1}
+        assert parallel.threads() == (2 if _native.available() else 1)  # restored
+    finally:
+        parallel.set_threads(None)
+
+
+def test_side_by_side_raises_a_calls_error_and_tells_the_others_to_stop():
+    stop = threading.Event()
+    finished = threading.Event()
+
+    def other():
+        assert stop.wait(timeout=60)  # the failing call sets it before waiting for this one
+        finished.set()
+        return "stopped"
+
+    def failing():
+        raise ValueError("group 0 failed")
+
+    with pytest.raises(ValueError, match="group 0 failed"):
+        parallel.side_by_side([failing, other], stop)
+    assert stop.is_set() and finished.is_set()
 
 
 _CHILD = """

@@ -114,7 +114,7 @@ def pid_track(start, goal, pid: PID = PID(), limit: float = JOINT_LIMIT):
         return jnp.clip(y, -limit, limit), e, e1
 
     zero = jnp.zeros_like(start)
-    y, _, _ = jax.lax.fori_loop(0, pid.updates, update, (start, zero, zero))
+    y, _, _ = jax.lax.fori_loop(0, pid.updates, update, (start, zero, zero), unroll=True)
     return y
 
 

@@ -13,6 +13,7 @@ Shapes: N networks, K trials per network, T steps.
 
 from __future__ import annotations
 
+import threading
 from functools import partial
 from typing import Any
 
@@ -23,8 +24,9 @@ import numpy as np
 from .config import ConfigError, ModelConfig, TestConfig
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
-from .model import Posterior, Weights, pytree_dataclass
-from .parallel import use_threads
+from .model import Posterior, Weights, native_selected, pytree_dataclass, recurrence_impl
+from .parallel import join_groups, network_groups, side_by_side, split_groups, use_threads
+from .parallel import threads as kernel_threads
 
 __all__ = ["TestResults", "closed_loop_step", "network_start", "step", "run_trials", "trial_keys"]
 
@@ -155,10 +157,45 @@ def run_trials(
     starts = _starts(posterior, is_self, test.published_quirks)
     nets = Network(weights, biases)
     loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
+    native = native_selected(recurrence_impl(model), jnp.result_type(*jax.tree_util.tree_leaves(weights)))
+    groups = network_groups(len(seeds), kernel_threads()) if native else [slice(None)]
     bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
-    loops, environment_record = _advance_in_chunks(nets, loops, env_states, environment, model, test, chunk, bar)
+    every = (nets, loops, env_states)
+    parts = [every] if len(groups) == 1 else split_groups(every, groups)
+    parts = _advance_groups(parts, environment, model, test, chunk, bar)
     bar.close()
-    return TestResults(loops.records, environment_record)
+    records, environment_record = parts[0] if len(parts) == 1 else join_groups(parts)
+    return TestResults(records, environment_record)
+
+
+class _Progress:
+    """The progress bar of groups run side by side: it shows the steps every group has done."""
+
+    def __init__(self, bar, groups: int):
+        self.bar, self.steps, self.shown, self.lock = bar, [0] * groups, 0, threading.Lock()
+        self.stop = threading.Event()  # set when the caller gives up (an error, Ctrl-C)
+
+    def advanced(self, group: int, steps: int) -> None:
+        with self.lock:
+            self.steps[group] += steps
+            done = min(self.steps)
+            self.bar.update(done - self.shown)
+            self.shown = done
+
+
+def _advance_groups(parts: list, environment, model: ModelConfig, test: TestConfig, chunk: int, bar) -> list:
+    """Every group's ``(records, environment record)`` after all ``test.length`` steps, the
+    groups run side by side (``parts``: each group's networks, loop states and
+    environment states)."""
+    progress = _Progress(bar, len(parts))
+
+    def group(i: int):
+        nets, loops, env_states = parts[i]
+        return lambda: _advance_in_chunks(
+            nets, loops, env_states, environment, model, test, chunk, partial(progress.advanced, i), progress.stop
+        )
+
+    return side_by_side([group(i) for i in range(len(parts))], progress.stop)
 
 
 def _checked_trials(
@@ -180,20 +217,28 @@ def _checked_trials(
 
 
 def _advance_in_chunks(
-    nets: Network, loops: LoopState, env_states, environment, model: ModelConfig, test: TestConfig, chunk: int, bar
-) -> tuple[LoopState, Any]:
-    """All ``test.length`` steps, ``chunk`` per compiled call, the progress ``bar`` moved after each;
-    returns the final loop states and the environment's record, steps along axis 1."""
+    nets: Network,
+    loops: LoopState,
+    env_states,
+    environment,
+    model: ModelConfig,
+    test: TestConfig,
+    chunk: int,
+    advanced,
+    stop: threading.Event,
+) -> tuple[Records, Any]:
+    """All ``test.length`` steps, ``chunk`` per compiled call, ``advanced(steps)`` called after
+    each (until ``stop`` is set); returns the records and the environment's record, steps along axis 1."""
     env_records = []
     done = 0
-    while done < test.length:
+    while done < test.length and not stop.is_set():
         n = min(chunk, test.length - done)
         loops, env_states, recs = _advance(nets, loops, env_states, environment, model, test, n)
         jax.block_until_ready(loops.t)
         env_records.append(recs)
         done += n
-        bar.update(n)
-    return loops, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *env_records)
+        advanced(n)
+    return loops.records, jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *env_records)
 
 
 step = jax.jit(closed_loop_step, static_argnums=(1, 2))

@@ -39,9 +39,12 @@ from .model import (
     gaussian_from_adaptive,
     generate,
     generate_from_prior,
+    native_selected,
+    recurrence_impl,
     zero_noise,
 )
-from .parallel import use_threads
+from .parallel import join_groups, network_groups, side_by_side, split_groups, use_threads
+from .parallel import threads as kernel_threads
 from .step_terms import pass_free_energy
 
 __all__ = [
@@ -128,11 +131,24 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
         (trainable, opt_state), (F, pe, kl) = jax.lax.scan(body, (trainable, opt_state), epochs)
         return trainable, opt_state, F, pe, kl
 
+    native = native_selected(recurrence_impl(model), jnp.result_type(targets))
+
     def run(trainable, opt_state, keys, biases, epochs):
         use_threads(threads)
-        return chunk(trainable, opt_state, keys, biases, epochs)
+        groups = network_groups(len(keys), kernel_threads()) if native else [slice(None)]
+        if len(groups) == 1:
+            return chunk(trainable, opt_state, keys, biases, epochs)
+        inputs = split_groups((trainable, opt_state, keys, biases), groups)
+        parts = side_by_side([partial(_blocked, chunk, *part, epochs) for part in inputs])
+        # the networks' axis: 0 of the parameters and the optimiser's state, 1 of F, PE and KL (epochs, N)
+        return (*join_groups([p[:2] for p in parts]), *join_groups([p[2:] for p in parts], axis=1))
 
     return run
+
+
+def _blocked(fn: Callable, *args):
+    """``fn(*args)`` once computed (a group's thread then ends with its work done)."""
+    return jax.block_until_ready(fn(*args))
 
 
 def train_epochs(

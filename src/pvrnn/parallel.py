@@ -13,16 +13,46 @@ user had them. The default is one thread per core this process may run on.
 ``--threads`` calls it; so does a Ray sweep task, with the CPUs it declares);
 [`pvrnn.learning.make_train_chunk`][pvrnn.learning.make_train_chunk] and
 [`pvrnn.closed_loop.run_trials`][pvrnn.closed_loop.run_trials] also take ``threads=``.
+
+Groups side by side. Between the kernels' calls XLA's own operations run on one
+thread: about a tenth of a test-phase step and a quarter of a learning epoch, while
+the other cores wait. So where every thread can have two networks or more, learning
+and the test phase split the ensemble into one group per thread
+([`network_groups`][pvrnn.parallel.network_groups]) and run the groups side by side, each
+as its own program on its own thread ([`side_by_side`][pvrnn.parallel.side_by_side]): one
+group's XLA operations then run while another's kernels do. A group never holds one
+network alone, because XLA compiles a batch of one differently (that network's numbers
+would change by float32 rounding). A network gets the same numbers in any group of two
+or more, so the thread count still changes no number (tests/test_parallel.py).
 """
 
 from __future__ import annotations
 
 import os
+import threading
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
+from typing import TypeVar
+
+import jax
+import jax.numpy as jnp
 
 from . import _native
 from .errors import ConfigError
 
-__all__ = ["available_cores", "set_threads", "threads", "use_threads"]
+__all__ = [
+    "available_cores",
+    "join_groups",
+    "network_groups",
+    "set_threads",
+    "side_by_side",
+    "split_groups",
+    "threads",
+    "use_threads",
+]
+
+T = TypeVar("T")
 
 
 def available_cores() -> int:
@@ -61,3 +91,85 @@ def use_threads(count: int | None) -> None:
 def threads() -> int:
     """The thread count the native kernels use now (1 without the kernels)."""
     return _native.threads()
+
+
+def network_groups(networks: int, threads: int) -> list[slice]:
+    """The groups that N networks run in side by side: ``threads`` contiguous groups, as
+    equal as possible, when each then holds two networks or more; else one group of all
+    (the kernels then spread its networks over the threads).
+
+    Args:
+      networks: N.
+      threads: the threads the kernels may use.
+    Returns the groups' slices of the networks' axis, in order. For example
+    ``network_groups(10, 2) == [slice(0, 5), slice(5, 10)]``; ``network_groups(3, 2) == [slice(0, 3)]``.
+    """
+    count = threads if threads > 1 and networks >= 2 * threads else 1
+    sizes = [networks // count + (i < networks % count) for i in range(count)]
+    starts = [sum(sizes[:i]) for i in range(count)]
+    return [slice(start, start + size) for start, size in zip(starts, sizes)]
+
+
+def side_by_side(calls: Sequence[Callable[[], T]], stop: threading.Event | None = None) -> list[T]:
+    """Each call's result, the calls run at once: the first on this thread, the others
+    on threads of their own, and the kernels' calls of each on its own thread only
+    (the kernels' thread count is restored after). One call just runs.
+
+    Args:
+      calls: functions of no arguments (a group's compiled program, say).
+      stop: set here when a call fails (or Ctrl-C interrupts), before waiting for the
+        others to return: calls that check it can stop early.
+    Returns the results in the order of ``calls``; a call's exception is raised here.
+    """
+    if len(calls) == 1:
+        return [calls[0]()]
+    before = threads()
+    set_threads(1)
+    try:
+        with ThreadPoolExecutor(len(calls) - 1, thread_name_prefix="pvrnn-group") as pool:
+            others = [pool.submit(call) for call in calls[1:]]
+            try:
+                first = calls[0]()
+                return [first] + [f.result() for f in others]
+            except BaseException:
+                if stop is not None:
+                    stop.set()
+                raise
+    finally:
+        set_threads(before)
+
+
+def split_groups(tree, groups: Sequence[slice]) -> list:
+    """``tree`` cut along its leaves' leading (networks') axis into ``groups``, in one
+    compiled call (slicing leaf by leaf would compile a slice per shape).
+
+    Args:
+      tree: a pytree of arrays (N, ...).
+      groups: slices of the networks' axis (from [`network_groups`][pvrnn.parallel.network_groups]).
+    """
+    return list(_split(tree, tuple((g.start, g.stop) for g in groups)))
+
+
+def join_groups(parts: Sequence, axis: int = 0):
+    """The groups' pytrees as one, their leaves joined along ``axis`` (the networks'), in
+    one compiled call.
+
+    Args:
+      parts: pytrees of the same structure, one per group.
+      axis: the networks' axis of every leaf.
+    """
+    return _join(tuple(parts), axis)
+
+
+@partial(jax.jit, static_argnums=1)
+def _split(tree, bounds: tuple[tuple[int, int], ...]):
+    return tuple(jax.tree_util.tree_map(partial(_rows, start=a, stop=b), tree) for a, b in bounds)
+
+
+def _rows(x, start: int, stop: int):
+    return x[start:stop]
+
+
+@partial(jax.jit, static_argnums=1)
+def _join(parts: tuple, axis: int):
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=axis), *parts)

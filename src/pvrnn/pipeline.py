@@ -35,12 +35,12 @@ _log = logging.getLogger(__name__)
 
 #: Rough costs on a 2-core CPU with the native kernel on its own threads
 #: (pvrnn.parallel), for the estimates shown: learning per network, sequence and step of
-#: an epoch (3.2–3.7 ms per network-epoch of 48 × 200), the test phase per
-#: trial-step-iteration (1.6–2.1 s for 80 trials); benchmarks/learning_speed.py and
-#: test_phase_speed.py on this project's 2-core Zen 3 (AVX2) machine, quiet, 2026-12-24.
-#: A busy host takes about twice as long.
-#: ``--full``: about 1.9 h of learning.
-_SECONDS_PER_SEQUENCE_STEP = 3.6e-7
+#: an epoch (3.15–3.5 ms per network-epoch of 48 × 200, the networks in groups side by
+#: side), the test phase per trial-step-iteration (1.5–2.0 s for 80 trials);
+#: benchmarks/learning_speed.py and test_phase_speed.py on this project's 2-core Zen 3
+#: (AVX2) machine, 2026-12-24. A busy host takes about twice as long.
+#: ``--full``: about 1.8 h of learning.
+_SECONDS_PER_SEQUENCE_STEP = 3.4e-7
 _SECONDS_PER_TEST_ITERATION = 2.3e-6
 
 

@@ -73,8 +73,8 @@ struct Operands {
 
 // Each thread's storage, reused by later calls.
 struct Scratch {
-  std::vector<float> act, is_mean, exe_is_mean, recurrent, z, z_in, h0, hist, hs, g_hist, gpost, gz_in, gh0, gd0_loop,
-      gz, grad_win, grad_exe, m_win, v_win, m_exe, v_exe, exe_act;
+  std::vector<float> act, is_mean, exe_is_mean, recurrent, lead_latents_t, z, z_in, h0, hist, hs, g_hist, gpost, gz_in,
+      gh0, gd0_loop, gz, grad_win, grad_exe, m_win, v_win, m_exe, v_exe, exe_act;
   WindowTerms terms;
 };
 
@@ -103,6 +103,25 @@ void activate(const float* p, const float* is_mean, int64_t n, float* out) {
 void mean_pattern(int64_t rows, int64_t z, float* out) {
   for (int64_t r = 0; r < rows; ++r)
     for (int64_t k = 0; k < 2 * z; ++k) out[r * 2 * z + k] = k < z ? 1.0f : 0.0f;
+}
+
+// Rows of a few floats (a row's latents, Z or zc + Z of them) are handled a vector of
+// up to 16 at a time, lane k being column k: per lane the scalar formulas, in their
+// order, so the numbers are the scalar loops'. for_lanes(n, f) calls f(k, m) for the
+// columns k .. k + m − 1.
+template <typename F>
+PVRNN_VECTOR_INLINE void for_lanes(int64_t n, F f) {
+  for (int64_t k = 0; k < n; k += kLanes) f(k, static_cast<int>(std::min<int64_t>(kLanes, n - k)));
+}
+
+// dst[0, n) = src[0, n), a vector at a time (rows of a few floats: a memcpy call per row
+// cost more than the copy).
+PVRNN_VECTOR_INLINE void copy_row(const float* src, int64_t n, float* dst) {
+  for_lanes(n, [&](int64_t k, int m) { store_mask(dst + k, load_mask(src + k, m), m); });
+}
+
+PVRNN_VECTOR_INLINE void zero_row(int64_t n, float* dst) {
+  for_lanes(n, [&](int64_t k, int m) { store_mask(dst + k, vf{}, m); });
 }
 
 // One Adam step on n parameters (optax.adam's formulas, in its order).
@@ -140,6 +159,10 @@ class Window {
         for (int64_t j = 0; j < z.lead; ++j) sum += o.w[i * D + j] * o.d_start[s * D + j];
         recurrent[s * z.lead + i] = sum;
       }
+    // the latent matrix's columns that drive the association, as rows (lead_latents, lead)
+    float* lat_t = sized(mem.lead_latents_t, z.lead_latents * z.lead);
+    for (int64_t q = 0; q < z.lead_latents; ++q)
+      for (int64_t i = 0; i < z.lead; ++i) lat_t[q * z.lead + i] = o.lat[i * z.zall() + q];
     for (auto* v : {&mem.act, &mem.gpost, &mem.grad_win, &mem.m_win, &mem.v_win}) sized(*v, seq * 2 * z.Z);
     for (auto* v : {&mem.z, &mem.z_in, &mem.gz_in, &mem.gz}) sized(*v, seq * z.zall());
     sized(mem.hs, seq * D);
@@ -174,31 +197,41 @@ class Window {
         const int64_t row = (t * S + s) * all;
         const float* q = act + (t * S + s) * 2 * Z;
         for (int64_t j = 0; j < zc; ++j) zs[row + j] = ex[s * 2 * zc + j] + ex[s * 2 * zc + zc + j] * eps[row + j];
-        for (int64_t k = 0; k < Z; ++k) zs[row + zc + k] = q[k] + q[Z + k] * eps[row + zc + k];
+        for_lanes(Z, [&](int64_t k, int m) {
+          const vf mu = load_mask(q + k, m), sigma = load_mask(q + Z + k, m), e = load_mask(eps + row + zc + k, m);
+          store_mask(zs + row + zc + k, mu + sigma * e, m);
+        });
       }
-    // the association's step 0 from the carried state: keep ⊙ h + gain ⊙ (W_AA d + L z_0 + c)
-    // (the sensory areas' columns of h0 and d0 hold the carried state, from the constructor)
+    // the association's step 0 from the carried state: keep ⊙ h + gain ⊙ (W_AA d + L z_0 + c),
+    // a vector of units at a time (the sensory areas' columns of h0 and d0 hold the
+    // carried state, from the constructor)
     float *h0 = mem_.h0.data(), *d0 = loop_start();
-    for (int64_t s = 0; s < S; ++s) {
-      for (int64_t i = 0; i < lead; ++i) {
-        float latent = o_.c[i];
-        for (int64_t q = 0; q < z_.lead_latents; ++q) latent += o_.lat[i * all + q] * zs[s * all + q];
-        h0[s * D + i] = o_.keep[i] * o_.h_start[s * D + i] + o_.gain[i] * (mem_.recurrent[s * lead + i] + latent);
-      }
-      for (int64_t i = 0; i < lead; i += kLanes) {
-        const int m = static_cast<int>(std::min<int64_t>(kLanes, lead - i));
-        store_mask(d0 + s * D + i, tanh_v(load_mask(h0 + s * D + i, m)), m);
-      }
-    }
-    // the loop's inputs: the association's one step ahead (none after the last); rows of a
-    // few floats, so plain loops (a memcpy call per row cost more than the copy)
+    const float* lat_t = mem_.lead_latents_t.data();
+    for (int64_t s = 0; s < S; ++s)
+      for_lanes(lead, [&](int64_t i, int m) {
+        vf latent = load_mask(o_.c + i, m);
+        // each product rounded before it is added (not fused), as GCC compiled the scalar
+        // loop that this replaced, so that the numbers stayed
+        for (int64_t q = 0; q < z_.lead_latents; ++q)
+          latent += in_registers(load_mask(lat_t + q * lead + i, m) * broadcast(zs + s * all + q));
+        // two statements, in the scalar formula's order: GCC fuses the first product
+        // with the sum, as it did there
+        const vf kept = load_mask(o_.keep + i, m) * load_mask(o_.h_start + s * D + i, m);
+        const vf h = kept + load_mask(o_.gain + i, m) * (load_mask(mem_.recurrent.data() + s * lead + i, m) + latent);
+        store_mask(h0 + s * D + i, h, m);
+        store_mask(d0 + s * D + i, tanh_v(h), m);
+      });
+    // the loop's inputs: the association's one step ahead (none after the last)
     float* z_in = mem_.z_in.data();
     const int64_t ahead = z_.lead_latents;
     for (int64_t t = 0; t < H; ++t)
       for (int64_t s = 0; s < S; ++s) {
         const int64_t row = (t * S + s) * all;
-        for (int64_t q = 0; q < ahead; ++q) z_in[row + q] = t + 1 < H ? zs[row + S * all + q] : 0.0f;
-        for (int64_t q = ahead; q < all; ++q) z_in[row + q] = zs[row + q];
+        if (t + 1 < H)
+          copy_row(zs + row + S * all, ahead, z_in + row);
+        else
+          zero_row(ahead, z_in + row);
+        copy_row(zs + row + ahead, all - ahead, z_in + row + ahead);
       }
     leaky_forward(plan_, z_in, h0, d0, mem_.hs.data(), loop_states());
   }
@@ -220,27 +253,37 @@ class Window {
       for (int64_t s = 0; s < S; ++s) {
         const int64_t row = (t * S + s) * all;
         // step t's association latents entered the loop at iteration t − 1 (step 0's: before it, below)
-        for (int64_t q = 0; q < ahead; ++q) gz[row + q] = t > 0 ? gz_in[row - S * all + q] : 0.0f;
-        for (int64_t q = ahead; q < all; ++q) gz[row + q] = gz_in[row + q];
+        if (t > 0)
+          copy_row(gz_in + row - S * all, ahead, gz + row);
+        else
+          zero_row(ahead, gz + row);
+        copy_row(gz_in + row + ahead, all - ahead, gz + row + ahead);
       }
+    // (the units outermost, so that each column's sum runs over them in order)
     for (int64_t s = 0; s < S; ++s)
-      for (int64_t i = 0; i < lead; ++i) {
-        const float d = d0[s * D + i];
-        const float g_h = mem_.gh0[s * D + i] + (gd0[s * D + i] + mem_.gd0_loop[s * D + i]) * (1.0f - d * d);
-        const float g_drive = o_.gain[i] * g_h;
-        for (int64_t q = 0; q < z_.lead_latents; ++q) gz[s * all + q] += g_drive * o_.lat[i * all + q];
-      }
+      for_lanes(z_.lead_latents, [&](int64_t q, int m) {
+        vf sum = load_mask(gz + s * all + q, m);
+        for (int64_t i = 0; i < lead; ++i) {
+          const float d = d0[s * D + i];
+          const float g_h = mem_.gh0[s * D + i] + (gd0[s * D + i] + mem_.gd0_loop[s * D + i]) * (1.0f - d * d);
+          const float g_drive = o_.gain[i] * g_h;
+          sum += broadcast(&g_drive) * load_mask(o_.lat + i * all + q, m);
+        }
+        store_mask(gz + s * all + q, sum, m);
+      });
     // through z = μ + σ ε to the adaptive variables, plus the KL's own share
     const float *act = mem_.act.data(), *ex = mem_.exe_act.data();
     float* g = mem_.grad_win.data();
     for (int64_t t = 0; t < H; ++t)
       for (int64_t s = 0; s < S; ++s) {
         const int64_t row = (t * S + s) * all, p = (t * S + s) * 2 * Z;
-        for (int64_t k = 0; k < Z; ++k) {
-          const float mu = act[p + k], sigma = act[p + Z + k], gk = gz[row + zc + k], m = o_.mask[zc + k];
-          g[p + k] = (gpost[p + k] + gk * (1.0f - mu * mu)) * m;
-          g[p + Z + k] = (gpost[p + Z + k] + gk * eps[row + zc + k] * sigma) * m;
-        }
+        for_lanes(Z, [&](int64_t k, int m) {
+          const vf mu = load_mask(act + p + k, m), sigma = load_mask(act + p + Z + k, m),
+                   gk = load_mask(gz + row + zc + k, m), e = load_mask(eps + row + zc + k, m),
+                   keep = load_mask(o_.mask + zc + k, m);
+          store_mask(g + p + k, (load_mask(gpost + p + k, m) + gk * (1.0f - mu * mu)) * keep, m);
+          store_mask(g + p + Z + k, (load_mask(gpost + p + Z + k, m) + gk * e * sigma) * keep, m);
+        });
       }
     float* ge = mem_.grad_exe.data();
     for (int64_t s = 0; s < S; ++s)
