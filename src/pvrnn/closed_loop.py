@@ -158,7 +158,7 @@ def run_trials(
     nets = Network(weights, biases)
     loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
     native = native_selected(recurrence_impl(model), jnp.result_type(*jax.tree_util.tree_leaves(weights)))
-    groups = network_groups(len(seeds), kernel_threads()) if native else [slice(None)]
+    groups = network_groups(len(seeds), kernel_threads() if native else 1)
     bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
     every = (nets, loops, env_states)
     parts = [every] if len(groups) == 1 else split_groups(every, groups)

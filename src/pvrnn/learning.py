@@ -135,7 +135,7 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
 
     def run(trainable, opt_state, keys, biases, epochs):
         use_threads(threads)
-        groups = network_groups(len(keys), kernel_threads()) if native else [slice(None)]
+        groups = network_groups(len(keys), kernel_threads() if native else 1)
         if len(groups) == 1:
             return chunk(trainable, opt_state, keys, biases, epochs)
         inputs = split_groups((trainable, opt_state, keys, biases), groups)
