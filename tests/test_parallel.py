@@ -3,6 +3,7 @@ process-wide; the native build cache repairs itself."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -13,11 +14,13 @@ import threading
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from helpers import NATIVE_REQUIRED
-from pvrnn import _native, learning, parallel
+from helpers import NATIVE_REQUIRED, tiny_config
+from pvrnn import _native, closed_loop, learning, parallel, recurrence
+from pvrnn._native.normal import native_used
 from pvrnn.arm import ArmEnvironment
 from pvrnn.closed_loop import run_trials
 from pvrnn.config import DataConfig, ExperimentConfig, TrainConfig
@@ -133,6 +136,86 @@ def test_side_by_side_raises_a_calls_error_and_tells_the_others_to_stop():
     with pytest.raises(ValueError, match="group 0 failed"):
         parallel.side_by_side([failing, other], stop)
     assert stop.is_set() and finished.is_set()
+
+
+def test_on_cpu_reads_the_arrays_devices_else_the_default_backend(monkeypatch):
+    assert parallel.on_cpu({"w": jnp.ones(3), "b": (jnp.zeros(2),)})
+    assert parallel.on_cpu((np.ones(3),))  # NumPy arrays go to JAX's default backend
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert not parallel.on_cpu((np.ones(3),))
+    assert parallel.on_cpu((np.ones(3), jnp.ones(3)))  # a JAX array's own device decides
+    assert parallel.group_threads(False, (jnp.ones(3),)) == 1
+
+
+@needs_native
+def test_an_ensemble_off_the_cpu_stays_one_program(monkeypatch):
+    """Groups are for the native kernels' CPU: where the arrays live on an accelerator,
+    learning and the test phase run all networks in one program, whatever the threads."""
+    groups = []
+
+    def counted(module):
+        real = module.side_by_side
+
+        def side_by_side(calls, stop=None):
+            groups.append(len(calls))
+            return real(calls, stop)
+
+        monkeypatch.setattr(module, "side_by_side", side_by_side)
+
+    counted(learning)
+    counted(closed_loop)
+    parallel.set_threads(2)
+    try:
+        on_the_cpu = _learn_and_test(None)
+        assert groups == [2, 2]  # 5 networks as 3 + 2 on 2 threads, in learning and the test phase
+        groups.clear()
+        monkeypatch.setattr(parallel, "on_cpu", lambda tree: False)
+        assert parallel.group_threads(True, ()) == 1
+        off_the_cpu = _learn_and_test(None)
+        assert groups == [1]  # learning's chunk ran directly; the test phase as one group
+        assert off_the_cpu == on_the_cpu  # on the CPU itself the kernels still ran: the same numbers
+    finally:
+        parallel.set_threads(None)
+
+
+def _tiny_digests(model_changes: dict) -> tuple[str, str]:
+    """Digests of every array after 2 epochs of a tiny ensemble's learning, and of its test phase."""
+    config = tiny_config(networks=2, epochs=2)
+    # a test phase of its own length: its compiled program is traced here, not found in a cache
+    config = dataclasses.replace(
+        config,
+        model=dataclasses.replace(config.model, **model_changes),
+        test=dataclasses.replace(config.test, length=14, switch_step=7),
+    )
+    train, objects = synthetic_sequences(config.data)
+    targets = np.swapaxes(train.targets, 0, 1)
+    state = init_learning(config, *targets.shape[:2])
+    state, _ = learning.train_epochs(state, learning.make_train_chunk(config, targets), 2)
+    env = ArmEnvironment.from_test_config(config.test, objects)
+    results = run_trials(
+        state.weights, state.biases, state.posterior, train.is_self, config.model, config.test, env, state.seeds
+    )
+    return _digest((state.weights, state.posterior, state.opt_state)), _digest(results)
+
+
+@needs_native
+def test_on_an_accelerator_auto_is_the_plain_jax_program(monkeypatch):
+    """Where JAX's default backend is not the CPU, "auto" traces exactly what "scan" and
+    "jax" trace (checked here on the CPU with the backend reported as a GPU): the same
+    numbers bit for bit, no kernel call, no build."""
+    plain = _tiny_digests({"recurrence": "scan", "noise": "jax"})
+    assert _tiny_digests({}) != plain  # on the CPU, auto takes the kernels (float32 rounding apart)
+    # the compiled functions of a static config keep the traces made on the CPU: drop them
+    # before, and again after (the traces made for the pretended GPU must not stay either)
+    jax.clear_caches()
+    try:
+        with monkeypatch.context() as m:
+            m.setattr(jax, "default_backend", lambda: "gpu")
+            m.setattr(_native, "available", lambda: pytest.fail("a kernel was asked for"))
+            assert not recurrence.native_selected("custom") and not native_used(jax.random.PRNGKey(0))
+            assert _tiny_digests({}) == plain
+    finally:
+        jax.clear_caches()
 
 
 _CHILD = """

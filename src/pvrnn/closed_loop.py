@@ -25,8 +25,7 @@ from .config import ConfigError, ModelConfig, TestConfig
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, native_selected, pytree_dataclass, recurrence_impl
-from .parallel import join_groups, network_groups, side_by_side, split_groups, use_threads
-from .parallel import threads as kernel_threads
+from .parallel import group_threads, join_groups, network_groups, side_by_side, split_groups, use_threads
 
 __all__ = ["TestResults", "closed_loop_step", "network_start", "step", "run_trials", "trial_keys"]
 
@@ -158,7 +157,7 @@ def run_trials(
     nets = Network(weights, biases)
     loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
     native = native_selected(recurrence_impl(model), jnp.result_type(*jax.tree_util.tree_leaves(weights)))
-    groups = network_groups(len(seeds), kernel_threads() if native else 1)
+    groups = network_groups(len(seeds), group_threads(native, weights))
     bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
     every = (nets, loops, env_states)
     parts = [every] if len(groups) == 1 else split_groups(every, groups)

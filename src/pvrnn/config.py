@@ -276,12 +276,14 @@ class ModelConfig:
         code; 0.5 is the paper's equation (and the C++ port), see
         [docs/semantics.md#the-prediction-error-factor](../semantics.md#the-prediction-error-factor).
       recurrence: which code runs the recurrence on a CPU: ``"auto"`` (the native kernel
-        when it builds, else ``lax.scan``), ``"native"`` (an error when it cannot be
-        built) or ``"scan"`` (the portable JAX loops; what accelerators always run).
+        when JAX's default backend is the CPU and the kernel builds, else ``lax.scan``),
+        ``"native"`` (an error when it cannot be built) or ``"scan"`` (the portable JAX
+        loops; what accelerators always run, and what "auto" is there).
         The paths agree to float32 rounding, not bit for bit
         ([docs/model.md#the-native-kernel](../model.md#the-native-kernel)).
-      noise: ``"auto"`` (the latent noise drawn natively, the same numbers as
-        ``jax.random.normal`` to a few ulp) or ``"jax"`` (``jax.random.normal``).
+      noise: ``"auto"`` (on the CPU the latent noise drawn natively, the same numbers as
+        ``jax.random.normal`` to a few ulp) or ``"jax"`` (``jax.random.normal``, what
+        "auto" is on an accelerator).
     Neither of the last two is part of the architecture: a checkpoint may be tested
     with either.
     """

@@ -43,8 +43,7 @@ from .model import (
     recurrence_impl,
     zero_noise,
 )
-from .parallel import join_groups, network_groups, side_by_side, split_groups, use_threads
-from .parallel import threads as kernel_threads
+from .parallel import group_threads, join_groups, network_groups, side_by_side, split_groups, use_threads
 from .step_terms import pass_free_energy
 
 __all__ = [
@@ -135,7 +134,7 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
 
     def run(trainable, opt_state, keys, biases, epochs):
         use_threads(threads)
-        groups = network_groups(len(keys), kernel_threads() if native else 1)
+        groups = network_groups(len(keys), group_threads(native, trainable))
         if len(groups) == 1:
             return chunk(trainable, opt_state, keys, biases, epochs)
         inputs = split_groups((trainable, opt_state, keys, biases), groups)

@@ -23,7 +23,10 @@ as its own program on its own thread ([`side_by_side`][pvrnn.parallel.side_by_si
 group's XLA operations then run while another's kernels do. A group never holds one
 network alone, because XLA compiles a batch of one differently (that network's numbers
 would change by float32 rounding). A network gets the same numbers in any group of two
-or more, so the thread count still changes no number (tests/test_parallel.py).
+or more, so the thread count still changes no number (tests/test_parallel.py). Groups are
+for the CPU only ([`group_threads`][pvrnn.parallel.group_threads]): on an accelerator the
+kernels do not run, XLA's operations are the whole pass, and the ensemble stays one
+program, the same whatever the host's cores.
 """
 
 from __future__ import annotations
@@ -43,8 +46,10 @@ from .errors import ConfigError
 
 __all__ = [
     "available_cores",
+    "group_threads",
     "join_groups",
     "network_groups",
+    "on_cpu",
     "set_threads",
     "side_by_side",
     "split_groups",
@@ -91,6 +96,32 @@ def use_threads(count: int | None) -> None:
 def threads() -> int:
     """The thread count the native kernels use now (1 without the kernels)."""
     return _native.threads()
+
+
+def on_cpu(tree) -> bool:
+    """Whether a compiled call on ``tree``'s arrays runs on the CPU, where the native
+    kernels run: the devices of its JAX arrays, else (NumPy arrays only) JAX's default
+    backend.
+
+    Args:
+      tree: a pytree of arrays (a call's arguments).
+    """
+    platforms = {d.platform for x in jax.tree_util.tree_leaves(tree) if isinstance(x, jax.Array) for d in x.devices()}
+    return platforms == {"cpu"} if platforms else jax.default_backend() == "cpu"
+
+
+def group_threads(native: bool, tree) -> int:
+    """The threads that [`network_groups`][pvrnn.parallel.network_groups] may split an ensemble
+    over: the kernels' own count where they run the work, else 1 (one program).
+
+    Args:
+      native: whether the model's path and dtype select the native kernels
+        ([`pvrnn.recurrence.native_selected`][pvrnn.recurrence.native_selected]).
+      tree: the call's arrays: on an accelerator ([`on_cpu`][pvrnn.parallel.on_cpu] false) the
+        kernels do not run, and the ensemble stays one program whatever the host's cores
+        (a GPU may compile a smaller batch differently).
+    """
+    return threads() if native and on_cpu(tree) else 1
 
 
 def network_groups(networks: int, threads: int) -> list[slice]:

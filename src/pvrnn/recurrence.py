@@ -141,7 +141,7 @@ def _loop(impl: str, dtype) -> str:
         if dtype != jnp.float32:
             _fall_back(f"the native kernel computes in float32, these arrays are {jnp.dtype(dtype).name}")
             return "scan"
-        return "native" if _native.available() else "scan"
+        return "native" if _native.selected_by_default() else "scan"
     if dtype != jnp.float32:
         raise ValueError(f"the native recurrence kernel computes in float32, got {dtype}")
     if not _native.available():

@@ -241,7 +241,7 @@ def step_sums(
     Without the kernel (no compiler, or float64 arrays) the same formulas run as JAX operations.
     """
     targets = jnp.broadcast_to(targets, ds.shape[:-1] + targets.shape[-1:])
-    native = ds.dtype == jnp.float32 and _native.available()
+    native = ds.dtype == jnp.float32 and _native.selected_by_default()
     return _step_sums((*_layout(config), native), ds, d0, start, posterior, targets, mu, sigma, readout)
 
 

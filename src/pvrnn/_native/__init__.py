@@ -55,6 +55,7 @@ __all__ = [
     "PRUNE_AFTER_DAYS",
     "cache_dir",
     "available",
+    "selected_by_default",
     "status",
     "library_path",
     "set_threads",
@@ -265,6 +266,16 @@ def available() -> bool:
                     stacklevel=3,
                 )
         return _state["ok"]
+
+
+def selected_by_default() -> bool:
+    """Whether the ``"auto"`` choices (``model.recurrence``, ``model.noise``) take the
+    kernels: JAX's default backend is the CPU, the only one they run on, and they are
+    [`available`][pvrnn._native.available]. On an accelerator "auto" is then the plain JAX
+    program, the ``"scan"`` and ``"jax"`` choices' own, and nothing is built."""
+    import jax
+
+    return jax.default_backend() == "cpu" and available()
 
 
 def status() -> str:

@@ -2,9 +2,9 @@
 that builds the same numbers (``normal.cc``: the same threefry bits and uniforms,
 erfinv to a few float32 ulp of XLA's) at a fraction of the cost.
 
-``method`` (``ModelConfig.noise``): ``"auto"`` (the kernel when it builds and the key
-is a plain threefry2x32 key with JAX's partitionable counters, else
-``jax.random.normal``) or ``"jax"``.
+``method`` (``ModelConfig.noise``): ``"auto"`` (the kernel when JAX's default backend
+is the CPU, the kernel builds and the key is a plain threefry2x32 key with JAX's
+partitionable counters, else ``jax.random.normal``) or ``"jax"``.
 
 The kernel's equality with ``jax.random.normal`` rests on JAX's threefry counters and
 XLA's erfinv, which a JAX release may change: the package pins the tested JAX range
@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from . import NORMAL, available
+from . import NORMAL, selected_by_default
 
 __all__ = ["NOISE_CHOICES", "native_used", "standard_normal"]
 
@@ -48,7 +48,7 @@ def native_used(key: jax.Array, method: str = "auto") -> bool:
         raise ValueError(f"noise: expected one of {NOISE_CHOICES}, got {method!r}")
     if method != "auto" or not _jax_option("jax_threefry_partitionable"):
         return False
-    return _raw_threefry(key) is not None and available()
+    return _raw_threefry(key) is not None and selected_by_default()
 
 
 def standard_normal(key: jax.Array, shape: tuple[int, ...], method: str = "auto") -> jax.Array:
