@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import jax
@@ -107,8 +108,9 @@ def test_side_by_side_runs_every_call_on_its_own_thread_with_the_kernels_on_one(
     together = threading.Barrier(3, timeout=60)  # broken unless the three calls run at once
 
     def call(i: int):
+        count = parallel.threads()  # read while all three run: none can return before the barrier
         together.wait()
-        return i, threading.get_ident(), parallel.threads()
+        return i, threading.get_ident(), count
 
     parallel.set_threads(2)
     try:
@@ -117,6 +119,26 @@ def test_side_by_side_runs_every_call_on_its_own_thread_with_the_kernels_on_one(
         assert len({s[1] for s in seen}) == 3 and seen[0][1] == threading.get_ident()
         assert {s[2] for s in seen} == {1}
         assert parallel.threads() == (2 if _native.available() else 1)  # restored
+    finally:
+        parallel.set_threads(None)
+
+
+@needs_native
+def test_side_by_side_gives_the_last_call_running_every_thread():
+    def first():
+        return parallel.threads()
+
+    def last():  # waits for the other call to have returned
+        deadline = time.monotonic() + 30
+        while parallel.threads() == 1 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return parallel.threads()
+
+    parallel.set_threads(2)
+    try:
+        assert parallel.side_by_side([first, last]) == [1, 2]
+        assert parallel.side_by_side([last, first]) == [2, 1]  # whichever runs on this thread
+        assert parallel.threads() == 2
     finally:
         parallel.set_threads(None)
 

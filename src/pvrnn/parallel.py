@@ -23,7 +23,8 @@ as its own program on its own thread ([`side_by_side`][pvrnn.parallel.side_by_si
 group's XLA operations then run while another's kernels do. A group never holds one
 network alone, because XLA compiles a batch of one differently (that network's numbers
 would change by float32 rounding). A network gets the same numbers in any group of two
-or more, so the thread count still changes no number (tests/test_parallel.py). Groups are
+or more, so the thread count still changes no number (tests/test_parallel.py). The last
+group still running gets the kernels' threads back. Groups are
 for the CPU only ([`group_threads`][pvrnn.parallel.group_threads]): on an accelerator the
 kernels do not run, XLA's operations are the whole pass, and the ensemble stays one
 program, the same whatever the host's cores.
@@ -144,7 +145,13 @@ def network_groups(networks: int, threads: int) -> list[slice]:
 def side_by_side(calls: Sequence[Callable[[], T]], stop: threading.Event | None = None) -> list[T]:
     """Each call's result, the calls run at once: the first on this thread, the others
     on threads of their own, and the kernels' calls of each on its own thread only
-    (the kernels' thread count is restored after). One call just runs.
+    while two or more run; the last call left running gets the kernels' thread count
+    back (the count in force before, also restored after). One call just runs.
+
+    Why the last call: the groups' work is equal, but the cores' speed is not (on a
+    shared host one core may run a fifth slower for seconds): the first group to finish
+    left its core idle until the last one did. Its kernels now use that core too, and
+    the thread count changes no number.
 
     Args:
       calls: functions of no arguments (a group's compiled program, say).
@@ -155,12 +162,13 @@ def side_by_side(calls: Sequence[Callable[[], T]], stop: threading.Event | None 
     if len(calls) == 1:
         return [calls[0]()]
     before = threads()
+    running = _Running(len(calls), before)
     set_threads(1)
     try:
         with ThreadPoolExecutor(len(calls) - 1, thread_name_prefix="pvrnn-group") as pool:
-            others = [pool.submit(call) for call in calls[1:]]
+            others = [pool.submit(running.call, call) for call in calls[1:]]
             try:
-                first = calls[0]()
+                first = running.call(calls[0])
                 return [first] + [f.result() for f in others]
             except BaseException:
                 if stop is not None:
@@ -168,6 +176,23 @@ def side_by_side(calls: Sequence[Callable[[], T]], stop: threading.Event | None 
                 raise
     finally:
         set_threads(before)
+
+
+class _Running:
+    """The calls of [`side_by_side`][pvrnn.parallel.side_by_side] still running: when one is
+    left, the kernels' thread count goes back to ``threads``."""
+
+    def __init__(self, calls: int, threads: int):
+        self.left, self.threads, self.lock = calls, threads, threading.Lock()
+
+    def call(self, fn: Callable[[], T]) -> T:
+        try:
+            return fn()
+        finally:
+            with self.lock:
+                self.left -= 1
+                if self.left == 1:
+                    set_threads(self.threads)
 
 
 def split_groups(tree, groups: Sequence[slice]) -> list:
