@@ -23,8 +23,9 @@ to float32 rounding (the kernel sums the product in another order and has its ow
 tanh, within a few ulp of XLA's); each is deterministic.
 
 Which loop runs: ``impl="native"`` or ``impl="scan"`` per call; the default
-``impl="custom"`` runs the native kernel when it builds and the arrays are float32,
-else the ``lax.scan`` loops (with one warning naming why). Models choose through
+``impl="custom"`` runs the native kernel when JAX's default backend is the CPU, the
+kernel builds and the arrays are float32, else the ``lax.scan`` loops (with one warning
+naming why, except on an accelerator, where they are the path). Models choose through
 ``ModelConfig.recurrence`` ([`pvrnn.model.generate`][pvrnn.model.generate]). The kernel's thread count
 ([`pvrnn.parallel.set_threads`][pvrnn.parallel.set_threads]) changes its speed, never its numbers.
 
