@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +21,7 @@ import numpy as np
 import pytest
 
 from helpers import NATIVE_REQUIRED, tiny_config
-from pvrnn import _native, closed_loop, learning, parallel, recurrence
+from pvrnn import _native, closed_loop, ensemble, learning, parallel, recurrence
 from pvrnn._native.normal import native_used
 from pvrnn.arm import ArmEnvironment
 from pvrnn.closed_loop import run_trials
@@ -227,9 +228,14 @@ def test_on_an_accelerator_auto_is_the_plain_jax_program(monkeypatch):
     numbers bit for bit, no kernel call, no build."""
     plain = _tiny_digests({"recurrence": "scan", "noise": "jax"})
     assert _tiny_digests({}) != plain  # on the CPU, auto takes the kernels (float32 rounding apart)
-    # the compiled functions of a static config keep the traces made on the CPU: drop them
-    # before, and again after (the traces made for the pretended GPU must not stay either)
-    jax.clear_caches()
+    # The compiled functions of a static config keep the traces made on the CPU (the
+    # initial posterior's pass draws noise; the test phase runs the kernels): drop theirs
+    # before, and after (the pretended GPU's must not stay either). Only these, not
+    # jax.clear_caches(): every later test would trace its programs again.
+    # (JAX's jitted functions have clear_cache, which its type stubs do not declare)
+    path_dependent: tuple[Any, ...] = (ensemble._init_networks, closed_loop._advance, closed_loop._start_all)
+    for f in path_dependent:
+        f.clear_cache()
     try:
         with monkeypatch.context() as m:
             m.setattr(jax, "default_backend", lambda: "gpu")
@@ -237,7 +243,8 @@ def test_on_an_accelerator_auto_is_the_plain_jax_program(monkeypatch):
             assert not recurrence.native_selected("custom") and not native_used(jax.random.PRNGKey(0))
             assert _tiny_digests({}) == plain
     finally:
-        jax.clear_caches()
+        for f in path_dependent:
+            f.clear_cache()
 
 
 _CHILD = """
