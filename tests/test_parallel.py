@@ -25,7 +25,7 @@ from pvrnn import _native, closed_loop, ensemble, learning, parallel, recurrence
 from pvrnn._native.normal import native_used
 from pvrnn.arm import ArmEnvironment
 from pvrnn.closed_loop import run_trials
-from pvrnn.config import DataConfig, ExperimentConfig, TrainConfig
+from pvrnn.config import DataConfig, ExperimentConfig, ModelConfig, TrainConfig
 from pvrnn.config import TestConfig as Protocol
 from pvrnn.data import synthetic_sequences
 from pvrnn.ensemble import init_learning
@@ -167,7 +167,7 @@ def test_on_cpu_reads_the_arrays_devices_else_the_default_backend(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert not parallel.on_cpu((np.ones(3),))
     assert parallel.on_cpu((np.ones(3), jnp.ones(3)))  # a JAX array's own device decides
-    assert parallel.group_threads(False, (jnp.ones(3),)) == 1
+    assert parallel.group_threads(ModelConfig(recurrence="scan"), (jnp.ones(3),)) == 1
 
 
 @needs_native
@@ -193,9 +193,9 @@ def test_an_ensemble_off_the_cpu_stays_one_program(monkeypatch):
         assert groups == [2, 2]  # 5 networks as 3 + 2 on 2 threads, in learning and the test phase
         groups.clear()
         monkeypatch.setattr(parallel, "on_cpu", lambda tree: False)
-        assert parallel.group_threads(True, ()) == 1
+        assert parallel.group_threads(ModelConfig(), (jnp.ones(3),)) == 1
         off_the_cpu = _learn_and_test(None)
-        assert groups == [1]  # learning's chunk ran directly; the test phase as one group
+        assert groups == [1, 1]  # learning's chunk and the test phase, each as one group
         assert off_the_cpu == on_the_cpu  # on the CPU itself the kernels still ran: the same numbers
     finally:
         parallel.set_threads(None)

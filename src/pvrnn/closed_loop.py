@@ -24,7 +24,7 @@ import numpy as np
 from .config import ConfigError, ModelConfig, TestConfig
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
-from .model import Posterior, Weights, native_selected, pytree_dataclass, recurrence_impl
+from .model import Posterior, Weights, pytree_dataclass
 from .parallel import group_threads, join_groups, network_groups, side_by_side, split_groups, use_threads
 
 __all__ = ["TestResults", "closed_loop_step", "network_start", "step", "run_trials", "trial_keys"]
@@ -156,14 +156,12 @@ def run_trials(
     starts = _starts(posterior, is_self, test.published_quirks)
     nets = Network(weights, biases)
     loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
-    native = native_selected(recurrence_impl(model), jnp.result_type(*jax.tree_util.tree_leaves(weights)))
-    groups = network_groups(len(seeds), group_threads(native, weights))
+    groups = network_groups(len(seeds), group_threads(model, weights))
     bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
     every = (nets, loops, env_states)
-    parts = [every] if len(groups) == 1 else split_groups(every, groups)
-    parts = _advance_groups(parts, environment, model, test, chunk, bar)
+    parts = _advance_groups(split_groups(every, groups), environment, model, test, chunk, bar)
     bar.close()
-    records, environment_record = parts[0] if len(parts) == 1 else join_groups(parts)
+    records, environment_record = join_groups(parts)
     return TestResults(records, environment_record)
 
 

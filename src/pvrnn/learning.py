@@ -39,8 +39,6 @@ from .model import (
     gaussian_from_adaptive,
     generate,
     generate_from_prior,
-    native_selected,
-    recurrence_impl,
     zero_noise,
 )
 from .parallel import group_threads, join_groups, network_groups, side_by_side, split_groups, use_threads
@@ -130,13 +128,9 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
         (trainable, opt_state), (F, pe, kl) = jax.lax.scan(body, (trainable, opt_state), epochs)
         return trainable, opt_state, F, pe, kl
 
-    native = native_selected(recurrence_impl(model), jnp.result_type(targets))
-
     def run(trainable, opt_state, keys, biases, epochs):
         use_threads(threads)
-        groups = network_groups(len(keys), group_threads(native, trainable))
-        if len(groups) == 1:
-            return chunk(trainable, opt_state, keys, biases, epochs)
+        groups = network_groups(len(keys), group_threads(model, trainable))
         inputs = split_groups((trainable, opt_state, keys, biases), groups)
         parts = side_by_side([partial(_blocked, chunk, *part, epochs) for part in inputs])
         # the networks' axis: 0 of the parameters and the optimiser's state, 1 of F, PE and KL (epochs, N)

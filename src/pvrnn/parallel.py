@@ -43,7 +43,9 @@ import jax
 import jax.numpy as jnp
 
 from . import _native
+from .config import ModelConfig
 from .errors import ConfigError
+from .model import native_selected, recurrence_impl
 
 __all__ = [
     "available_cores",
@@ -111,17 +113,18 @@ def on_cpu(tree) -> bool:
     return platforms == {"cpu"} if platforms else jax.default_backend() == "cpu"
 
 
-def group_threads(native: bool, tree) -> int:
+def group_threads(model: ModelConfig, tree) -> int:
     """The threads that [`network_groups`][pvrnn.parallel.network_groups] may split an ensemble
     over: the kernels' own count where they run the work, else 1 (one program).
 
     Args:
-      native: whether the model's path and dtype select the native kernels
-        ([`pvrnn.recurrence.native_selected`][pvrnn.recurrence.native_selected]).
-      tree: the call's arrays: on an accelerator ([`on_cpu`][pvrnn.parallel.on_cpu] false) the
-        kernels do not run, and the ensemble stays one program whatever the host's cores
-        (a GPU may compile a smaller batch differently).
+      model: the model section: its path (``recurrence``) and the arrays' dtype select the
+        kernels or not ([`pvrnn.recurrence.native_selected`][pvrnn.recurrence.native_selected]).
+      tree: the call's arrays (the networks' parameters): on an accelerator
+        ([`on_cpu`][pvrnn.parallel.on_cpu] false) the kernels do not run, and the ensemble stays
+        one program whatever the host's cores (a GPU may compile a smaller batch differently).
     """
+    native = native_selected(recurrence_impl(model), jnp.result_type(*jax.tree_util.tree_leaves(tree)))
     return threads() if native and on_cpu(tree) else 1
 
 
@@ -201,8 +204,11 @@ def split_groups(tree, groups: Sequence[slice]) -> list:
 
     Args:
       tree: a pytree of arrays (N, ...).
-      groups: slices of the networks' axis (from [`network_groups`][pvrnn.parallel.network_groups]).
+      groups: slices of the networks' axis (from [`network_groups`][pvrnn.parallel.network_groups]);
+        one group is all the networks, and the tree itself comes back.
     """
+    if len(groups) == 1:
+        return [tree]
     return list(_split(tree, tuple((g.start, g.stop) for g in groups)))
 
 
@@ -211,10 +217,10 @@ def join_groups(parts: Sequence, axis: int = 0):
     one compiled call.
 
     Args:
-      parts: pytrees of the same structure, one per group.
+      parts: pytrees of the same structure, one per group (one part comes back as it is).
       axis: the networks' axis of every leaf.
     """
-    return _join(tuple(parts), axis)
+    return parts[0] if len(parts) == 1 else _join(tuple(parts), axis)
 
 
 @partial(jax.jit, static_argnums=1)
