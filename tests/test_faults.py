@@ -207,19 +207,31 @@ def test_ctrl_c_during_the_test_phase_exits_130_without_a_crash(small_run, jax_c
 # A garbage-collector callback that raises KeyboardInterrupt once, at the first collection
 # inside the test phase's loop of chunks: what a Ctrl-C arriving while JAX's own gc
 # callback runs does. Python reports it as "Exception ignored" and carries on.
+# The Ctrl-C is raised in a garbage-collector callback, where Python drops it, during
+# a collection forced just before the test phase dispatches its first chunk: the whole
+# test phase is still ahead. (Left to the collector's own timing, the first collection
+# inside the loop of chunks could come after the last chunk, and the process end
+# before the Ctrl-C was delivered again: a flaky exit status 0.)
 _DROPPED_CTRL_C = """
 import gc, signal, sys
 signal.signal(signal.SIGINT, signal.default_int_handler)
 fired = []
 def callback(phase, info):
-    frame = sys._getframe(1)
+    frame = sys._getframe(0).f_back
     while frame is not None and frame.f_code.co_name != "_advance_in_chunks":
         frame = frame.f_back
-    if phase == "start" and frame is not None and not fired:
+    if phase == "start" and frame is not None and frame.f_locals.get("done") == 0 and not fired:
         fired.append(1)
         print("dropping a Ctrl-C", file=sys.stderr, flush=True)
         raise KeyboardInterrupt
 gc.callbacks.append(callback)
+from pvrnn import closed_loop
+compiled_advance = closed_loop._advance
+def advance(*args):
+    if not fired:
+        gc.collect()
+    return compiled_advance(*args)
+closed_loop._advance = advance
 from pvrnn.cli import main
 main()
 """
