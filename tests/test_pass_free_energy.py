@@ -15,7 +15,7 @@ from pvrnn import free_energy as free_energy_module
 from pvrnn import model as M
 from pvrnn.config import TestConfig as PhaseConfig
 from pvrnn.free_energy import free_energy, free_energy_terms, window_executive_weight
-from test_step_terms import CONFIGS, PAPER, _close, _network, _start
+from test_step_terms import CONFIGS, PAPER, _close, _network, _start, cases
 
 needs_native = pytest.mark.skipif(not _native.available() and not NATIVE_REQUIRED, reason=f"{_native.status()}")
 
@@ -43,8 +43,7 @@ def _all_close(got, want):
 
 
 @needs_native
-@pytest.mark.parametrize("name", list(CONFIGS))
-@pytest.mark.parametrize("T,S", [(12, 5), (9, 17), (1, 5)])
+@pytest.mark.parametrize("name,T,S", cases([(1, 5)]))
 def test_pass_free_energy_equals_the_reference(name, T, S):
     config = CONFIGS[name]
     net = _network(config, T, S)

@@ -93,10 +93,25 @@ def _terms_and_grads(config, weights, biases, posterior, noise, targets, start, 
     return value, terms, grads
 
 
+#: (steps, sequences) on which every config is checked: 5 sequences fill part of one
+#: vector of lanes, 17 one vector and one lane more.
+SHAPES = [(12, 5), (9, 17)]
+#: Fewer steps than the kernel's ring of three states (T = 1 and 2), checked on the
+#: configs whose areas differ most: the ring's edge is the same code for every config.
+EDGE_SHAPES = [(1, 5), (2, 16)]
+EDGE_CONFIGS = ("paper", "no executive latents", "tiny")
+
+
+def cases(edge_shapes: list[tuple[int, int]]) -> list:
+    """Parameters (name, T, S): every config on SHAPES, EDGE_CONFIGS also on ``edge_shapes``
+    (each case compiles its own programs, the most of this suite's time)."""
+    grid = [(n, T, S) for n in CONFIGS for T, S in SHAPES]
+    grid += [(n, T, S) for n in EDGE_CONFIGS for T, S in edge_shapes]
+    return [pytest.param(n, T, S, id=f"{T}-{S}-{n}") for n, T, S in grid]
+
+
 @needs_native
-@pytest.mark.parametrize("name", list(CONFIGS))
-# T = 1 and 2: fewer steps than the kernel's ring of three states
-@pytest.mark.parametrize("T,S", [(12, 5), (9, 17), (1, 5), (2, 16)])
+@pytest.mark.parametrize("name,T,S", cases(EDGE_SHAPES))
 def test_native_terms_equal_the_reference(name, T, S):
     config = CONFIGS[name]
     weights, biases, posterior, noise, targets = _network(config, T, S)

@@ -37,6 +37,9 @@ def sweep_file(tmp_path_factory):
     """A tiny base config and a sweep over the association's latent units (+ one broken setting)."""
     root = tmp_path_factory.mktemp("sweepfile")
     cfg = to_dict(tiny_config(networks=1, epochs=20))
+    # one test phase per setting: the executive KL's other weightings are reproduce's
+    # (tests/test_cli.py), not the sweep's; each costs a compilation per setting
+    cfg["test"]["compare_executive_kl"] = False
     (root / "tiny.toml").write_bytes(tomli_w.dumps(cfg).encode())
     (root / "sweep.toml").write_text(
         'title = "tiny"\n'
