@@ -65,12 +65,15 @@ def test_window_bookkeeping(tiny):
     # and a full window slides, carrying the state of its first step
     loop, arm = I.start(model, test, areas, exe, K, jax.random.PRNGKey(0)), env.reset(K)
     motor = model.sensory_index(ArmConfig().motor_area)
+    # compiled, as a user's loop would call them (eagerly, each operation compiles on its own)
+    propose, infer = (jax.jit(f, static_argnums=(1, 2)) for f in (I.propose, I.infer))
+    window_pass = jax.jit(I._window_pass, static_argnums=(1,))
     for t in range(H + 3):
         loop_next, arm_next, _ = CL.step(net, model, test, env, loop, arm)
-        proposal, proposed = I.propose(net, model, test, loop)
+        proposal, proposed = propose(net, model, test, loop)
         _, sensed, _ = env.step(arm, proposal[motor], loop.t)
-        after = I.infer(net, model, test, _with_targets(proposed, sensation_vector(model, sensed)))
-        final = I._window_pass(net, model, after, after.window, after.executive, I.zero_noise(model, H, K))
+        after = infer(net, model, test, _with_targets(proposed, sensation_vector(model, sensed)))
+        final = window_pass(net, model, after, after.window, after.executive, I.zero_noise(model, H, K))
         pos = t - int(loop.start)
         full = pos == H - 1
         for k, aw in enumerate(net.weights.areas):
