@@ -28,8 +28,12 @@ def xla_compilation_cache(request: pytest.FixtureRequest) -> None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", str(cache.mkdir("jax-compilation")))
-    # programs that compile faster than this are not worth a file
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
+    # every program, also those that compile in milliseconds: eager operations compile
+    # hundreds of them, each a read from the cache in the next suite. Five test files
+    # (model, inference, learning, window inference, environment), 2 workers: kept from
+    # 0.3 s of compilation up, 179 s with an empty cache and 64 s with a full one (134
+    # files, 7 MB); every program kept, 168 s and 51 s (886 files, 11 MB)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 
 
 @pytest.fixture(scope="session")
