@@ -204,14 +204,12 @@ def test_ctrl_c_during_the_test_phase_exits_130_without_a_crash(small_run, jax_c
     assert not out.exists() and not list(small_run.glob(".t.npz*"))
 
 
-# A garbage-collector callback that raises KeyboardInterrupt once, at the first collection
-# inside the test phase's loop of chunks: what a Ctrl-C arriving while JAX's own gc
-# callback runs does. Python reports it as "Exception ignored" and carries on.
-# The Ctrl-C is raised in a garbage-collector callback, where Python drops it, during
-# a collection forced just before the test phase dispatches its first chunk: the whole
-# test phase is still ahead. (Left to the collector's own timing, the first collection
-# inside the loop of chunks could come after the last chunk, and the process end
-# before the Ctrl-C was delivered again: a flaky exit status 0.)
+# A garbage-collector callback that raises KeyboardInterrupt once: what a Ctrl-C arriving
+# while JAX's own gc callback runs does. Python reports it as "Exception ignored" and
+# carries on. It fires in a collection forced just before the test phase dispatches its
+# first chunk, so the whole test phase is still ahead. (Left to the collector's own
+# timing, the first collection inside the loop of chunks could come after the last
+# chunk, and the process end before the Ctrl-C was delivered again: a flaky exit 0.)
 _DROPPED_CTRL_C = """
 import gc, signal, sys
 signal.signal(signal.SIGINT, signal.default_int_handler)
