@@ -36,6 +36,7 @@ nav:
   - Semantics and switches: semantics.md
   - Sweeps: sweeps.md
   - Reliability: reliability.md
+  - Speed: speed.md
   - Examples:
       - "A new modality: interoception": examples.md
   - Results:

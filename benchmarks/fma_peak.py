@@ -7,10 +7,10 @@ temporary directory) and runs two loops: a chain of dependent integer additions 
 per cycle: the clock), and 12 independent chains of multiply-adds of the kernels' own
 16-float vectors (``src/pvrnn/_native/kernel.h``: one AVX-512 register, or a pair of
 AVX2 ones), enough to keep every multiply-add unit busy: the peak (with AVX2 the 24
-registers they need spill a little, so it is a lower bound there). The speed section
-of the README compares the native kernels' products with this peak: at the baseline
-sizes the recurrence needs about 25,000 vector multiply-adds per step, forward and
-reverse.
+registers they need spill a little, so it is a lower bound there). docs/speed.md
+compares the engine with this peak: at the baseline sizes a step of learning (48
+sequences) needs about 20,000 such multiply-adds, the recurrence's forward, reverse
+and weight-gradient products and the terms' with their reverse.
 """
 
 from __future__ import annotations
