@@ -38,7 +38,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 def _config() -> ExperimentConfig:
     """The paper's model on small data: its kernel calls are large enough to run on
     several threads (learning and the test phase), and its 5 networks run as groups of
-    3 and 2 side by side on 2 threads, as one group on 1 or 4."""
+    3 and 2 side by side."""
     return ExperimentConfig(
         data=DataConfig(self_count=4, length=40, test_count=4),
         train=TrainConfig(networks=5, epochs=4, chunk=2),
@@ -76,33 +76,43 @@ def _learn_and_test(threads: int | None) -> tuple[str, str]:
 
 
 @needs_native
-def test_any_thread_count_gives_bit_identical_learning_and_test_phase():
-    networks = _config().train.networks
-    assert [len(parallel.network_groups(networks, t)) for t in (1, 2, 4)] == [1, 2, 1]
+def test_any_thread_count_gives_bit_identical_learning_and_test_phase(monkeypatch):
+    """The same groups (3 + 2 networks) at every thread count, and the same numbers: on an
+    AVX-512 Zen 5, groups that followed the threads (5 on 1 or 4 threads, 3 + 2 on 2) gave
+    another test phase for 4 networks as 2 + 2 than as one group of 4."""
+    sizes = []
+
+    def recorded(module):
+        real = module.split_groups
+
+        def split_groups(tree, groups):
+            sizes.append([g.stop - g.start for g in groups])
+            return real(tree, groups)
+
+        monkeypatch.setattr(module, "split_groups", split_groups)
+
+    recorded(learning)
+    recorded(closed_loop)
     before = _native.parallel_calls()
-    runs = {threads: _learn_and_test(threads) for threads in (1, 2, 4)}
+    runs = {}
+    for threads in (1, 2, 4):
+        sizes.clear()
+        runs[threads] = _learn_and_test(threads)
+        assert sizes and all(s == [3, 2] for s in sizes), (threads, sizes)
     assert _native.parallel_calls() > before  # the 4-thread run did split its kernels' calls
     assert runs[1] == runs[2] == runs[4]
 
 
 @pytest.mark.parametrize(
-    ("networks", "threads", "sizes"),
-    [
-        (10, 2, [5, 5]),
-        (5, 2, [3, 2]),
-        (10, 4, [3, 3, 2, 2]),
-        (4, 2, [2, 2]),
-        (3, 2, [3]),
-        (7, 4, [7]),
-        (1, 8, [1]),
-        (9, 1, [9]),
-    ],
+    ("networks", "sizes"),
+    [(10, [5, 5]), (5, [3, 2]), (4, [2, 2]), (20, [10, 10]), (7, [4, 3]), (3, [3]), (2, [2]), (1, [1])],
 )
-def test_network_groups_cover_the_networks_in_order_and_never_hold_one_alone(networks, threads, sizes):
-    groups = parallel.network_groups(networks, threads)
+def test_network_groups_follow_the_network_count_alone_and_never_hold_one_alone(networks, sizes):
+    groups = parallel.network_groups(networks)
     assert [g.stop - g.start for g in groups] == sizes
     assert groups[0].start == 0 and groups[-1].stop == networks
     assert all(a.stop == b.start for a, b in zip(groups, groups[1:]))
+    assert parallel.network_groups(networks, split=False) == [slice(0, networks)]
 
 
 def test_side_by_side_runs_every_call_on_its_own_thread_with_the_kernels_on_one():
@@ -118,8 +128,13 @@ def test_side_by_side_runs_every_call_on_its_own_thread_with_the_kernels_on_one(
         seen = parallel.side_by_side([functools.partial(call, i) for i in range(3)])
         assert [s[0] for s in seen] == [0, 1, 2]  # in the order of the calls
         assert len({s[1] for s in seen}) == 3 and seen[0][1] == threading.get_ident()
-        assert {s[2] for s in seen} == {1}
+        assert {s[2] for s in seen} == {1}  # 2 − (3 − 1), at least 1
         assert parallel.threads() == (2 if _native.available() else 1)  # restored
+        if _native.available():
+            parallel.set_threads(4)
+            seen = parallel.side_by_side([functools.partial(call, i) for i in range(3)])
+            assert {s[2] for s in seen} == {2}  # 4 − (3 − 1): 4 threads in all
+            assert parallel.threads() == 4
     finally:
         parallel.set_threads(None)
 
@@ -167,7 +182,7 @@ def test_on_cpu_reads_the_arrays_devices_else_the_default_backend(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     assert not parallel.on_cpu((np.ones(3),))
     assert parallel.on_cpu((np.ones(3), jnp.ones(3)))  # a JAX array's own device decides
-    assert parallel.group_threads(ModelConfig(recurrence="scan"), (jnp.ones(3),)) == 1
+    assert not parallel.runs_in_groups(ModelConfig(recurrence="scan"), (jnp.ones(3),))
 
 
 @needs_native
@@ -190,10 +205,10 @@ def test_an_ensemble_off_the_cpu_stays_one_program(monkeypatch):
     parallel.set_threads(2)
     try:
         on_the_cpu = _learn_and_test(None)
-        assert groups == [2, 2]  # 5 networks as 3 + 2 on 2 threads, in learning and the test phase
+        assert groups == [2, 2]  # 5 networks as 3 + 2, in learning and the test phase
         groups.clear()
         monkeypatch.setattr(parallel, "on_cpu", lambda tree: False)
-        assert parallel.group_threads(ModelConfig(), (jnp.ones(3),)) == 1
+        assert not parallel.runs_in_groups(ModelConfig(), (jnp.ones(3),))
         off_the_cpu = _learn_and_test(None)
         assert groups == [1, 1]  # learning's chunk and the test phase, each as one group
         assert off_the_cpu == on_the_cpu  # on the CPU itself the kernels still ran: the same numbers

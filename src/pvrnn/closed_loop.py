@@ -25,7 +25,7 @@ from .config import ConfigError, ModelConfig, TestConfig
 from .environment import check_environment, sensation_vector
 from .inference import TRIAL_STREAM, LoopState, Network, Records, observe, propose, start, start_posterior
 from .model import Posterior, Weights, pytree_dataclass
-from .parallel import group_threads, join_groups, network_groups, side_by_side, split_groups, use_threads
+from .parallel import join_groups, network_groups, runs_in_groups, side_by_side, split_groups, use_threads
 
 __all__ = ["TestResults", "closed_loop_step", "network_start", "step", "run_trials", "trial_keys"]
 
@@ -156,7 +156,7 @@ def run_trials(
     starts = _starts(posterior, is_self, test.published_quirks)
     nets = Network(weights, biases)
     loops, env_states = _start_all(starts, trial_keys(test, seeds), environment, model, test, trials)
-    groups = network_groups(len(seeds), group_threads(model, weights))
+    groups = network_groups(len(seeds), runs_in_groups(model, weights))
     bar = tqdm(total=test.length, unit="step", disable=not progress, desc=f"test phase ({len(seeds)}×{trials} trials)")
     every = (nets, loops, env_states)
     parts = _advance_groups(split_groups(every, groups), environment, model, test, chunk, bar)

@@ -41,7 +41,7 @@ from .model import (
     generate_from_prior,
     zero_noise,
 )
-from .parallel import group_threads, join_groups, network_groups, side_by_side, split_groups, use_threads
+from .parallel import join_groups, network_groups, runs_in_groups, side_by_side, split_groups, use_threads
 from .step_terms import pass_free_energy
 
 __all__ = [
@@ -130,7 +130,7 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
 
     def run(trainable, opt_state, keys, biases, epochs):
         use_threads(threads)
-        groups = network_groups(len(keys), group_threads(model, trainable))
+        groups = network_groups(len(keys), runs_in_groups(model, trainable))
         inputs = split_groups((trainable, opt_state, keys, biases), groups)
         parts = side_by_side([partial(_blocked, chunk, *part, epochs) for part in inputs])
         # the networks' axis: 0 of the parameters and the optimiser's state, 1 of F, PE and KL (epochs, N)

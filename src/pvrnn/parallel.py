@@ -16,18 +16,20 @@ user had them. The default is one thread per core this process may run on.
 
 Groups side by side. Between the kernels' calls XLA's own operations run on one
 thread: about a tenth of a test-phase step and a quarter of a learning epoch, while
-the other cores wait. So where every thread can have two networks or more, learning
-and the test phase split the ensemble into one group per thread
-([`network_groups`][pvrnn.parallel.network_groups]) and run the groups side by side, each
-as its own program on its own thread ([`side_by_side`][pvrnn.parallel.side_by_side]): one
-group's XLA operations then run while another's kernels do. A group never holds one
-network alone, because XLA compiles a batch of one differently (that network's numbers
-would change by float32 rounding). A network gets the same numbers in any group of two
-or more, so the thread count still changes no number (tests/test_parallel.py). The last
-group still running gets the kernels' threads back. Groups are
-for the CPU only ([`group_threads`][pvrnn.parallel.group_threads]): on an accelerator the
-kernels do not run, XLA's operations are the whole pass, and the ensemble stays one
-program, the same whatever the host's cores.
+the other cores wait. So on the CPU learning and the test phase split an ensemble of
+four networks or more into two groups ([`network_groups`][pvrnn.parallel.network_groups])
+and run them side by side, each as its own program on its own thread
+([`side_by_side`][pvrnn.parallel.side_by_side]): one group's XLA operations then run
+while the other's kernels do. The groups follow from the number of networks alone,
+never from the threads or cores: XLA compiles a program for the batch it is given, and
+on some processors a network's numbers then differ at float32 rounding between groups
+of different sizes (on an AVX-512 Zen 5 the test phase of 4 networks as 2 + 2 parted
+from that of one group of 4; XLA's own e^x, for one, rounds differently there for
+arrays of 3, 5–7 and 11–15 floats than for longer ones). A group never holds one
+network alone. Groups are for the CPU only
+([`runs_in_groups`][pvrnn.parallel.runs_in_groups]): on an accelerator the kernels do not
+run, XLA's operations are the whole pass, and the ensemble stays one program, the
+same whatever the host's cores.
 """
 
 from __future__ import annotations
@@ -49,10 +51,10 @@ from .model import native_selected, recurrence_impl
 
 __all__ = [
     "available_cores",
-    "group_threads",
     "join_groups",
     "network_groups",
     "on_cpu",
+    "runs_in_groups",
     "set_threads",
     "side_by_side",
     "split_groups",
@@ -113,9 +115,9 @@ def on_cpu(tree) -> bool:
     return platforms == {"cpu"} if platforms else jax.default_backend() == "cpu"
 
 
-def group_threads(model: ModelConfig, tree) -> int:
-    """The threads that [`network_groups`][pvrnn.parallel.network_groups] may split an ensemble
-    over: the kernels' own count where they run the work, else 1 (one program).
+def runs_in_groups(model: ModelConfig, tree) -> bool:
+    """Whether an ensemble runs as [`network_groups`][pvrnn.parallel.network_groups] side by
+    side: where the native kernels run the work (else it stays one program).
 
     Args:
       model: the model section: its path (``recurrence``) and the arrays' dtype select the
@@ -125,21 +127,29 @@ def group_threads(model: ModelConfig, tree) -> int:
         one program whatever the host's cores (a GPU may compile a smaller batch differently).
     """
     native = native_selected(recurrence_impl(model), jnp.result_type(*jax.tree_util.tree_leaves(tree)))
-    return threads() if native and on_cpu(tree) else 1
+    return bool(native and on_cpu(tree))
 
 
-def network_groups(networks: int, threads: int) -> list[slice]:
-    """The groups that N networks run in side by side: ``threads`` contiguous groups, as
-    equal as possible, when each then holds two networks or more; else one group of all
-    (the kernels then spread its networks over the threads).
+#: How many groups an ensemble of four networks or more runs as: two are enough for one
+#: group's XLA operations to run while the other's kernels do. A constant, not the core
+#: count: the groups' sizes can change the numbers (the module's docstring).
+GROUPS = 2
+
+
+def network_groups(networks: int, split: bool = True) -> list[slice]:
+    """The groups that N networks run in side by side: ``GROUPS`` contiguous groups, as
+    equal as possible, when ``split`` and each then holds two networks or more; else one
+    group of all. They depend on N alone, so that the thread and core counts change no
+    number.
 
     Args:
       networks: N.
-      threads: the threads the kernels may use.
+      split: False for one group (where the ensemble stays one program:
+        [`runs_in_groups`][pvrnn.parallel.runs_in_groups]).
     Returns the groups' slices of the networks' axis, in order. For example
-    ``network_groups(10, 2) == [slice(0, 5), slice(5, 10)]``; ``network_groups(3, 2) == [slice(0, 3)]``.
+    ``network_groups(10) == [slice(0, 5), slice(5, 10)]``; ``network_groups(3) == [slice(0, 3)]``.
     """
-    count = threads if threads > 1 and networks >= 2 * threads else 1
+    count = GROUPS if split and networks >= 2 * GROUPS else 1
     sizes = [networks // count + (i < networks % count) for i in range(count)]
     starts = [sum(sizes[:i]) for i in range(count)]
     return [slice(start, start + size) for start, size in zip(starts, sizes)]
@@ -147,9 +157,10 @@ def network_groups(networks: int, threads: int) -> list[slice]:
 
 def side_by_side(calls: Sequence[Callable[[], T]], stop: threading.Event | None = None) -> list[T]:
     """Each call's result, the calls run at once: the first on this thread, the others
-    on threads of their own, and the kernels' calls of each on its own thread only
-    while two or more run; the last call left running gets the kernels' thread count
-    back (the count in force before, also restored after). One call just runs.
+    on threads of their own. While k of them run, the kernels may use T − (k − 1)
+    threads (T: the count in force before, restored after): the kernels' workers serve
+    one call at a time, and a call that finds them busy runs on its own thread, so the
+    calls use max(T, k) threads in all, and the last call left running gets all T.
 
     Why the last call: the groups' work is equal, but the cores' speed is not (on a
     shared host one core may run a fifth slower for seconds): the first group to finish
@@ -166,7 +177,7 @@ def side_by_side(calls: Sequence[Callable[[], T]], stop: threading.Event | None 
         return [calls[0]()]
     before = threads()
     running = _Running(len(calls), before)
-    set_threads(1)
+    running.share()
     try:
         with ThreadPoolExecutor(len(calls) - 1, thread_name_prefix="pvrnn-group") as pool:
             others = [pool.submit(running.call, call) for call in calls[1:]]
@@ -182,11 +193,14 @@ def side_by_side(calls: Sequence[Callable[[], T]], stop: threading.Event | None 
 
 
 class _Running:
-    """The calls of [`side_by_side`][pvrnn.parallel.side_by_side] still running: when one is
-    left, the kernels' thread count goes back to ``threads``."""
+    """The calls of [`side_by_side`][pvrnn.parallel.side_by_side] still running, and the
+    kernels' thread count they share: ``threads − (left − 1)``."""
 
     def __init__(self, calls: int, threads: int):
         self.left, self.threads, self.lock = calls, threads, threading.Lock()
+
+    def share(self) -> None:
+        set_threads(max(1, self.threads - (self.left - 1)))
 
     def call(self, fn: Callable[[], T]) -> T:
         try:
@@ -194,8 +208,8 @@ class _Running:
         finally:
             with self.lock:
                 self.left -= 1
-                if self.left == 1:
-                    set_threads(self.threads)
+                if self.left:
+                    self.share()
 
 
 def split_groups(tree, groups: Sequence[slice]) -> list:
