@@ -115,7 +115,7 @@ def test_network_groups_follow_the_network_count_alone_and_never_hold_one_alone(
     assert parallel.network_groups(networks, split=False) == [slice(0, networks)]
 
 
-def test_side_by_side_runs_every_call_on_its_own_thread_with_the_kernels_on_one():
+def test_side_by_side_runs_every_call_on_its_own_thread_sharing_the_kernels_threads():
     together = threading.Barrier(3, timeout=60)  # broken unless the three calls run at once
 
     def call(i: int):
