@@ -1,5 +1,6 @@
 """The command line, end to end on small settings (figures and report included)."""
 
+import dataclasses
 import json
 import shlex
 
@@ -302,3 +303,35 @@ def test_import_and_test_the_published_network(tmp_path, published):
     # an imported network has no data of its own: the test trajectories must be named
     res = run(["test", str(ck), "--out", str(tmp_path / "r2.npz"), "--quiet"], ok=False)
     assert res.exit_code == 1 and "--objects" in res.output
+
+
+@pytest.mark.parametrize(
+    ("kind", "learning", "test"),
+    [("AVX-512", "74 min", "1 s"), ("AVX2-pair", "1.8 h", "2 s"), ("plain JAX", "5.9 h", "11 s")],
+)
+def test_full_estimates_follow_what_this_machine_runs(monkeypatch, kind, learning, test):
+    """``pvrnn reproduce --full`` announces the learning and test phase that this machine's
+    kernels were measured at (docs/speed.md): 74 min with AVX-512 vectors, 1.8 h with AVX2
+    pairs, 5.9 h on the plain JAX path; nothing off the CPU or for vectors never measured."""
+    import jax
+
+    from pvrnn import _native
+    from pvrnn.pipeline import _roughly, _stage_costs, default_config
+
+    config = default_config(full=True)
+    native = kind != "plain JAX"
+    monkeypatch.setattr(_native, "available", lambda: native)
+    monkeypatch.setattr(_native, "vector_kind", lambda: kind if native else "unavailable")
+    got_kind, per_step, per_iteration = _stage_costs(config)
+    assert got_kind == kind
+    n, E, k = config.train.networks, config.train.epochs, 8
+    assert _roughly(n * E * 48 * 200 * per_step, kind) == f"roughly {learning} on 2 cores ({kind})"
+    iterations = n * k / 80 * config.test.length * config.test.iterations * 80
+    assert _roughly(iterations * per_iteration, kind).startswith(f"roughly {test} ")
+    scan = dataclasses.replace(config, model=dataclasses.replace(config.model, recurrence="scan"))
+    assert _stage_costs(scan)[0] == "plain JAX"
+    if native:
+        monkeypatch.setattr(_native, "vector_kind", lambda: "generic")
+        assert _stage_costs(config) is None
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert _stage_costs(config) is None

@@ -33,15 +33,51 @@ __all__ = ["default_config", "reproduce"]
 #: stderr unless --quiet; a notebook sees it only if it configures logging).
 _log = logging.getLogger(__name__)
 
-#: Rough costs on a 2-core CPU with the native kernel on its own threads
-#: (pvrnn.parallel), for the estimates shown: learning per network, sequence and step of
-#: an epoch (3.15–3.5 ms per network-epoch of 48 × 200, the networks in groups side by
-#: side), the test phase per trial-step-iteration (1.5–2.0 s for 80 trials);
-#: benchmarks/learning_speed.py and test_phase_speed.py on this project's 2-core Zen 3
-#: (AVX2) machine, 2026-12-24. A busy host takes about twice as long.
-#: ``--full``: about 1.8 h of learning.
-_SECONDS_PER_SEQUENCE_STEP = 3.4e-7
-_SECONDS_PER_TEST_ITERATION = 2.3e-6
+#: Rough costs on a 2-core CPU, for the estimates shown, by what learning runs there
+#: (`_native.vector_kind`; "plain JAX" without the kernels): seconds per network,
+#: sequence and step of an epoch of learning (the networks in groups side by side), and
+#: per trial-step-iteration of the test phase. From benchmarks/learning_speed.py and
+#: test_phase_speed.py (--compare for plain JAX) on this project's 2-core machines,
+#: quiet, 2026-12-24/25: AVX-512 on Zen 5 cores (2.05–2.3 ms per network-epoch at 10
+#: networks, 0.90–1.18 s per test phase of 80 trials), AVX2 pairs on Zen 3 cores
+#: (3.1–3.7 ms, 1.5–2.5 s), plain JAX the slower of the two (8.3–12.1 ms, 5.9–12.3 s).
+#: ``--full`` then learns in about 1.2 h (AVX-512), 1.8 h (AVX2) or 5.9 h (plain JAX).
+#: A busy host takes about twice as long; other kinds ("generic") were never measured.
+_COSTS = {
+    "AVX-512": (2.3e-7, 1.3e-6),
+    "AVX2-pair": (3.4e-7, 2.3e-6),
+    "plain JAX": (1.1e-6, 1.4e-5),
+}
+
+
+def _stage_costs(config: ExperimentConfig) -> tuple[str, float, float] | None:
+    """What the estimates of ``pvrnn reproduce`` assume this machine runs, and its costs.
+
+    Returns ``(kind, learning, test)``: ``kind`` is `_native.vector_kind`'s name of the
+    kernels' vectors (``"AVX-512"``, ``"AVX2-pair"``), or ``"plain JAX"`` where the
+    kernels are not used (``model.recurrence = "scan"``, or no kernel); ``learning`` in
+    seconds per network, sequence and step of an epoch, ``test`` per trial-step-iteration
+    of the test phase (both measured on 2 cores). None where nothing was measured: off
+    the CPU, or with vectors of another kind.
+
+    Args:
+      config: the run's config (its ``model.recurrence``).
+    """
+    import jax
+
+    from . import _native
+
+    if jax.default_backend() != "cpu":
+        return None
+    native = config.model.recurrence != "scan" and _native.available()
+    kind = _native.vector_kind() if native else "plain JAX"
+    return (kind, *_COSTS[kind]) if kind in _COSTS else None
+
+
+def _roughly(seconds: float, kind: str, what: str = "") -> str:
+    from .sweep.progress import duration
+
+    return f"roughly {duration(seconds)}{what} on 2 cores ({kind})"
 
 
 def default_config(full: bool = False, data_dir: str | None = None, profile: str | None = None) -> ExperimentConfig:
@@ -231,18 +267,15 @@ def _learn(
     """Announce learning with its estimated duration, record the provenance and learn
     (resuming from ``ckpt`` when there is one); returns the epoch reached."""
     from .summary import PROVENANCE_FILE, provenance
-    from .sweep.progress import duration
     from .training import train
 
     S, T, _ = data.targets.shape
     n, E = config.train.networks, config.train.epochs
     # the epoch from the name: a damaged newest checkpoint is left to train's fallback to an older one
     already = int(ckpt.stem.split("_")[-1]) if ckpt is not None else 0
-    estimate = (E - already) * n * S * T * _SECONDS_PER_SEQUENCE_STEP
-    _log.info(
-        f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}), roughly {duration(estimate)} "
-        "on a 2-core CPU"
-    )
+    costs = _stage_costs(config)
+    estimate = "" if costs is None else ", " + _roughly((E - already) * n * S * T * costs[1], costs[0])
+    _log.info(f"[2/4] learning: {n} networks × {E} epochs (from epoch {already}){estimate}")
     write_text(run_dir / PROVENANCE_FILE, json.dumps(provenance(command), indent=2))
     return train(config, data, run_dir, resume=ckpt is not None, progress=progress).epoch
 
@@ -257,7 +290,6 @@ def _test_stage(
 ) -> None:
     """Stage 3: the test phase into ``test_results.npz``, skipped without test trajectories or when done."""
     from .experiment import test_phase
-    from .sweep.progress import duration
 
     results = run_dir / "test_results.npz"
     checkpoint_digest = file_digest(ckpt)
@@ -270,11 +302,10 @@ def _test_stage(
         return
     k = objects.shape[0] if config.test.trials == -1 else config.test.trials
     n = config.train.networks
-    estimate = max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80 * _SECONDS_PER_TEST_ITERATION
-    _log.info(
-        f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps, roughly "
-        f"{duration(estimate)} plus compilation"
-    )
+    costs = _stage_costs(config)
+    iterations = max(n * k / 80, 0.25) * config.test.length * config.test.iterations * 80
+    estimate = "" if costs is None else ", " + _roughly(iterations * costs[2], costs[0], " plus compilation")
+    _log.info(f"[3/4] test phase: {n} networks × {k} trials × {config.test.length} steps{estimate}")
     t0 = time.perf_counter()
     test_phase(ckpt, config, objects, results, progress=progress)
     record.save("test", seconds=time.perf_counter() - t0, key=test_key)
