@@ -322,14 +322,16 @@ def test_full_estimates_follow_what_this_machine_runs(monkeypatch, kind, learnin
     native = kind != "plain JAX"
     monkeypatch.setattr(_native, "available", lambda: native)
     monkeypatch.setattr(_native, "vector_kind", lambda: kind if native else "unavailable")
-    got_kind, per_step, per_iteration = _stage_costs(config)
+    costs = _stage_costs(config)
+    assert costs is not None
+    got_kind, per_step, per_iteration = costs
     assert got_kind == kind
     n, E, k = config.train.networks, config.train.epochs, 8
     assert _roughly(n * E * 48 * 200 * per_step, kind) == f"roughly {learning} on 2 cores ({kind})"
     iterations = n * k / 80 * config.test.length * config.test.iterations * 80
     assert _roughly(iterations * per_iteration, kind).startswith(f"roughly {test} ")
     scan = dataclasses.replace(config, model=dataclasses.replace(config.model, recurrence="scan"))
-    assert _stage_costs(scan)[0] == "plain JAX"
+    assert (_stage_costs(scan) or ("none",))[0] == "plain JAX"
     if native:
         monkeypatch.setattr(_native, "vector_kind", lambda: "generic")
         assert _stage_costs(config) is None
