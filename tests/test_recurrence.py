@@ -80,6 +80,30 @@ def test_lowrank_native_equals_scan_and_skips_zero_cotangents(rng):
         _close(a, b)
 
 
+@pytest.mark.parametrize("impl", [pytest.param("native", marks=needs_native), "scan"])
+def test_without_internal_states_ds_and_gradients_are_the_same_bits(rng, impl):
+    """``internal=False`` (learning's pass: nothing reads hs) returns None for hs, and ds,
+    the value and every gradient equal those of the pass that keeps hs, bit for bit; the
+    native kernel then keeps only the last two steps' h_t."""
+    N, T, S, D, Z = 2, 40, 6, 33, 5
+    W, _, L, z, c, h0, d0, keep, gain, _, cd = _problem(rng, N, T, S, D, Z)
+
+    def run(internal):
+        def f(W, L, z, c, h0, d0):
+            hs, ds = leaky_recurrence_lowrank(W, L, z, c, h0, d0, keep, gain, impl, internal=internal)
+            assert (hs is None) == (not internal)
+            return jnp.sum(jnp.sin(ds) * cd[0]), ds
+
+        value_and_grad = jax.value_and_grad(f, argnums=(0, 1, 2, 3, 4, 5), has_aux=True)
+        return jax.jit(jax.vmap(value_and_grad))(W, L, z, c, h0, d0)
+
+    (v_kept, ds_kept), g_kept = run(True)
+    (v_lean, ds_lean), g_lean = run(False)
+    assert np.array_equal(ds_lean, ds_kept) and np.array_equal(v_lean, v_kept)
+    for a, b in zip(g_lean, g_kept):
+        assert np.array_equal(a, b)
+
+
 def _area_weights(rng, N, sizes, latents):
     """Weights shaped like a model's areas: the first area (the association) drives every
     area, each other area only itself, and each area's latents only that area; the rest

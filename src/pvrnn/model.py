@@ -511,7 +511,8 @@ def staggered_states(
     zs: tuple[Array, ...],
     start: State,
     impl: str = "custom",
-) -> tuple[Array, Array, Array, Array]:
+    internal: bool = True,
+) -> tuple[Array | None, Array, Array, Array]:
     """The recurrence of [`latent_drive`][pvrnn.model.latent_drive]'s drives in the loop's own (staggered) layout,
     with the drives formed inside the loop
     ([`pvrnn.recurrence.leaky_recurrence_lowrank`][pvrnn.recurrence.leaky_recurrence_lowrank]).
@@ -529,6 +530,8 @@ def staggered_states(
       zs: per area (T, S, z) latent samples.
       start: the state before the first step.
       impl: as for [`recurrence`][pvrnn.model.recurrence].
+      internal: whether hs is wanted (None in its place otherwise; see
+        [`leaky_recurrence_lowrank`][pvrnn.recurrence.leaky_recurrence_lowrank]).
     Returns:
       hs, ds: (T, S, D) the loop's internal states and outputs, areas side by side
         (association first); hA0: (S, d_A) the association's step 0, taken before the loop;
@@ -544,7 +547,8 @@ def staggered_states(
     hA0, h0, d0 = _stagger_start(config, start, assoc.recurrent, drive0)
     z_in = jnp.concatenate([_one_ahead(z_exe), _one_ahead(zs[0]), *zs[1:]], axis=-1)  # (T, S, Zall)
     c = jnp.concatenate(biases, axis=-1)
-    hs, ds = leaky_recurrence_lowrank(W, _latent_matrix(weights, config, zc), z_in, c, h0, d0, keep, gain, impl)
+    L = _latent_matrix(weights, config, zc)
+    hs, ds = leaky_recurrence_lowrank(W, L, z_in, c, h0, d0, keep, gain, impl, internal)
     return hs, ds, hA0, d0
 
 
@@ -607,7 +611,9 @@ def generate(
     z_exe, zs, exe_q, qs = posterior_samples(posterior, noise)
     if native_selected(impl, zs[0].dtype):
         # the native kernel forms the drives in its loop: no (T, S, d) drive arrays
-        ds, hs = _unstagger(config, *staggered_states(weights, biases, config, z_exe, zs, start, impl))
+        h_loop, d_loop, hA0, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl)
+        assert h_loop is not None  # internal=True, the default, keeps the internal states
+        ds, hs = _unstagger(config, h_loop, d_loop, hA0, d0)
     else:
         drives = latent_drive(weights, biases, z_exe, zs)
         ds, hs = recurrence(weights, config, drives, start, impl=impl)

@@ -38,6 +38,7 @@ moving such arrays costs as much as the loop itself.
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import jax
@@ -90,8 +91,17 @@ def leaky_recurrence(
 
 
 def leaky_recurrence_lowrank(
-    W: Array, L: Array, z: Array, c: Array, h0: Array, d0: Array, keep: Array, gain: Array, impl: str = "custom"
-) -> tuple[Array, Array]:
+    W: Array,
+    L: Array,
+    z: Array,
+    c: Array,
+    h0: Array,
+    d0: Array,
+    keep: Array,
+    gain: Array,
+    impl: str = "custom",
+    internal: bool = True,
+) -> tuple[Array | None, Array]:
     """The recurrence with the input u_t = L z_t + c:
 
         h_t = keep ⊙ h_{t−1} + gain ⊙ (W d_{t−1} + L z_t + c),   d_t = tanh(h_t).
@@ -106,16 +116,23 @@ def leaky_recurrence_lowrank(
       keep: (D,) per-unit leak factors, as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
       gain: (D,) per-unit input factors, as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
       impl: as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
+      internal: whether hs is wanted. False returns None in its place: the native
+        kernel then keeps each step's h_t only until the next step has read it (writing
+        the (T, S, D) array that learning never reads took about a tenth of an epoch
+        on the Zen 5); ds and every derivative are the same bit for bit.
     Returns:
-      hs, ds: (T, S, D).
+      hs, ds: (T, S, D); hs is None when not ``internal``.
 
     The ``lax.scan`` paths compute u = z Lᵀ + c first and run [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
     """
     _check_impl(impl)
     if impl == "autodiff" or _loop(impl, z.dtype) == "scan":
-        return leaky_recurrence(W, z @ L.T + c, h0, d0, keep, gain, "scan" if impl == "custom" else impl)
+        hs, ds = leaky_recurrence(W, z @ L.T + c, h0, d0, keep, gain, "scan" if impl == "custom" else impl)
+        return (hs if internal else None), ds
     keep, gain = jax.lax.stop_gradient(keep), jax.lax.stop_gradient(gain)
-    return _lean_native(W, L, z, c, None, h0, d0, keep, gain)
+    if internal:
+        return _lean_native(W, L, z, c, None, h0, d0, keep, gain)
+    return None, _outputs_native(W, L, z, c, None, h0, d0, keep, gain)[1]
 
 
 def native_selected(impl: str = "custom", dtype=jnp.float32) -> bool:
@@ -238,18 +255,20 @@ def _placeholder(dtype):
     return jnp.zeros((1,), dtype)
 
 
-def _forward_native(W, L, z, c, u, h0, d0, keep, gain):
+def _forward_native(W, L, z, c, u, h0, d0, keep, gain, internal):
     shape = z.shape[:-1] + (W.shape[0],)
     out = jax.ShapeDtypeStruct(shape, z.dtype)
-    call = jax.ffi.ffi_call(_native.FORWARD, (out, out), vmap_method="broadcast_all")
-    return call(
-        W, L, z, c, _placeholder(z.dtype) if u is None else u, h0, d0, keep, gain, with_u=np.int32(u is not None)
-    )
+    out_h = out if internal else jax.ShapeDtypeStruct((1,), z.dtype)
+    call = jax.ffi.ffi_call(_native.FORWARD, (out_h, out), vmap_method="broadcast_all")
+    with_u = np.int32(u is not None)
+    u = _placeholder(z.dtype) if u is None else u
+    return call(W, L, z, c, u, h0, d0, keep, gain, with_u=with_u, with_hs=np.int32(internal))
 
 
-def _forward_equivalent(W, L, z, c, u, h0, d0, keep, gain):
+def _forward_equivalent(W, L, z, c, u, h0, d0, keep, gain, internal):
     drive = z @ L.T + c if u is None else u
-    return _forward(W, drive, h0, d0, keep, gain)
+    hs, ds = _forward(W, drive, h0, d0, keep, gain)
+    return (hs if internal else _placeholder(ds.dtype)), ds
 
 
 def _reverse_native(W, L, z, keep, gain, ds, d0, g_hs, g_ds, want_u):
@@ -286,25 +305,47 @@ def _reverse_equivalent(W, L, z, keep, gain, ds, d0, g_hs, g_ds, want_u):
     return (g_u if want_u else None), g_W, g_L, g_u @ L, g_u.sum((0, 1)), g_h0, g_d0
 
 
-@jax.custom_vjp
-def _lean_native(W, L, z, c, u, h0, d0, keep, gain):
-    return jax.lax.platform_dependent(
-        W, L, z, c, u, h0, d0, keep, gain, cpu=_forward_native, default=_forward_equivalent
-    )
+def _native_loop(internal: bool):
+    """The native recurrence as a function with its reverse pass; ``internal``: whether
+    its first output is hs (T, S, D), or a (1,) placeholder that the kernel never writes."""
+
+    @jax.custom_vjp
+    def loop(W, L, z, c, u, h0, d0, keep, gain):
+        return jax.lax.platform_dependent(
+            W,
+            L,
+            z,
+            c,
+            u,
+            h0,
+            d0,
+            keep,
+            gain,
+            cpu=functools.partial(_forward_native, internal=internal),
+            default=functools.partial(_forward_equivalent, internal=internal),
+        )
+
+    def forward(W, L, z, c, u, h0, d0, keep, gain):
+        # symbolic_zeros=True: the arguments come wrapped (value, perturbed)
+        args = (None if a is None else a.value for a in (W, L, z, c, u, h0, d0, keep, gain))
+        W, L, z, c, u, h0, d0, keep, gain = args
+        hs, ds = loop.fun(W, L, z, c, u, h0, d0, keep, gain)
+        return (hs, ds), (W, L, z, keep, gain, ds, d0, u is not None)
+
+    def reverse(res, cotangents):
+        # A symbolic zero (in learning: the cotangent of hs, which nothing uses) stays
+        # None: the kernel then does not read a T × S × D array of zeros. Without hs
+        # there is nothing to read.
+        g_hs, g_ds = (None if isinstance(c, SymbolicZero) else c for c in cotangents)
+        return _native_reverse(res, g_hs if internal else None, g_ds)
+
+    loop.defvjp(forward, reverse, symbolic_zeros=True)
+    return loop
 
 
-def _lean_native_fwd(W, L, z, c, u, h0, d0, keep, gain):
-    # symbolic_zeros=True: the arguments come wrapped (value, perturbed)
-    W, L, z, c, u, h0, d0, keep, gain = (None if a is None else a.value for a in (W, L, z, c, u, h0, d0, keep, gain))
-    hs, ds = _lean_native.fun(W, L, z, c, u, h0, d0, keep, gain)
-    return (hs, ds), (W, L, z, keep, gain, ds, d0, u is not None)
-
-
-def _lean_native_bwd(res, cotangents):
+def _native_reverse(res, g_hs, g_ds):
+    """The cotangents of the native loop's operands from those of hs and ds (None: zero)."""
     W, L, z, keep, gain, ds, d0, want_u = res
-    # A symbolic zero (in learning: the cotangent of hs, which nothing uses) stays
-    # None: the kernel then does not read a T × S × D array of zeros.
-    g_hs, g_ds = (None if isinstance(c, SymbolicZero) else c for c in cotangents)
     present = (g_hs is not None, g_ds is not None)
 
     def with_given(reverse):
@@ -322,4 +363,5 @@ def _lean_native_bwd(res, cotangents):
     return g_W, g_L, g_z, g_c, g_u, g_h0, g_d0, jnp.zeros_like(keep), jnp.zeros_like(gain)
 
 
-_lean_native.defvjp(_lean_native_fwd, _lean_native_bwd, symbolic_zeros=True)
+_lean_native = _native_loop(internal=True)
+_outputs_native = _native_loop(internal=False)

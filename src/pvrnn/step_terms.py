@@ -159,7 +159,7 @@ def pass_free_energy(
 def _sum_operands(weights, biases, config, posterior, noise, targets, start, impl):
     """The operands of [`step_sums`][pvrnn.step_terms.step_sums] for a pass, and the executive's posterior."""
     z_exe, zs, exe_q, _ = posterior_samples(posterior, noise)
-    _, ds, _, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl)
+    _, ds, _, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl, internal=False)
     targets = jnp.broadcast_to(targets, ds.shape[:-1] + targets.shape[-1:])
     operands = (
         ds,

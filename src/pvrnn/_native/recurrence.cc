@@ -23,7 +23,8 @@
 //
 // Layouts (row-major, all float32). B is the product of all leading axes.
 //   Fwd(w (B,D,D) [out, in], lat (B,D,Z) [out, in], zs (B,T,S,Z), c (B,D), u (B,T,S,D),
-//       h0 (B,S,D), d0 (B,S,D), keep (B,D), gain (B,D); with_u) -> hs, ds (B,T,S,D)
+//       h0 (B,S,D), d0 (B,S,D), keep (B,D), gain (B,D); with_u, with_hs) -> hs, ds (B,T,S,D)
+//       (with_hs = 0: hs is a placeholder, not written)
 //   Bwd(wb = diag(gain) W (B,D,D), lat, zs, keep, gain, gh, gd, ds (B,T,S,D), d0 (B,S,D);
 //       with_gh, with_gd, with_gu)
 //       -> gu (B,T,S,D) = gain ⊙ δ_t (the cotangent of u), gw (B,D,D), glat (B,D,Z),
@@ -344,6 +345,7 @@ struct LoopScratch {
   LeakyPlan plan;  // the reverse handler's element's weights, laid out again by every call
   std::vector<vf> x, G_total, G_step, gc_step;
   std::vector<float> acc, total, gu, back;
+  std::vector<float> h_steps;  // the forward loop's last two h_t, where hs is not kept
   std::vector<double> gc;
 };
 
@@ -380,6 +382,8 @@ void plan_forward(int D, int Z, const float* w, const float* lat, const float* c
 // The product's rows are the output layout's vectors; h_t and d_t are written unit by
 // unit as rows of D, each vector whole (its padding lands on the next vector's units,
 // which that vector then writes) except where it would pass the step's last row.
+// A null hs keeps only the two latest h_t, in the thread's storage: writing the
+// (T, S, D) array that learning never reads took about a tenth of an epoch on the Zen 5.
 void forward_loop(const Sizes& z, const LeakyPlan& p, const float* zs, const float* us, const float* h0,
                   const float* d0, float* hs, float* ds) {
   const int S = z.S, D = z.D, Z = z.Z, nv = p.out.vectors(), ldo = p.out.padded();
@@ -388,6 +392,7 @@ void forward_loop(const Sizes& z, const LeakyPlan& p, const float* zs, const flo
   const Factor latents{nullptr, Z, p.forward_latent.data(), &p.latent_runs};
   const float *keep = p.keep_f.data(), *gain = p.gain_f.data(), *bias = p.bias_f.data();
   float* acc = reused(loop_scratch().acc, static_cast<size_t>(S) * ldo);
+  float* h_steps = hs ? nullptr : reused(loop_scratch().h_steps, static_cast<size_t>(2 * n));
   const float* h_prev = h0;
   const float* d_prev = d0;
   for (int64_t t = 0; t < z.T; ++t) {
@@ -397,7 +402,7 @@ void forward_loop(const Sizes& z, const LeakyPlan& p, const float* zs, const flo
     x2.x = zs + t * S * Z;
     times(x, Z > 0 ? &x2 : nullptr, S, nv, acc, ldo);
     const float* u = us ? us + at : nullptr;
-    float* h = hs + at;
+    float* h = hs ? hs + at : h_steps + (t % 2) * n;
     float* d = ds + at;
     for (int s = 0; s < S; ++s)
       for (int v = 0; v < nv; ++v) {
@@ -420,7 +425,7 @@ void forward_loop(const Sizes& z, const LeakyPlan& p, const float* zs, const flo
     h_prev = h;
     d_prev = d;
     if (t + 1 < z.T) {
-      prefetch_for_write(h + n, n * sizeof(float));
+      if (hs) prefetch_for_write(h + n, n * sizeof(float));
       prefetch_for_write(d + n, n * sizeof(float));
     }
   }
@@ -435,8 +440,8 @@ void forward_one(const Sizes& z, int64_t b, const float* w, const float* lat, co
   const int64_t D = z.D, Z = z.Z, n = z.S * z.D;
   const LeakyPlan& p = cached_plan(LoopSizes{z.T, z.S, D, Z}, w + b * D * D, lat + b * D * Z, c + b * D, keep + b * D,
                                    gain + b * D, b, false);
-  forward_loop(z, p, zs + b * z.T * z.S * Z, us ? us + b * z.T * n : nullptr, h0 + b * n, d0 + b * n, hs + b * z.T * n,
-               ds + b * z.T * n);
+  forward_loop(z, p, zs + b * z.T * z.S * Z, us ? us + b * z.T * n : nullptr, h0 + b * n, d0 + b * n,
+               hs ? hs + b * z.T * n : nullptr, ds + b * z.T * n);
 }
 
 // Rows i .. i+R−1 of G (rows of NV vectors) += g (S rows, ldg apart)ᵀ × x (S rows of
@@ -924,9 +929,9 @@ ffi::Error sizes_of(ffi::Span<const int64_t> seq, ffi::Span<const int64_t> lat_s
 constexpr const char* kKernel = "recurrence";  // in shape errors
 
 ffi::Error Forward(F32 w, F32 lat, F32 zs, F32 c, F32 u, F32 h0, F32 d0, F32 keep, F32 gain,
-                   R32 hs, R32 ds, int32_t with_u) {
+                   R32 hs, R32 ds, int32_t with_u, int32_t with_hs) {
   Sizes z;
-  ffi::Error err = sizes_of(hs->dimensions(), zs.dimensions(), &z);
+  ffi::Error err = sizes_of(ds->dimensions(), zs.dimensions(), &z);
   if (err.failure()) return err;
   const size_t B = z.B, T = z.T, S = z.S, D = z.D, Z = z.Z;
   PVRNN_CHECK(w.element_count() == B * D * D, "w");
@@ -936,10 +941,11 @@ ffi::Error Forward(F32 w, F32 lat, F32 zs, F32 c, F32 u, F32 h0, F32 d0, F32 kee
   PVRNN_CHECK(!with_u || u.element_count() == B * T * S * D, "u");
   PVRNN_CHECK(h0.element_count() == B * S * D && d0.element_count() == B * S * D, "h0 or d0");
   PVRNN_CHECK(ds->element_count() == B * T * S * D, "ds");
+  PVRNN_CHECK(!with_hs || hs->element_count() == B * T * S * D, "hs");
   const float *wp = w.typed_data(), *lp = lat.typed_data(), *zp = zs.typed_data(), *cp = c.typed_data(),
               *up = with_u ? u.typed_data() : nullptr, *h = h0.typed_data(), *d = d0.typed_data(),
               *k = keep.typed_data(), *g = gain.typed_data();
-  float *ho = hs->typed_data(), *dout = ds->typed_data();
+  float *ho = with_hs ? hs->typed_data() : nullptr, *dout = ds->typed_data();
   const double work = static_cast<double>(B) * T * S * D * (D + Z);
   parallel_for(z.B, work, [=](int64_t b) { forward_one(z, b, wp, lp, zp, cp, up, h, d, k, g, ho, dout); });
   return ffi::Error::Success();
@@ -1025,9 +1031,10 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLeakyForward, Forward,
                                   .Arg<F32>()   // d0 (B,S,D)
                                   .Arg<F32>()   // keep (B,D)
                                   .Arg<F32>()   // gain (B,D)
-                                  .Ret<F32>()   // hs (B,T,S,D)
+                                  .Ret<F32>()   // hs (B,T,S,D), written only with_hs
                                   .Ret<F32>()   // ds (B,T,S,D)
-                                  .Attr<int32_t>("with_u"));
+                                  .Attr<int32_t>("with_u")
+                                  .Attr<int32_t>("with_hs"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLeakyBackward, Backward,
                               ffi::Ffi::Bind()
