@@ -118,8 +118,8 @@ def leaky_recurrence_lowrank(
       impl: as for [`leaky_recurrence`][pvrnn.recurrence.leaky_recurrence].
       internal: whether hs is wanted. False returns None in its place: the native
         kernel then keeps each step's h_t only until the next step has read it (writing
-        the (T, S, D) array that learning never reads took about a tenth of an epoch
-        on the Zen 5); ds and every derivative are the same bit for bit.
+        the (T, S, D) array that learning never reads took about a fifth of the forward
+        pass on the Zen 5); ds and every derivative are the same bit for bit.
     Returns:
       hs, ds: (T, S, D); hs is None when not ``internal``.
 

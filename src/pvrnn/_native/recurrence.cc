@@ -383,7 +383,7 @@ void plan_forward(int D, int Z, const float* w, const float* lat, const float* c
 // unit as rows of D, each vector whole (its padding lands on the next vector's units,
 // which that vector then writes) except where it would pass the step's last row.
 // A null hs keeps only the two latest h_t, in the thread's storage: writing the
-// (T, S, D) array that learning never reads took about a tenth of an epoch on the Zen 5.
+// (T, S, D) array that learning never reads took about a fifth of the forward pass on the Zen 5.
 void forward_loop(const Sizes& z, const LeakyPlan& p, const float* zs, const float* us, const float* h0,
                   const float* d0, float* hs, float* ds) {
   const int S = z.S, D = z.D, Z = z.Z, nv = p.out.vectors(), ldo = p.out.padded();
