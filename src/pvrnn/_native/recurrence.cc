@@ -718,6 +718,12 @@ void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float
       for (int s = 0; s < S; ++s)
         for (int i = 0; i < D; ++i) gu_out[at + s * D + i] = r.gu[static_cast<size_t>(s) * r.P + lane[i]];
     const float* z_t = zs + (b * z.T + t) * S * Z;
+    if (t > 0) {
+      // the next step's latents and their cotangent: the loop walks back through them,
+      // which the hardware's prefetchers do not follow
+      if (gw) prefetch(z_t - S * Z, static_cast<int64_t>(S) * Z * sizeof(float));
+      prefetch_for_write(gz + (b * z.T + t - 1) * S * Z, static_cast<int64_t>(S) * Z * sizeof(float));
+    }
     if (gw) {
       r.gather_inputs(t > 0 ? ds + at - n : d0 + b * n, z_t);
       r.add_weight_share();
