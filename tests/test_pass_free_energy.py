@@ -150,3 +150,54 @@ def test_a_weighting_that_is_not_linear_differentiates_the_terms(monkeypatch):
     want, g_want = jax.value_and_grad(ref)((weights, posterior))
     _close(ours[0], want)
     _all_close(ours[2], g_want)
+
+
+def _pass_gradients(config, net, start, fused):
+    """The gradient of the slope's zero (F's share through the per-step sums) by the weights
+    and the posterior: learning's fused kernel, or the terms' and the recurrence's kernels apart."""
+    weights, biases, posterior, noise, targets = net
+    T, S = targets.shape[:2]
+    g_kl, g_pe, _ = free_energy_module.sum_coefficients(
+        config, T, S, jnp.ones((T, 1)), free_energy_module.executive_weight_once(T)
+    )
+    layout = (*step_terms._layout(config), True)
+
+    def zero(trainable):
+        w, p = trainable
+        if fused:
+            loop, operands, _ = step_terms._pass_operands(w, biases, config, p, noise, targets, start)
+            return step_terms._pass_with_slope(layout, g_kl, g_pe, loop, *operands)[0]
+        operands, _ = step_terms._sum_operands(w, biases, config, p, noise, targets, start, "native")
+        return step_terms._sums_with_slope(layout, g_kl, g_pe, *operands)[0]
+
+    return jax.jit(jax.grad(zero))((weights, posterior))
+
+
+@needs_native
+@pytest.mark.parametrize("name,T,S", cases([(1, 5), (2, 16)]))
+def test_the_fused_reverse_pass_gives_the_kernels_apart_bit_for_bit(name, T, S):
+    # learning's one kernel (the terms' reverse inside the recurrence's) sums in the order
+    # of the two passes run one after the other
+    config = CONFIGS[name]
+    net = _network(config, T, S)
+    start = M.initial_state(config, S) if S == 5 else _start(config, S)
+    fused = _pass_gradients(config, net, start, fused=True)
+    apart = _pass_gradients(config, net, start, fused=False)
+    for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(apart), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert any(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(fused))
+
+
+@needs_native
+def test_the_fused_reverse_pass_equals_its_jax_formulas():
+    # the platforms without the kernel run the two passes' formulas as JAX operations
+    config, T, S = CONFIGS["third sensory area"], 8, 19
+    weights, biases, posterior, noise, targets = _network(config, T, S)
+    loop, operands, _ = step_terms._pass_operands(weights, biases, config, posterior, noise, targets, _start(config, S))
+    layout = (*step_terms._layout(config), True)
+    g_kl = jnp.cos(jnp.arange(T * S * 4.0)).reshape(T, S, 4)
+    g_pe = jnp.sin(jnp.arange(T * S * 3.0)).reshape(T, S, 3)
+    native = step_terms._pass_reverse_native(layout, loop, operands, g_kl, g_pe)
+    jax_ops = step_terms._pass_reverse_equivalent(layout, loop, operands, g_kl, g_pe)
+    _all_close(native, jax_ops)
+    assert all(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(native[0]))

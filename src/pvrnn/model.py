@@ -19,7 +19,7 @@ association area (of the same step) is already in the carry.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TypeVar, dataclass_transform
+from typing import NamedTuple, TypeVar, dataclass_transform
 
 import jax
 import jax.numpy as jnp
@@ -537,6 +537,30 @@ def staggered_states(
         (association first); hA0: (S, d_A) the association's step 0, taken before the loop;
         d0: (S, D) the loop's start (the association at step 0, every sensory area before its step 0).
     """
+    operands, hA0 = loop_operands(weights, biases, config, z_exe, zs, start)
+    hs, ds = leaky_recurrence_lowrank(*operands, impl, internal)
+    return hs, ds, hA0, operands.d0
+
+
+class LoopOperands(NamedTuple):
+    """The operands of [`pvrnn.recurrence.leaky_recurrence_lowrank`][pvrnn.recurrence.leaky_recurrence_lowrank]
+    that [`staggered_states`][pvrnn.model.staggered_states] runs, in its argument order."""
+
+    W: Array  # (D, D) every area's recurrent weights as one block matrix [out, in]
+    L: Array  # (D, z_C + Σz) every area's latent weights [out, in]
+    z: Array  # (T, S, z_C + Σz) the latents in the loop's (staggered) order
+    c: Array  # (D,) the biases
+    h0: Array  # (S, D) the loop's start
+    d0: Array  # (S, D)
+    keep: Array  # (D,) 1 − 1/τ
+    gain: Array  # (D,) 1/τ
+
+
+def loop_operands(
+    weights: Weights, biases: tuple[Array, ...], config: ModelConfig, z_exe: Array, zs: tuple[Array, ...], start: State
+) -> tuple[LoopOperands, Array]:
+    """What [`staggered_states`][pvrnn.model.staggered_states] hands the recurrence, and hA0 (S, d_A), the
+    association's step 0 (its arguments as there)."""
     keep, gain = _leak(config)
     W = _block_matrix(weights, config)
     assoc = weights.areas[0]
@@ -548,8 +572,7 @@ def staggered_states(
     z_in = jnp.concatenate([_one_ahead(z_exe), _one_ahead(zs[0]), *zs[1:]], axis=-1)  # (T, S, Zall)
     c = jnp.concatenate(biases, axis=-1)
     L = _latent_matrix(weights, config, zc)
-    hs, ds = leaky_recurrence_lowrank(W, L, z_in, c, h0, d0, keep, gain, impl, internal)
-    return hs, ds, hA0, d0
+    return LoopOperands(W, L, z_in, c, h0, d0, keep, gain), hA0
 
 
 #: ``ModelConfig.recurrence`` → the ``impl`` of :mod:`pvrnn.recurrence`.

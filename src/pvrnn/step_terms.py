@@ -9,7 +9,11 @@ the same [`FreeEnergyTerms`][pvrnn.free_energy.FreeEnergyTerms] as
 [`pvrnn.model.generate`][pvrnn.model.generate]'s trajectory, the reference (to float32
 rounding), and the weighting stays in [`pvrnn.free_energy`][pvrnn.free_energy].
 [`pass_free_energy`][pvrnn.step_terms.pass_free_energy], F of those terms, is what learning differentiates; on the
-native path it runs the terms' reverse pass only, which gives their values too.
+native path it runs the terms' reverse pass only, which gives their values too, and runs
+it inside the recurrence's reverse pass, in one kernel: step t of the terms completes
+the cotangent of the states d_t, which the recurrence's step t takes at once, so that no
+(T, S, D) cotangent is written and read back (the same numbers, bit for bit, as the two
+passes run apart).
 
 Why a path of its own: priors, predictions, errors and KL are a few multiply-adds per
 unit, but over (T, S, D) arrays, and as separate XLA operations each reads and writes
@@ -30,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _native
+from . import _native, recurrence
 from .config import ModelConfig
 from .free_energy import (
     FreeEnergyTerms,
@@ -42,12 +46,14 @@ from .free_energy import (
     weighting_is_linear,
 )
 from .model import (
+    LoopOperands,
     Noise,
     Posterior,
     State,
     Weights,
     generate,
     initial_state,
+    loop_operands,
     native_selected,
     posterior_samples,
     recurrence_impl,
@@ -118,7 +124,9 @@ def pass_free_energy(
     before the pass ([`pvrnn.free_energy.sum_coefficients`][pvrnn.free_energy.sum_coefficients],
     when [`pvrnn.free_energy.weighting_is_linear`][pvrnn.free_energy.weighting_is_linear]),
     so the terms' reverse pass, which computes every term anyway, gives their values too,
-    and the terms' forward pass is never run. The terms returned are values only: F's
+    and the terms' forward pass is never run. With float32 arrays on the CPU that
+    reverse pass runs inside the recurrence's (one kernel, ``_native/terms.cc``'s
+    FusedReverse), the whole gradient before the cotangent of F is known. The terms returned are values only: F's
     gradient reaches the network through F, not through them.
 
     Args:
@@ -143,13 +151,18 @@ def pass_free_energy(
     if not (native and weighting_is_linear(config)):
         terms = pass_terms(weights, biases, config, posterior, noise, targets, start, impl)
         return free_energy(terms, config, mask, executive_weight), terms
-    operands, exe_q = _sum_operands(weights, biases, config, posterior, noise, targets, start, impl)
     weighting = (
         jnp.ones((T, 1)) if mask is None else mask,
         executive_weight_once(T) if executive_weight is None else executive_weight,
     )
     g_kl, g_pe, _ = sum_coefficients(config, T, S, *weighting)
-    zero, kl, pe = _sums_with_slope(_layout(config) + (True,), g_kl, g_pe, *operands)
+    layout = _layout(config) + (True,)
+    if posterior.areas[0].dtype == jnp.float32 and _native.selected_by_default():
+        loop, terms_operands, exe_q = _pass_operands(weights, biases, config, posterior, noise, targets, start)
+        zero, kl, pe = _pass_with_slope(layout, g_kl, g_pe, loop, *terms_operands)
+    else:
+        operands, exe_q = _sum_operands(weights, biases, config, posterior, noise, targets, start, impl)
+        zero, kl, pe = _sums_with_slope(layout, g_kl, g_pe, *operands)
     terms = _terms(jax.lax.stop_gradient(kl), jax.lax.stop_gradient(pe), exe_q, config)
     # zero's gradient is Σ g·∂sums, the sums' share of F's (F is linear in them); F's
     # value and the executive's share come from free_energy as everywhere
@@ -170,6 +183,17 @@ def _sum_operands(weights, biases, config, posterior, noise, targets, start, imp
         *term_matrices(weights, config),
     )
     return operands, exe_q
+
+
+def _pass_operands(weights, biases, config, posterior, noise, targets, start):
+    """The recurrence's operands ([`pvrnn.model.loop_operands`][pvrnn.model.loop_operands]), those of
+    [`step_sums`][pvrnn.step_terms.step_sums] but the states, and the executive's posterior."""
+    z_exe, zs, exe_q, _ = posterior_samples(posterior, noise)
+    loop, _ = loop_operands(weights, biases, config, z_exe, zs, start)
+    T, S = zs[0].shape[:2]
+    targets = jnp.broadcast_to(targets, (T, S) + targets.shape[-1:])
+    posterior_cat = jnp.concatenate(posterior.areas, axis=-1)
+    return loop, (jnp.concatenate(start.d, axis=-1), posterior_cat, targets, *term_matrices(weights, config)), exe_q
 
 
 def _terms(kl, pe, exe_q, config):
@@ -378,3 +402,67 @@ def _slope_bwd(layout, residuals, cotangents):
 
 
 _sums_with_slope.defvjp(_slope_fwd, _slope_bwd)
+
+
+# Learning's pass on the CPU: the recurrence's forward kernel, then one kernel for the
+# terms' reverse pass inside the recurrence's (_native/terms.cc, FusedReverse), for the
+# cotangents (g_kl, g_pe) known before the pass. (zero, kl, pe) as _sums_with_slope's,
+# with the gradient of zero by the recurrence's operands (LoopOperands) and the terms'
+# (start, posterior, targets, Mμ, Mσ, Mx); the same numbers, bit for bit, as the two
+# kernels run apart (the recurrence's reverse fed the terms' cotangent of ds).
+def _pass_primal(layout, g_kl, g_pe, loop, *operands):
+    W, L, z, c, h0, d0, keep, gain = loop
+    _, ds = recurrence.leaky_recurrence_lowrank(W, L, z, c, h0, d0, keep, gain, "native", False)
+    kl, pe = _step_sums_primal(layout, ds, d0, *operands)
+    return jnp.zeros((), kl.dtype), kl, pe
+
+
+_pass_with_slope = jax.custom_vjp(_pass_primal, nondiff_argnums=(0,))
+
+
+def _pass_reverse_native(layout, loop, operands, g_kl, g_pe):
+    W, L, z, c, h0, d0, keep, gain = loop
+    _, ds = recurrence._forward_native(W, L, z, c, None, h0, d0, keep, gain, internal=False)
+    start, posterior, targets, mu, sigma, readout = operands
+    like = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
+    cotangents = (W, L, z, c, h0, d0, d0, start, posterior, mu, sigma, readout, g_kl, g_pe)
+    results = tuple(like(x) for x in cotangents)  # the last two: the sums kl and pe
+    call = jax.ffi.ffi_call(_native.LEARNING_REVERSE, results, vmap_method="broadcast_all")
+    wb = gain[:, None] * W
+    out = call(wb, L, z, keep, gain, ds, d0, *operands, g_kl, g_pe, **_attrs(layout))
+    g_W, g_L, g_z, g_c, g_h0, g_d0_loop, g_d0, *rest, kl, pe = out
+    return (g_W, g_L, g_z, g_c, g_h0, g_d0_loop + g_d0, *rest), kl, pe
+
+
+def _pass_reverse_equivalent(layout, loop, operands, g_kl, g_pe):
+    W, L, z, c, h0, d0, keep, gain = loop
+    _, ds = recurrence._forward_equivalent(W, L, z, c, None, h0, d0, keep, gain, internal=False)
+    start, posterior, targets, mu, sigma, readout = operands
+    terms_operands = (ds, d0, start, posterior, targets, mu, sigma, readout)
+    (g_ds, g_d0, *rest), kl, pe = _reverse_with_sums_equivalent(layout, terms_operands, g_kl, g_pe)
+    loop_reverse = recurrence._reverse_equivalent(W, L, z, keep, gain, ds, d0, None, g_ds, False)
+    _, g_W, g_L, g_z, g_c, g_h0, g_d0_loop = loop_reverse
+    return (g_W, g_L, g_z, g_c, g_h0, g_d0_loop + g_d0, *rest), kl, pe
+
+
+def _pass_fwd(layout, g_kl, g_pe, loop, *operands):
+    grads, kl, pe = jax.lax.platform_dependent(
+        loop,
+        operands,
+        g_kl,
+        g_pe,
+        cpu=lambda lp, ops, a, b: _pass_reverse_native(layout, lp, ops, a, b),
+        default=lambda lp, ops, a, b: _pass_reverse_equivalent(layout, lp, ops, a, b),
+    )
+    return (jnp.zeros((), kl.dtype), kl, pe), (grads, loop.keep)
+
+
+def _pass_bwd(layout, residuals, cotangents):
+    (g_W, g_L, g_z, g_c, g_h0, g_d0, g_start, g_post, g_mu, g_sigma, g_readout), keep = residuals
+    g = cotangents[0]
+    zero = jnp.zeros_like(keep)  # keep and gain are constants of the model
+    loop = LoopOperands(g * g_W, g * g_L, g * g_z, g * g_c, g * g_h0, g * g_d0, zero, zero)
+    return (None, None, loop, g * g_start, g * g_post, None, g * g_mu, g * g_sigma, g * g_readout)
+
+
+_pass_with_slope.defvjp(_pass_fwd, _pass_bwd)

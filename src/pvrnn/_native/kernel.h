@@ -555,6 +555,18 @@ void leaky_forward(const LeakyPlan& plan, const float* zs, const float* h0, cons
 void leaky_backward(const LeakyPlan& plan, const float* zs, const float* gd, const float* ds, const float* d0,
                     float* gz, float* gh0, float* gd0);
 
+// The cotangent of the loop's output d_t, step by step, for a reverse pass that does not
+// read it from a (T, S, D) array: called for t = T − 1 down to 0, each just before step t,
+// it returns S rows of D floats, valid until its next call.
+using StateCotangentFeed = std::function<const float*(int64_t t)>;
+
+// The reverse pass of one network's recurrence (PvrnnLeakyBackward with B = 1, wb =
+// diag(gain) W) for the cotangent of ds that gd_at gives: gw (D, D), glat (D, Z), gc (D,),
+// gz (T, S, Z), gh0 and gd0 (S, D).
+void leaky_backward_fed(const LoopSizes& z, const float* wb, const float* lat, const float* zs, const float* keep,
+                        const float* gain, const float* ds, const float* d0, const StateCotangentFeed& gd_at,
+                        float* gw, float* glat, float* gz, float* gc, float* gh0, float* gd0);
+
 // The free energy's per-step terms (terms.cc): B networks of T steps × S sequences, D
 // state units, Z latents, X sensed columns, A areas, K = A − 1 sensory areas.
 struct TermsShape {

@@ -27,6 +27,11 @@
 //   BwdSums(the same as Bwd) -> Bwd's results, then kl and pe as Fwd computes them:
 //       the reverse pass recomputes every lane anyway, so where the cotangents are
 //       known before the pass (F linear in the sums, pvrnn.step_terms) one call gives both.
+//   FusedReverse(the recurrence's reverse operands wb, lat, zs, keep, gain, ds, d0; then
+//       start, post, x, mmu, msig, mx, gkl, gpe) -> the recurrence's cotangents (gw, glat,
+//       gz, gc, gh0, gd0), then the terms' but gds (gd0, gstart, gpost, gmmu, gmsig, gmx),
+//       kl and pe: BwdSums run inside the recurrence's reverse pass (recurrence.cc), which
+//       takes each step's cotangent of d_t from it (learning's whole reverse pass).
 // Area a holds the state columns [unit_offsets[a], unit_offsets[a + 1]); area 0 is the
 // association area, sensory area k is area k + 1. Mμ, Mσ and Mx are zero outside
 // their areas' blocks, which the kernel never reads.
@@ -124,6 +129,7 @@ struct Scratch {
   std::vector<float> hist, adaptive, target, out_a, out_b, g_hist, g_adaptive, g_kl, g_pe;
   std::vector<vf> sums_mu, sums_sigma, sums_x;
   std::vector<vf> prev, cur, g_prev, g_cur;  // the window's (window_terms_backward)
+  std::vector<float> g_last;                 // FusedReverse's cotangent of d_t
 };
 
 // Not inlined: the caller then holds plain references, not a thread-local address that
@@ -503,44 +509,51 @@ struct HistCotangents {
   float* step(int64_t k) const { return hist_step(g_start, g_d0, g_ds, state, k); }
 };
 
-// Steps run from the last to the first, as a reverse pass fused into the
-// recurrence's own would run them: the weight gradients' sums then come out the same.
+// Step t of the reverse pass (the steps run from the last to the first, as in the
+// recurrence's own reverse pass, which FusedReverse runs it inside): the cotangents of
+// step t's adaptive variables to g_post, and hist step t + 2's, complete now, to g_last
+// (S, D). ``next_last``: where step t − 1's g_last will go, fetched for writing (or null).
+template <bool kSums>
+void backward_step(const Shape& z, Network& net, Reverse& r, int64_t t, float* g_post, float* g_last,
+                   float* next_last) {
+  const int64_t back = z.T - 1 - t;  // steps done before this one
+  if (r.weights && back % kStepsPerSum == 0) {
+    r.gmu.begin();
+    r.gsig.begin();
+    r.gx.begin();
+  }
+  net.prepare(t, false);
+  r.prepare(t);
+  for (int64_t s = 0; s < z.S; s += kLanes) {
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, z.S - s));
+    net.load_block(t, s, n);
+    std::fill(r.g_prev.begin(), r.g_prev.end(), vf{});
+    std::fill(r.g_cur.begin(), r.g_cur.end(), vf{});
+    for (int64_t q = 0; q < z.Z; ++q) r.latent<kSums>(q, t, s, n);
+    for (int64_t c = 0; c < z.X; ++c) r.sensed<kSums>(c, t, s, n);
+    r.spread(t, s, n);
+  }
+  if (r.weights && (back % kStepsPerSum == kStepsPerSum - 1 || t == 0)) {
+    r.gmu.end();
+    r.gsig.end();
+    r.gx.end();
+  }
+  r.g_adaptive.write(g_post + t * z.S * 2 * z.Z, t);
+  if constexpr (kSums) {
+    r.kl_cols.write(r.kl + t * z.S * z.A, t);
+    r.pe_cols.write(r.pe + t * z.S * z.K, t);
+  }
+  r.g_hist.write(g_last, t + 2);
+  if (t > 0) {
+    prefetch_for_write(g_post + (t - 1) * z.S * 2 * z.Z, z.S * 2 * z.Z * sizeof(float));
+    if (next_last) prefetch_for_write(next_last, z.S * z.D * sizeof(float));
+  }
+}
+
 template <bool kSums>
 void backward_one(const Shape& z, Network& net, Reverse& r, const HistCotangents& out, float* g_post) {
-  for (int64_t t = z.T - 1; t >= 0; --t) {
-    const int64_t back = z.T - 1 - t;  // steps done before this one
-    if (r.weights && back % kStepsPerSum == 0) {
-      r.gmu.begin();
-      r.gsig.begin();
-      r.gx.begin();
-    }
-    net.prepare(t, false);
-    r.prepare(t);
-    for (int64_t s = 0; s < z.S; s += kLanes) {
-      const int n = static_cast<int>(std::min<int64_t>(kLanes, z.S - s));
-      net.load_block(t, s, n);
-      std::fill(r.g_prev.begin(), r.g_prev.end(), vf{});
-      std::fill(r.g_cur.begin(), r.g_cur.end(), vf{});
-      for (int64_t q = 0; q < z.Z; ++q) r.latent<kSums>(q, t, s, n);
-      for (int64_t c = 0; c < z.X; ++c) r.sensed<kSums>(c, t, s, n);
-      r.spread(t, s, n);
-    }
-    if (r.weights && (back % kStepsPerSum == kStepsPerSum - 1 || t == 0)) {
-      r.gmu.end();
-      r.gsig.end();
-      r.gx.end();
-    }
-    r.g_adaptive.write(g_post + t * z.S * 2 * z.Z, t);
-    if constexpr (kSums) {
-      r.kl_cols.write(r.kl + t * z.S * z.A, t);
-      r.pe_cols.write(r.pe + t * z.S * z.K, t);
-    }
-    r.g_hist.write(out.step(t + 2), t + 2);  // hist step t + 2 got its last share now
-    if (t > 0) {
-      prefetch_for_write(g_post + (t - 1) * z.S * 2 * z.Z, z.S * 2 * z.Z * sizeof(float));
-      prefetch_for_write(out.step(t + 1), out.state * sizeof(float));
-    }
-  }
+  for (int64_t t = z.T - 1; t >= 0; --t)
+    backward_step<kSums>(z, net, r, t, g_post, out.step(t + 2), out.step(t + 1));
   r.g_hist.write(out.step(1), 1);
   r.g_hist.write(out.step(0), 0);
 }
@@ -662,6 +675,66 @@ ffi::Error BackwardSums(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32
                      kl->typed_data(), pe->typed_data(), unit_offsets, latent_area, sense_area);
 }
 
+// Learning's whole reverse pass of one network: the terms' reverse pass (with their
+// values) run inside the recurrence's, step by step from the last. Step t of the terms
+// completes the cotangent of d_t, which the recurrence's step t reads at once from the
+// thread's storage: no (T, S, D) cotangent is written or read back, and each step's
+// states are read from memory once for both passes. Every sum runs in the order of the
+// two passes run apart (terms.cc's reverse, then recurrence.cc's), so the results are
+// theirs bit for bit.
+ffi::Error FusedReverse(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 ds, F32 d0, F32 start, F32 post, F32 x,
+                        F32 mmu, F32 msig, F32 mx, F32 gkl, F32 gpe, R32 gw, R32 glat, R32 gz, R32 gc, R32 gh0,
+                        R32 gd0_loop, R32 gd0, R32 gstart, R32 gpost, R32 gmmu, R32 gmsig, R32 gmx, R32 kl, R32 pe,
+                        Ints unit_offsets, Ints latent_area, Ints sense_area) {
+  Shape z;
+  ffi::Error err = shape_of(ds.dimensions(), post.dimensions(), x.dimensions(), gkl.dimensions(), gpe.dimensions(),
+                            unit_offsets, latent_area, sense_area, &z);
+  if (err.failure()) return err;
+  err = check_operands(z, ds, d0, start, post, x, mmu, msig, mx);
+  if (err.failure()) return err;
+  const auto zdims = zs.dimensions();
+  PVRNN_CHECK(zdims.size() == ds.dimensions().size(), "the latents");
+  const int64_t B = z.B, D = z.D, Zr = zdims[zdims.size() - 1], state = z.S * z.D, seq = z.T * z.S;
+  const size_t b = B, d = D, zr = Zr;
+  PVRNN_CHECK(zs.element_count() == b * seq * zr && gz->element_count() == b * seq * zr, "the latents or gz");
+  PVRNN_CHECK(wb.element_count() == b * d * d && gw->element_count() == b * d * d, "wb or gw");
+  PVRNN_CHECK(lat.element_count() == b * d * zr && glat->element_count() == b * d * zr, "the latent matrix");
+  PVRNN_CHECK(keep.element_count() == b * d && gain.element_count() == b * d && gc->element_count() == b * d,
+              "keep, gain or gc");
+  PVRNN_CHECK(gh0->element_count() == b * state && gd0_loop->element_count() == b * state &&
+                  gd0->element_count() == b * state && gstart->element_count() == b * state &&
+                  gpost->element_count() == post.element_count(),
+              "the states' or posterior's cotangents");
+  PVRNN_CHECK(gmmu->element_count() == mmu.element_count() && gmsig->element_count() == msig.element_count() &&
+                  gmx->element_count() == mx.element_count(),
+              "the matrices' cotangents");
+  PVRNN_CHECK(kl->element_count() == gkl.element_count() && pe->element_count() == gpe.element_count(), "the terms");
+  const float *p_ds = ds.typed_data(), *p_d0 = d0.typed_data(), *p_zs = zs.typed_data();
+  const double work = 2.0 * work_of(z) + 2.0 * B * seq * D * (D + Zr);
+  parallel_for_each(B, work, [&](int64_t n) {
+    Network net(z, n, p_ds, p_d0, start.typed_data(), post.typed_data(), x.typed_data(), mmu.typed_data(),
+                msig.typed_data(), mx.typed_data());
+    Reverse r(z, net, gkl.typed_data() + n * seq * z.A, gpe.typed_data() + n * seq * z.K, true,
+              kl->typed_data() + n * seq * z.A, pe->typed_data() + n * seq * z.K);
+    float* g_post = gpost->typed_data() + n * seq * 2 * z.Z;
+    float* g_last = reused(scratch().g_last, static_cast<size_t>(state));
+    const StateCotangentFeed feed = [&](int64_t t) {
+      backward_step<true>(z, net, r, t, g_post, g_last, nullptr);
+      return static_cast<const float*>(g_last);
+    };
+    leaky_backward_fed(LoopSizes{z.T, z.S, D, Zr}, wb.typed_data() + n * D * D, lat.typed_data() + n * D * Zr,
+                       p_zs + n * seq * Zr, keep.typed_data() + n * D, gain.typed_data() + n * D,
+                       p_ds + n * seq * D, p_d0 + n * state, feed, gw->typed_data() + n * D * D,
+                       glat->typed_data() + n * D * Zr, gz->typed_data() + n * seq * Zr, gc->typed_data() + n * D,
+                       gh0->typed_data() + n * state, gd0_loop->typed_data() + n * state);
+    r.g_hist.write(gd0->typed_data() + n * state, 1);
+    r.g_hist.write(gstart->typed_data() + n * state, 0);
+    r.gmu.write(gmmu->typed_data() + n * D * z.Z);
+    r.gsig.write(gmsig->typed_data() + n * D * z.Z);
+    r.gx.write(gmx->typed_data() + n * D * z.X);
+  });
+  return ffi::Error::Success();
+}
 }  // namespace
 
 void pvrnn::plan_window_terms(const TermsShape& z, int64_t shift, const float* x, const float* mmu,
@@ -787,6 +860,41 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackwardSums, BackwardSums,
                               reverse_binding()
                                   .Ret<F32>()  // kl (B,T,S,A)
                                   .Ret<F32>()  // pe (B,T,S,K)
+                                  .Attr<Ints>("unit_offsets")
+                                  .Attr<Ints>("latent_area")
+                                  .Attr<Ints>("sense_area"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLearningReverse, FusedReverse,
+                              ffi::Ffi::Bind()
+                                  .Arg<F32>()   // wb (B,D,D) = diag(gain) W
+                                  .Arg<F32>()   // lat (B,D,Zr): the recurrence's latent matrix
+                                  .Arg<F32>()   // zs (B,T,S,Zr): its latent inputs
+                                  .Arg<F32>()   // keep (B,D)
+                                  .Arg<F32>()   // gain (B,D)
+                                  .Arg<F32>()   // ds (B,T,S,D)
+                                  .Arg<F32>()   // d0 (B,S,D)
+                                  .Arg<F32>()   // start (B,S,D)
+                                  .Arg<F32>()   // post (B,T,S,2,Z)
+                                  .Arg<F32>()   // x (B,T,S,X)
+                                  .Arg<F32>()   // mmu (B,D,Z)
+                                  .Arg<F32>()   // msig (B,D,Z)
+                                  .Arg<F32>()   // mx (B,D,X)
+                                  .Arg<F32>()   // gkl (B,T,S,A)
+                                  .Arg<F32>()   // gpe (B,T,S,K)
+                                  .Ret<F32>()   // gw (B,D,D)
+                                  .Ret<F32>()   // glat (B,D,Zr)
+                                  .Ret<F32>()   // gz (B,T,S,Zr)
+                                  .Ret<F32>()   // gc (B,D)
+                                  .Ret<F32>()   // gh0 (B,S,D)
+                                  .Ret<F32>()   // gd0 through the recurrence (B,S,D)
+                                  .Ret<F32>()   // gd0 through the terms (B,S,D)
+                                  .Ret<F32>()   // gstart (B,S,D)
+                                  .Ret<F32>()   // gpost (B,T,S,2,Z)
+                                  .Ret<F32>()   // gmmu
+                                  .Ret<F32>()   // gmsig
+                                  .Ret<F32>()   // gmx
+                                  .Ret<F32>()   // kl (B,T,S,A)
+                                  .Ret<F32>()   // pe (B,T,S,K)
                                   .Attr<Ints>("unit_offsets")
                                   .Attr<Ints>("latent_area")
                                   .Attr<Ints>("sense_area"));
