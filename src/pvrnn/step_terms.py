@@ -126,7 +126,7 @@ def pass_free_energy(
     so the terms' reverse pass, which computes every term anyway, gives their values too,
     and the terms' forward pass is never run. With float32 arrays on the CPU that
     reverse pass runs inside the recurrence's (one kernel, ``_native/terms.cc``'s
-    FusedReverse), the whole gradient before the cotangent of F is known. The terms returned are values only: F's
+    LearningPass), the whole gradient before the cotangent of F is known. The terms returned are values only: F's
     gradient reaches the network through F, not through them.
 
     Args:
@@ -404,8 +404,8 @@ def _slope_bwd(layout, residuals, cotangents):
 _sums_with_slope.defvjp(_slope_fwd, _slope_bwd)
 
 
-# Learning's pass on the CPU: the recurrence's forward kernel, then one kernel for the
-# terms' reverse pass inside the recurrence's (_native/terms.cc, FusedReverse), for the
+# Learning's pass on the CPU in one kernel (_native/terms.cc, LearningPass): the
+# recurrence's forward pass, then the terms' reverse pass inside the recurrence's, for the
 # cotangents (g_kl, g_pe) known before the pass. (zero, kl, pe) as _sums_with_slope's,
 # with the gradient of zero by the recurrence's operands (LoopOperands) and the terms'
 # (start, posterior, targets, Mμ, Mσ, Mx); the same numbers, bit for bit, as the two
@@ -422,14 +422,12 @@ _pass_with_slope = jax.custom_vjp(_pass_primal, nondiff_argnums=(0,))
 
 def _pass_reverse_native(layout, loop, operands, g_kl, g_pe):
     W, L, z, c, h0, d0, keep, gain = loop
-    _, ds = recurrence._forward_native(W, L, z, c, None, h0, d0, keep, gain, internal=False)
     start, posterior, targets, mu, sigma, readout = operands
     like = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
     cotangents = (W, L, z, c, h0, d0, d0, start, posterior, mu, sigma, readout, g_kl, g_pe)
     results = tuple(like(x) for x in cotangents)  # the last two: the sums kl and pe
-    call = jax.ffi.ffi_call(_native.LEARNING_REVERSE, results, vmap_method="broadcast_all")
-    wb = gain[:, None] * W
-    out = call(wb, L, z, keep, gain, ds, d0, *operands, g_kl, g_pe, **_attrs(layout))
+    call = jax.ffi.ffi_call(_native.LEARNING_PASS, results, vmap_method="broadcast_all")
+    out = call(W, gain[:, None] * W, L, z, c, h0, d0, keep, gain, *operands, g_kl, g_pe, **_attrs(layout))
     g_W, g_L, g_z, g_c, g_h0, g_d0_loop, g_d0, *rest, kl, pe = out
     return (g_W, g_L, g_z, g_c, g_h0, g_d0_loop + g_d0, *rest), kl, pe
 

@@ -8,7 +8,7 @@ jaxlib, into a cache directory (``$PVRNN_NATIVE_CACHE``, else
 ``$XDG_CACHE_HOME/pvrnn``, else ``~/.cache/pvrnn``), and registered with JAX as
 the custom calls ``pvrnn_leaky_forward`` / ``pvrnn_leaky_backward``,
 ``pvrnn_terms_forward`` / ``pvrnn_terms_backward`` / ``pvrnn_terms_backward_sums``,
-``pvrnn_learning_reverse`` (the terms' reverse pass inside the recurrence's),
+``pvrnn_learning_pass`` (learning's recurrence and the terms' reverse pass inside the recurrence's),
 ``pvrnn_window_inference`` and ``pvrnn_normal``. It is built
 for the machine it runs on (``-march=native``).
 
@@ -53,7 +53,7 @@ __all__ = [
     "TERMS_FORWARD",
     "TERMS_BACKWARD",
     "TERMS_BACKWARD_SUMS",
-    "LEARNING_REVERSE",
+    "LEARNING_PASS",
     "WINDOW_INFERENCE",
     "PRUNE_AFTER_DAYS",
     "cache_dir",
@@ -73,7 +73,7 @@ NORMAL = "pvrnn_normal"
 TERMS_FORWARD = "pvrnn_terms_forward"
 TERMS_BACKWARD = "pvrnn_terms_backward"
 TERMS_BACKWARD_SUMS = "pvrnn_terms_backward_sums"
-LEARNING_REVERSE = "pvrnn_learning_reverse"
+LEARNING_PASS = "pvrnn_learning_pass"
 WINDOW_INFERENCE = "pvrnn_window_inference"
 #: Cached libraries unused for this many days are removed after a new build.
 PRUNE_AFTER_DAYS = 30
@@ -242,7 +242,7 @@ def _load() -> None:
     jax.ffi.register_ffi_target(TERMS_FORWARD, jax.ffi.pycapsule(lib.PvrnnTermsForward), platform="cpu")
     jax.ffi.register_ffi_target(TERMS_BACKWARD, jax.ffi.pycapsule(lib.PvrnnTermsBackward), platform="cpu")
     jax.ffi.register_ffi_target(TERMS_BACKWARD_SUMS, jax.ffi.pycapsule(lib.PvrnnTermsBackwardSums), platform="cpu")
-    jax.ffi.register_ffi_target(LEARNING_REVERSE, jax.ffi.pycapsule(lib.PvrnnLearningReverse), platform="cpu")
+    jax.ffi.register_ffi_target(LEARNING_PASS, jax.ffi.pycapsule(lib.PvrnnLearningPass), platform="cpu")
     jax.ffi.register_ffi_target(WINDOW_INFERENCE, jax.ffi.pycapsule(lib.PvrnnWindowInference), platform="cpu")
     lib.PvrnnSetThreads.argtypes = [ctypes.c_int]
     lib.PvrnnThreads.restype = ctypes.c_int

@@ -555,6 +555,13 @@ void leaky_forward(const LeakyPlan& plan, const float* zs, const float* h0, cons
 void leaky_backward(const LeakyPlan& plan, const float* zs, const float* gd, const float* ds, const float* d0,
                     float* gz, float* gh0, float* gd0);
 
+// ds (T, S, D) of one network's recurrence as PvrnnLeakyForward computes it without hs
+// (w (D, D), lat (D, Z) [out, in], zs (T, S, Z), c, keep, gain (D,), h0, d0 (S, D)); its
+// plan from the calling thread's slot ``slot`` (leaky_plan).
+void leaky_forward_states(const LoopSizes& z, int64_t slot, const float* w, const float* lat, const float* zs,
+                          const float* c, const float* h0, const float* d0, const float* keep, const float* gain,
+                          float* ds);
+
 // The cotangent of the loop's output d_t, step by step, for a reverse pass that does not
 // read it from a (T, S, D) array: called for t = T − 1 down to 0, each just before step t,
 // it returns S rows of D floats, valid until its next call.

@@ -1005,6 +1005,18 @@ void pvrnn::leaky_backward(const LeakyPlan& p, const float* zs, const float* gd,
                 nullptr, gz, nullptr, gh0, gd0);
 }
 
+void pvrnn::leaky_forward_states(const LoopSizes& size, int64_t slot, const float* w, const float* lat,
+                                 const float* zs, const float* c, const float* h0, const float* d0, const float* keep,
+                                 const float* gain, float* ds) {
+  const LeakyPlan& p = cached_plan(size, w, lat, c, keep, gain, slot, false);
+  // null operands the compiler cannot see, for PvrnnLeakyForward's copy of the loop (see
+  // leaky_backward_fed)
+  const float* no_u = nullptr;
+  float* no_hs = nullptr;
+  asm("" : "+r"(no_u), "+r"(no_hs));
+  forward_loop(Sizes{1, size.T, size.S, size.D, size.Z}, p, zs, no_u, h0, d0, no_hs, ds);
+}
+
 void pvrnn::leaky_backward_fed(const LoopSizes& size, const float* wb, const float* lat, const float* zs,
                                const float* keep, const float* gain, const float* ds, const float* d0,
                                const StateCotangentFeed& gd_at, float* gw, float* glat, float* gz, float* gc,

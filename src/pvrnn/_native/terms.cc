@@ -27,11 +27,12 @@
 //   BwdSums(the same as Bwd) -> Bwd's results, then kl and pe as Fwd computes them:
 //       the reverse pass recomputes every lane anyway, so where the cotangents are
 //       known before the pass (F linear in the sums, pvrnn.step_terms) one call gives both.
-//   FusedReverse(the recurrence's reverse operands wb, lat, zs, keep, gain, ds, d0; then
-//       start, post, x, mmu, msig, mx, gkl, gpe) -> the recurrence's cotangents (gw, glat,
-//       gz, gc, gh0, gd0), then the terms' but gds (gd0, gstart, gpost, gmmu, gmsig, gmx),
-//       kl and pe: BwdSums run inside the recurrence's reverse pass (recurrence.cc), which
-//       takes each step's cotangent of d_t from it (learning's whole reverse pass).
+//   LearningPass(the recurrence's operands w, wb = diag(gain) w, lat, zs, c, h0, d0, keep,
+//       gain; then start, post, x, mmu, msig, mx, gkl, gpe) -> the recurrence's cotangents
+//       (gw, glat, gz, gc, gh0, gd0), then the terms' but gds (gd0, gstart, gpost, gmmu,
+//       gmsig, gmx), kl and pe: learning's pass after the draws, the recurrence's forward
+//       pass and then BwdSums run inside the recurrence's reverse pass (recurrence.cc),
+//       which takes each step's cotangent of d_t from it.
 // Area a holds the state columns [unit_offsets[a], unit_offsets[a + 1]); area 0 is the
 // association area, sensory area k is area k + 1. Mμ, Mσ and Mx are zero outside
 // their areas' blocks, which the kernel never reads.
@@ -129,7 +130,7 @@ struct Scratch {
   std::vector<float> hist, adaptive, target, out_a, out_b, g_hist, g_adaptive, g_kl, g_pe;
   std::vector<vf> sums_mu, sums_sigma, sums_x;
   std::vector<vf> prev, cur, g_prev, g_cur;  // the window's (window_terms_backward)
-  std::vector<float> g_last;                 // FusedReverse's cotangent of d_t
+  std::vector<float> states, g_last;         // LearningPass's ds (T, S, D) and cotangent of d_t (S, D)
 };
 
 // Not inlined: the caller then holds plain references, not a thread-local address that
@@ -510,7 +511,7 @@ struct HistCotangents {
 };
 
 // Step t of the reverse pass (the steps run from the last to the first, as in the
-// recurrence's own reverse pass, which FusedReverse runs it inside): the cotangents of
+// recurrence's own reverse pass, which LearningPass runs it inside): the cotangents of
 // step t's adaptive variables to g_post, and hist step t + 2's, complete now, to g_last
 // (S, D). ``next_last``: where step t − 1's g_last will go, fetched for writing (or null).
 template <bool kSums>
@@ -675,32 +676,44 @@ ffi::Error BackwardSums(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32
                      kl->typed_data(), pe->typed_data(), unit_offsets, latent_area, sense_area);
 }
 
-// Learning's whole reverse pass of one network: the terms' reverse pass (with their
-// values) run inside the recurrence's, step by step from the last. Step t of the terms
-// completes the cotangent of d_t, which the recurrence's step t reads at once from the
-// thread's storage: no (T, S, D) cotangent is written or read back, and each step's
-// states are read from memory once for both passes. Every sum runs in the order of the
-// two passes run apart (terms.cc's reverse, then recurrence.cc's), so the results are
+// Learning's pass of one network after its latents are drawn: the recurrence's forward
+// pass into the thread's storage, then the terms' reverse pass (with their values) run
+// inside the recurrence's, step by step from the last. Step t of the terms completes the
+// cotangent of d_t, which the recurrence's step t reads at once from the thread's
+// storage: neither the states nor their cotangent is written to or read back from a
+// (T, S, D) array of XLA's, and the reverse pass starts on the states the forward pass
+// has just written. Every sum runs in the order of the kernels run apart
+// (PvrnnLeakyForward, PvrnnTermsBackwardSums, PvrnnLeakyBackward), so the results are
 // theirs bit for bit.
-ffi::Error FusedReverse(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 ds, F32 d0, F32 start, F32 post, F32 x,
-                        F32 mmu, F32 msig, F32 mx, F32 gkl, F32 gpe, R32 gw, R32 glat, R32 gz, R32 gc, R32 gh0,
-                        R32 gd0_loop, R32 gd0, R32 gstart, R32 gpost, R32 gmmu, R32 gmsig, R32 gmx, R32 kl, R32 pe,
-                        Ints unit_offsets, Ints latent_area, Ints sense_area) {
+ffi::Error LearningPass(F32 w, F32 wb, F32 lat, F32 zs, F32 c, F32 h0, F32 d0, F32 keep, F32 gain, F32 start,
+                        F32 post, F32 x, F32 mmu, F32 msig, F32 mx, F32 gkl, F32 gpe, R32 gw, R32 glat, R32 gz,
+                        R32 gc, R32 gh0, R32 gd0_loop, R32 gd0, R32 gstart, R32 gpost, R32 gmmu, R32 gmsig, R32 gmx,
+                        R32 kl, R32 pe, Ints unit_offsets, Ints latent_area, Ints sense_area) {
+  // the states' shape (..., T, S, D): the targets' with the units of h0
+  std::vector<int64_t> states(x.dimensions().begin(), x.dimensions().end());
+  PVRNN_CHECK(!states.empty() && h0.dimensions().size() > 0, "the targets or h0");
+  states.back() = h0.dimensions()[h0.dimensions().size() - 1];
   Shape z;
-  ffi::Error err = shape_of(ds.dimensions(), post.dimensions(), x.dimensions(), gkl.dimensions(), gpe.dimensions(),
+  ffi::Error err = shape_of(states, post.dimensions(), x.dimensions(), gkl.dimensions(), gpe.dimensions(),
                             unit_offsets, latent_area, sense_area, &z);
   if (err.failure()) return err;
-  err = check_operands(z, ds, d0, start, post, x, mmu, msig, mx);
-  if (err.failure()) return err;
   const auto zdims = zs.dimensions();
-  PVRNN_CHECK(zdims.size() == ds.dimensions().size(), "the latents");
+  PVRNN_CHECK(zdims.size() == states.size(), "the latents");
   const int64_t B = z.B, D = z.D, Zr = zdims[zdims.size() - 1], state = z.S * z.D, seq = z.T * z.S;
   const size_t b = B, d = D, zr = Zr;
+  PVRNN_CHECK(d0.element_count() == b * state && start.element_count() == b * state && h0.element_count() == b * state,
+              "h0, d0 or start");
+  PVRNN_CHECK(post.element_count() == b * seq * 2 * z.Z, "the posterior");
+  PVRNN_CHECK(x.element_count() == b * seq * z.X, "the targets");
+  PVRNN_CHECK(mmu.element_count() == b * d * z.Z && msig.element_count() == b * d * z.Z, "the prior matrices");
+  PVRNN_CHECK(mx.element_count() == b * d * z.X, "the readout matrix");
   PVRNN_CHECK(zs.element_count() == b * seq * zr && gz->element_count() == b * seq * zr, "the latents or gz");
-  PVRNN_CHECK(wb.element_count() == b * d * d && gw->element_count() == b * d * d, "wb or gw");
+  PVRNN_CHECK(w.element_count() == b * d * d && wb.element_count() == b * d * d && gw->element_count() == b * d * d,
+              "w, wb or gw");
   PVRNN_CHECK(lat.element_count() == b * d * zr && glat->element_count() == b * d * zr, "the latent matrix");
-  PVRNN_CHECK(keep.element_count() == b * d && gain.element_count() == b * d && gc->element_count() == b * d,
-              "keep, gain or gc");
+  PVRNN_CHECK(c.element_count() == b * d && keep.element_count() == b * d && gain.element_count() == b * d &&
+                  gc->element_count() == b * d,
+              "c, keep, gain or gc");
   PVRNN_CHECK(gh0->element_count() == b * state && gd0_loop->element_count() == b * state &&
                   gd0->element_count() == b * state && gstart->element_count() == b * state &&
                   gpost->element_count() == post.element_count(),
@@ -709,11 +722,18 @@ ffi::Error FusedReverse(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 ds, F32
                   gmx->element_count() == mx.element_count(),
               "the matrices' cotangents");
   PVRNN_CHECK(kl->element_count() == gkl.element_count() && pe->element_count() == gpe.element_count(), "the terms");
-  const float *p_ds = ds.typed_data(), *p_d0 = d0.typed_data(), *p_zs = zs.typed_data();
-  const double work = 2.0 * work_of(z) + 2.0 * B * seq * D * (D + Zr);
+  const double work = 2.0 * work_of(z) + 3.0 * B * seq * D * (D + Zr);
   parallel_for_each(B, work, [&](int64_t n) {
-    Network net(z, n, p_ds, p_d0, start.typed_data(), post.typed_data(), x.typed_data(), mmu.typed_data(),
-                msig.typed_data(), mx.typed_data());
+    const LoopSizes loop{z.T, z.S, D, Zr};
+    const float *zs_n = zs.typed_data() + n * seq * Zr, *d0_n = d0.typed_data() + n * state;
+    const float *lat_n = lat.typed_data() + n * D * Zr, *keep_n = keep.typed_data() + n * D,
+                *gain_n = gain.typed_data() + n * D;
+    float* ds = reused(scratch().states, static_cast<size_t>(seq * D));
+    leaky_forward_states(loop, n, w.typed_data() + n * D * D, lat_n, zs_n, c.typed_data() + n * D,
+                         h0.typed_data() + n * state, d0_n, keep_n, gain_n, ds);
+    Network net(z, 0, ds, d0_n, start.typed_data() + n * state, post.typed_data() + n * seq * 2 * z.Z,
+                x.typed_data() + n * seq * z.X, mmu.typed_data() + n * D * z.Z, msig.typed_data() + n * D * z.Z,
+                mx.typed_data() + n * D * z.X);
     Reverse r(z, net, gkl.typed_data() + n * seq * z.A, gpe.typed_data() + n * seq * z.K, true,
               kl->typed_data() + n * seq * z.A, pe->typed_data() + n * seq * z.K);
     float* g_post = gpost->typed_data() + n * seq * 2 * z.Z;
@@ -722,11 +742,9 @@ ffi::Error FusedReverse(F32 wb, F32 lat, F32 zs, F32 keep, F32 gain, F32 ds, F32
       backward_step<true>(z, net, r, t, g_post, g_last, nullptr);
       return static_cast<const float*>(g_last);
     };
-    leaky_backward_fed(LoopSizes{z.T, z.S, D, Zr}, wb.typed_data() + n * D * D, lat.typed_data() + n * D * Zr,
-                       p_zs + n * seq * Zr, keep.typed_data() + n * D, gain.typed_data() + n * D,
-                       p_ds + n * seq * D, p_d0 + n * state, feed, gw->typed_data() + n * D * D,
-                       glat->typed_data() + n * D * Zr, gz->typed_data() + n * seq * Zr, gc->typed_data() + n * D,
-                       gh0->typed_data() + n * state, gd0_loop->typed_data() + n * state);
+    leaky_backward_fed(loop, wb.typed_data() + n * D * D, lat_n, zs_n, keep_n, gain_n, ds, d0_n, feed,
+                       gw->typed_data() + n * D * D, glat->typed_data() + n * D * Zr, gz->typed_data() + n * seq * Zr,
+                       gc->typed_data() + n * D, gh0->typed_data() + n * state, gd0_loop->typed_data() + n * state);
     r.g_hist.write(gd0->typed_data() + n * state, 1);
     r.g_hist.write(gstart->typed_data() + n * state, 0);
     r.gmu.write(gmmu->typed_data() + n * D * z.Z);
@@ -864,15 +882,17 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackwardSums, BackwardSums,
                                   .Attr<Ints>("latent_area")
                                   .Attr<Ints>("sense_area"));
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLearningReverse, FusedReverse,
+XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLearningPass, LearningPass,
                               ffi::Ffi::Bind()
+                                  .Arg<F32>()   // w (B,D,D) [out, in]
                                   .Arg<F32>()   // wb (B,D,D) = diag(gain) W
                                   .Arg<F32>()   // lat (B,D,Zr): the recurrence's latent matrix
                                   .Arg<F32>()   // zs (B,T,S,Zr): its latent inputs
+                                  .Arg<F32>()   // c (B,D)
+                                  .Arg<F32>()   // h0 (B,S,D)
+                                  .Arg<F32>()   // d0 (B,S,D)
                                   .Arg<F32>()   // keep (B,D)
                                   .Arg<F32>()   // gain (B,D)
-                                  .Arg<F32>()   // ds (B,T,S,D)
-                                  .Arg<F32>()   // d0 (B,S,D)
                                   .Arg<F32>()   // start (B,S,D)
                                   .Arg<F32>()   // post (B,T,S,2,Z)
                                   .Arg<F32>()   // x (B,T,S,X)
