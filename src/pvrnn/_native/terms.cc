@@ -48,6 +48,7 @@
 #include <cstdint>
 #include <cstring>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "kernel.h"
@@ -826,16 +827,25 @@ void pvrnn::window_terms_backward(WindowTerms& p, const float* hist, const float
   from_columns(g_a, R, 2 * z.Z, ld, gpost);
 }
 
+namespace {
+
+// Every handler's operands after the loop's: those of the terms' own.
+template <typename Binding>
+auto with_terms_operands(Binding binding) {
+  return std::move(binding).template Arg<F32>()  // start (B,S,D)
+      .template Arg<F32>()             // post (B,T,S,2,Z)
+      .template Arg<F32>()             // x (B,T,S,X)
+      .template Arg<F32>()             // mmu (B,D,Z)
+      .template Arg<F32>()             // msig (B,D,Z)
+      .template Arg<F32>();            // mx (B,D,X)
+}
+
+}  // namespace
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsForward, Forward,
-                              ffi::Ffi::Bind()
-                                  .Arg<F32>()  // ds (B,T,S,D)
-                                  .Arg<F32>()  // d0 (B,S,D)
-                                  .Arg<F32>()  // start (B,S,D)
-                                  .Arg<F32>()  // post (B,T,S,2,Z)
-                                  .Arg<F32>()  // x (B,T,S,X)
-                                  .Arg<F32>()  // mmu (B,D,Z)
-                                  .Arg<F32>()  // msig (B,D,Z)
-                                  .Arg<F32>()  // mx (B,D,X)
+                              with_terms_operands(ffi::Ffi::Bind()
+                                                      .Arg<F32>()   // ds (B,T,S,D)
+                                                      .Arg<F32>())  // d0 (B,S,D)
                                   .Ret<F32>()  // kl (B,T,S,A)
                                   .Ret<F32>()  // pe (B,T,S,K)
                                   .Attr<Ints>("unit_offsets")
@@ -846,15 +856,9 @@ namespace {
 
 // What both reverse handlers take and the cotangents they return.
 auto reverse_binding() {
-  return ffi::Ffi::Bind()
-      .Arg<F32>()   // ds
-      .Arg<F32>()   // d0
-      .Arg<F32>()   // start
-      .Arg<F32>()   // post
-      .Arg<F32>()   // x
-      .Arg<F32>()   // mmu
-      .Arg<F32>()   // msig
-      .Arg<F32>()   // mx
+  return with_terms_operands(ffi::Ffi::Bind()
+                                 .Arg<F32>()   // ds
+                                 .Arg<F32>())  // d0
       .Arg<F32>()   // gkl (B,T,S,A)
       .Arg<F32>()   // gpe (B,T,S,K)
       .Ret<F32>()   // gds
@@ -883,22 +887,16 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackwardSums, BackwardSums,
                                   .Attr<Ints>("sense_area"));
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLearningPass, LearningPass,
-                              ffi::Ffi::Bind()
-                                  .Arg<F32>()   // w (B,D,D) [out, in]
-                                  .Arg<F32>()   // wb (B,D,D) = diag(gain) W
-                                  .Arg<F32>()   // lat (B,D,Zr): the recurrence's latent matrix
-                                  .Arg<F32>()   // zs (B,T,S,Zr): its latent inputs
-                                  .Arg<F32>()   // c (B,D)
-                                  .Arg<F32>()   // h0 (B,S,D)
-                                  .Arg<F32>()   // d0 (B,S,D)
-                                  .Arg<F32>()   // keep (B,D)
-                                  .Arg<F32>()   // gain (B,D)
-                                  .Arg<F32>()   // start (B,S,D)
-                                  .Arg<F32>()   // post (B,T,S,2,Z)
-                                  .Arg<F32>()   // x (B,T,S,X)
-                                  .Arg<F32>()   // mmu (B,D,Z)
-                                  .Arg<F32>()   // msig (B,D,Z)
-                                  .Arg<F32>()   // mx (B,D,X)
+                              with_terms_operands(ffi::Ffi::Bind()
+                                                      .Arg<F32>()   // w (B,D,D) [out, in]
+                                                      .Arg<F32>()   // wb (B,D,D) = diag(gain) W
+                                                      .Arg<F32>()   // lat (B,D,Zr): the loop's latent matrix
+                                                      .Arg<F32>()   // zs (B,T,S,Zr): its latent inputs
+                                                      .Arg<F32>()   // c (B,D)
+                                                      .Arg<F32>()   // h0 (B,S,D)
+                                                      .Arg<F32>()   // d0 (B,S,D)
+                                                      .Arg<F32>()   // keep (B,D)
+                                                      .Arg<F32>())  // gain (B,D)
                                   .Arg<F32>()   // gkl (B,T,S,A)
                                   .Arg<F32>()   // gpe (B,T,S,K)
                                   .Ret<F32>()   // gw (B,D,D)
