@@ -57,7 +57,6 @@ from .model import (
     native_selected,
     posterior_samples,
     recurrence_impl,
-    staggered_states,
 )
 
 __all__ = ["pass_terms", "pass_free_energy", "term_matrices", "step_sums"]
@@ -171,18 +170,10 @@ def pass_free_energy(
 
 def _sum_operands(weights, biases, config, posterior, noise, targets, start, impl):
     """The operands of [`step_sums`][pvrnn.step_terms.step_sums] for a pass, and the executive's posterior."""
-    z_exe, zs, exe_q, _ = posterior_samples(posterior, noise)
-    _, ds, _, d0 = staggered_states(weights, biases, config, z_exe, zs, start, impl, internal=False)
-    targets = jnp.broadcast_to(targets, ds.shape[:-1] + targets.shape[-1:])
-    operands = (
-        ds,
-        d0,
-        jnp.concatenate(start.d, axis=-1),
-        jnp.concatenate(posterior.areas, axis=-1),
-        targets,
-        *term_matrices(weights, config),
-    )
-    return operands, exe_q
+    loop, operands, exe_q = _pass_operands(weights, biases, config, posterior, noise, targets, start)
+    W, L, z, c, h0, d0, keep, gain = loop
+    _, ds = recurrence.leaky_recurrence_lowrank(W, L, z, c, h0, d0, keep, gain, impl, False)  # staggered_states'
+    return (ds, d0, *operands), exe_q
 
 
 def _pass_operands(weights, biases, config, posterior, noise, targets, start):

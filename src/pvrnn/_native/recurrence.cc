@@ -1005,16 +1005,26 @@ void pvrnn::leaky_backward(const LeakyPlan& p, const float* zs, const float* gd,
                 nullptr, gz, nullptr, gh0, gd0);
 }
 
+namespace {
+
+// A null pointer the compiler cannot see to be null. With a loop's null operands known,
+// GCC compiled a copy of the loop of its own, fusing its multiply-adds otherwise than the
+// copy that the FFI handlers run (a few ulp apart); these calls must give that one's numbers.
+template <typename T>
+T* unseen_null() {
+  T* p = nullptr;
+  asm("" : "+r"(p));
+  return p;
+}
+
+}  // namespace
+
 void pvrnn::leaky_forward_states(const LoopSizes& size, int64_t slot, const float* w, const float* lat,
                                  const float* zs, const float* c, const float* h0, const float* d0, const float* keep,
                                  const float* gain, float* ds) {
   const LeakyPlan& p = cached_plan(size, w, lat, c, keep, gain, slot, false);
-  // null operands the compiler cannot see, for PvrnnLeakyForward's copy of the loop (see
-  // leaky_backward_fed)
-  const float* no_u = nullptr;
-  float* no_hs = nullptr;
-  asm("" : "+r"(no_u), "+r"(no_hs));
-  forward_loop(Sizes{1, size.T, size.S, size.D, size.Z}, p, zs, no_u, h0, d0, no_hs, ds);
+  forward_loop(Sizes{1, size.T, size.S, size.D, size.Z}, p, zs, unseen_null<const float>(), h0, d0,
+               unseen_null<float>(), ds);
 }
 
 void pvrnn::leaky_backward_fed(const LoopSizes& size, const float* wb, const float* lat, const float* zs,
@@ -1024,13 +1034,8 @@ void pvrnn::leaky_backward_fed(const LoopSizes& size, const float* wb, const flo
   const Sizes z{1, size.T, size.S, size.D, size.Z};
   LeakyPlan& p = loop_scratch().plan;
   plan_reverse(z.D, z.Z, wb, lat, keep, gain, p);
-  // The null operands as values the compiler cannot see: with them known, GCC compiled a
-  // copy of the loop of its own, fusing its multiply-adds otherwise than the copy that
-  // PvrnnLeakyBackward runs (a few ulp apart), and this pass must give that one's numbers.
-  const float* no_gh = nullptr;
-  float* no_gu = nullptr;
-  asm("" : "+r"(no_gh), "+r"(no_gu));
-  backward_loop(z, 0, p, zs, no_gh, no_gh, ds, d0, no_gu, gw, glat, gz, gc, gh0, gd0, &gd_at);
+  const float* no_gh = unseen_null<const float>();
+  backward_loop(z, 0, p, zs, no_gh, no_gh, ds, d0, unseen_null<float>(), gw, glat, gz, gc, gh0, gd0, &gd_at);
 }
 
 void pvrnn::parallel_for_each(int64_t B, double work, const std::function<void(int64_t)>& fn) {

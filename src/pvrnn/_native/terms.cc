@@ -588,16 +588,22 @@ ffi::Error shape_of(ffi::Span<const int64_t> ds, ffi::Span<const int64_t> post, 
 constexpr const char* kKernel = "terms";  // in shape errors
 using Ints = ffi::Span<const int64_t>;
 
-ffi::Error check_operands(const Shape& z, F32& ds, F32& d0, F32& start, F32& post, F32& x, F32& mmu, F32& msig,
-                          F32& mx) {
+// The operands but the states ds (which LearningPass computes itself).
+ffi::Error check_given_operands(const Shape& z, F32& d0, F32& start, F32& post, F32& x, F32& mmu, F32& msig,
+                                F32& mx) {
   const size_t B = z.B, T = z.T, S = z.S, D = z.D, Z = z.Z, X = z.X;
-  PVRNN_CHECK(ds.element_count() == B * T * S * D, "ds");
   PVRNN_CHECK(d0.element_count() == B * S * D && start.element_count() == B * S * D, "d0 or start");
   PVRNN_CHECK(post.element_count() == B * T * S * 2 * Z, "the posterior");
   PVRNN_CHECK(x.element_count() == B * T * S * X, "the targets");
   PVRNN_CHECK(mmu.element_count() == B * D * Z && msig.element_count() == B * D * Z, "the prior matrices");
   PVRNN_CHECK(mx.element_count() == B * D * X, "the readout matrix");
   return ffi::Error::Success();
+}
+
+ffi::Error check_operands(const Shape& z, F32& ds, F32& d0, F32& start, F32& post, F32& x, F32& mmu, F32& msig,
+                          F32& mx) {
+  PVRNN_CHECK(ds.element_count() == static_cast<size_t>(z.B * z.T * z.S * z.D), "ds");
+  return check_given_operands(z, d0, start, post, x, mmu, msig, mx);
 }
 
 double work_of(const Shape& z) { return static_cast<double>(z.B) * z.T * z.S * (3 * z.D + 4 * (z.Z + z.X)); }
@@ -701,13 +707,10 @@ ffi::Error LearningPass(F32 w, F32 wb, F32 lat, F32 zs, F32 c, F32 h0, F32 d0, F
   const auto zdims = zs.dimensions();
   PVRNN_CHECK(zdims.size() == states.size(), "the latents");
   const int64_t B = z.B, D = z.D, Zr = zdims[zdims.size() - 1], state = z.S * z.D, seq = z.T * z.S;
+  err = check_given_operands(z, d0, start, post, x, mmu, msig, mx);
+  if (err.failure()) return err;
   const size_t b = B, d = D, zr = Zr;
-  PVRNN_CHECK(d0.element_count() == b * state && start.element_count() == b * state && h0.element_count() == b * state,
-              "h0, d0 or start");
-  PVRNN_CHECK(post.element_count() == b * seq * 2 * z.Z, "the posterior");
-  PVRNN_CHECK(x.element_count() == b * seq * z.X, "the targets");
-  PVRNN_CHECK(mmu.element_count() == b * d * z.Z && msig.element_count() == b * d * z.Z, "the prior matrices");
-  PVRNN_CHECK(mx.element_count() == b * d * z.X, "the readout matrix");
+  PVRNN_CHECK(h0.element_count() == b * state, "h0");
   PVRNN_CHECK(zs.element_count() == b * seq * zr && gz->element_count() == b * seq * zr, "the latents or gz");
   PVRNN_CHECK(w.element_count() == b * d * d && wb.element_count() == b * d * d && gw->element_count() == b * d * d,
               "w, wb or gw");
