@@ -1,14 +1,16 @@
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from helpers import tiny_config
 from pvrnn import learning, training
 from pvrnn.checkpoint import load_checkpoint
 from pvrnn.data import load_sequences, synthetic_sequences
-from pvrnn.ensemble import init_learning
+from pvrnn.ensemble import init_learning, optimizer
 from pvrnn.errors import CheckpointError, TrainingDiverged
 from pvrnn.history import load_history
 
@@ -47,6 +49,32 @@ def test_network_in_ensemble_equals_network_alone(tiny_data):
         np.testing.assert_allclose(np.asarray(a)[1], np.asarray(b)[0], rtol=1e-4, atol=2e-5)
     # and the networks of different seeds really differ
     assert not np.allclose(F_ens[:, 0], F_ens[:, 1])
+
+
+def test_an_epoch_is_one_adam_step_on_the_free_energy_gradient(tiny_data):
+    # the chunk carries the arrays raveled (learning.py): each must come back in its own
+    # place and shape, and each epoch must be optax's Adam on that epoch's gradient
+    cfg, train = tiny_data
+    T, S = train.targets.shape[1], train.targets.shape[0]
+    state = init_learning(cfg, T, S, seeds=(1, 2))
+    after, (F, _, _) = learning.train_epochs(state, learning.make_train_chunk(cfg, _targets(train)), 2)
+    opt = optimizer(cfg.train)
+    targets = jnp.asarray(_targets(train))
+    grad = jax.jit(jax.value_and_grad(learning.network_free_energy, has_aux=True), static_argnums=4)
+    for n in range(2):
+        net = lambda tree, n=n: jax.tree.map(lambda x: x[n], tree)
+        trainable, opt_state = net((state.weights, state.posterior)), net(state.opt_state)
+        for epoch in range(2):
+            noise = learning.epoch_noise(state.keys[n], jnp.int32(epoch), cfg.model, T, S)
+            (value, _), g = grad(trainable, net(state.biases), targets, noise, cfg.model)
+            np.testing.assert_allclose(F[epoch, n], value, rtol=1e-5)
+            updates, opt_state = opt.update(g, opt_state, trainable)
+            trainable = optax.apply_updates(trainable, updates)
+        expected = jax.tree.leaves((trainable, opt_state))
+        got = jax.tree.leaves(net(((after.weights, after.posterior), after.opt_state)))
+        assert [a.shape for a in got] == [b.shape for b in expected]
+        for a, b in zip(got, expected):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
 
 
 def test_short_learning_lowers_free_energy_on_synthetic_data(tiny_data):

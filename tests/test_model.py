@@ -67,6 +67,22 @@ def test_generate_matches_numpy_transcription(with_noise):
         np.testing.assert_allclose(_bm(traj.predictions[k]), ref["pred"][k], atol=2e-5)
 
 
+def test_sample_over_steps_is_the_broadcast_sample_and_its_gradient():
+    rng = np.random.default_rng(5)
+    mu, sigma = (jnp.asarray(rng.standard_normal((7, 2)), jnp.float32) for _ in range(2))
+    eps, g = (jnp.asarray(rng.standard_normal((30, 7, 2)), jnp.float32) for _ in range(2))
+    sigma = jnp.exp(sigma)
+    broadcast = lambda mu, sigma, eps: M.sample(M.Gaussian(mu, sigma), eps)  # broadcast over the steps
+    over_steps = lambda mu, sigma, eps: M.sample_over_steps(M.Gaussian(mu, sigma), eps)
+    np.testing.assert_array_equal(over_steps(mu, sigma, eps), broadcast(mu, sigma, eps))
+    _, vjp_steps = jax.vjp(over_steps, mu, sigma, eps)
+    _, vjp_broadcast = jax.vjp(broadcast, mu, sigma, eps)
+    for a, b in zip(vjp_steps(g), vjp_broadcast(g)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(vjp_steps(g)[1], np.sum(np.asarray(g) * np.asarray(eps), axis=0), rtol=1e-5, atol=1e-5)
+
+
 def test_prior_at_first_step_is_standard_normal():
     cfg = tiny_model()
     w, b, post, noise = _random_network(1, cfg)

@@ -110,22 +110,30 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
     T, S = targets.shape[:2]
     grad_fn = jax.value_and_grad(network_free_energy, has_aux=True)
 
-    def one_network(trainable, opt_state, key, biases, epoch):
+    # The chunk carries every array raveled (per network), and Adam runs on them so: XLA's
+    # CPU loops vectorise along an array's last axis, and the posterior's (T, S, 2, z) end
+    # in z = 1-3 latents, so that Adam's passes over them in their own shapes took about
+    # four times as long (benchmarks/time_split.py). The forward pass sees the shapes.
+    def one_network(flat_trainable, flat_opt_state, key, biases, epoch, shapes):
         noise = epoch_noise(key, epoch, model, T, S)
+        trainable = _shaped(flat_trainable, shapes)
         (F, (pe, kl)), grads = grad_fn(trainable, biases, targets, noise, model)
-        updates, opt_state = opt.update(grads, opt_state, trainable)
-        return optax.apply_updates(trainable, updates), opt_state, F, pe, kl
-
-    batched = jax.vmap(one_network, in_axes=(0, 0, 0, 0, None))
+        updates, flat_opt_state = opt.update(_raveled(grads), flat_opt_state, flat_trainable)
+        return optax.apply_updates(flat_trainable, updates), flat_opt_state, F, pe, kl
 
     @jax.jit
     def chunk(trainable, opt_state, keys, biases, epochs):
+        shapes = jax.tree.map(lambda x: x.shape[1:], (trainable, opt_state))  # one network's
+        batched = jax.vmap(partial(one_network, shapes=shapes[0]), in_axes=(0, 0, 0, 0, None))
+
         def body(carry, epoch):
             trainable, opt_state = carry
             trainable, opt_state, F, pe, kl = batched(trainable, opt_state, keys, biases, epoch)
             return (trainable, opt_state), (F, pe, kl)
 
-        (trainable, opt_state), (F, pe, kl) = jax.lax.scan(body, (trainable, opt_state), epochs)
+        carry = jax.vmap(_raveled)((trainable, opt_state))
+        carry, (F, pe, kl) = jax.lax.scan(body, carry, epochs)
+        trainable, opt_state = jax.vmap(partial(_shaped, shapes=shapes))(carry)
         return trainable, opt_state, F, pe, kl
 
     def run(trainable, opt_state, keys, biases, epochs):
@@ -137,6 +145,16 @@ def make_train_chunk(config: ExperimentConfig, targets: np.ndarray | Array, thre
         return (*join_groups([p[:2] for p in parts]), *join_groups([p[2:] for p in parts], axis=1))
 
     return run
+
+
+def _raveled(tree):
+    """Every array of ``tree`` as a vector."""
+    return jax.tree.map(jnp.ravel, tree)
+
+
+def _shaped(tree, shapes):
+    """The vectors of ``tree`` reshaped to ``shapes`` (a tree of the same structure, shape tuples at its leaves)."""
+    return jax.tree.map(lambda x, shape: x.reshape(shape), tree, shapes)
 
 
 def _blocked(fn: Callable, *args):

@@ -48,6 +48,7 @@ __all__ = [
     "prior_preactivation",
     "prior_gaussian",
     "sample",
+    "sample_over_steps",
     "posterior_samples",
     "latent_drive",
     "recurrence",
@@ -364,6 +365,21 @@ def sample(g: Gaussian, eps: Array) -> Array:
     return g.mu + g.sigma * eps
 
 
+def sample_over_steps(g: Gaussian, eps: Array) -> Array:
+    """μ + σ ε_t for every step t, from one Gaussian per sequence (the executive's).
+
+    Args:
+      g: the Gaussian, μ and σ (S, z).
+      eps: (T, S, z) standard-normal draws.
+    Returns (T, S, z), as [`sample`][pvrnn.model.sample] with μ and σ broadcast over the steps.
+    """
+    # broadcast as (S·z,) over (T, S·z): the gradient's sums over the steps are then one
+    # reduction of a (T, S·z) array, which XLA's CPU runs about 20 times as fast as over (T, S, z)
+    steps = eps.shape[0]
+    flat = g.mu.reshape(-1) + g.sigma.reshape(-1) * eps.reshape(steps, -1)
+    return flat.reshape(eps.shape)
+
+
 def posterior_samples(
     posterior: Posterior, noise: Noise
 ) -> tuple[Array, tuple[Array, ...], Gaussian, tuple[Gaussian, ...]]:
@@ -374,7 +390,7 @@ def posterior_samples(
       noise: the draws ε of the same sizes ([`draw_noise`][pvrnn.model.draw_noise]).
     """
     exe_q = gaussian_from_adaptive(posterior.executive)  # (S, z_C)
-    z_exe = exe_q.mu + exe_q.sigma * noise.executive
+    z_exe = sample_over_steps(exe_q, noise.executive)
     qs = tuple(gaussian_from_adaptive(a) for a in posterior.areas)
     zs = tuple(sample(q, e) for q, e in zip(qs, noise.areas))
     return z_exe, zs, exe_q, qs
