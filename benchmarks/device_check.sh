@@ -16,7 +16,8 @@
 #   same.txt        digests of a tiny learning run and test phase with model.recurrence
 #                   "auto" and with "scan" (noise "jax"), twice: on an accelerator "auto"
 #                   must be the plain JAX program itself (README, "Speed")
-#   learning.txt    benchmarks/learning_speed.py --compare (10, 1 and 20 networks): the
+#   learning.txt    benchmarks/learning_speed.py --compare (10, 1 and 20 networks, chunks
+#                   of 20 epochs to fit the step's limit): the
 #                   default path against the plain-JAX yardstick in the same process
 #   test_phase.txt  benchmarks/test_phase_speed.py, the default path, then --path scan
 #   tests.txt       the model's and the free energy's tests there
@@ -37,7 +38,7 @@ if [ "$quick" = 1 ]; then
     learning=(--networks 2 --epochs 2 --repeats 1)
     test_phase=(--networks 2 --trials 1 --repeats 1)
 else
-    learning=(--networks 10 1 20 --repeats 3)
+    learning=(--networks 10 1 20 --epochs 20 --repeats 3)
     test_phase=(--repeats 1)
 fi
 

@@ -1,10 +1,11 @@
 """Milliseconds per network-epoch of learning (48 sequences × 200 steps, baseline sizes).
 
-Usage: python benchmarks/learning_speed.py [--networks 1 10 20] [--epochs 20] [--repeats 5]
+Usage: python benchmarks/learning_speed.py [--networks 1 10 20] [--epochs 100] [--repeats 5]
        [--compare]
 
 Reports, for each ensemble size: time to the first chunk (compilation included),
-then the min and median over repeats of a chunk of ``--epochs`` epochs, per epoch
+then the min and median over repeats of a chunk of ``--epochs`` epochs (default: a
+chunk of ``TrainConfig``'s default size, what ``pvrnn train`` runs per call), per epoch
 and per network-epoch, in wall-clock and in process CPU time (all threads: less
 sensitive to other load on a shared machine); the machine's large float32
 matrix-product rate measured in the same run (NumPy/BLAS and XLA), before and
@@ -68,7 +69,9 @@ def _paths(compare: bool):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--networks", type=int, nargs="+", default=[1, 10, 20])
-    parser.add_argument("--epochs", type=int, default=20, help="epochs per timed chunk")
+    parser.add_argument(
+        "--epochs", type=int, default=TrainConfig().chunk, help="epochs per timed chunk (default: TrainConfig.chunk)"
+    )
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--compare", action="store_true", help="also time the plain-JAX yardstick, interleaved")
     parser.add_argument("--threads", type=int, default=None, help="native kernel threads (default: every core)")

@@ -307,11 +307,11 @@ def test_import_and_test_the_published_network(tmp_path, published):
 
 @pytest.mark.parametrize(
     ("kind", "learning", "test"),
-    [("AVX-512", "64 min", "1 s"), ("AVX2-pair", "1.8 h", "2 s"), ("plain JAX", "5.9 h", "11 s")],
+    [("AVX-512", "51 min", "1 s"), ("AVX2-pair", "1.8 h", "2 s"), ("plain JAX", "5.9 h", "11 s")],
 )
 def test_full_estimates_follow_what_this_machine_runs(monkeypatch, kind, learning, test):
     """``pvrnn reproduce --full`` announces the learning and test phase that this machine's
-    kernels were measured at (docs/speed.md): 64 min with AVX-512 vectors, 1.8 h with AVX2
+    kernels were measured at (docs/speed.md): 51 min with AVX-512 vectors, 1.8 h with AVX2
     pairs, 5.9 h on the plain JAX path; nothing off the CPU or for vectors never measured."""
     import jax
 

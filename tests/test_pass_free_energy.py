@@ -4,6 +4,8 @@ known before it, and gives the sums' values too. Value and gradient against the
 reference (free_energy of the trajectory's terms) to 1e-5 relative, on the paper's model
 and the shapes of tests/test_step_terms.py, and against free_energy(pass_terms(...))."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -166,7 +168,8 @@ def _pass_gradients(config, net, start, fused):
         w, p = trainable
         if fused:
             loop, operands, _ = step_terms._pass_operands(w, biases, config, p, noise, targets, start)
-            return step_terms._pass_with_slope(layout, g_kl, g_pe, loop, *operands)[0]
+            structure = M.loop_structure(w, config)
+            return step_terms._pass_with_slope(layout, g_kl, g_pe, structure, loop, *operands)[0]
         operands, _ = step_terms._sum_operands(w, biases, config, p, noise, targets, start, "native")
         return step_terms._sums_with_slope(layout, g_kl, g_pe, *operands)[0]
 
@@ -175,17 +178,46 @@ def _pass_gradients(config, net, start, fused):
 
 @needs_native
 @pytest.mark.parametrize("name,T,S", cases([(1, 5), (2, 16)]))
-def test_the_fused_reverse_pass_gives_the_kernels_apart_bit_for_bit(name, T, S):
-    # learning's one kernel (the terms' reverse inside the recurrence's) sums in the order
-    # of the two passes run one after the other
+def test_the_fused_reverse_pass_gives_the_kernels_apart(name, T, S):
+    # learning's one kernel (the recurrence in the terms' layout, the terms' reverse inside
+    # the recurrence's) sums in another order than the two passes run one after the other
     config = CONFIGS[name]
     net = _network(config, T, S)
     start = M.initial_state(config, S) if S == 5 else _start(config, S)
     fused = _pass_gradients(config, net, start, fused=True)
     apart = _pass_gradients(config, net, start, fused=False)
-    for a, b in zip(jax.tree.leaves(fused), jax.tree.leaves(apart), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    _all_close(fused, apart)
     assert any(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(fused))
+
+
+@needs_native
+def test_a_zero_weight_of_a_block_gets_its_gradient_and_the_zero_blocks_none():
+    # the kernel skips the zeros that the model's structure leaves, not zeros of the
+    # weights' values: an association weight that happens to be 0 still learns
+    config, T, S = CONFIGS["paper"], 6, 16
+    weights, biases, posterior, noise, targets = _network(config, T, S)
+    assoc = weights.areas[0]
+    zeroed = dataclasses.replace(assoc, recurrent=assoc.recurrent.at[:, 2].set(0.0))
+    weights = dataclasses.replace(weights, areas=(zeroed, *weights.areas[1:]))
+    net = (weights, biases, posterior, noise, targets)
+    start = _start(config, S)
+    fused = _pass_gradients(config, net, start, fused=True)
+    apart = _pass_gradients(config, net, start, fused=False)
+    _all_close(fused, apart)
+    g_column = np.asarray(fused[0].areas[0].recurrent[:, 2])
+    assert np.all(g_column != 0)
+
+    # the kernel's own result: nothing outside W's and L's blocks
+    layout = (*step_terms._layout(config), True)
+    g_kl, g_pe, _ = free_energy_module.sum_coefficients(
+        config, T, S, jnp.ones((T, 1)), free_energy_module.executive_weight_once(T)
+    )
+    loop, operands, _ = step_terms._pass_operands(weights, biases, config, posterior, noise, targets, start)
+    structure = M.loop_structure(weights, config)
+    (g_W, g_L, *_), _, _ = step_terms._pass_reverse_native(layout, structure, loop, operands, g_kl, g_pe)
+    w_in, l_in = (np.asarray(x) for x in structure)
+    assert np.all(np.asarray(g_W)[w_in == 0] == 0) and np.all(np.asarray(g_L)[l_in == 0] == 0)
+    assert np.count_nonzero(np.asarray(g_W)[w_in == 1]) > 0.9 * np.count_nonzero(w_in)
 
 
 @needs_native
@@ -197,7 +229,8 @@ def test_the_fused_reverse_pass_equals_its_jax_formulas():
     layout = (*step_terms._layout(config), True)
     g_kl = jnp.cos(jnp.arange(T * S * 4.0)).reshape(T, S, 4)
     g_pe = jnp.sin(jnp.arange(T * S * 3.0)).reshape(T, S, 3)
-    native = step_terms._pass_reverse_native(layout, loop, operands, g_kl, g_pe)
-    jax_ops = step_terms._pass_reverse_equivalent(layout, loop, operands, g_kl, g_pe)
+    structure = M.loop_structure(weights, config)
+    native = step_terms._pass_reverse_native(layout, structure, loop, operands, g_kl, g_pe)
+    jax_ops = step_terms._pass_reverse_equivalent(layout, structure, loop, operands, g_kl, g_pe)
     _all_close(native, jax_ops)
     assert all(float(jnp.max(jnp.abs(g))) > 0 for g in jax.tree.leaves(native[0]))

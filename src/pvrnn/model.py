@@ -51,6 +51,7 @@ __all__ = [
     "sample_over_steps",
     "posterior_samples",
     "latent_drive",
+    "loop_structure",
     "recurrence",
     "staggered_states",
     "recurrence_impl",
@@ -589,6 +590,23 @@ def loop_operands(
     c = jnp.concatenate(biases, axis=-1)
     L = _latent_matrix(weights, config, zc)
     return LoopOperands(W, L, z_in, c, h0, d0, keep, gain), hA0
+
+
+def loop_structure(weights: Weights, config: ModelConfig) -> tuple[Array, Array]:
+    """Where the recurrence's block matrices hold weights: W (D, D) and L (D, z_C + Σz)
+    of ``loop_operands`` (the recurrence's operands) with 1 in every entry that an area's
+    weights fill and 0 where the areas' connections leave zeros.
+
+    A native kernel skips the zeros in its products and sums the weight gradients over
+    the ones only: a weight of a block may be zero and still needs its gradient, so the
+    structure, not the weights' values, says which entries are there.
+
+    Args:
+      weights: the network's weights (only their shapes are read).
+      config: the architecture.
+    """
+    ones = jax.tree.map(jnp.ones_like, weights)
+    return _block_matrix(ones, config), _latent_matrix(ones, config, weights.areas[0].top_down.shape[-1])
 
 
 #: ``ModelConfig.recurrence`` → the ``impl`` of :mod:`pvrnn.recurrence`.

@@ -38,14 +38,15 @@ _log = logging.getLogger(__name__)
 #: sequence and step of an epoch of learning (the networks in groups side by side), and
 #: per trial-step-iteration of the test phase. From benchmarks/learning_speed.py and
 #: test_phase_speed.py (--compare for plain JAX) on this project's 2-core machines,
-#: quiet, 2026-12-24/25: AVX-512 on Zen 5 cores (1.9–2.4 ms per network-epoch at 10
-#: networks with learning's Adam on raveled arrays, 0.98–1.25 s per test phase of 80 trials),
-#: AVX2 pairs on Zen 3 cores (3.1–3.7 ms, 1.5–2.5 s, before that kernel), plain JAX the
-#: slower of the two (8.3–12.1 ms, 5.9–12.3 s).
-#: ``--full`` then learns in about 64 min (AVX-512), 1.8 h (AVX2) or 5.9 h (plain JAX).
+#: quiet, 2026-12-24/25: AVX-512 on Zen 5 cores (about 1.5 ms per network-epoch at 10
+#: networks with learning's recurrence in columns, about 1.0–1.2 s per test phase of 80
+#: trials), AVX2 pairs on Zen 3 cores (3.1–3.7 ms, 1.5–2.5 s, with the engine before
+#: learning's one kernel; not measured since), plain JAX the slower of the two
+#: (8.3–12.1 ms, 5.9–12.3 s).
+#: ``--full`` then learns in about 51 min (AVX-512), 1.8 h (AVX2) or 5.9 h (plain JAX).
 #: A busy host takes about twice as long; other kinds ("generic") were never measured.
 _COSTS = {
-    "AVX-512": (2.0e-7, 1.3e-6),
+    "AVX-512": (1.6e-7, 1.3e-6),
     "AVX2-pair": (3.4e-7, 2.3e-6),
     "plain JAX": (1.1e-6, 1.4e-5),
 }

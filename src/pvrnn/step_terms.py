@@ -54,6 +54,7 @@ from .model import (
     generate,
     initial_state,
     loop_operands,
+    loop_structure,
     native_selected,
     posterior_samples,
     recurrence_impl,
@@ -158,7 +159,8 @@ def pass_free_energy(
     layout = _layout(config) + (True,)
     if posterior.areas[0].dtype == jnp.float32 and _native.selected_by_default():
         loop, terms_operands, exe_q = _pass_operands(weights, biases, config, posterior, noise, targets, start)
-        zero, kl, pe = _pass_with_slope(layout, g_kl, g_pe, loop, *terms_operands)
+        structure = loop_structure(weights, config)
+        zero, kl, pe = _pass_with_slope(layout, g_kl, g_pe, structure, loop, *terms_operands)
     else:
         operands, exe_q = _sum_operands(weights, biases, config, posterior, noise, targets, start, impl)
         zero, kl, pe = _sums_with_slope(layout, g_kl, g_pe, *operands)
@@ -396,12 +398,13 @@ _sums_with_slope.defvjp(_slope_fwd, _slope_bwd)
 
 
 # Learning's pass on the CPU in one kernel (_native/terms.cc, LearningPass): the
-# recurrence's forward pass, then the terms' reverse pass inside the recurrence's, for the
-# cotangents (g_kl, g_pe) known before the pass. (zero, kl, pe) as _sums_with_slope's,
-# with the gradient of zero by the recurrence's operands (LoopOperands) and the terms'
-# (start, posterior, targets, Mμ, Mσ, Mx); the same numbers, bit for bit, as the two
-# kernels run apart (the recurrence's reverse fed the terms' cotangent of ds).
-def _pass_primal(layout, g_kl, g_pe, loop, *operands):
+# recurrence's forward pass in the terms' layout (_native/columns.cc), then the terms'
+# reverse pass inside the recurrence's, for the cotangents (g_kl, g_pe) known before the
+# pass. (zero, kl, pe) as _sums_with_slope's, with the gradient of zero by the
+# recurrence's operands (LoopOperands) and the terms' (start, posterior, targets, Mμ, Mσ,
+# Mx); structure (model.loop_structure) says which entries of W and L are weights. The
+# same numbers as the kernels run apart, to float32 rounding (the sums run in another order).
+def _pass_primal(layout, g_kl, g_pe, structure, loop, *operands):
     W, L, z, c, h0, d0, keep, gain = loop
     _, ds = recurrence.leaky_recurrence_lowrank(W, L, z, c, h0, d0, keep, gain, "native", False)
     kl, pe = _step_sums_primal(layout, ds, d0, *operands)
@@ -411,19 +414,32 @@ def _pass_primal(layout, g_kl, g_pe, loop, *operands):
 _pass_with_slope = jax.custom_vjp(_pass_primal, nondiff_argnums=(0,))
 
 
-def _pass_reverse_native(layout, loop, operands, g_kl, g_pe):
+def _columns(x):
+    """(…, S, C) → (…, C, S): each step's matrix as the kernel's columns."""
+    return jnp.swapaxes(x, -1, -2)
+
+
+def _pass_reverse_native(layout, structure, loop, operands, g_kl, g_pe):
     W, L, z, c, h0, d0, keep, gain = loop
     start, posterior, targets, mu, sigma, readout = operands
+    T, S, _, Z = posterior.shape
+    # the per-step operands and results in columns, as the kernel computes them: XLA fuses
+    # these transposes into the concatenations and slices it runs around the kernel anyway
+    # (all but the posterior's gradient, which Adam reads beside the posterior: in rows)
+    post = _columns(posterior.reshape(T, S, 2 * Z))
+    z_cols, x_cols, gkl_cols, gpe_cols = _columns(z), _columns(targets), _columns(g_kl), _columns(g_pe)
     like = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
-    cotangents = (W, L, z, c, h0, d0, d0, start, posterior, mu, sigma, readout, g_kl, g_pe)
+    cotangents = (W, L, z_cols, c, h0, d0, d0, start, posterior, mu, sigma, readout, gkl_cols, gpe_cols)
     results = tuple(like(x) for x in cotangents)  # the last two: the sums kl and pe
     call = jax.ffi.ffi_call(_native.LEARNING_PASS, results, vmap_method="broadcast_all")
-    out = call(W, gain[:, None] * W, L, z, c, h0, d0, keep, gain, *operands, g_kl, g_pe, **_attrs(layout))
-    g_W, g_L, g_z, g_c, g_h0, g_d0_loop, g_d0, *rest, kl, pe = out
-    return (g_W, g_L, g_z, g_c, g_h0, g_d0_loop + g_d0, *rest), kl, pe
+    loop_args = (W, L, z_cols, c, h0, d0, keep, gain, *structure)
+    out = call(*loop_args, start, post, x_cols, mu, sigma, readout, gkl_cols, gpe_cols, **_attrs(layout))
+    g_W, g_L, g_z, g_c, g_h0, g_d0_loop, g_d0, g_start, g_post, g_mu, g_sigma, g_readout, kl, pe = out
+    grads = (g_W, g_L, _columns(g_z), g_c, g_h0, g_d0_loop + g_d0, g_start, g_post, g_mu, g_sigma, g_readout)
+    return grads, _columns(kl), _columns(pe)
 
 
-def _pass_reverse_equivalent(layout, loop, operands, g_kl, g_pe):
+def _pass_reverse_equivalent(layout, structure, loop, operands, g_kl, g_pe):
     W, L, z, c, h0, d0, keep, gain = loop
     _, ds = recurrence._forward_equivalent(W, L, z, c, None, h0, d0, keep, gain, internal=False)
     start, posterior, targets, mu, sigma, readout = operands
@@ -431,17 +447,18 @@ def _pass_reverse_equivalent(layout, loop, operands, g_kl, g_pe):
     (g_ds, g_d0, *rest), kl, pe = _reverse_with_sums_equivalent(layout, terms_operands, g_kl, g_pe)
     loop_reverse = recurrence._reverse_equivalent(W, L, z, keep, gain, ds, d0, None, g_ds, False)
     _, g_W, g_L, g_z, g_c, g_h0, g_d0_loop = loop_reverse
+    g_W, g_L = g_W * structure[0], g_L * structure[1]  # as the kernel: nothing outside the blocks
     return (g_W, g_L, g_z, g_c, g_h0, g_d0_loop + g_d0, *rest), kl, pe
 
 
-def _pass_fwd(layout, g_kl, g_pe, loop, *operands):
+def _pass_fwd(layout, g_kl, g_pe, structure, loop, *operands):
     grads, kl, pe = jax.lax.platform_dependent(
         loop,
         operands,
         g_kl,
         g_pe,
-        cpu=lambda lp, ops, a, b: _pass_reverse_native(layout, lp, ops, a, b),
-        default=lambda lp, ops, a, b: _pass_reverse_equivalent(layout, lp, ops, a, b),
+        cpu=lambda lp, ops, a, b: _pass_reverse_native(layout, structure, lp, ops, a, b),
+        default=lambda lp, ops, a, b: _pass_reverse_equivalent(layout, structure, lp, ops, a, b),
     )
     return (jnp.zeros((), kl.dtype), kl, pe), (grads, loop.keep)
 
@@ -451,7 +468,7 @@ def _pass_bwd(layout, residuals, cotangents):
     g = cotangents[0]
     zero = jnp.zeros_like(keep)  # keep and gain are constants of the model
     loop = LoopOperands(g * g_W, g * g_L, g * g_z, g * g_c, g * g_h0, g * g_d0, zero, zero)
-    return (None, None, loop, g * g_start, g * g_post, None, g * g_mu, g * g_sigma, g * g_readout)
+    return (None, None, (None, None), loop, g * g_start, g * g_post, None, g * g_mu, g * g_sigma, g * g_readout)
 
 
 _pass_with_slope.defvjp(_pass_fwd, _pass_bwd)

@@ -1,7 +1,7 @@
 """The native CPU kernels (the recurrence, the free energy's per-step terms, the test
 phase's inference iterations, normal draws): built on first use, cached, optional.
 
-``recurrence.cc``, ``terms.cc``, ``inference.cc`` and ``normal.cc`` (beside this file, with their shared
+``recurrence.cc``, ``columns.cc``, ``terms.cc``, ``inference.cc`` and ``normal.cc`` (beside this file, with their shared
 ``kernel.h``) are compiled with the system's C++ compiler
 (``$CXX``, else ``g++``, else ``c++``) against the XLA FFI headers that ship with
 jaxlib, into a cache directory (``$PVRNN_NATIVE_CACHE``, else
@@ -78,7 +78,9 @@ WINDOW_INFERENCE = "pvrnn_window_inference"
 #: Cached libraries unused for this many days are removed after a new build.
 PRUNE_AFTER_DAYS = 30
 
-_SOURCES = [Path(__file__).with_name(name) for name in ("recurrence.cc", "terms.cc", "inference.cc", "normal.cc")]
+_SOURCES = [
+    Path(__file__).with_name(name) for name in ("recurrence.cc", "columns.cc", "terms.cc", "inference.cc", "normal.cc")
+]
 _HEADERS = [Path(__file__).with_name("kernel.h")]
 # -w: the FFI headers warn. avoid-fma-max-bits=0: every multiply-add that GCC can fuse
 # is fused, whatever -march=native's tuning; some tunings (Zen 2 and 3) otherwise

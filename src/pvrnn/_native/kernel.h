@@ -1,4 +1,4 @@
-// Shared by the native kernels (recurrence.cc, terms.cc): 16-float vectors, their
+// Shared by the native kernels (recurrence.cc, columns.cc, terms.cc, inference.cc): 16-float vectors, their
 // loads and stores, branch-free exp and tanh, and the kernels' worker threads.
 #pragma once
 
@@ -464,6 +464,35 @@ PVRNN_VECTOR_INLINE vf exp_v(vf y) {
 // Asks for the cache lines of [p, p + bytes) ahead of their use (no-op for null p): a
 // reverse pass walks its steps from the last, which the hardware's prefetcher, trained on
 // ascending addresses, does not foresee, and a step's operands come from main memory.
+// The rows of m (rows × cols, row-major) as cols columns of ``ld`` floats (≥ rows), in
+// 16 × 16 tiles: row i becomes lane i of every column. Lanes past ``rows`` are left as they are.
+inline void to_columns(const float* m, int64_t rows, int64_t cols, int64_t ld, float* out) {
+  for (int64_t i = 0; i < rows; i += kLanes)
+    for (int64_t j = 0; j < cols; j += kLanes)
+      transpose_block(m + i * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, rows - i)),
+                      static_cast<int>(std::min<int64_t>(kLanes, cols - j)), out + j * ld + i, ld);
+}
+
+// The inverse of to_columns: m (rows × cols, row-major) from the columns.
+inline void from_columns(const float* in, int64_t rows, int64_t cols, int64_t ld, float* m) {
+  for (int64_t i = 0; i < rows; i += kLanes)
+    for (int64_t j = 0; j < cols; j += kLanes)
+      transpose_block(in + j * ld + i, ld, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
+                      static_cast<int>(std::min<int64_t>(kLanes, rows - i)), m + i * cols + j, cols);
+}
+
+// dst[0, n) = src[0, n), a vector at a time: the kernels copy columns of a few dozen
+// floats, where a call to memcpy per column costs more than the copy.
+inline void copy_floats(float* dst, const float* src, int64_t n) {
+  for (int64_t i = 0; i < n; i += kLanes) {
+    const int m = static_cast<int>(std::min<int64_t>(kLanes, n - i));
+    store_mask(dst + i, load_mask(src + i, m), m);
+  }
+}
+
+// Floats per column for ``rows`` lanes: rows rounded up to whole vectors.
+inline int64_t lanes_for(int64_t rows) { return (rows + kLanes - 1) / kLanes * kLanes; }
+
 inline void prefetch(const void* p, int64_t bytes) {
   if (!p) return;
   const char* c = static_cast<const char*>(p);
@@ -555,24 +584,37 @@ void leaky_forward(const LeakyPlan& plan, const float* zs, const float* h0, cons
 void leaky_backward(const LeakyPlan& plan, const float* zs, const float* gd, const float* ds, const float* d0,
                     float* gz, float* gh0, float* gd0);
 
-// ds (T, S, D) of one network's recurrence as PvrnnLeakyForward computes it without hs
-// (w (D, D), lat (D, Z) [out, in], zs (T, S, Z), c, keep, gain (D,), h0, d0 (S, D)); its
-// plan from the calling thread's slot ``slot`` (leaky_plan).
-void leaky_forward_states(const LoopSizes& z, int64_t slot, const float* w, const float* lat, const float* zs,
-                          const float* c, const float* h0, const float* d0, const float* keep, const float* gain,
-                          float* ds);
+// Learning's recurrence in columns (columns.cc): one vector holds one unit of 16
+// sequences, a column S floats rounded up to whole vectors (lanes_for(S)), the layout of
+// the terms' kernel. Both passes run on the calling thread, in its own storage.
+//
+// Where W (D, D) and L (D, Z) hold weights: 1 in the entries of the model's blocks, 0
+// where its areas' connections leave zeros (pvrnn.model.loop_structure). The products
+// skip the zeros, and the weight gradients are summed over the blocks only (zero
+// elsewhere): a weight of a block may be zero, and still gets its gradient.
+struct LoopStructure {
+  const float *w, *lat;
+};
+
+// columns_forward: one network's forward pass (w (D, D), lat (D, Z) [out, in], where,
+// zs (T, Z, S): the latents as columns, c, keep, gain (D,), h0, d0, start (S, D)). Returns its states as T + 2 steps of D
+// columns, oldest first: start, d0, then d_t at step t + 2 (the terms' hist), valid
+// until the thread's next columns_forward.
+const float* columns_forward(const LoopSizes& z, const float* w, const float* lat, const LoopStructure& where,
+                             const float* zs, const float* c, const float* h0, const float* d0, const float* start,
+                             const float* keep, const float* gain);
 
 // The cotangent of the loop's output d_t, step by step, for a reverse pass that does not
 // read it from a (T, S, D) array: called for t = T − 1 down to 0, each just before step t,
-// it returns S rows of D floats, valid until its next call.
+// it returns D columns (columns_forward's layout), valid until its next call.
 using StateCotangentFeed = std::function<const float*(int64_t t)>;
 
-// The reverse pass of one network's recurrence (PvrnnLeakyBackward with B = 1, wb =
-// diag(gain) W) for the cotangent of ds that gd_at gives: gw (D, D), glat (D, Z), gc (D,),
-// gz (T, S, Z), gh0 and gd0 (S, D).
-void leaky_backward_fed(const LoopSizes& z, const float* wb, const float* lat, const float* zs, const float* keep,
-                        const float* gain, const float* ds, const float* d0, const StateCotangentFeed& gd_at,
-                        float* gw, float* glat, float* gz, float* gc, float* gh0, float* gd0);
+// The reverse pass of the network of the thread's last columns_forward, for the cotangent
+// of d_t that gd_at gives: gw (D, D), glat (D, Z), gc (D,), gz (T, Z, S), gh0 and gd0
+// (S, D), the cotangents of the forward pass's operands.
+void columns_backward(const LoopSizes& z, const float* w, const float* lat, const LoopStructure& where,
+                      const float* keep, const float* gain, const StateCotangentFeed& gd_at, float* gw, float* glat,
+                      float* gz, float* gc, float* gh0, float* gd0);
 
 // The free energy's per-step terms (terms.cc): B networks of T steps × S sequences, D
 // state units, Z latents, X sensed columns, A areas, K = A − 1 sensory areas.

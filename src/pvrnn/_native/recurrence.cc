@@ -697,10 +697,9 @@ struct Reverse {
 // gu_tᵀ [d_{t−1} | z_t], and one product δ_t [Wb | gain L] that gives both the
 // cotangent passed to step t − 1 and the latents' cotangent gu_t L. A null gw skips
 // the weight gradients (gw, glat and gc are then not written).
-// With a ``feed`` (not null), gd_t comes from it instead of gd, step by step.
 void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float* zs, const float* gh,
                    const float* gd, const float* ds, const float* d0, float* gu_out, float* gw, float* glat, float* gz,
-                   float* gc, float* gh0, float* gd0, const StateCotangentFeed* feed = nullptr) {
+                   float* gc, float* gh0, float* gd0) {
   const int S = z.S, D = z.D, Z = z.Z;
   const int64_t n = static_cast<int64_t>(S) * D;
   const bool keep_gu = gw || gu_out;
@@ -711,7 +710,7 @@ void backward_loop(const Sizes& z, int64_t b, const LeakyPlan& plan, const float
     const int64_t at = (b * z.T + t) * n;
     const float* const ahead[3] = {gh && t > 0 ? gh + at - n : nullptr, gd && t > 0 ? gd + at - n : nullptr,
                                    t > 1 ? ds + at - 2 * n : nullptr};  // step t − 1's, and its gather's
-    const float* gd_t = feed ? (*feed)(t) : gd ? gd + at : nullptr;
+    const float* gd_t = gd ? gd + at : nullptr;
     if (keep_gu)
       r.state_step<true>(gh ? gh + at : nullptr, gd_t, ds + at, ahead);
     else
@@ -1003,39 +1002,6 @@ void pvrnn::leaky_backward(const LeakyPlan& p, const float* zs, const float* gd,
                            float* gz, float* gh0, float* gd0) {
   backward_loop(Sizes{1, p.size.T, p.size.S, p.size.D, p.size.Z}, 0, p, zs, nullptr, gd, ds, d0, nullptr, nullptr,
                 nullptr, gz, nullptr, gh0, gd0);
-}
-
-namespace {
-
-// A null pointer the compiler cannot see to be null. With a loop's null operands known,
-// GCC compiled a copy of the loop of its own, fusing its multiply-adds otherwise than the
-// copy that the FFI handlers run (a few ulp apart); these calls must give that one's numbers.
-template <typename T>
-T* unseen_null() {
-  T* p = nullptr;
-  asm("" : "+r"(p));
-  return p;
-}
-
-}  // namespace
-
-void pvrnn::leaky_forward_states(const LoopSizes& size, int64_t slot, const float* w, const float* lat,
-                                 const float* zs, const float* c, const float* h0, const float* d0, const float* keep,
-                                 const float* gain, float* ds) {
-  const LeakyPlan& p = cached_plan(size, w, lat, c, keep, gain, slot, false);
-  forward_loop(Sizes{1, size.T, size.S, size.D, size.Z}, p, zs, unseen_null<const float>(), h0, d0,
-               unseen_null<float>(), ds);
-}
-
-void pvrnn::leaky_backward_fed(const LoopSizes& size, const float* wb, const float* lat, const float* zs,
-                               const float* keep, const float* gain, const float* ds, const float* d0,
-                               const StateCotangentFeed& gd_at, float* gw, float* glat, float* gz, float* gc,
-                               float* gh0, float* gd0) {
-  const Sizes z{1, size.T, size.S, size.D, size.Z};
-  LeakyPlan& p = loop_scratch().plan;
-  plan_reverse(z.D, z.Z, wb, lat, keep, gain, p);
-  const float* no_gh = unseen_null<const float>();
-  backward_loop(z, 0, p, zs, no_gh, no_gh, ds, d0, unseen_null<float>(), gw, glat, gz, gc, gh0, gd0, &gd_at);
 }
 
 void pvrnn::parallel_for_each(int64_t B, double work, const std::function<void(int64_t)>& fn) {

@@ -27,12 +27,15 @@
 //   BwdSums(the same as Bwd) -> Bwd's results, then kl and pe as Fwd computes them:
 //       the reverse pass recomputes every lane anyway, so where the cotangents are
 //       known before the pass (F linear in the sums, pvrnn.step_terms) one call gives both.
-//   LearningPass(the recurrence's operands w, wb = diag(gain) w, lat, zs, c, h0, d0, keep,
-//       gain; then start, post, x, mmu, msig, mx, gkl, gpe) -> the recurrence's cotangents
-//       (gw, glat, gz, gc, gh0, gd0), then the terms' but gds (gd0, gstart, gpost, gmmu,
-//       gmsig, gmx), kl and pe: learning's pass after the draws, the recurrence's forward
-//       pass and then BwdSums run inside the recurrence's reverse pass (recurrence.cc),
-//       which takes each step's cotangent of d_t from it.
+//   LearningPass(the recurrence's operands w, lat, zs, c, h0, d0, keep, gain, the
+//       structure of w and lat (pvrnn.model.loop_structure); then start, post, x, mmu,
+//       msig, mx, gkl, gpe) -> the recurrence's cotangents (gw, glat, gz, gc, gh0, gd0),
+//       then the terms' but gds (gd0, gstart, gpost, gmmu, gmsig, gmx), kl and pe:
+//       learning's pass after the draws, the recurrence's forward pass in columns
+//       (columns.cc) and then BwdSums run inside its reverse pass, which takes each
+//       step's cotangent of d_t from it in the same columns. zs, post, x, gkl, gpe, gz,
+//       kl and pe come and go as columns, each step's (S, C) matrix transposed:
+//       (B,T,C,S), post's C = 2Z; gpost is (B,T,S,2,Z), rows as the other handlers'.
 // Area a holds the state columns [unit_offsets[a], unit_offsets[a + 1]); area 0 is the
 // association area, sensory area k is area k + 1. Mμ, Mσ and Mx are zero outside
 // their areas' blocks, which the kernel never reads.
@@ -70,26 +73,6 @@ using Shape = TermsShape;
 // whole sequences (megabytes at 200 steps × 48 sequences), and the steps in use
 // stay in the first-level cache.
 
-// The rows of m (rows × cols, row-major) as cols columns of ``ld`` floats (≥ rows), in
-// 16 × 16 tiles: row i becomes lane i of every column.
-void to_columns(const float* m, int64_t rows, int64_t cols, int64_t ld, float* out) {
-  for (int64_t i = 0; i < rows; i += kLanes)
-    for (int64_t j = 0; j < cols; j += kLanes)
-      transpose_block(m + i * cols + j, cols, static_cast<int>(std::min<int64_t>(kLanes, rows - i)),
-                      static_cast<int>(std::min<int64_t>(kLanes, cols - j)), out + j * ld + i, ld);
-}
-
-// The inverse of to_columns: m (rows × cols, row-major) from the columns.
-void from_columns(const float* in, int64_t rows, int64_t cols, int64_t ld, float* m) {
-  for (int64_t i = 0; i < rows; i += kLanes)
-    for (int64_t j = 0; j < cols; j += kLanes)
-      transpose_block(in + j * ld + i, ld, static_cast<int>(std::min<int64_t>(kLanes, cols - j)),
-                      static_cast<int>(std::min<int64_t>(kLanes, rows - i)), m + i * cols + j, cols);
-}
-
-// Floats per column for ``rows`` lanes: rows rounded up to whole vectors.
-int64_t lanes_for(int64_t rows) { return (rows + kLanes - 1) / kLanes * kLanes; }
-
 // A ring of ``kSteps`` (S, cols) matrices, each transposed into ``cols`` columns of S
 // floats (``ld`` apart: S rounded up to whole vectors); step k lives in slot
 // k mod kSteps. Storage is the calling thread's own, reused by later calls (no
@@ -120,6 +103,14 @@ struct Tiles {
 
   // Step k to m (S × cols, row-major).
   void write(float* m, int64_t k) const { from_columns(at(k, 0), S, cols, ld, m); }
+
+  // The same from and to m already in columns (cols × S, row-major): copies, no transposes.
+  void fill_columns(const float* m, int64_t k) {
+    for (int64_t c = 0; c < cols; ++c) copy_floats(at(k, c), m + c * S, S);
+  }
+  void write_columns(float* m, int64_t k) const {
+    for (int64_t c = 0; c < cols; ++c) copy_floats(m + c * S, at(k, c), S);
+  }
 };
 
 constexpr int64_t kHistRing = 3;  // a step reads hist steps t, t + 1 and t + 2
@@ -219,7 +210,19 @@ struct Network {
         hist(shape.S, shape.D, scratch().hist), adaptive(shape.S, 2 * shape.Z, scratch().adaptive),
         target(shape.S, shape.X, scratch().target), prev(shape.D), cur(shape.D) {}
 
-  void fill_hist(int64_t k) { hist.fill(hist_step(start, d0, ds, z.S * z.D, k), k); }
+  // Where the states are already columns (LearningPass: columns_forward's T + 2 steps of
+  // D columns, hist.ld floats each), or null: they are transposed from ds, d0 and start.
+  const float* columns = nullptr;
+  // Whether post and x (and the Reverse's gkl, gpe, kl and pe) hold each step as
+  // columns, (2Z, S) and (X, S) (LearningPass), not as rows (S, 2Z) and (S, X).
+  bool column_operands = false;
+
+  void fill_hist(int64_t k) {
+    if (columns)
+      std::memcpy(hist.at(k, 0), columns + k * z.D * hist.ld, z.D * hist.ld * sizeof(float));
+    else
+      hist.fill(hist_step(start, d0, ds, z.S * z.D, k), k);
+  }
 
   void prepare(int64_t t, bool forward) {
     if (forward) {
@@ -235,15 +238,24 @@ struct Network {
       }
       fill_hist(t);
     }
-    adaptive.fill(post + t * z.S * 2 * z.Z, t);
-    target.fill(x + t * z.S * z.X, t);
+    if (column_operands) {
+      adaptive.fill_columns(post + t * z.S * 2 * z.Z, t);
+      target.fill_columns(x + t * z.S * z.X, t);
+    } else {
+      adaptive.fill(post + t * z.S * 2 * z.Z, t);
+      target.fill(x + t * z.S * z.X, t);
+    }
     prefetch_step(forward ? t + 1 : t - 1, forward);
   }
 
   // Fetches into the cache what prepare(t, forward) will read; called a step early.
   void prefetch_step(int64_t t, bool forward) const {
     if (t < 0 || t >= z.T) return;
-    prefetch(hist_step(start, d0, ds, z.S * z.D, forward ? t + 2 : t), z.S * z.D * sizeof(float));
+    const int64_t k = forward ? t + 2 : t;
+    if (columns)
+      prefetch(columns + k * z.D * hist.ld, z.D * hist.ld * sizeof(float));
+    else
+      prefetch(hist_step(start, d0, ds, z.S * z.D, k), z.S * z.D * sizeof(float));
     prefetch(post + t * z.S * 2 * z.Z, z.S * 2 * z.Z * sizeof(float));
     prefetch(x + t * z.S * z.X, z.S * z.X * sizeof(float));
   }
@@ -439,8 +451,13 @@ struct Reverse {
   // Before step t (the steps run backwards): its cotangents of the terms, and a zero
   // hist step t, which step t is the first to add to; those of step t − 1 are asked for.
   void prepare(int64_t t) {
-    g_kl.fill(gkl + t * z.S * z.A, t);
-    g_pe.fill(gpe + t * z.S * z.K, t);
+    if (net.column_operands) {
+      g_kl.fill_columns(gkl + t * z.S * z.A, t);
+      g_pe.fill_columns(gpe + t * z.S * z.K, t);
+    } else {
+      g_kl.fill(gkl + t * z.S * z.A, t);
+      g_pe.fill(gpe + t * z.S * z.K, t);
+    }
     g_hist.zero(t);
     if (kl) {  // only with kSums
       kl_cols.zero(t);
@@ -514,7 +531,8 @@ struct HistCotangents {
 // Step t of the reverse pass (the steps run from the last to the first, as in the
 // recurrence's own reverse pass, which LearningPass runs it inside): the cotangents of
 // step t's adaptive variables to g_post, and hist step t + 2's, complete now, to g_last
-// (S, D). ``next_last``: where step t − 1's g_last will go, fetched for writing (or null).
+// (S, D; or null: LearningPass reads them from r.g_hist's columns). ``next_last``: where
+// step t − 1's g_last will go, fetched for writing (or null).
 template <bool kSums>
 void backward_step(const Shape& z, Network& net, Reverse& r, int64_t t, float* g_post, float* g_last,
                    float* next_last) {
@@ -540,12 +558,19 @@ void backward_step(const Shape& z, Network& net, Reverse& r, int64_t t, float* g
     r.gsig.end();
     r.gx.end();
   }
+  // g_post in rows always: Adam reads it beside the posterior's own (T, S, 2, Z) arrays,
+  // and XLA's loops over it in columns took about three times as long
   r.g_adaptive.write(g_post + t * z.S * 2 * z.Z, t);
   if constexpr (kSums) {
-    r.kl_cols.write(r.kl + t * z.S * z.A, t);
-    r.pe_cols.write(r.pe + t * z.S * z.K, t);
+    if (net.column_operands) {
+      r.kl_cols.write_columns(r.kl + t * z.S * z.A, t);
+      r.pe_cols.write_columns(r.pe + t * z.S * z.K, t);
+    } else {
+      r.kl_cols.write(r.kl + t * z.S * z.A, t);
+      r.pe_cols.write(r.pe + t * z.S * z.K, t);
+    }
   }
-  r.g_hist.write(g_last, t + 2);
+  if (g_last) r.g_hist.write(g_last, t + 2);
   if (t > 0) {
     prefetch_for_write(g_post + (t - 1) * z.S * 2 * z.Z, z.S * 2 * z.Z * sizeof(float));
     if (next_last) prefetch_for_write(next_last, z.S * z.D * sizeof(float));
@@ -684,37 +709,49 @@ ffi::Error BackwardSums(F32 ds, F32 d0, F32 start, F32 post, F32 x, F32 mmu, F32
 }
 
 // Learning's pass of one network after its latents are drawn: the recurrence's forward
-// pass into the thread's storage, then the terms' reverse pass (with their values) run
-// inside the recurrence's, step by step from the last. Step t of the terms completes the
-// cotangent of d_t, which the recurrence's step t reads at once from the thread's
-// storage: neither the states nor their cotangent is written to or read back from a
-// (T, S, D) array of XLA's, and the reverse pass starts on the states the forward pass
-// has just written. Every sum runs in the order of the kernels run apart
-// (PvrnnLeakyForward, PvrnnTermsBackwardSums, PvrnnLeakyBackward), so the results are
-// theirs bit for bit.
-ffi::Error LearningPass(F32 w, F32 wb, F32 lat, F32 zs, F32 c, F32 h0, F32 d0, F32 keep, F32 gain, F32 start,
+// pass in columns (columns.cc) into the thread's storage, then the terms' reverse pass
+// (with their values) run inside the recurrence's, step by step from the last. Step t of
+// the terms completes the cotangent of d_t in its ring's columns, where the recurrence's
+// step t reads it at once: the states and their cotangent pass between the two in one
+// layout, neither transposed nor written to or read back from a (T, S, D) array of XLA's.
+ffi::Error LearningPass(F32 w, F32 lat, F32 zs, F32 c, F32 h0, F32 d0, F32 keep, F32 gain, F32 w_in, F32 lat_in, F32 start,
                         F32 post, F32 x, F32 mmu, F32 msig, F32 mx, F32 gkl, F32 gpe, R32 gw, R32 glat, R32 gz,
                         R32 gc, R32 gh0, R32 gd0_loop, R32 gd0, R32 gstart, R32 gpost, R32 gmmu, R32 gmsig, R32 gmx,
                         R32 kl, R32 pe, Ints unit_offsets, Ints latent_area, Ints sense_area) {
+  // post, x, zs, gkl and gpe (and their results) come as columns, (..., T, C, S): their
+  // shapes as the other handlers' rows (..., T, S, C), the posterior's (..., T, S, 2, Z)
+  auto rows_of = [](ffi::Span<const int64_t> columns) {
+    std::vector<int64_t> d(columns.begin(), columns.end());
+    if (d.size() >= 2) std::swap(d[d.size() - 1], d[d.size() - 2]);
+    return d;
+  };
+  const std::vector<int64_t> x_rows = rows_of(x.dimensions()), gkl_rows = rows_of(gkl.dimensions()),
+                             gpe_rows = rows_of(gpe.dimensions());
+  std::vector<int64_t> post_rows = rows_of(post.dimensions());
+  PVRNN_CHECK(!post_rows.empty() && post_rows.back() % 2 == 0, "the posterior");
+  post_rows.back() /= 2;
+  post_rows.insert(post_rows.end() - 1, 2);
   // the states' shape (..., T, S, D): the targets' with the units of h0
-  std::vector<int64_t> states(x.dimensions().begin(), x.dimensions().end());
+  std::vector<int64_t> states = x_rows;
   PVRNN_CHECK(!states.empty() && h0.dimensions().size() > 0, "the targets or h0");
   states.back() = h0.dimensions()[h0.dimensions().size() - 1];
   Shape z;
-  ffi::Error err = shape_of(states, post.dimensions(), x.dimensions(), gkl.dimensions(), gpe.dimensions(),
-                            unit_offsets, latent_area, sense_area, &z);
+  ffi::Error err =
+      shape_of(states, post_rows, x_rows, gkl_rows, gpe_rows, unit_offsets, latent_area, sense_area, &z);
   if (err.failure()) return err;
   const auto zdims = zs.dimensions();
   PVRNN_CHECK(zdims.size() == states.size(), "the latents");
-  const int64_t B = z.B, D = z.D, Zr = zdims[zdims.size() - 1], state = z.S * z.D, seq = z.T * z.S;
+  const int64_t B = z.B, D = z.D, Zr = zdims[zdims.size() - 2], state = z.S * z.D, seq = z.T * z.S;
   err = check_given_operands(z, d0, start, post, x, mmu, msig, mx);
   if (err.failure()) return err;
   const size_t b = B, d = D, zr = Zr;
   PVRNN_CHECK(h0.element_count() == b * state, "h0");
   PVRNN_CHECK(zs.element_count() == b * seq * zr && gz->element_count() == b * seq * zr, "the latents or gz");
-  PVRNN_CHECK(w.element_count() == b * d * d && wb.element_count() == b * d * d && gw->element_count() == b * d * d,
-              "w, wb or gw");
-  PVRNN_CHECK(lat.element_count() == b * d * zr && glat->element_count() == b * d * zr, "the latent matrix");
+  PVRNN_CHECK(w.element_count() == b * d * d && gw->element_count() == b * d * d && w_in.element_count() == b * d * d,
+              "w, gw or w's structure");
+  PVRNN_CHECK(lat.element_count() == b * d * zr && glat->element_count() == b * d * zr &&
+                  lat_in.element_count() == b * d * zr,
+              "the latent matrix, its cotangent or its structure");
   PVRNN_CHECK(c.element_count() == b * d && keep.element_count() == b * d && gain.element_count() == b * d &&
                   gc->element_count() == b * d,
               "c, keep, gain or gc");
@@ -729,26 +766,28 @@ ffi::Error LearningPass(F32 w, F32 wb, F32 lat, F32 zs, F32 c, F32 h0, F32 d0, F
   const double work = 2.0 * work_of(z) + 3.0 * B * seq * D * (D + Zr);
   parallel_for_each(B, work, [&](int64_t n) {
     const LoopSizes loop{z.T, z.S, D, Zr};
-    const float *zs_n = zs.typed_data() + n * seq * Zr, *d0_n = d0.typed_data() + n * state;
-    const float *lat_n = lat.typed_data() + n * D * Zr, *keep_n = keep.typed_data() + n * D,
-                *gain_n = gain.typed_data() + n * D;
-    float* ds = reused(scratch().states, static_cast<size_t>(seq * D));
-    leaky_forward_states(loop, n, w.typed_data() + n * D * D, lat_n, zs_n, c.typed_data() + n * D,
-                         h0.typed_data() + n * state, d0_n, keep_n, gain_n, ds);
-    Network net(z, 0, ds, d0_n, start.typed_data() + n * state, post.typed_data() + n * seq * 2 * z.Z,
+    const float *w_n = w.typed_data() + n * D * D, *lat_n = lat.typed_data() + n * D * Zr,
+                *keep_n = keep.typed_data() + n * D, *gain_n = gain.typed_data() + n * D;
+    const float* start_n = start.typed_data() + n * state;
+    const LoopStructure where{w_in.typed_data() + n * D * D, lat_in.typed_data() + n * D * Zr};
+    const float* columns = columns_forward(loop, w_n, lat_n, where, zs.typed_data() + n * seq * Zr,
+                                           c.typed_data() + n * D, h0.typed_data() + n * state,
+                                           d0.typed_data() + n * state, start_n, keep_n, gain_n);
+    Network net(z, 0, nullptr, d0.typed_data() + n * state, start_n, post.typed_data() + n * seq * 2 * z.Z,
                 x.typed_data() + n * seq * z.X, mmu.typed_data() + n * D * z.Z, msig.typed_data() + n * D * z.Z,
                 mx.typed_data() + n * D * z.X);
+    net.columns = columns;
+    net.column_operands = true;
     Reverse r(z, net, gkl.typed_data() + n * seq * z.A, gpe.typed_data() + n * seq * z.K, true,
               kl->typed_data() + n * seq * z.A, pe->typed_data() + n * seq * z.K);
     float* g_post = gpost->typed_data() + n * seq * 2 * z.Z;
-    float* g_last = reused(scratch().g_last, static_cast<size_t>(state));
     const StateCotangentFeed feed = [&](int64_t t) {
-      backward_step<true>(z, net, r, t, g_post, g_last, nullptr);
-      return static_cast<const float*>(g_last);
+      backward_step<true>(z, net, r, t, g_post, nullptr, nullptr);
+      return static_cast<const float*>(r.g_hist.at(t + 2, 0));
     };
-    leaky_backward_fed(loop, wb.typed_data() + n * D * D, lat_n, zs_n, keep_n, gain_n, ds, d0_n, feed,
-                       gw->typed_data() + n * D * D, glat->typed_data() + n * D * Zr, gz->typed_data() + n * seq * Zr,
-                       gc->typed_data() + n * D, gh0->typed_data() + n * state, gd0_loop->typed_data() + n * state);
+    columns_backward(loop, w_n, lat_n, where, keep_n, gain_n, feed, gw->typed_data() + n * D * D,
+                     glat->typed_data() + n * D * Zr, gz->typed_data() + n * seq * Zr, gc->typed_data() + n * D,
+                     gh0->typed_data() + n * state, gd0_loop->typed_data() + n * state);
     r.g_hist.write(gd0->typed_data() + n * state, 1);
     r.g_hist.write(gstart->typed_data() + n * state, 0);
     r.gmu.write(gmmu->typed_data() + n * D * z.Z);
@@ -892,30 +931,31 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnTermsBackwardSums, BackwardSums,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(PvrnnLearningPass, LearningPass,
                               with_terms_operands(ffi::Ffi::Bind()
                                                       .Arg<F32>()   // w (B,D,D) [out, in]
-                                                      .Arg<F32>()   // wb (B,D,D) = diag(gain) W
                                                       .Arg<F32>()   // lat (B,D,Zr): the loop's latent matrix
-                                                      .Arg<F32>()   // zs (B,T,S,Zr): its latent inputs
+                                                      .Arg<F32>()   // zs (B,T,Zr,S): its latent inputs, as columns
                                                       .Arg<F32>()   // c (B,D)
                                                       .Arg<F32>()   // h0 (B,S,D)
                                                       .Arg<F32>()   // d0 (B,S,D)
                                                       .Arg<F32>()   // keep (B,D)
-                                                      .Arg<F32>())  // gain (B,D)
-                                  .Arg<F32>()   // gkl (B,T,S,A)
-                                  .Arg<F32>()   // gpe (B,T,S,K)
+                                                      .Arg<F32>()   // gain (B,D)
+                                                      .Arg<F32>()   // w's structure (B,D,D): 1 in its blocks, else 0
+                                                      .Arg<F32>())  // lat's structure (B,D,Zr)
+                                  .Arg<F32>()   // gkl (B,T,A,S), as columns like post, x and their results
+                                  .Arg<F32>()   // gpe (B,T,K,S)
                                   .Ret<F32>()   // gw (B,D,D)
                                   .Ret<F32>()   // glat (B,D,Zr)
-                                  .Ret<F32>()   // gz (B,T,S,Zr)
+                                  .Ret<F32>()   // gz (B,T,Zr,S)
                                   .Ret<F32>()   // gc (B,D)
                                   .Ret<F32>()   // gh0 (B,S,D)
                                   .Ret<F32>()   // gd0 through the recurrence (B,S,D)
                                   .Ret<F32>()   // gd0 through the terms (B,S,D)
                                   .Ret<F32>()   // gstart (B,S,D)
-                                  .Ret<F32>()   // gpost (B,T,S,2,Z)
+                                  .Ret<F32>()   // gpost (B,T,S,2,Z): in rows
                                   .Ret<F32>()   // gmmu
                                   .Ret<F32>()   // gmsig
                                   .Ret<F32>()   // gmx
-                                  .Ret<F32>()   // kl (B,T,S,A)
-                                  .Ret<F32>()   // pe (B,T,S,K)
+                                  .Ret<F32>()   // kl (B,T,A,S)
+                                  .Ret<F32>()   // pe (B,T,K,S)
                                   .Attr<Ints>("unit_offsets")
                                   .Attr<Ints>("latent_area")
                                   .Attr<Ints>("sense_area"));
