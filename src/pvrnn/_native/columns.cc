@@ -43,9 +43,11 @@ struct Source {
   const float* M;
 };
 
-// A product's outputs in groups of consecutive outputs whose weights share their zeros,
-// and per group and factor the runs of inputs with a nonzero weight to them. Skipping an
-// exact zero changes no sum (x · 0 adds nothing to a sum that starts at +0).
+// A product's outputs in groups of consecutive outputs whose entries of M share their
+// zeros, and per group and factor the runs of inputs with a nonzero entry to them. The
+// kernels plan from the model's structure (LoopStructure), where a zero is a zero of
+// the weights too: skipping it changes no sum (x · 0 adds nothing to a sum that starts
+// at +0), and the weight gradients run over the same groups and runs.
 struct ProductPlan {
   int O = 0;
   std::vector<int> first, count;                   // per group
