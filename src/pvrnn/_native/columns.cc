@@ -233,8 +233,6 @@ __attribute__((noinline)) ColumnScratch& column_scratch() {
   return s;
 }
 
-int64_t column_floats(int64_t S) { return lanes_for(S); }
-
 }  // namespace
 
 const float* pvrnn::columns_forward(const LoopSizes& z, const float* w, const float* lat, const LoopStructure& where,
@@ -242,7 +240,7 @@ const float* pvrnn::columns_forward(const LoopSizes& z, const float* w, const fl
                                     const float* start, const float* keep, const float* gain) {
   ColumnScratch& m = column_scratch();
   const int D = static_cast<int>(z.D), Z = static_cast<int>(z.Z);
-  const int64_t T = z.T, S = z.S, ld = column_floats(S), step = D * ld, vectors = ld / kLanes;
+  const int64_t T = z.T, S = z.S, ld = lanes_for(S), step = D * ld, vectors = ld / kLanes;
   // Wᵀ diag(gain) and Lᵀ diag(gain) as [input, output], gain ⊙ c
   float* wf = reused(m.forward_w, static_cast<size_t>(D) * D);
   float* lf = reused(m.forward_l, static_cast<size_t>(Z) * D + 1);
@@ -294,7 +292,7 @@ void pvrnn::columns_backward(const LoopSizes& z, const float* w, const float* la
                              float* glat, float* gz, float* gc, float* gh0, float* gd0) {
   ColumnScratch& m = column_scratch();
   const int D = static_cast<int>(z.D), Z = static_cast<int>(z.Z);
-  const int64_t T = z.T, S = z.S, ld = column_floats(S), step = D * ld, vectors = ld / kLanes;
+  const int64_t T = z.T, S = z.S, ld = lanes_for(S), step = D * ld, vectors = ld / kLanes;
   const float *hist = m.hist.data(), *latents = m.latents.data();
   m.back_plan.plan(D, where.w, D, nullptr, 0);     // Wᵀ gu: W's row i is input i's weights to the outputs j
   m.latent_plan.plan(Z, where.lat, D, nullptr, 0);  // Lᵀ gu

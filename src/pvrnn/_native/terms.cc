@@ -212,10 +212,9 @@ struct Network {
 
   // Where the states are already columns (LearningPass: columns_forward's T + 2 steps of
   // D columns, hist.ld floats each), or null: they are transposed from ds, d0 and start.
+  // With columns, post and x (and the Reverse's gkl, gpe, kl and pe) hold each step as
+  // columns too, (2Z, S) and (X, S), not as rows (S, 2Z) and (S, X).
   const float* columns = nullptr;
-  // Whether post and x (and the Reverse's gkl, gpe, kl and pe) hold each step as
-  // columns, (2Z, S) and (X, S) (LearningPass), not as rows (S, 2Z) and (S, X).
-  bool column_operands = false;
 
   void fill_hist(int64_t k) {
     if (columns)
@@ -238,7 +237,7 @@ struct Network {
       }
       fill_hist(t);
     }
-    if (column_operands) {
+    if (columns) {
       adaptive.fill_columns(post + t * z.S * 2 * z.Z, t);
       target.fill_columns(x + t * z.S * z.X, t);
     } else {
@@ -451,7 +450,7 @@ struct Reverse {
   // Before step t (the steps run backwards): its cotangents of the terms, and a zero
   // hist step t, which step t is the first to add to; those of step t − 1 are asked for.
   void prepare(int64_t t) {
-    if (net.column_operands) {
+    if (net.columns) {
       g_kl.fill_columns(gkl + t * z.S * z.A, t);
       g_pe.fill_columns(gpe + t * z.S * z.K, t);
     } else {
@@ -562,7 +561,7 @@ void backward_step(const Shape& z, Network& net, Reverse& r, int64_t t, float* g
   // and XLA's loops over it in columns took about three times as long
   r.g_adaptive.write(g_post + t * z.S * 2 * z.Z, t);
   if constexpr (kSums) {
-    if (net.column_operands) {
+    if (net.columns) {
       r.kl_cols.write_columns(r.kl + t * z.S * z.A, t);
       r.pe_cols.write_columns(r.pe + t * z.S * z.K, t);
     } else {
@@ -777,7 +776,6 @@ ffi::Error LearningPass(F32 w, F32 lat, F32 zs, F32 c, F32 h0, F32 d0, F32 keep,
                 x.typed_data() + n * seq * z.X, mmu.typed_data() + n * D * z.Z, msig.typed_data() + n * D * z.Z,
                 mx.typed_data() + n * D * z.X);
     net.columns = columns;
-    net.column_operands = true;
     Reverse r(z, net, gkl.typed_data() + n * seq * z.A, gpe.typed_data() + n * seq * z.K, true,
               kl->typed_data() + n * seq * z.A, pe->typed_data() + n * seq * z.K);
     float* g_post = gpost->typed_data() + n * seq * 2 * z.Z;
