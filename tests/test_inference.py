@@ -211,8 +211,8 @@ def test_published_network_reproduces_the_published_test_phase(published):
     trial 0 (Idei et al. 2022; docs/semantics.md), and the executive posterior turns
     positive within 15 steps after the switch in at least 7 of the 8 trials.
 
-    Measured (8-trial means): response P 0.052 / 0.224, E 0.032 / 0.254; prior σ
-    P 0.069 / 0.235, E 0.051 / 0.224 (self / external); executive positive 2–9 steps
+    Measured (8-trial means): response P 0.052 / 0.246, E 0.032 / 0.253; prior σ
+    P 0.069 / 0.254, E 0.051 / 0.236 (self / external); executive positive 2–9 steps
     after the switch in 7 trials, 20 steps in one.
     """
     pytest.importorskip("torch")
