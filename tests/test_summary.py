@@ -4,6 +4,7 @@ underpowered banner, the provenance, whether the executive's switches follow its
 
 import dataclasses
 import json
+import math
 import pickle
 import re
 from pathlib import Path
@@ -33,6 +34,9 @@ def test_a_committed_summary_reads_back_with_every_key_and_number(committed):
             for k in a:
                 assert k in b, path + "." + k
                 same(a[k], b[k], path + "." + k)
+        elif isinstance(a, float) and math.isnan(a):
+            # pvrnn reproduce writes the report stage's own seconds as NaN (not known yet)
+            assert isinstance(b, float) and math.isnan(b), path
         else:
             assert a == b, path
 
